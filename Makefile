@@ -1,0 +1,27 @@
+# Two commands (see README): `make demo` and `make test`. Both set up .venv first.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed-stamp
+
+.PHONY: demo test lint setup
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+# The main job: the paper's comparison on the built-in scenarios (step, curve).
+demo: $(STAMP)
+	$(BIN)/wecs-experiment --out out
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/mypy wecs_service vehicle_sim wecs_experiments dashboard
+
+# The whole test suite (what CI runs through .ci/run).
+test: lint
+	$(BIN)/pytest

@@ -1,0 +1,1 @@
+"""Dashboard (viser, fed by zenoh telemetry) — see issue 4."""

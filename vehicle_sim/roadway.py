@@ -1,0 +1,100 @@
+"""Roadway and load disturbances (pure, seeded, deterministic).
+
+The coal roadway is uneven: each track runs over its own band-limited random height
+profile h_i(s) (s = distance the track has walked, m). The slope dh/ds under a track
+adds a grade force (W/2)·dh/ds against it, which reaches the motor through the reducer
+as a load torque — so the disturbance scales with weight and depends on where the
+machine is, not on the clock, as a real floor does. The same profiles give the chassis
+pitch and roll seen by the attitude sensor.
+
+On top of the floor: a step load torque at the motor shaft on one or both sides, and a
+change of the track slip at a given time (``DisturbanceSpec``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from wecs_service.scenario import DisturbanceSpec
+
+#: Spatial grid step of the stored profiles, m.
+PROFILE_STEP_M = 0.01
+#: Length of the stored profiles, m (beyond it they repeat).
+PROFILE_LENGTH_M = 400.0
+#: Band of the unevenness: wavelengths from 0.3 m to 4 m (track-pitch to bump scale).
+WAVELENGTH_MIN_M = 0.3
+WAVELENGTH_MAX_M = 4.0
+#: RMS slope of the built-in rough roadway (roughness = 1), rad.
+SLOPE_RMS = 0.02
+
+
+def _band_limited_profile(rng: np.random.Generator, n: int, step: float) -> np.ndarray:
+    """A zero-mean random height profile with unit-RMS slope in the roadway band."""
+    white = rng.standard_normal(n)
+    spectrum = np.fft.rfft(white)
+    k = np.fft.rfftfreq(n, d=step)  # cycles per metre
+    band = (k >= 1.0 / WAVELENGTH_MAX_M) & (k <= 1.0 / WAVELENGTH_MIN_M)
+    spectrum[~band] = 0.0
+    # shape the spectrum so that slopes (not heights) are flat in the band
+    with np.errstate(divide="ignore"):
+        spectrum[band] /= 2.0 * math.pi * k[band]
+    height = np.fft.irfft(spectrum, n)
+    slope = np.gradient(height, step)
+    return np.asarray(height / float(np.sqrt(np.mean(slope**2))), dtype=float)
+
+
+@dataclass
+class Roadway:
+    """Seeded roadway: height profiles of the left and right track lanes.
+
+    ``height(side, s)`` in m and ``slope(side, s)`` (dimensionless) at track distance s.
+    """
+
+    roughness: float
+    seed: int
+
+    def __post_init__(self) -> None:
+        rng = np.random.default_rng(self.seed)
+        n = int(PROFILE_LENGTH_M / PROFILE_STEP_M)
+        scale = SLOPE_RMS * self.roughness
+        self._height = [
+            (scale * _band_limited_profile(rng, n, PROFILE_STEP_M)).tolist() for _ in range(2)
+        ]
+        self._slope = [
+            np.gradient(np.asarray(h), PROFILE_STEP_M).tolist() for h in self._height
+        ]
+        self._n = n
+
+    def _lookup(self, table: list[float], s: float) -> float:
+        pos = (s / PROFILE_STEP_M) % self._n
+        i = int(pos)
+        frac = pos - i
+        j = i + 1 if i + 1 < self._n else 0
+        return table[i] + frac * (table[j] - table[i])
+
+    def height(self, side: int, s: float) -> float:
+        """Floor height under track ``side`` (0 left, 1 right) at distance s, m."""
+        return self._lookup(self._height[side], s)
+
+    def slope(self, side: int, s: float) -> float:
+        """Floor slope dh/ds under track ``side`` at distance s (rise per run)."""
+        return self._lookup(self._slope[side], s)
+
+
+def step_load_torque(spec: DisturbanceSpec, t: float) -> tuple[float, float]:
+    """Extra load torque at the left and right motor shafts at time t, N·m."""
+    if spec.load_torque_Nm == 0.0 or t < spec.load_time_s:
+        return 0.0, 0.0
+    left = spec.load_torque_Nm if spec.load_side in ("left", "both") else 0.0
+    right = spec.load_torque_Nm if spec.load_side in ("right", "both") else 0.0
+    return left, right
+
+
+def slip_factor(spec: DisturbanceSpec, t: float) -> float:
+    """Factor on the track slip parameters at time t (1 before the slip change)."""
+    if spec.slip_change_time_s is None or t < spec.slip_change_time_s:
+        return 1.0
+    return spec.slip_change_scale

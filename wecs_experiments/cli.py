@@ -1,0 +1,386 @@
+"""``wecs-experiment``: the paper's controller comparison in simulated time.
+
+Usage::
+
+    wecs-experiment [--scenario step|curve|PATH.toml ...] [--controllers pid,smc,smc-so]
+                    [--out DIR] [--seed N] [--duration S] [--no-figures] [--quiet]
+    wecs-experiment --tune pid [--scenario ...] [--out DIR]
+
+Every controller runs on every scenario, sequentially in this process (lockstep, no CAN;
+deterministic for a given seed). With one scenario the outputs go straight into ``DIR``
+(``results.json``, ``report.md``, ``*.png``); with several, into ``DIR/<scenario>/`` and
+``DIR/report.md`` is a summary linking them.
+
+Bad input (unknown scenario or file, invalid TOML or key, bad ``--duration``/``--seed``,
+unknown controller, ``--out`` an existing file, ...) is reported as one line
+``wecs-experiment: error: <message>`` on stderr with exit status 2, and nothing is
+written: everything is validated before the first run, the output directory is created
+only after the runs, and every file is written atomically. Exit status 1: a failure while
+running or writing; 130: interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import json
+import math
+import os
+import pathlib
+import re
+import shlex
+import sys
+from collections.abc import Callable, Sequence
+from typing import Any, NoReturn
+
+from tqdm import tqdm
+
+from wecs_experiments.figures import plot_comparison
+from wecs_experiments.metrics import compute_metrics
+from wecs_experiments.report import (
+    IndexEntry,
+    Metrics,
+    atomic_write_text,
+    render_index,
+    render_report,
+    text_table,
+    write_results,
+)
+from wecs_experiments.runner import CONTROL_PERIOD_S, run_direct
+from wecs_experiments.trace import Trace
+from wecs_service.control import walking
+from wecs_service.control.laws import PIDGains
+from wecs_service.scenario import Scenario, ScenarioError, builtin_scenarios, load_scenario
+
+PROG = "wecs-experiment"
+EXIT_USAGE = 2
+EXIT_FAILURE = 1
+EXIT_INTERRUPTED = 130
+#: Output file of ``--tune pid`` inside ``--out``.
+TUNED_FILE = "pid_tuned.json"
+#: Where the shipped ``pid-tuned`` gains live (copy a tuning result there to ship it).
+SHIPPED_TUNED = "wecs_service/tuned/pid_tuned.json"
+
+
+class UsageError(Exception):
+    """Bad input: reported as one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line (``PROG: error: message``), exit 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {_one_line(message)}\n")
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+def parse_controllers(text: str) -> tuple[str, ...]:
+    """``"pid,smc"`` → ``("pid", "smc")``: comma-separated names of
+    :data:`wecs_service.control.walking.CONTROLLERS`, blanks ignored, duplicates dropped.
+    Raises ``argparse.ArgumentTypeError`` naming an unknown name and the valid ones."""
+    names = [n.strip() for n in text.split(",")]
+    if not any(names):
+        raise argparse.ArgumentTypeError(
+            f"no controller given; valid: {', '.join(walking.CONTROLLERS)}")
+    out: list[str] = []
+    for name in names:
+        if not name:
+            continue
+        if name not in walking.CONTROLLERS:
+            raise argparse.ArgumentTypeError(
+                f"unknown controller {name!r}; valid: {', '.join(walking.CONTROLLERS)}")
+        if name not in out:
+            out.append(name)
+    return tuple(out)
+
+
+def _positive_duration(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number of seconds, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0.0):
+        raise argparse.ArgumentTypeError(f"must be a finite number of seconds > 0, got {text!r}")
+    return value
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``wecs-experiment`` (errors: one line, exit status 2)."""
+    p = _Parser(
+        prog=PROG,
+        description="Compare the walking controllers (PID, tuned PID, SMC, SMC-SO) on "
+                    "scenarios in simulated time; write results.json, report.md and figures.",
+        epilog="Exit status: 0 ok, 1 failure while running or writing, 2 bad input.",
+    )
+    p.add_argument("--scenario", action="append", metavar="NAME|PATH.toml",
+                   help="a built-in scenario (" + ", ".join(builtin_scenarios()) + ") or a "
+                        "scenario TOML file; repeat for several (default: all built-ins)")
+    p.add_argument("--controllers", type=parse_controllers, metavar="LIST",
+                   help="comma-separated controllers to compare (default: all of "
+                        + ",".join(walking.CONTROLLERS) + ")")
+    p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("out"), metavar="DIR",
+                   help="output directory (default: out/)")
+    p.add_argument("--seed", type=_seed, metavar="N",
+                   help="override the scenarios' random seed (>= 0)")
+    p.add_argument("--duration", type=_positive_duration, metavar="S",
+                   help="override the scenarios' duration, simulated s (> 0)")
+    p.add_argument("--no-figures", action="store_true", help="do not write the PNG figures")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--tune", choices=("pid",),
+                   help="instead of comparing: tune the PID gains on the scenarios and write "
+                        f"DIR/{TUNED_FILE}")
+    return p
+
+
+# ---------------------------------------------------------------------------------------
+# Validation (everything before the first run)
+# ---------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """What a validated command line will do."""
+
+    scenarios: tuple[Scenario, ...]
+    controllers: tuple[str, ...]
+    tuned: dict[str, PIDGains] | None
+    out: pathlib.Path
+    #: output directory per scenario (``out`` itself when there is one scenario)
+    dirs: tuple[pathlib.Path, ...]
+    warnings: tuple[str, ...] = ()
+
+
+def slug(name: str) -> str:
+    """A scenario name made safe as a file/directory name."""
+    s = re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._")
+    return s or "scenario"
+
+
+def _load_scenarios(args: argparse.Namespace) -> tuple[Scenario, ...]:
+    sources: list[str] = args.scenario or builtin_scenarios()
+    scenarios = []
+    for source in sources:
+        try:
+            s = load_scenario(source)
+        except ScenarioError as exc:
+            raise UsageError(str(exc)) from exc
+        if args.seed is not None:
+            s = dataclasses.replace(s, seed=args.seed)
+        if args.duration is not None:
+            s = dataclasses.replace(s, duration_s=args.duration)
+        periods = round(s.duration_s / CONTROL_PERIOD_S)
+        if (periods - 1) * CONTROL_PERIOD_S < s.reference.start_time_s:
+            raise UsageError(
+                f"scenario {s.name!r}: duration {s.duration_s:g} s ends before the speed step "
+                f"at reference.start_time_s = {s.reference.start_time_s:g} s; nothing to measure")
+        scenarios.append(s)
+    seen: dict[str, str] = {}
+    for s in scenarios:
+        key = slug(s.name)
+        if key in seen:
+            raise UsageError(f"two scenarios named {s.name!r} (output directory {key!r}); "
+                             f"give each scenario a distinct name")
+        seen[key] = s.name
+    return tuple(scenarios)
+
+
+def _check_out_path(path: pathlib.Path) -> None:
+    """``path`` must be a directory or creatable as one, and writable."""
+    if path.exists():
+        if not path.is_dir():
+            raise UsageError(f"--out {str(path)!r} is an existing file, not a directory")
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise UsageError(f"--out {str(path)!r} is not writable")
+        return
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise UsageError(f"--out {str(path)!r}: {str(parent)!r} is a file, not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise UsageError(f"--out {str(path)!r}: cannot create it in {str(parent)!r}")
+
+
+def _load_tuned() -> dict[str, PIDGains]:
+    try:
+        return walking.load_tuned_pid()
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise UsageError(
+            f"pid-tuned: cannot load the shipped gains {SHIPPED_TUNED} ({_one_line(str(exc))}); "
+            f"run `{PROG} --tune pid` and install the result, or leave pid-tuned out of "
+            f"--controllers") from exc
+
+
+def plan(args: argparse.Namespace) -> Plan:
+    """Validate a parsed command line (loads every scenario, checks the controllers and the
+    output path); raises :class:`UsageError`. Writes nothing."""
+    scenarios = _load_scenarios(args)
+    warnings: list[str] = []
+    controllers: tuple[str, ...] = args.controllers or walking.CONTROLLERS
+    if args.tune is not None:
+        controllers = ()  # tuning runs its own controllers
+    tuned = None
+    if "pid-tuned" in controllers:
+        try:
+            tuned = _load_tuned()
+        except UsageError as exc:
+            if args.controllers:  # asked for explicitly: an error
+                raise
+            controllers = tuple(c for c in controllers if c != "pid-tuned")
+            warnings.append(f"skipping pid-tuned: {exc}")
+    out: pathlib.Path = args.out
+    _check_out_path(out)
+    if len(scenarios) == 1:
+        dirs: tuple[pathlib.Path, ...] = (out,)
+    else:
+        dirs = tuple(out / slug(s.name) for s in scenarios)
+        for d in dirs:
+            if d.exists() and not d.is_dir():
+                raise UsageError(f"{str(d)!r} is an existing file, not a directory")
+    return Plan(scenarios, controllers, tuned, out, dirs, tuple(warnings))
+
+
+# ---------------------------------------------------------------------------------------
+# Running
+# ---------------------------------------------------------------------------------------
+
+
+def _progress_bar(desc: str, total: float | None, quiet: bool) -> tqdm[Any]:
+    """A tqdm bar on stderr counting simulated seconds."""
+    return tqdm(total=total, desc=desc, unit="sim-s", disable=quiet, file=sys.stderr,
+                mininterval=0.2 if sys.stderr.isatty() else 1.0, leave=True,
+                bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} sim-s "
+                           "[{elapsed}<{remaining}, {rate_fmt}{postfix}]"
+                if total is not None else None)
+
+
+def _period_counter(bar: tqdm[Any]) -> Callable[[int], None]:
+    def update(periods: int) -> None:
+        bar.update(periods * CONTROL_PERIOD_S)
+
+    return update
+
+
+def run_scenario(scenario: Scenario, controllers: Sequence[str],
+                 tuned: dict[str, PIDGains] | None, *,
+                 quiet: bool) -> tuple[dict[str, Trace], dict[str, Metrics]]:
+    """Run each controller on ``scenario`` (sequentially); return traces and metrics."""
+    periods = round(scenario.duration_s / CONTROL_PERIOD_S)
+    traces: dict[str, Trace] = {}
+    metrics: dict[str, Metrics] = {}
+    with _progress_bar(scenario.name, len(controllers) * periods * CONTROL_PERIOD_S,
+                       quiet) as bar:
+        for name in controllers:
+            bar.set_postfix_str(name, refresh=False)
+            trace = run_direct(scenario, name, tuned=tuned, progress=_period_counter(bar))
+            traces[name] = trace
+            metrics[name] = compute_metrics(trace, scenario.reference.start_time_s)
+    return traces, metrics
+
+
+def _write_scenario(scenario: Scenario, out_dir: pathlib.Path, traces: dict[str, Trace],
+                    metrics: dict[str, Metrics], *, figures: bool,
+                    command: str) -> tuple[list[pathlib.Path], str | None]:
+    """Write results.json, the figures and report.md of one scenario; return the paths and
+    the comparison figure's file name (or None)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = [write_results(out_dir / "results.json", scenario, scenario.duration_s,
+                             scenario.seed, metrics)]
+    pngs = plot_comparison(traces, slug(scenario.name), out_dir) if figures else []
+    names = [p.name for p in pngs]
+    report = render_report(scenario, scenario.duration_s, scenario.seed, metrics,
+                           command=command, figures=names)
+    written.append(atomic_write_text(out_dir / "report.md", report))
+    written += pngs
+    combined = next((n for n in names if n.endswith("_comparison.png")), None)
+    return written, combined
+
+
+def _compare(p: Plan, args: argparse.Namespace, command: str) -> int:
+    for w in p.warnings:
+        print(f"{PROG}: warning: {w}", file=sys.stderr)
+    written: list[pathlib.Path] = []
+    entries: list[IndexEntry] = []
+    for scenario, out_dir in zip(p.scenarios, p.dirs, strict=True):
+        traces, metrics = run_scenario(scenario, p.controllers, p.tuned, quiet=args.quiet)
+        paths, combined = _write_scenario(scenario, out_dir, traces, metrics,
+                                          figures=not args.no_figures, command=command)
+        written += paths
+        entries.append(IndexEntry(scenario.name, out_dir.name, scenario.duration_s,
+                                  scenario.seed, metrics, combined))
+        print(f"\n{scenario.name} ({scenario.duration_s:g} s simulated, seed {scenario.seed})")
+        print(text_table(metrics))
+    if len(p.scenarios) > 1:
+        written.append(atomic_write_text(p.out / "report.md",
+                                         render_index(entries, command=command)))
+    print("\nwritten:")
+    for path in written:
+        print(f"  {path}")
+    return 0
+
+
+def _tune(p: Plan, args: argparse.Namespace) -> int:
+    """``--tune pid``: call ``wecs_experiments.tune`` (imported here, so the rest of the
+    CLI works without it) and write ``DIR/pid_tuned.json``."""
+    try:
+        tune = importlib.import_module("wecs_experiments.tune")
+        tune_pid = tune.tune_pid
+        write_tuned = tune.write_tuned
+    except (ImportError, AttributeError) as exc:
+        print(f"{PROG}: error: --tune pid is not available: {_one_line(str(exc))}",
+              file=sys.stderr)
+        return EXIT_FAILURE
+    with _progress_bar("tune pid", None, args.quiet) as bar:
+        result = tune_pid(list(p.scenarios), progress=_period_counter(bar))
+    p.out.mkdir(parents=True, exist_ok=True)
+    path = p.out / TUNED_FILE
+    write_tuned(result, path)
+    gains = result.get("gains", result) if isinstance(result, dict) else result
+    print(json.dumps(gains, indent=2, sort_keys=True, default=str))
+    print(f"\nwritten:\n  {path}\n(to ship these gains as pid-tuned, copy it to {SHIPPED_TUNED})")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``wecs-experiment``; returns the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, or a usage error already reported
+        return exc.code if isinstance(exc.code, int) else EXIT_USAGE
+    command = " ".join([PROG, *map(shlex.quote, argv)])
+    try:
+        if args.tune is not None and args.controllers is not None:
+            raise UsageError("--controllers does not apply to --tune")
+        p = plan(args)
+        if args.tune is not None:
+            return _tune(p, args)
+        return _compare(p, args, command)
+    except UsageError as exc:
+        print(f"{PROG}: error: {_one_line(str(exc))}", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as exc:
+        print(f"{PROG}: error: {_one_line(str(exc))}", file=sys.stderr)
+        return EXIT_FAILURE
+    except KeyboardInterrupt:
+        print(f"\n{PROG}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,88 @@
+"""Closed-loop runs in simulated time (lockstep, no CAN): vehicle ↔ controller.
+
+Each control period k at t_k = k·dt: the controller reads the latest valid sensor
+samples (motor speeds every 1 ms, attitude every 5 ms, as on the bus), computes the
+valve commands, and the vehicle holds them over [t_k, t_k+1] (zero-order hold). The same
+order holds when the service and the vehicle node run over CAN.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import replace
+
+from vehicle_sim.params import PlantParams
+from vehicle_sim.vehicle import Vehicle
+from wecs_experiments.trace import Trace
+from wecs_service.control.laws import PIDGains
+from wecs_service.control.nominal import NominalModel
+from wecs_service.control.walking import Measurement, WalkingController
+from wecs_service.reference import Reference
+from wecs_service.scenario import Scenario
+
+#: Control period, s (the paper's 1 kHz).
+CONTROL_PERIOD_S = 1e-3
+
+ProgressFn = Callable[[int], None]
+
+
+def run_direct(
+    scenario: Scenario,
+    controller: str,
+    *,
+    duration_s: float | None = None,
+    tuned: dict[str, PIDGains] | None = None,
+    progress: ProgressFn | None = None,
+    progress_every: int = 500,
+) -> Trace:
+    """Run one controller on one scenario; return the trace at the control rate.
+
+    ``progress`` is called with the number of control periods done since the last call.
+    The controller always keeps the *nominal* model; the vehicle uses the scenario's
+    plant scales.
+    """
+    duration = scenario.duration_s if duration_s is None else duration_s
+    scenario = replace(scenario, duration_s=duration)
+    vehicle = Vehicle(scenario)
+    nominal = NominalModel.from_params(PlantParams())
+    ctrl = WalkingController(controller, nominal, tuned=tuned)
+    ref = Reference.from_spec(scenario.reference)
+    dt = CONTROL_PERIOD_S
+    n = round(duration / dt)
+    cols: dict[str, list[float]] = {name: [] for name in Trace.field_names()}
+    meas = Measurement(0.0, 0.0, 0.0, 0.0)
+    heading, yaw_rate = 0.0, 0.0
+    pressures = (0.0, 0.0)
+    d = ctrl.diag
+    for k in range(n):
+        t = k * dt
+        r = ref.sample(t)
+        u_l, u_r = ctrl.step(meas, r, dt)
+        tr = vehicle.truth()
+        d = ctrl.diag
+        for name, value in (
+            ("t", t), ("x", tr.x_m), ("y", tr.y_m), ("heading", tr.heading_rad),
+            ("x_ref", r.x_m), ("y_ref", r.y_m), ("heading_ref", r.heading_rad),
+            ("speed", tr.speed_mps), ("speed_ref", r.speed_mps),
+            ("omega_left", tr.omega_left), ("omega_right", tr.omega_right),
+            ("omega_ref_left", d.omega_ref_left), ("omega_ref_right", d.omega_ref_right),
+            ("u_left", u_l), ("u_right", u_r),
+            ("f_hat_left", d.f_hat_left), ("f_hat_right", d.f_hat_right),
+            ("f_hat_heading", d.f_hat_heading),
+            ("neurons_left", d.neurons_left), ("neurons_right", d.neurons_right),
+            ("neurons_heading", d.neurons_heading),
+        ):
+            cols[name].append(value)
+        sample = vehicle.step(u_l, u_r, dt)
+        if sample.attitude is not None:
+            heading, yaw_rate = sample.attitude.heading, sample.attitude.yaw_rate
+        if sample.pressures_mpa is not None:
+            pressures = sample.pressures_mpa
+        assert sample.motor_speeds is not None
+        meas = Measurement(sample.motor_speeds[0], sample.motor_speeds[1], heading, yaw_rate,
+                           *pressures)
+        if progress is not None and (k + 1) % progress_every == 0:
+            progress(progress_every)
+    if progress is not None and n % progress_every:
+        progress(n % progress_every)
+    return Trace.from_columns(cols)

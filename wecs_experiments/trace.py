@@ -1,0 +1,61 @@
+"""The record of one closed-loop run, sampled at the control rate.
+
+Every array has the same length (one entry per control cycle). Units are SI: m, rad,
+m/s, rad/s, s; valve commands in V (±10 V = full spool stroke).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+
+@dataclass
+class Trace:
+    """Time series of one run (true plant state, reference, commands)."""
+
+    t: Array
+    #: true pose of the chassis centre in the roadway frame (m, m, rad)
+    x: Array
+    y: Array
+    heading: Array
+    #: time-parameterised reference pose (m, m, rad)
+    x_ref: Array
+    y_ref: Array
+    heading_ref: Array
+    #: true walking speed (body-frame forward speed) and its reference, m/s
+    speed: Array
+    speed_ref: Array
+    #: true motor speeds and the references the speed loops were given, rad/s
+    omega_left: Array
+    omega_right: Array
+    omega_ref_left: Array
+    omega_ref_right: Array
+    #: valve commands, V
+    u_left: Array
+    u_right: Array
+    #: observer estimates (0 for controllers without observer), rad/s² (speed loops)
+    #: and rad/s² (heading loop)
+    f_hat_left: Array
+    f_hat_right: Array
+    f_hat_heading: Array
+    #: observer neuron counts (0 without observer)
+    neurons_left: Array
+    neurons_right: Array
+    neurons_heading: Array
+
+    def __len__(self) -> int:
+        return int(self.t.shape[0])
+
+    @classmethod
+    def field_names(cls) -> list[str]:
+        return [f.name for f in fields(cls)]
+
+    @classmethod
+    def from_columns(cls, columns: dict[str, list[float]]) -> Trace:
+        """Build a trace from equally long per-field lists."""
+        return cls(**{name: np.asarray(columns[name], dtype=float) for name in cls.field_names()})

@@ -1,0 +1,152 @@
+"""Stateful receive checks: codec + per-sender counter monitors + per-message statistics.
+
+:class:`FrameValidator` is what a node's receive path calls for every frame: it decodes through
+the :class:`~wecs_service.protocol.codec.Codec`, checks the E2E counter sequence with a
+:class:`~wecs_service.protocol.e2e.CounterMonitor` per sender, and counts everything in a
+:class:`MessageStats` per message. It never raises and does no I/O or timing (reception
+timeouts belong to the node's watchdog, which may call :meth:`FrameValidator.resync`).
+
+``EStop`` may be sent by every node, each with its own counter: its sequence is followed per
+value of its ``Source`` signal (``counter_key_signals``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Final
+
+from wecs_service.protocol.codec import Codec
+from wecs_service.protocol.e2e import CounterMonitor, CounterStatus
+from wecs_service.protocol.frames import DecodedFrame, Rejection, RejectReason
+
+if TYPE_CHECKING:
+    import can
+
+DEFAULT_COUNTER_KEYS: Final[Mapping[str, str]] = {"EStop": "Source"}
+"""Messages with several senders → the signal telling the senders apart."""
+
+
+@dataclass(slots=True)
+class MessageStats:
+    """Receive statistics of one message (frame counts since start or :meth:`reset`)."""
+
+    received: int = 0
+    """Frames seen with this message's identifier."""
+    accepted: int = 0
+    """Frames that passed every check."""
+    lost: int = 0
+    """Frames inferred lost from accepted counter steps larger than 1."""
+    rejected: dict[RejectReason, int] = field(default_factory=dict)
+    """Rejected frames by reason."""
+
+    @property
+    def rejected_total(self) -> int:
+        """All rejected frames."""
+        return sum(self.rejected.values())
+
+    def reject(self, reason: RejectReason) -> None:
+        """Count one frame rejected for ``reason``."""
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+
+    def reset(self) -> None:
+        """Zero every count."""
+        self.received = self.accepted = self.lost = 0
+        self.rejected.clear()
+
+    def as_dict(self) -> dict[str, int]:
+        """Flat ``{"received", "accepted", "lost", "rejected_<reason>"...}`` for telemetry."""
+        out = {"received": self.received, "accepted": self.accepted, "lost": self.lost}
+        for reason in RejectReason:
+            out[f"rejected_{reason.value}"] = self.rejected.get(reason, 0)
+        return out
+
+
+class FrameValidator:
+    """Decode, sequence-check and count received frames; never raises."""
+
+    def __init__(
+        self,
+        codec: Codec,
+        max_delta_counter: int = 1,
+        counter_key_signals: Mapping[str, str] = DEFAULT_COUNTER_KEYS,
+    ) -> None:
+        """Check frames of ``codec``'s DBC.
+
+        ``max_delta_counter`` (1..15) is the largest accepted counter step (see
+        :class:`CounterMonitor`); ``counter_key_signals`` names, per multi-sender message, the
+        signal whose value identifies the sender.
+        """
+        CounterMonitor(max_delta_counter)  # validate early
+        self.codec = codec
+        self.max_delta_counter = max_delta_counter
+        self._keys = dict(counter_key_signals)
+        self._monitors: dict[tuple[str, int | float | None], CounterMonitor] = {}
+        self.stats: dict[str, MessageStats] = {name: MessageStats() for name in codec.names}
+        """Statistics per message name."""
+        self.unknown = MessageStats()
+        """Statistics of frames with unknown identifiers or of the wrong frame type."""
+
+    def monitor(self, name: str, key: int | float | None = None) -> CounterMonitor:
+        """The counter monitor of message ``name`` (and sender ``key``), created on demand."""
+        monitor = self._monitors.get((name, key))
+        if monitor is None:
+            monitor = self._monitors[(name, key)] = CounterMonitor(self.max_delta_counter)
+        return monitor
+
+    def resync(self, name: str | None = None) -> None:
+        """Restart the counter sequence of message ``name`` (all senders), or of all messages."""
+        for (monitor_name, _), monitor in self._monitors.items():
+            if name is None or monitor_name == name:
+                monitor.resync()
+
+    def reset_stats(self) -> None:
+        """Zero all statistics."""
+        for stats in self.stats.values():
+            stats.reset()
+        self.unknown.reset()
+
+    def validate_message(self, msg: can.Message) -> DecodedFrame | Rejection:
+        """:meth:`validate` for a ``can.Message`` (rejects extended/remote/error/FD frames)."""
+        return self._account(self.codec.decode_message(msg))
+
+    def validate(
+        self, arbitration_id: int, data: bytes | bytearray | memoryview
+    ) -> DecodedFrame | Rejection:
+        """Decode one frame, check its counter sequence and count the outcome."""
+        return self._account(self.codec.decode(arbitration_id, data))
+
+    def _account(self, result: DecodedFrame | Rejection) -> DecodedFrame | Rejection:
+        name = result.name
+        stats = self.unknown if name is None else self.stats[name]
+        stats.received += 1
+        if isinstance(result, Rejection):
+            if result.counter is not None and name is not None and name not in self._keys:
+                # A CRC-valid frame with a bad value is still part of its sender's sequence:
+                # follow it, so that the next good frame is not also lost as a jump.
+                self.monitor(name).check(result.counter)
+            stats.reject(result.reason)
+            return result
+        if result.counter is not None:
+            key_signal = self._keys.get(result.name)
+            key = None if key_signal is None else result.signals.get(key_signal)
+            monitor = self.monitor(result.name, key)
+            lost_before = monitor.lost
+            status = monitor.check(result.counter)
+            if not status.accepted:
+                reason = (
+                    RejectReason.REPEATED_COUNTER
+                    if status is CounterStatus.REPEATED
+                    else RejectReason.COUNTER_JUMP
+                )
+                stats.reject(reason)
+                return Rejection(
+                    reason,
+                    result.arbitration_id,
+                    result.name,
+                    f"counter {result.counter}: {status.value}",
+                    result.counter,
+                )
+            stats.lost += monitor.lost - lost_before
+        stats.accepted += 1
+        return result

@@ -1,0 +1,388 @@
+"""Scenario description: what the robot should do and what the world does to it.
+
+A scenario is a TOML file (see ``wecs_service/scenarios/*.toml`` and the README). The
+same file drives ``wecs-experiment`` (lockstep, simulated time), ``wecs-service`` (the
+reference it follows) and ``wecs-sim`` (disturbances, plant mismatch, sensor noise).
+
+This module holds the typed, validated description only; it does no simulation.
+"""
+
+from __future__ import annotations
+
+import math
+import pathlib
+import tomllib
+import types
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields
+from importlib import resources
+from importlib.resources.abc import Traversable
+from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
+
+ReferenceKind = Literal["straight", "arc", "waypoints"]
+Side = Literal["left", "right", "both"]
+
+
+@dataclass(frozen=True)
+class ReferenceSpec:
+    """The walking task.
+
+    kind: ``straight`` (speed step on a straight line), ``arc`` (straight run-in, a
+        constant-radius turn through ``turn_angle_rad``, then straight), ``waypoints``
+        (a polyline through ``waypoints`` with circular fillets of ``radius_m`` at the
+        corners).
+    speed_mps: walking speed after the step, m/s (> 0).
+    start_time_s: time of the speed step, s (>= 0).
+    radius_m: arc radius, m; sign gives the direction (+ left, - right). For
+        ``waypoints`` its magnitude is the corner fillet radius.
+    turn_angle_rad: how far the arc turns, rad (> 0).
+    run_in_m: straight length before the arc starts, m (>= 0).
+    waypoints: polyline vertices (X, Y), m, for ``waypoints``.
+    """
+
+    kind: ReferenceKind = "straight"
+    speed_mps: float = 0.2
+    start_time_s: float = 0.5
+    radius_m: float = 5.0
+    turn_angle_rad: float = 1.57
+    run_in_m: float = 0.0
+    waypoints: tuple[tuple[float, float], ...] = ()
+
+
+@dataclass(frozen=True)
+class DisturbanceSpec:
+    """What the roadway and the load do.
+
+    roughness: scale of the built-in band-limited random roadway load (0 = flat floor).
+    load_torque_Nm: extra step load torque at the motor shaft, N·m.
+    load_time_s: when the step load is applied, s.
+    load_side: which motor(s) the step load acts on.
+    slip_change_time_s: when the track slip changes (``None``: never), s.
+    slip_change_scale: factor on the slip parameters from that time on.
+    """
+
+    roughness: float = 1.0
+    load_torque_Nm: float = 0.0
+    load_time_s: float = 10.0
+    load_side: Side = "both"
+    slip_change_time_s: float | None = None
+    slip_change_scale: float = 1.0
+
+
+@dataclass(frozen=True)
+class PlantScales:
+    """Factors of the true plant against the nominal parameters.
+
+    The controllers keep the nominal model; the simulated vehicle uses
+    ``nominal × scale``. All factors are > 0.
+    """
+
+    mass_scale: float = 1.0
+    bulk_modulus_scale: float = 1.0
+    leakage_scale: float = 1.0
+    viscous_damping_scale: float = 1.0
+    slip_scale: float = 1.0
+
+
+@dataclass(frozen=True)
+class SensorSpec:
+    """Sensor noise on top of the sensor models' quantisation.
+
+    speed_noise_std_radps: white noise on each motor speed, rad/s (>= 0).
+    heading_noise_std_rad: white noise on the heading, rad (>= 0).
+    """
+
+    speed_noise_std_radps: float = 0.0
+    heading_noise_std_rad: float = 0.0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A complete scenario (see module docstring)."""
+
+    name: str = "unnamed"
+    duration_s: float = 20.0
+    seed: int = 0
+    reference: ReferenceSpec = field(default_factory=ReferenceSpec)
+    disturbance: DisturbanceSpec = field(default_factory=DisturbanceSpec)
+    plant: PlantScales = field(default_factory=PlantScales)
+    sensors: SensorSpec = field(default_factory=SensorSpec)
+
+
+# ---------------------------------------------------------------------------------------
+# Loading and validation
+# ---------------------------------------------------------------------------------------
+
+#: TOML table name -> dataclass of that table; the table's keys are the dataclass's
+#: fields, and ``Scenario`` has a field of the same name holding it. To add a table
+#: (e.g. ``[faults]``): define its frozen dataclass with defaults, add the field to
+#: ``Scenario`` and one line here (and, optionally, value rules to ``RULES``).
+TABLES: dict[str, type[Any]] = {
+    "reference": ReferenceSpec,
+    "disturbance": DisturbanceSpec,
+    "plant": PlantScales,
+    "sensors": SensorSpec,
+}
+
+MAX_SPEED_MPS = 0.35
+"""No-load maximum walking speed, m/s (DESIGN.md §4): the upper bound of ``speed_mps``."""
+
+MIN_TURN_RADIUS_M = 1.0
+"""Smallest |turn radius| the model supports, m (track gauge 1.6 m, ICR χ ≈ 1.2)."""
+
+MAX_SCALE = 10.0
+"""Largest plant-mismatch factor accepted (scales are in (0, MAX_SCALE])."""
+
+MAX_ROUGHNESS = 5.0
+"""Largest roadway roughness scale accepted."""
+
+_REVERSAL_TOL_RAD = 1e-6
+"""A waypoint corner turning by more than π − this is a reversal (no fillet possible)."""
+
+
+class ScenarioError(ValueError):
+    """A scenario file or table is invalid. The message is one line: ``origin: problem``."""
+
+
+def _fail(origin: str, problem: str) -> ScenarioError:
+    return ScenarioError(f"{origin}: {problem}".replace("\r", " ").replace("\n", " "))
+
+
+Rule = Callable[[Any], str | None]
+"""A value rule: returns ``None`` if the (type-checked) value is fine, else the problem
+("must be > 0, got -1.0"); the loader prefixes the origin and the dotted key."""
+
+
+def _interval(lo: float | None, hi: float | None, *, lo_open: bool, hi_open: bool = False) -> Rule:
+    """Rule for ``lo <(=) value <(=) hi`` (``None`` = unbounded on that side)."""
+
+    def check(value: Any) -> str | None:
+        ok_lo = lo is None or (value > lo if lo_open else value >= lo)
+        ok_hi = hi is None or (value < hi if hi_open else value <= hi)
+        if ok_lo and ok_hi:
+            return None
+        if hi is None:
+            return f"must be {'>' if lo_open else '>='} {lo:g}, got {value!r}"
+        if lo is None:
+            return f"must be {'<' if hi_open else '<='} {hi:g}, got {value!r}"
+        left, right = "(" if lo_open else "[", ")" if hi_open else "]"
+        return f"must be in {left}{lo:g}, {hi:g}{right}, got {value!r}"
+
+    return check
+
+
+def _non_empty(value: Any) -> str | None:
+    return None if value.strip() else f"must be a non-empty string, got {value!r}"
+
+
+def _turn_radius(value: Any) -> str | None:
+    if abs(value) >= MIN_TURN_RADIUS_M:
+        return None
+    return f"must satisfy |radius_m| >= {MIN_TURN_RADIUS_M:g} (non-zero), got {value!r}"
+
+
+def _optional(rule: Rule) -> Rule:
+    return lambda value: None if value is None else rule(value)
+
+
+_positive_scale = _interval(0.0, MAX_SCALE, lo_open=True)
+_non_negative = _interval(0.0, None, lo_open=False)
+
+#: Dotted key -> value rule, applied after the type checks (every number is already
+#: known to be finite). Keys without a rule only get the type check.
+RULES: dict[str, Rule] = {
+    "name": _non_empty,
+    "duration_s": _interval(0.0, None, lo_open=True),
+    "seed": _non_negative,
+    "reference.speed_mps": _interval(0.0, MAX_SPEED_MPS, lo_open=True),
+    "reference.start_time_s": _non_negative,
+    "reference.radius_m": _turn_radius,
+    "reference.turn_angle_rad": _interval(0.0, 2.0 * math.pi, lo_open=True),
+    "reference.run_in_m": _non_negative,
+    "disturbance.roughness": _interval(0.0, MAX_ROUGHNESS, lo_open=False),
+    "disturbance.load_time_s": _non_negative,
+    "disturbance.slip_change_time_s": _optional(_non_negative),
+    "disturbance.slip_change_scale": _positive_scale,
+    "plant.mass_scale": _positive_scale,
+    "plant.bulk_modulus_scale": _positive_scale,
+    "plant.leakage_scale": _positive_scale,
+    "plant.viscous_damping_scale": _positive_scale,
+    "plant.slip_scale": _positive_scale,
+    "sensors.speed_noise_std_radps": _non_negative,
+    "sensors.heading_noise_std_rad": _non_negative,
+}
+
+
+def _toml_type(value: object) -> str:
+    """The TOML name of a parsed value's type, for messages."""
+    names = {bool: "boolean", int: "integer", float: "float", str: "string", list: "array"}
+    if isinstance(value, dict):
+        return "table"
+    return names.get(type(value), type(value).__name__)
+
+
+def _convert(value: object, tp: Any, key: str, origin: str) -> Any:
+    """Check ``value`` (as parsed by tomllib) against the field type ``tp``; return it
+    converted (int -> float where a float is expected, arrays -> tuples)."""
+    kind = get_origin(tp)
+    args = get_args(tp)
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise _fail(origin, f"{key} must be a number, got {_toml_type(value)}")
+        if not math.isfinite(value):
+            raise _fail(origin, f"{key} must be finite, got {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _fail(origin, f"{key} must be an integer, got {_toml_type(value)}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise _fail(origin, f"{key} must be a string, got {_toml_type(value)}")
+        return value
+    if kind is Literal:
+        if not isinstance(value, str) or value not in args:
+            allowed = "|".join(str(a) for a in args)
+            raise _fail(origin, f"{key} must be one of {allowed}, got {value!r}")
+        return value
+    if kind in (Union, types.UnionType):
+        # ``X | None``: TOML has no null, so a present value must be an X.
+        (inner,) = [a for a in args if a is not type(None)]
+        return _convert(value, inner, key, origin)
+    if kind is tuple:
+        if not isinstance(value, list):
+            raise _fail(origin, f"{key} must be an array, got {_toml_type(value)}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            element_types = [args[0]] * len(value)
+        elif len(value) != len(args):
+            raise _fail(origin, f"{key} must be an array of {len(args)}, got {len(value)} items")
+        else:
+            element_types = list(args)
+        return tuple(
+            _convert(v, t, f"{key}[{i}]", origin)
+            for i, (v, t) in enumerate(zip(value, element_types, strict=True))
+        )
+    raise TypeError(f"unsupported field type {tp!r} for {key}")  # a programming error
+
+
+def _build(cls: type[Any], data: dict[str, Any], prefix: str, origin: str) -> dict[str, Any]:
+    """Type-check the keys of one table against ``cls``'s fields; return constructor kwargs.
+
+    ``prefix`` is the dotted table name ("" for the top level); sub-tables listed in
+    ``TABLES`` are only allowed at the top level and are skipped here.
+    """
+    hints = get_type_hints(cls)
+    names = {f.name for f in fields(cls)}
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        dotted = f"{prefix}{key}"
+        if not prefix and key in TABLES:
+            continue
+        if key not in names:
+            what = "table" if isinstance(value, dict) else "key"
+            raise _fail(origin, f"unknown {what} {dotted!r}")
+        kwargs[key] = _convert(value, hints[key], dotted, origin)
+    return kwargs
+
+
+def _check_rules(obj: Any, prefix: str, origin: str) -> None:
+    for f in fields(obj):
+        dotted = f"{prefix}{f.name}"
+        rule = RULES.get(dotted)
+        problem = rule(getattr(obj, f.name)) if rule is not None else None
+        if problem is not None:
+            raise _fail(origin, f"{dotted} {problem}")
+
+
+def _check_waypoints(spec: ReferenceSpec, origin: str) -> None:
+    """Cross-field checks of the waypoint polyline."""
+    points = spec.waypoints
+    if spec.kind == "waypoints" and len(points) < 2:
+        raise _fail(origin, f"reference.waypoints needs >= 2 points for kind='waypoints', "
+                            f"got {len(points)}")
+    for i in range(1, len(points)):
+        (x0, y0), (x1, y1) = points[i - 1], points[i]
+        if (x0, y0) == (x1, y1):
+            raise _fail(origin, f"reference.waypoints[{i}] repeats the previous point "
+                                f"({x1:g}, {y1:g})")
+    for i in range(1, len(points) - 1):
+        (x0, y0), (x1, y1), (x2, y2) = points[i - 1], points[i], points[i + 1]
+        ax, ay, bx, by = x1 - x0, y1 - y0, x2 - x1, y2 - y1
+        turn = math.atan2(ax * by - ay * bx, ax * bx + ay * by)
+        if abs(turn) > math.pi - _REVERSAL_TOL_RAD:
+            raise _fail(origin, f"reference.waypoints[{i}] reverses the direction (a 180° "
+                                f"corner cannot be filleted); add an intermediate point")
+
+
+def parse_scenario(data: dict[str, Any], origin: str) -> Scenario:
+    """Validate parsed TOML ``data`` and build the :class:`Scenario`.
+
+    ``origin`` names the source in error messages (e.g. the file name). Missing keys take
+    the dataclass defaults. Raises :class:`ScenarioError` (one-line message) on an unknown
+    table or key, a value of the wrong type (booleans are not numbers; integers are
+    accepted where floats are expected), a non-finite number, or a value outside its
+    range (see ``RULES``), and on an invalid waypoint polyline.
+    """
+    if not isinstance(data, dict):
+        raise _fail(origin, f"scenario must be a table, got {_toml_type(data)}")
+    top = _build(Scenario, data, "", origin)
+    for table, cls in TABLES.items():
+        if table not in data:
+            continue
+        value = data[table]
+        if not isinstance(value, dict):
+            raise _fail(origin, f"{table} must be a table, got {_toml_type(value)}")
+        top[table] = cls(**_build(cls, value, f"{table}.", origin))
+    scenario = Scenario(**top)
+    _check_rules(scenario, "", origin)
+    for table in TABLES:
+        _check_rules(getattr(scenario, table), f"{table}.", origin)
+    _check_waypoints(scenario.reference, origin)
+    return scenario
+
+
+def _scenario_dir() -> Traversable:
+    return resources.files("wecs_service") / "scenarios"
+
+
+def builtin_scenarios() -> list[str]:
+    """Names of the built-in scenarios (``wecs_service/scenarios/NAME.toml``), sorted."""
+    return sorted(
+        p.name.removesuffix(".toml") for p in _scenario_dir().iterdir() if p.name.endswith(".toml")
+    )
+
+
+def _parse_bytes(raw: bytes, origin: str) -> Scenario:
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise _fail(origin, f"invalid TOML: not UTF-8 ({exc.reason} at byte {exc.start})") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise _fail(origin, f"invalid TOML: {exc}") from exc
+    return parse_scenario(data, origin)
+
+
+def load_scenario(source: str | pathlib.Path) -> Scenario:
+    """Load a scenario from a built-in name (see :func:`builtin_scenarios`) or a TOML path.
+
+    A ``str`` equal to a built-in name selects the built-in (origin ``NAME.toml``); any
+    other ``str`` and every ``Path`` is a file path (origin: the path as given). Raises
+    :class:`ScenarioError` if the file is missing or unreadable, is not valid TOML, or
+    fails validation (see :func:`parse_scenario`).
+    """
+    if isinstance(source, str) and source in builtin_scenarios():
+        return _parse_bytes((_scenario_dir() / f"{source}.toml").read_bytes(), f"{source}.toml")
+    path = pathlib.Path(source)
+    origin = str(source)
+    if not path.exists():
+        hint = ""
+        if isinstance(source, str) and path.suffix == "" and len(path.parts) == 1:
+            hint = f" (and not a built-in scenario: {', '.join(builtin_scenarios())})"
+        raise _fail(origin, f"file not found{hint}")
+    if not path.is_file():
+        raise _fail(origin, "not a file")
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise _fail(origin, f"cannot read: {exc.strerror or exc}") from exc
+    return _parse_bytes(raw, origin)
