@@ -20,6 +20,8 @@ from wecs_experiments.report import (
     render_report,
     write_results,
 )
+from wecs_service.control.laws import PIDGains
+from wecs_service.scenario import load_scenario
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 FIGURE_SUFFIXES = ("speed", "x_error", "y_error", "heading_error", "path", "comparison")
@@ -49,7 +51,7 @@ def test_parser_defaults() -> None:
     args = cli.build_parser().parse_args([])
     assert args.scenario is None  # -> all built-ins
     assert args.controllers is None  # -> all four
-    assert args.out == pathlib.Path("out")
+    assert args.out is None and cli.DEFAULT_OUT == pathlib.Path("out")
     assert args.seed is None and args.duration is None and args.tune is None
     assert not args.no_figures and not args.quiet
 
@@ -120,6 +122,7 @@ def test_bad_input_writes_nothing(case: str, fragment: str, tmp_path: pathlib.Pa
         "missing": str(tmp_path / "nope.toml"),
         "bad_toml": _bad_toml(tmp_path, "a.toml", "name = 'x'\nduration_s = = 3\n"),
         "unknown_key": _bad_toml(tmp_path, "b.toml", "name = 'x'\n[reference]\nspeeed_mps = 1\n"),
+        "short_duration": _bad_toml(tmp_path, "c.toml", "[reference]\nstart_time_s = 1.0\n"),
     }.get(case, "step")
     argv = ["--scenario", scenario, "--controllers", "smc", "--out", str(out), "--quiet"]
     if case == "negative_duration":
@@ -127,7 +130,7 @@ def test_bad_input_writes_nothing(case: str, fragment: str, tmp_path: pathlib.Pa
     elif case == "unknown_controller":
         argv[3] = "smc,lqr"
     elif case == "short_duration":
-        argv += ["--duration", "0.3"]  # the step is at 0.5 s
+        argv += ["--duration", "0.5"]  # the step is at 1.0 s
     elif case == "duplicate":
         argv += ["--scenario", "step"]
     err = _run_bad(argv, capsys)
@@ -193,26 +196,34 @@ def test_tune_calls_tune_module(tmp_path: pathlib.Path, monkeypatch: pytest.Monk
     calls: dict[str, Any] = {}
     fake = types.ModuleType("wecs_experiments.tune")
 
-    def tune_pid(scenarios: list[Any], *, progress: Any = None) -> dict[str, Any]:
-        calls["scenarios"] = scenarios
+    def tune_pid(scenarios: list[Any], *, progress: Any = None,
+                 duration_s: float = 12.0) -> dict[str, Any]:
+        calls["scenarios"], calls["duration_s"] = scenarios, duration_s
         if progress is not None:
-            progress(1000)
+            progress(1)
         return {"gains": {"speed": {"kp": 1.0, "ki": 0.5, "kd": 0.0}}}
 
     def write_tuned(result: dict[str, Any], path: pathlib.Path) -> None:
         pathlib.Path(path).write_text(json.dumps(result))
 
+    shipped = tmp_path / "shipped.json"
     fake.tune_pid = tune_pid  # type: ignore[attr-defined]
     fake.write_tuned = write_tuned  # type: ignore[attr-defined]
+    fake.SHIPPED_PATH = shipped  # type: ignore[attr-defined]
     monkeypatch.setitem(sys.modules, "wecs_experiments.tune", fake)
     out = tmp_path / "o"
-    rc = cli.main(["--tune", "pid", "--scenario", "step", "--seed", "5", "--out", str(out),
-                   "--quiet"])
+    rc = cli.main(["--tune", "pid", "--scenario", "step", "--seed", "5", "--duration", "3",
+                   "--out", str(out), "--quiet"])
     assert rc == 0
     assert [s.name for s in calls["scenarios"]] == ["step"]
-    assert calls["scenarios"][0].seed == 5
+    assert calls["scenarios"][0].seed == 5 and calls["duration_s"] == 3.0
     assert json.loads((out / "pid_tuned.json").read_text())["gains"]["speed"]["kp"] == 1.0
     assert "pid_tuned.json" in capsys.readouterr().out
+    assert not shipped.exists()
+    # without --out: the shipped file (tune.SHIPPED_PATH)
+    assert cli.main(["--tune", "pid", "--scenario", "curve", "--quiet"]) == 0
+    assert json.loads(shipped.read_text())["gains"]["speed"]["ki"] == 0.5
+    assert calls["duration_s"] == 12.0
 
 
 # --- report.py on its own ---------------------------------------------------------------
@@ -269,7 +280,8 @@ def test_end_to_end_step(tmp_path: pathlib.Path, capsys: pytest.CaptureFixture[s
     captured = capsys.readouterr()
     assert rc == 0, captured.err
     data = _strict_json(out / "results.json")
-    assert (data["scenario"], data["duration_s"], data["seed"]) == ("step", 2.0, 1)
+    seed = load_scenario("step").seed
+    assert (data["scenario"], data["duration_s"], data["seed"]) == ("step", 2.0, seed)
     assert list(data["controllers"]) == ["smc", "smc-so"]
     for entry in data["controllers"].values():
         for key in RESULT_KEYS:
@@ -310,3 +322,14 @@ def test_end_to_end_two_scenarios(tmp_path: pathlib.Path,
     assert "(step/report.md)" in index and "(curve/report.md)" in index
     assert not (out / "results.json").exists()
 
+
+
+def test_pid_tuned_uses_loaded_gains(tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch,
+                                     capsys: pytest.CaptureFixture[str]) -> None:
+    gains = {"speed": PIDGains(2.0, 1.0, 0.0), "heading": PIDGains(5.0, 1.0, 0.0)}
+    monkeypatch.setattr(cli.walking, "load_tuned_pid", lambda: gains)
+    out = tmp_path / "o"
+    assert cli.main(["--scenario", "step", "--controllers", "pid-tuned", "--duration", "1",
+                     "--out", str(out), "--quiet", "--no-figures"]) == 0
+    assert list(_strict_json(out / "results.json")["controllers"]) == ["pid-tuned"]
+    assert "pid-tuned" in capsys.readouterr().out

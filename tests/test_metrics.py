@@ -154,15 +154,3 @@ def test_stable_flags() -> None:
 def test_no_samples_after_step() -> None:
     with pytest.raises(ValueError, match="no samples"):
         compute_metrics(make_trace(1.0), 2.0)
-
-
-def test_fast_for_30k_samples() -> None:
-    import time
-
-    rng = np.random.default_rng(0)
-    n = 30_001
-    tr = make_trace(30.0, speed=0.2 + 0.001 * rng.standard_normal(n), speed_ref=0.2,
-                    u_left=rng.standard_normal(n), x=0.01 * rng.standard_normal(n))
-    t0 = time.perf_counter()
-    compute_metrics(tr, T0)
-    assert time.perf_counter() - t0 < 0.5

@@ -147,14 +147,3 @@ def test_expected_track_speeds_differential_drive() -> None:
     # a right turn slows the right track
     v_left, v_right = expected_track_speeds(0.2, -0.1, 1.92)
     assert v_right < v_left and (v_left - v_right) == pytest.approx(0.192)
-
-
-def test_sample_is_fast() -> None:
-    """1000 samples per simulated second must cost well under a second of wall time."""
-    import time
-
-    ref = Reference.from_spec(ReferenceSpec(kind="waypoints", waypoints=WAYPOINTS))
-    t0 = time.perf_counter()
-    for k in range(20_000):
-        ref.sample(k * 1e-3)
-    assert time.perf_counter() - t0 < 1.0

@@ -116,7 +116,8 @@ def test_builtin_step() -> None:
     assert s == Scenario(
         name="step", duration_s=20.0, seed=1,
         reference=ReferenceSpec(kind="straight", speed_mps=0.2, start_time_s=0.5),
-        disturbance=DisturbanceSpec(roughness=1.0, load_torque_Nm=0.0),
+        disturbance=DisturbanceSpec(roughness=1.0, load_torque_Nm=300.0, load_time_s=10.0,
+                                    load_side="left"),
         sensors=SensorSpec(speed_noise_std_radps=0.02, heading_noise_std_rad=0.001),
     )
 
@@ -126,7 +127,7 @@ def test_builtin_curve() -> None:
     assert (s.name, s.duration_s, s.seed) == ("curve", 25.0, 2)
     r = s.reference
     assert (r.kind, r.speed_mps, r.start_time_s, r.run_in_m, r.radius_m, r.turn_angle_rad) == (
-        "arc", 0.2, 0.5, 0.4, 6.0, 0.75)
+        "arc", 0.2, 0.5, 0.4, 12.0, 0.4)
     assert s.disturbance.roughness == 1.0
     assert s.sensors == SensorSpec(speed_noise_std_radps=0.02, heading_noise_std_rad=0.001)
 
@@ -187,7 +188,7 @@ def test_parse_scenario_origin() -> None:
 ERROR_CASES = [
     ("[reference]\nradus_m = 5.0", "unknown key 'reference.radus_m'"),
     ("nmae = 'a'", "unknown key 'nmae'"),
-    ("[faults]\nx = 1", "unknown table 'faults'"),
+    ("[fautls]\nx = 1", "unknown table 'fautls'"),
     ("[reference.extra]\nx = 1", "unknown table 'reference.extra'"),
     ("reference = 3", "reference must be a table, got integer"),
     ("[name]\nx = 1", "name must be a string, got table"),

@@ -151,12 +151,6 @@ def test_heading_is_wrapped(heading: float, expected: float) -> None:
     assert -math.pi < h <= math.pi
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="SensorSuite.attitude wraps with h − 2π·floor((h + π)/2π), i.e. to [−π, π): "
-    "heading π (and −π, 3π) reads −π, but the module docstring and AttitudeReading "
-    "promise (−π, π]",
-)
 def test_heading_wrap_edge_is_plus_pi() -> None:
     """(−π, π] contains +π and not −π: headings π, −π and 3π must all read +π."""
     suite = SensorSuite(seed=0)

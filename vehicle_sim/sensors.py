@@ -16,6 +16,8 @@ import math
 import random
 from dataclasses import dataclass
 
+from wecs_service.angles import wrap_angle
+
 #: Encoder counts per motor revolution (DESIGN §4).
 ENCODER_COUNTS = 4096
 #: Edge-timer resolution of the M/T method, s.
@@ -111,7 +113,7 @@ class SensorSuite:
                  roll: float) -> AttitudeReading:
         g = self._rng.gauss
         h = heading + (g(0.0, self.heading_noise) if self.heading_noise > 0.0 else 0.0)
-        h = h - 2.0 * math.pi * math.floor((h + math.pi) / (2.0 * math.pi))
+        h = wrap_angle(h)
         return AttitudeReading(
             heading=h,
             yaw_rate=yaw_rate + g(0.0, YAW_RATE_NOISE),

@@ -43,20 +43,24 @@ class Vehicle:
         )
         self._tick = 0
         self._theta = (0.0, 0.0)
+        self._truth: Truth | None = None
 
     @property
     def t(self) -> float:
         return self.plant.t
 
     def truth(self) -> Truth:
-        return self.plant.truth()
+        """The true state now (computed once per step)."""
+        if self._truth is None or self._truth.t != self.plant.t:
+            self._truth = self.plant.truth()
+        return self._truth
 
     def step(self, u_left: float, u_right: float, dt: float = SPEED_PERIOD_S) -> SensorSample:
         """Hold the valve commands (V) for dt, then sample the sensors that are due."""
         t_prev = self.plant.t
         self.plant.step(u_left, u_right, dt)
         self._tick += 1
-        tr = self.plant.truth()
+        tr = self.truth()
         theta = (tr.theta_left, tr.theta_right)
         speeds = self.sensors.motor_speeds(t_prev, self._theta, tr.t, theta)
         self._theta = theta

@@ -4,12 +4,15 @@ Usage::
 
     wecs-experiment [--scenario step|curve|PATH.toml ...] [--controllers pid,smc,smc-so]
                     [--out DIR] [--seed N] [--duration S] [--no-figures] [--quiet]
-    wecs-experiment --tune pid [--scenario ...] [--out DIR]
+    wecs-experiment --tune pid [--scenario ...] [--duration S] [--out DIR]
 
 Every controller runs on every scenario, sequentially in this process (lockstep, no CAN;
 deterministic for a given seed). With one scenario the outputs go straight into ``DIR``
 (``results.json``, ``report.md``, ``*.png``); with several, into ``DIR/<scenario>/`` and
-``DIR/report.md`` is a summary linking them.
+``DIR/report.md`` is a summary linking them. ``--tune pid`` runs
+``wecs_experiments.tune.tune_pid`` on the scenarios instead and writes the gains to
+``DIR/pid_tuned.json``, or, without ``--out``, to the shipped
+``wecs_service/tuned/pid_tuned.json`` that ``pid-tuned`` loads.
 
 Bad input (unknown scenario or file, invalid TOML or key, bad ``--duration``/``--seed``,
 unknown controller, ``--out`` an existing file, ...) is reported as one line
@@ -24,6 +27,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib
+import inspect
 import json
 import math
 import os
@@ -61,6 +65,8 @@ EXIT_INTERRUPTED = 130
 TUNED_FILE = "pid_tuned.json"
 #: Where the shipped ``pid-tuned`` gains live (copy a tuning result there to ship it).
 SHIPPED_TUNED = "wecs_service/tuned/pid_tuned.json"
+#: Output directory when ``--out`` is not given.
+DEFAULT_OUT = pathlib.Path("out")
 
 
 class UsageError(Exception):
@@ -132,8 +138,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controllers", type=parse_controllers, metavar="LIST",
                    help="comma-separated controllers to compare (default: all of "
                         + ",".join(walking.CONTROLLERS) + ")")
-    p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("out"), metavar="DIR",
-                   help="output directory (default: out/)")
+    p.add_argument("--out", type=pathlib.Path, metavar="DIR",
+                   help=f"output directory (default: {DEFAULT_OUT}/; --tune without --out "
+                        f"writes the shipped {SHIPPED_TUNED})")
     p.add_argument("--seed", type=_seed, metavar="N",
                    help="override the scenarios' random seed (>= 0)")
     p.add_argument("--duration", type=_positive_duration, metavar="S",
@@ -141,8 +148,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-figures", action="store_true", help="do not write the PNG figures")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument("--tune", choices=("pid",),
-                   help="instead of comparing: tune the PID gains on the scenarios and write "
-                        f"DIR/{TUNED_FILE}")
+                   help="instead of comparing: tune the pid-tuned gains on the scenarios and "
+                        f"write them to DIR/{TUNED_FILE} (without --out: to {SHIPPED_TUNED})")
     return p
 
 
@@ -241,9 +248,12 @@ def plan(args: argparse.Namespace) -> Plan:
             if args.controllers:  # asked for explicitly: an error
                 raise
             controllers = tuple(c for c in controllers if c != "pid-tuned")
-            warnings.append(f"skipping pid-tuned: {exc}")
-    out: pathlib.Path = args.out
-    _check_out_path(out)
+            cause = exc.__cause__ if exc.__cause__ is not None else exc
+            warnings.append(f"skipping pid-tuned: no shipped gains at {SHIPPED_TUNED} "
+                            f"({_one_line(str(cause))}); `{PROG} --tune pid` makes them")
+    out: pathlib.Path = DEFAULT_OUT if args.out is None else args.out
+    if args.tune is None or args.out is not None:
+        _check_out_path(out)
     if len(scenarios) == 1:
         dirs: tuple[pathlib.Path, ...] = (out,)
     else:
@@ -259,16 +269,18 @@ def plan(args: argparse.Namespace) -> Plan:
 # ---------------------------------------------------------------------------------------
 
 
-def _progress_bar(desc: str, total: float | None, quiet: bool) -> tqdm[Any]:
-    """A tqdm bar on stderr counting simulated seconds."""
-    return tqdm(total=total, desc=desc, unit="sim-s", disable=quiet, file=sys.stderr,
-                mininterval=0.2 if sys.stderr.isatty() else 1.0, leave=True,
+def _progress_bar(desc: str, total_s: float, quiet: bool) -> tqdm[Any]:
+    """A tqdm bar on stderr counting simulated seconds (refreshed at most once a second
+    when stderr is not a terminal)."""
+    return tqdm(total=total_s, desc=desc, unit="sim-s", disable=quiet, file=sys.stderr,
+                mininterval=0.2 if sys.stderr.isatty() else 1.0,
                 bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} sim-s "
-                           "[{elapsed}<{remaining}, {rate_fmt}{postfix}]"
-                if total is not None else None)
+                           "[{elapsed}<{remaining}, {rate_fmt}{postfix}]")
 
 
 def _period_counter(bar: tqdm[Any]) -> Callable[[int], None]:
+    """A ``run_direct`` progress callback: control periods → simulated seconds on ``bar``."""
+
     def update(periods: int) -> None:
         bar.update(periods * CONTROL_PERIOD_S)
 
@@ -344,14 +356,26 @@ def _tune(p: Plan, args: argparse.Namespace) -> int:
         print(f"{PROG}: error: --tune pid is not available: {_one_line(str(exc))}",
               file=sys.stderr)
         return EXIT_FAILURE
-    with _progress_bar("tune pid", None, args.quiet) as bar:
-        result = tune_pid(list(p.scenarios), progress=_period_counter(bar))
-    p.out.mkdir(parents=True, exist_ok=True)
-    path = p.out / TUNED_FILE
-    write_tuned(result, path)
+    kwargs: dict[str, Any] = {}
+    if args.duration is not None and "duration_s" in inspect.signature(tune_pid).parameters:
+        kwargs["duration_s"] = args.duration
+    # tune_pid reports progress in objective evaluations (each runs every scenario).
+    total = getattr(tune, "MAX_EVALUATIONS", None)
+    with tqdm(total=total, desc="tune pid", unit="eval", disable=args.quiet, file=sys.stderr,
+              mininterval=0.2 if sys.stderr.isatty() else 1.0) as bar:
+        result = tune_pid(list(p.scenarios), progress=bar.update, **kwargs)
+    if args.out is None:
+        path = pathlib.Path(getattr(tune, "SHIPPED_PATH", SHIPPED_TUNED))
+        write_tuned(result, path)
+    else:
+        args.out.mkdir(parents=True, exist_ok=True)
+        path = args.out / TUNED_FILE
+        write_tuned(result, path)
     gains = result.get("gains", result) if isinstance(result, dict) else result
     print(json.dumps(gains, indent=2, sort_keys=True, default=str))
-    print(f"\nwritten:\n  {path}\n(to ship these gains as pid-tuned, copy it to {SHIPPED_TUNED})")
+    print(f"\nwritten:\n  {path}")
+    if args.out is not None:
+        print(f"(to ship these gains as pid-tuned, copy the file to {SHIPPED_TUNED})")
     return 0
 
 

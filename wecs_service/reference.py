@@ -31,6 +31,7 @@ import math
 from bisect import bisect_right
 from dataclasses import dataclass
 
+from wecs_service.angles import wrap_angle
 from wecs_service.scenario import ReferenceSpec
 
 _EPS_M = 1e-12
@@ -114,11 +115,6 @@ def _append(segments: list[Segment], length: float, curvature: float,
     return seg.end_pose, s0 + length
 
 
-def _wrap(angle: float) -> float:
-    """Angle wrapped to (−π, π], rad."""
-    return math.atan2(math.sin(angle), math.cos(angle))
-
-
 def _waypoint_segments(points: tuple[tuple[float, float], ...],
                        fillet_radius: float) -> list[Segment]:
     """Lines and corner fillets of the waypoint polyline (see :meth:`Reference.from_spec`)."""
@@ -132,7 +128,7 @@ def _waypoint_segments(points: tuple[tuple[float, float], ...],
         raise ValueError("consecutive waypoints must be distinct")
     directions = [math.atan2(dy, dx) for dx, dy in legs]
     # unwrapped leg headings and the signed turn at each interior vertex
-    turns = [0.0] + [_wrap(directions[j] - directions[j - 1]) for j in range(1, n - 1)] + [0.0]
+    turns = [0.0] + [wrap_angle(directions[j] - directions[j - 1]) for j in range(1, n - 1)] + [0.0]
     headings = [directions[0]]
     for j in range(1, n - 1):
         headings.append(headings[-1] + turns[j])

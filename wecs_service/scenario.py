@@ -96,6 +96,44 @@ class SensorSpec:
     heading_noise_std_rad: float = 0.0
 
 
+SensorMessage = Literal["MotorSpeeds", "Attitude", "LoadPressures"]
+"""The sensor messages the vehicle sends (names in ``wecs.dbc``)."""
+ValveSide = Literal["left", "right"]
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    """Faults the simulated vehicle injects (``vehicle_sim.faults``), at most one per kind.
+
+    A kind is off while its ``*_message`` (``stick_side``) is unset; ``wecs-sim --fault``
+    adds more (see ``docs/vehicle_sim.md``). Times are simulated seconds from the start.
+
+    stop_message, stop_time_s: stop sending this message from that time on.
+    crc_message, crc_time_s, crc_every: from that time, send the first frame and every
+        ``crc_every``-th after it with a wrong E2E CRC (``crc_every`` >= 1).
+    freeze_message, freeze_time_s: from that time the message repeats its last values
+        (counter and CRC stay valid: a stuck sensor, not a bus fault).
+    delay_message, delay_time_s, delay_ms: from that time each frame of the message is
+        sent ``delay_ms`` ms late (0..1000 ms).
+    stick_side, stick_time_s, stick_position: from that time this valve's spool sticks
+        at ``stick_position`` (fraction of full stroke, -1..1).
+    """
+
+    stop_message: SensorMessage | None = None
+    stop_time_s: float = 0.0
+    crc_message: SensorMessage | None = None
+    crc_time_s: float = 0.0
+    crc_every: int = 1
+    freeze_message: SensorMessage | None = None
+    freeze_time_s: float = 0.0
+    delay_message: SensorMessage | None = None
+    delay_time_s: float = 0.0
+    delay_ms: float = 0.0
+    stick_side: ValveSide | None = None
+    stick_time_s: float = 0.0
+    stick_position: float = 0.0
+
+
 @dataclass(frozen=True)
 class Scenario:
     """A complete scenario (see module docstring)."""
@@ -107,6 +145,7 @@ class Scenario:
     disturbance: DisturbanceSpec = field(default_factory=DisturbanceSpec)
     plant: PlantScales = field(default_factory=PlantScales)
     sensors: SensorSpec = field(default_factory=SensorSpec)
+    faults: FaultSpec = field(default_factory=FaultSpec)
 
 
 # ---------------------------------------------------------------------------------------
@@ -122,6 +161,7 @@ TABLES: dict[str, type[Any]] = {
     "disturbance": DisturbanceSpec,
     "plant": PlantScales,
     "sensors": SensorSpec,
+    "faults": FaultSpec,
 }
 
 MAX_SPEED_MPS = 0.35
@@ -210,6 +250,14 @@ RULES: dict[str, Rule] = {
     "plant.slip_scale": _positive_scale,
     "sensors.speed_noise_std_radps": _non_negative,
     "sensors.heading_noise_std_rad": _non_negative,
+    "faults.stop_time_s": _non_negative,
+    "faults.crc_time_s": _non_negative,
+    "faults.crc_every": _interval(1.0, None, lo_open=False),
+    "faults.freeze_time_s": _non_negative,
+    "faults.delay_time_s": _non_negative,
+    "faults.delay_ms": _interval(0.0, 1000.0, lo_open=False),
+    "faults.stick_time_s": _non_negative,
+    "faults.stick_position": _interval(-1.0, 1.0, lo_open=False),
 }
 
 

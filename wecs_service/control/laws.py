@@ -93,8 +93,8 @@ class SlidingModeLaw:
     s = e + k₁∫e (eq. 21, 29). Without an observer (F̂ = 0) this is the paper's SMC
     with the saturated reaching law of eq. 24/32, where k₂s and k₃s of eq. 24 and 27
     add up (DESIGN §4 item 6); with an :class:`RBFObserver` it is SMC-SO (eq. 37–38).
-    The output is clamped to ±limit; the integral of e is held while the output is
-    saturated in the direction that would wind it up.
+    The output is clamped to ±limit; the integral of e and the observer's weights are held
+    while the output is saturated in the direction that would wind them up.
     """
 
     def __init__(
@@ -153,7 +153,10 @@ class SlidingModeLaw:
             self.integral = trial
         self.s = s
         if obs is not None and z is not None:
-            obs.update(z, s, dt)
+            # the observer would wind up as well: while the output is saturated in the
+            # direction s drives F̂, the weights are held (same rule as for ∫e)
+            if not (abs(u) > lim and (u > 0) == (-s * self.g > 0)):
+                obs.update(z, s, dt)
         self.f_hat = f_hat
         if not math.isfinite(u):
             u = 0.0

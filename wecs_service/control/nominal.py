@@ -24,15 +24,24 @@ from typing import Protocol
 class MachineParams(Protocol):
     """What the nominal model reads from a machine parameter set (vehicle_sim.params)."""
 
-    motor_displacement: float
-    motor_inertia: float
-    viscous_damping: float
-    leakage: float
-    flow_pressure_gain: float
-    rated_flow: float
-    command_full_scale_v: float
-    reducer_efficiency: float
-    mass: float
+    @property
+    def motor_displacement(self) -> float: ...
+    @property
+    def motor_inertia(self) -> float: ...
+    @property
+    def viscous_damping(self) -> float: ...
+    @property
+    def leakage(self) -> float: ...
+    @property
+    def flow_pressure_gain(self) -> float: ...
+    @property
+    def rated_flow(self) -> float: ...
+    @property
+    def command_full_scale_v(self) -> float: ...
+    @property
+    def reducer_efficiency(self) -> float: ...
+    @property
+    def mass(self) -> float: ...
 
     @property
     def track_per_motor(self) -> float: ...

@@ -58,6 +58,9 @@ class ObserverConfig:
     #: sat(s/s_max)·s_max, so the large s of a reaching phase (a reference step) does
     #: not wind the weights up — they learn the steady mismatch, not the transient
     learn_error_max: float = 0.3
+    #: normalise the weight law by Σh² (normalised gradient), so the loop's adaptation
+    #: gain is Γ whatever the number of overlapping units (see module docstring)
+    normalised: bool = True
 
 
 class RBFObserver:
@@ -79,6 +82,7 @@ class RBFObserver:
         self.weights: list[float] = []
         self.added = 0
         self.merged = 0
+        self._last: tuple[list[float], list[float]] | None = None
         self.reset()
 
     def reset(self) -> None:
@@ -87,6 +91,7 @@ class RBFObserver:
         self.weights = [0.0]
         self.added = 0
         self.merged = 0
+        self._last = None
 
     @property
     def n_neurons(self) -> int:
@@ -104,22 +109,32 @@ class RBFObserver:
         return out
 
     def estimate(self, z: list[float]) -> float:
-        """F̂(z) = Ŵᵀ h(z) (eq. 20)."""
-        return sum(w * h for w, h in zip(self.weights, self.activations(z), strict=True))
+        """F̂(z) = Ŵᵀ h(z) (eq. 20); remembers h(z) for the following :meth:`update`."""
+        h = self.activations(z)
+        self._last = (z, h)
+        return sum(w * hj for w, hj in zip(self.weights, h, strict=True))
 
     def update(self, z: list[float], s: float, dt: float) -> None:
-        """One period of learning: structure (eq. 17–18) then weights (eq. 38)."""
+        """One period of learning: weights (eq. 38) at h(z), then structure (eq. 17–18).
+
+        The weights learn with the same h(z) that produced F̂ this period (reused from
+        :meth:`estimate` when z is the same), then the hidden layer grows, moves or merges.
+        """
         cfg = self.config
-        self._adapt_structure(z, s)
-        h = self.activations(z)
+        last = self._last
+        h = last[1] if last is not None and last[0] is z else self.activations(z)
+        self._last = None
         lim = cfg.max_weight
         g = cfg.gain * dt
+        if cfg.normalised:
+            g /= max(sum(hj * hj for hj in h), 0.1)
         sig = cfg.leakage
         s_learn = max(-cfg.learn_error_max, min(cfg.learn_error_max, s))
         self.weights = [
             max(-lim, min(lim, w + g * (hj * s_learn - sig * w)))
             for w, hj in zip(self.weights, h, strict=True)
         ]
+        self._adapt_structure(z, s)
 
     def _adapt_structure(self, z: list[float], s: float) -> None:
         cfg = self.config

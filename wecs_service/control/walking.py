@@ -20,15 +20,17 @@ Controllers are named ``pid``, ``pid-tuned``, ``smc``, ``smc-so`` everywhere.
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass
 from importlib import resources
 from typing import Protocol
 
+from wecs_service.angles import wrap_angle
 from wecs_service.control.laws import PIDGains, PIDLaw, SlidingModeLaw, SMCGains
 from wecs_service.control.nominal import NominalModel
 from wecs_service.control.observer import ObserverConfig, RBFObserver
 from wecs_service.reference import expected_track_speeds
+
+__all__ = ["CONTROLLERS", "Measurement", "WalkingController", "wrap_angle"]
 
 CONTROLLERS = ("pid", "pid-tuned", "smc", "smc-so")
 
@@ -39,8 +41,12 @@ PAPER_PID = PIDGains(kp=13.0, ki=8.0, kd=0.06)
 PAPER_SMC_SPEED = SMCGains(k1=0.6, k2=8.0, k3=8.0, eps=2.0, boundary=0.2)
 PAPER_SMC_HEADING = SMCGains(k1=0.6, k2=8.0, k3=8.0, eps=2.0, boundary=0.2)
 
-#: Bound on the heading loop's differential motor speed Δ, rad/s (≈ 0.056 m/s track).
-DELTA_LIMIT = 1.0
+#: Bound on the heading loop's differential motor speed Δ, rad/s (≈ 0.014 m/s of track
+#: speed, a yaw-rate correction of ±0.015 rad/s on top of the path's feed-forward). The
+#: feed-forward carries the turn itself; a larger bound lets a stiff heading law drive the
+#: outer valve into saturation at a turn entry, which costs walking speed (see
+#: docs/results.md). The same bound applies to every controller.
+DELTA_LIMIT = 0.25
 #: Observer inputs of a speed loop: (ω, ω_ref, load pressure), normalised by these
 #: (rad/s, rad/s, MPa). The load pressure carries the load torque D_m·p that the nominal
 #: model lacks, so F is a smooth function of these inputs.
@@ -52,8 +58,11 @@ HEADING_INPUT_SCALE = (0.02, 0.05, 10.0)
 #: which takes the heading noise down by ≈ sqrt(T_att/(2τ)) (to ~1e-4 rad at 1e-3).
 HEADING_FILTER_S = 0.2
 
-SPEED_OBSERVER = ObserverConfig(gain=100.0)
-HEADING_OBSERVER = ObserverConfig(gain=100.0)
+#: Observer constants (ours: the paper gives none). Γ = 100 on the speed loops puts the
+#: adaptation's natural frequency at ≈ 10 rad/s, well below the hydraulic mode; faster
+#: settings (Γ ≥ 300) were seen to limit-cycle with the heading loop in the curve.
+SPEED_OBSERVER = ObserverConfig(gain=100.0, learn_error_max=1.0)
+HEADING_OBSERVER = ObserverConfig(gain=10.0)
 
 
 @dataclass(frozen=True)
@@ -98,11 +107,6 @@ class Diagnostics:
     neurons_left: int = 0
     neurons_right: int = 0
     neurons_heading: int = 0
-
-
-def wrap_angle(a: float) -> float:
-    """a wrapped to (−π, π]."""
-    return a - 2.0 * math.pi * math.floor((a + math.pi) / (2.0 * math.pi))
 
 
 class WalkingController:

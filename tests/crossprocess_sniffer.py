@@ -1,0 +1,91 @@
+"""Bus sniffer for ``test_crossprocess.py``: record and decode every frame, independently.
+
+Run *inside the test's network namespace* only (udp_multicast)::
+
+    python tests/crossprocess_sniffer.py --channel 239.74.163.2 --out frames.jsonl
+
+Prints ``ready`` on stdout once the bus is open and captures every frame until SIGTERM/SIGINT
+or ``--max-duration``; then (so that decoding does not load the machine during the run)
+writes one JSON line per frame: ``t`` (the socket's receive timestamp, s),
+``id``, ``name``, ``signals`` (decoded with cantools and the DBC, physical values),
+``counter`` and ``crc_ok``. The E2E CRC is recomputed here from the DBC's ``E2EDataID``
+attribute with a CRC-8 SAE J1850 written for this check (not the project's codec), so the
+test cross-checks the protocol implementation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+from pathlib import Path
+from types import FrameType
+
+import can
+import cantools
+
+DBC = Path(__file__).resolve().parent.parent / "wecs_service" / "wecs.dbc"
+
+
+def crc8_j1850(data: bytes) -> int:
+    """CRC-8 SAE J1850: poly 0x1D, init 0xFF, xor-out 0xFF, MSB first (bitwise)."""
+    crc = 0xFF
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+    return crc ^ 0xFF
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--channel", required=True)
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--max-duration", type=float, default=30.0)
+    args = parser.parse_args()
+    db = cantools.database.load_file(str(DBC), strict=True)
+    assert isinstance(db, cantools.database.can.Database)
+    data_ids: dict[int, int] = {}
+    for m in db.messages:
+        attr = m.dbc.attributes.get("E2EDataID") if m.dbc is not None else None
+        if attr is not None and int(attr.value):
+            data_ids[m.frame_id] = int(attr.value)
+    stop = False
+
+    def on_signal(_signum: int, _frame: FrameType | None) -> None:
+        nonlocal stop
+        stop = True
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    end = time.monotonic() + args.max_duration
+    raw: list[tuple[float, int, bytes]] = []
+    with can.Bus(interface="udp_multicast", channel=args.channel) as bus:
+        print("ready", flush=True)
+        while not stop and time.monotonic() < end:
+            msg = bus.recv(timeout=0.1)
+            if msg is not None:  # keep the capture loop light: decode after the run
+                raw.append((msg.timestamp, msg.arbitration_id, bytes(msg.data)))
+    with open(args.out, "w", encoding="utf-8") as out:
+        for t, frame_id, data in raw:
+            record: dict[str, object] = {"t": t, "id": frame_id}
+            try:
+                message = db.get_message_by_frame_id(frame_id)
+                record["name"] = message.name
+                signals = dict(message.decode(data, decode_choices=False, scaling=True))
+                if frame_id in data_ids:  # protected: Crc over the data ID + bytes 1..DLC-1
+                    did = data_ids[frame_id]
+                    crc = crc8_j1850(bytes((did & 0xFF, did >> 8)) + data[1:])
+                    record["crc_ok"] = crc == signals.pop("Crc")
+                    record["counter"] = signals.pop("Counter")
+                record["signals"] = signals
+            except Exception as exc:  # noqa: BLE001 -- record undecodable frames too
+                record["error"] = repr(exc)
+            out.write(json.dumps(record) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

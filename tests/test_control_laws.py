@@ -1,0 +1,496 @@
+"""Control laws (wecs_service.control): PID, SMC, SMC-SO's RBF observer, the walking
+controller — against closed-form answers on the reduced model ω̇ = f₀(ω) + g·u + d."""
+
+from __future__ import annotations
+
+import math
+import random
+from typing import cast
+
+import numpy as np
+import pytest
+
+from vehicle_sim.params import PlantParams
+from wecs_service.control.laws import PIDGains, PIDLaw, SlidingModeLaw, SMCGains, sat
+from wecs_service.control.nominal import MachineParams, NominalModel
+from wecs_service.control.observer import ObserverConfig, RBFObserver
+from wecs_service.control.walking import (
+    CONTROLLERS,
+    DELTA_LIMIT,
+    SPEED_INPUT_SCALE,
+    SPEED_OBSERVER,
+    HeadingFilter,
+    Measurement,
+    WalkingController,
+    wrap_angle,
+)
+from wecs_service.reference import ReferenceSample
+
+DT = 1e-3
+# cast: mypy rejects a frozen PlantParams for the MachineParams protocol, whose members
+# are declared as settable attributes (reported to the lead; see nominal.py).
+NOMINAL = NominalModel.from_params(cast(MachineParams, PlantParams()))
+TUNED = {"speed": PIDGains(kp=2.0, ki=1.0, kd=0.0), "heading": PIDGains(kp=3.0, ki=0.5, kd=0.0)}
+
+
+# --------------------------------------------------------------------------- PID
+
+
+@pytest.mark.parametrize("e", [0.3, -1.7])
+def test_pid_constant_error_closed_form(e: float) -> None:
+    """kd = 0, constant e for n steps: ∫e = n·e·dt (the integrator adds e·dt each step,
+    this step included), so u_n = −(kp·e + ki·e·n·dt) — while unsaturated."""
+    gains = PIDGains(kp=13.0, ki=8.0, kd=0.0)
+    law = PIDLaw(gains, limit=1e6)
+    for n in range(1, 501):
+        u = law.step(e, DT)
+        assert u == pytest.approx(-(gains.kp * e + gains.ki * e * n * DT), rel=1e-12)
+    assert law.integral == pytest.approx(500 * e * DT, rel=1e-12)
+
+
+def test_pid_derivative_of_a_ramp() -> None:
+    """kp = ki = 0, e = c·t: the filtered derivative (first-order filter, τ_f = 5 ms) of a
+    ramp tends to c, so u → −kd·c (after ≫ τ_f; at 0.2 s the lag term is e^(−40) small)."""
+    law = PIDLaw(PIDGains(kp=0.0, ki=0.0, kd=0.5), limit=1e6)
+    c = 2.0
+    for k in range(200):
+        u = law.step(c * k * DT, DT)
+    assert u == pytest.approx(-0.5 * c, rel=1e-6)
+
+
+def test_pi_on_first_order_plant_matches_analytic_response() -> None:
+    """ẏ = −a y + b u under u = −(kp e + ki ∫e), e = y − r, r = 1, y(0) = 0.
+
+    Continuous: ë + (a + b kp) ė + b ki e = 0; with a = 2, b = 1, kp = 3, ki = 4 the poles
+    are −1 and −4 (s² + 5s + 4). e(0) = −1, ė(0) = −a·y(0) − b kp e(0) = 3, so
+    e(t) = −(1/3)e^(−t) − (2/3)e^(−4t). The discrete loop (ZOH, exact plant step
+    y⁺ = φy + γu, φ = e^(−a dt), γ = b(1 − φ)/a, dt = 1 ms) differs by O(dt·|ė|max) ≈ 3e-3,
+    tolerance 5e-3. The discrete closed loop is linear: x_k = (y_k, I_{k−1}) evolves by a
+    fixed 2×2 matrix, so x_k = M^k(x_0 − x*) + x* — compared to 1e-9."""
+    a, b, kp, ki, r = 2.0, 1.0, 3.0, 4.0, 1.0
+    law = PIDLaw(PIDGains(kp=kp, ki=ki, kd=0.0), limit=1e6)
+    phi = math.exp(-a * DT)
+    gam = b * (1.0 - phi) / a
+    n = 5000
+    y = 0.0
+    ys = np.empty(n + 1)
+    ys[0] = y
+    for k in range(n):
+        u = law.step(y - r, DT)
+        y = phi * y + gam * u
+        ys[k + 1] = y
+    t = np.arange(n + 1) * DT
+    y_cont = 1.0 - np.exp(-t) / 3.0 - 2.0 * np.exp(-4.0 * t) / 3.0
+    assert float(np.max(np.abs(ys - y_cont))) < 5e-3
+    assert ys[-1] == pytest.approx(1.0, abs=0.01)  # e^(−5)/3 = 2.2e-3 left
+    # exact discrete closed form: I_k = I_{k−1} + (y_k − r)dt, u_k = −kp(y_k − r) − ki I_k
+    # y_{k+1} = φ y_k + γ u_k  →  [y, I]_{k+1 state} = M [y, I_prev] + c
+    m = np.array([
+        [phi - gam * (kp + ki * DT), -gam * ki],
+        [DT, 1.0],
+    ])
+    c = np.array([gam * (kp + ki * DT) * r, -DT * r])
+    x_star = np.linalg.solve(np.eye(2) - m, c)
+    assert x_star[0] == pytest.approx(r, rel=1e-12)  # integral action: no offset
+    x0 = np.array([0.0, 0.0])
+    for k in (1, 10, 100, 1000, 5000):
+        xk = np.linalg.matrix_power(m, k) @ (x0 - x_star) + x_star
+        assert ys[k] == pytest.approx(xk[0], abs=1e-9)
+
+
+def test_pid_anti_windup_holds_the_integrator() -> None:
+    """kp = 1, ki = 10, limit 1, e = −5: u = 5 + … > 1 saturates in the direction the
+    error drives it, so ∫e stays 0 (conditional integration). When the error reverses to
+    +0.5 the output leaves saturation at once: u = −(0.5 + 10·0.5·dt) = −0.505. A wound-up
+    integrator would have held ∫e = −5·1000·dt = −5 and kept u at +1 for a long time."""
+    law = PIDLaw(PIDGains(kp=1.0, ki=10.0, kd=0.0), limit=1.0)
+    for _ in range(1000):
+        assert law.step(-5.0, DT) == 1.0
+    assert law.integral == 0.0
+    assert law.step(0.5, DT) == pytest.approx(-(0.5 + 10.0 * 0.5 * DT), rel=1e-12)
+
+
+def test_pid_integrates_when_saturated_against_the_error() -> None:
+    """If the output is saturated but the error pulls it back (e and u of the same sign),
+    the integrator keeps running (that unwinds it)."""
+    law = PIDLaw(PIDGains(kp=0.0, ki=100.0, kd=0.0), limit=1.0)
+    law.integral = -1.0  # u = +100 > limit
+    law.step(0.1, DT)
+    assert law.integral == pytest.approx(-1.0 + 0.1 * DT, rel=1e-12)
+
+
+# --------------------------------------------------------------------------- SMC
+
+
+def test_sat() -> None:
+    assert [sat(v) for v in (-3.0, -1.0, -0.25, 0.0, 0.5, 1.0, 7.0)] == [
+        -1.0, -1.0, -0.25, 0.0, 0.5, 1.0, 1.0]
+
+
+def _reduced_loop(d: float, with_observer: bool, duration_s: float = 5.0,
+                  omega_ref: float = 3.57) -> dict[str, np.ndarray]:
+    """The reduced model ω̇ = −aω + g u + d (NominalModel's a and g) integrated exactly
+    over each 1 ms ZOH period, closed by the SMC / SMC-SO speed law at ω_ref = 3.57 rad/s
+    (0.2 m/s), starting on the reference. Observer inputs as the walking controller's
+    (ω, ω_ref, p)/scale with p = 0."""
+    nom = NOMINAL
+    obs = RBFObserver(SPEED_OBSERVER) if with_observer else None
+    law = SlidingModeLaw(SMCGains(), nom.g, nom.u_max, obs)
+    phi = math.exp(-nom.a * DT)
+    w = omega_ref
+    n = int(round(duration_s / DT))
+    out = {k: np.empty(n) for k in ("e", "s", "f_hat", "u")}
+    for k in range(n):
+        z = [w / SPEED_INPUT_SCALE[0], omega_ref / SPEED_INPUT_SCALE[1], 0.0]
+        u = law.step(w - omega_ref, nom.f0(w), 0.0, DT, z)
+        w = w * phi + (nom.g * u + d) * (1.0 - phi) / nom.a
+        out["e"][k], out["s"][k], out["f_hat"][k], out["u"][k] = w - omega_ref, law.s, \
+            law.f_hat, u
+    return out
+
+
+def test_nominal_model_constants() -> None:
+    """a = (D_m²/K_ce + B_m)/J = (2.56e-8/5.6e-11 + 0.353)/27.413 = 16.69 1/s,
+    g = D_m K_q/(K_ce J U_fs) = 1.6e-4·1e-3/(5.6e-11·27.413·10) = 10.42 rad/s² per V,
+    g_φ = 2(r/n_m)/(χB) = 0.112/1.92 = 0.0583."""
+    j = 1.28 + 0.5 * 15_000.0 * 0.056**2 / 0.9
+    assert NOMINAL.a == pytest.approx((1.6e-4**2 / 5.6e-11 + 0.353) / j, rel=1e-9)
+    assert NOMINAL.a == pytest.approx(16.69, rel=1e-3)
+    assert NOMINAL.g == pytest.approx(1.6e-4 * 1e-3 / (5.6e-11 * j * 10.0), rel=1e-9)
+    assert NOMINAL.g_heading == pytest.approx(0.112 / 1.92, rel=1e-12)
+    assert NOMINAL.motor_speed(0.2) == pytest.approx(0.2 / 0.056, rel=1e-12)
+
+
+@pytest.mark.parametrize("d", [20.0, -20.0])
+def test_smc_without_observer_bounded_s_and_slow_error_decay(d: float) -> None:
+    """Closed loop (u unsaturated): ė = −k₁e − (k₂+k₃)s − ε sat(s/Φ) + d, so
+    ṡ = ė + k₁e = −16 s − 2 sat(s/Φ) + d. Outside the layer s → s* = (|d| − ε)/16·sgn d
+    = 1.125·sgn d; inside (|s| < Φ = 0.2) ṡ = d − 26 s. Then ė = −k₁e + ṡ: e decays only
+    at k₁ = 0.6 1/s. Closed form with s(0) = 0: s reaches Φ at t₁ = −ln(1 − 26Φ/|d|)/26
+    = 11.6 ms, and for T ≫ 1/16 s, e(T) = e^(−k₁T)·[d(e^((k₁−26)t₁) − 1)/(k₁ − 26)
+    + 16(s* − Φ)·e^(k₁t₁)/(16 − k₁)] ≈ 0.058 at T = 5 s. Tolerance 5 % (the 1 ms sampling
+    shifts the fast rates by O(26·dt))."""
+    k1, kk, eps, phi_b = 0.6, 16.0, 2.0, 0.2
+    r = _reduced_loop(d, with_observer=False)
+    sgn = math.copysign(1.0, d)
+    s_star = (abs(d) - eps) / kk * sgn
+    assert np.max(np.abs(r["s"])) <= abs(s_star) * 1.01
+    assert r["s"][-1] == pytest.approx(s_star, rel=1e-3)
+    assert np.max(np.abs(r["u"])) < NOMINAL.u_max  # the closed form assumes no clamp
+    t1 = -math.log(1.0 - 26.0 * phi_b / abs(d)) / 26.0
+    bracket = d * (math.exp((k1 - 26.0) * t1) - 1.0) / (k1 - 26.0) + kk * (
+        s_star - phi_b * sgn) * math.exp(k1 * t1) / (kk - k1)
+    e_T = math.exp(-k1 * 5.0) * bracket
+    assert abs(e_T) == pytest.approx(0.058, rel=0.02)
+    assert r["e"][-1] == pytest.approx(e_T, rel=0.05)
+    # e → 0 but slowly: after 5 s still ≈ 6 % of its peak
+    assert abs(r["e"][-1]) < 0.1 * np.max(np.abs(r["e"]))
+    assert abs(r["e"][-1]) > 0.03
+    assert np.all(r["f_hat"] == 0.0)
+
+
+@pytest.mark.parametrize("d", [20.0, -20.0])
+def test_smc_so_learns_the_constant_disturbance(d: float) -> None:
+    """SMC-SO: ṡ = −26 s + d − F̂ in the layer, Ŵ̇ = Γ(h s − σŴ). At rest every weight is
+    w_j = h_j s/σ, so F̂ = (Σh_j²/σ)·s and d = (26 + Σh²/σ)s: F̂/d = Σh²/(26σ + Σh²)
+    ≥ 1/(1 + 26·1e-3) = 0.975 when Σh² ≥ 1 (a unit sits at the operating point). F̂ has the
+    SAME sign as d (u = (… − F̂)/g cancels +d). Convergence: s² + 26s + Γh² poles
+    (−4.7, −21.3) 1/s, so 5 s is plenty. The error converges faster than without it."""
+    so = _reduced_loop(d, with_observer=True)
+    smc = _reduced_loop(d, with_observer=False)
+    f_hat = so["f_hat"][-1]
+    assert math.copysign(1.0, f_hat) == math.copysign(1.0, d)
+    assert f_hat == pytest.approx(d, rel=0.05)
+    assert f_hat / d > 0.97
+    iae_so = float(np.sum(np.abs(so["e"]))) * DT
+    iae_smc = float(np.sum(np.abs(smc["e"]))) * DT
+    assert iae_so < 0.5 * iae_smc
+    assert abs(so["e"][-1]) < abs(smc["e"][-1])
+    assert abs(so["s"][-1]) < 0.05 * abs(smc["s"][-1])
+
+
+def test_smc_so_equilibrium_matches_sigma_modification() -> None:
+    """At the end of a long run F̂ equals (Σh²/σ)·s exactly as derived above (to 1 %),
+    checked against the observer's own units at the final input."""
+    d = 20.0
+    nom = NOMINAL
+    obs = RBFObserver(SPEED_OBSERVER)
+    law = SlidingModeLaw(SMCGains(), nom.g, nom.u_max, obs)
+    phi = math.exp(-nom.a * DT)
+    w_ref = 3.57
+    w = w_ref
+    z = [0.0, 0.0, 0.0]
+    for _ in range(8000):
+        z = [w / 6.0, w_ref / 6.0, 0.0]
+        u = law.step(w - w_ref, nom.f0(w), 0.0, DT, z)
+        w = w * phi + (nom.g * u + d) * (1.0 - phi) / nom.a
+    h = obs.activations(z)
+    sum_h2 = sum(x * x for x in h)
+    assert law.f_hat == pytest.approx(sum_h2 / SPEED_OBSERVER.leakage * law.s, rel=0.01)
+
+
+def test_smc_so_needs_observer_inputs() -> None:
+    law = SlidingModeLaw(SMCGains(), 1.0, 10.0, RBFObserver(ObserverConfig()))
+    with pytest.raises(ValueError):
+        law.step(0.1, 0.0, 0.0, DT)
+
+
+# --------------------------------------------------------------------------- observer
+
+
+def _cfg(**kw: float | int) -> ObserverConfig:
+    base: dict[str, float | int] = dict(n_inputs=3, width=0.6, add_distance=0.5,
+                                        add_error=0.01, merge_distance=0.2,
+                                        max_neurons=16, gain=100.0, leakage=1e-3,
+                                        centre_rate=2e-4, max_weight=1e3)
+    base.update(kw)
+    return ObserverConfig(**base)  # type: ignore[arg-type]
+
+
+def test_gaussian_activation_eq16() -> None:
+    """h = exp(−‖z − c‖²/(2b²)): at distance 0.6 = b, h = e^(−1/2)."""
+    obs = RBFObserver(_cfg(width=0.6))
+    assert obs.activations([0.6, 0.0, 0.0]) == [pytest.approx(math.exp(-0.5), rel=1e-12)]
+    assert obs.activations([0.0, 0.0, 0.0]) == [1.0]
+
+
+def test_far_sample_with_large_s_adds_a_unit_with_zero_weight() -> None:
+    """eq. 17: nearest centre (the origin) at distance 1 > δ = 0.5 and |s| = 0.5 > 0.01:
+    a unit is added AT the sample with weight 0, so F̂ at that instant is unchanged
+    (dt = 0 isolates the structure step from the weight law)."""
+    obs = RBFObserver(_cfg())
+    obs.weights = [2.0]
+    z = [1.0, 0.0, 0.0]
+    before = obs.estimate(z)
+    assert before == pytest.approx(2.0 * math.exp(-1.0 / 0.72), rel=1e-12)
+    obs.update(z, 0.5, 0.0)
+    assert obs.n_neurons == 2 and obs.added == 1
+    assert obs.centres[-1] == z
+    assert obs.weights[-1] == 0.0
+    assert obs.estimate(z) == pytest.approx(before, rel=1e-12)
+    # with a real period the new unit then learns with the normalised law:
+    # w = Γ·dt·h·s/Σh², h = 1 for the new unit, h₀ = exp(−1/0.72) for the old one
+    # (|s| = 0.25 is inside the learning clip)
+    obs.update(z, 0.25, DT)
+    sum_h2 = 1.0 + math.exp(-1.0 / 0.72) ** 2
+    assert obs.weights[-1] == pytest.approx(100.0 * DT * 0.25 / sum_h2, rel=1e-12)
+
+
+def test_no_unit_for_a_near_sample_or_a_small_error() -> None:
+    obs = RBFObserver(_cfg())
+    obs.update([0.3, 0.0, 0.0], 0.5, 0.0)  # closer than δ
+    assert obs.n_neurons == 1
+    # the winner moved toward the sample by centre_rate: c = 2e-4·0.3
+    assert obs.centres[0][0] == pytest.approx(2e-4 * 0.3, rel=1e-12)
+    obs.update([2.0, 0.0, 0.0], 0.005, 0.0)  # far, but |s| < add_error
+    assert obs.n_neurons == 1
+
+
+def test_never_more_than_max_neurons() -> None:
+    obs = RBFObserver(_cfg(max_neurons=4))
+    for i in range(1, 20):
+        obs.update([float(i), 0.0, 0.0], 1.0, DT)
+        assert obs.n_neurons <= 4
+    assert obs.n_neurons == 4 and obs.added == 3
+
+
+def test_merge_puts_one_unit_at_the_midpoint_with_summed_weight() -> None:
+    """eq. 18: σ̄ = (σ_p + σ_q)/2, and the weights add."""
+    obs = RBFObserver(_cfg())
+    obs.centres = [[0.0, 0.0, 0.0], [1.0, 2.0, -1.0], [0.5, 0.5, 0.5]]
+    obs.weights = [1.0, 2.0, 3.0]
+    obs.merge(0, 2)
+    assert obs.n_neurons == 2 and obs.merged == 1
+    assert [0.25, 0.25, 0.25] in obs.centres
+    i = obs.centres.index([0.25, 0.25, 0.25])
+    assert obs.weights[i] == 4.0
+    assert obs.centres[1 - i] == [1.0, 2.0, -1.0] and obs.weights[1 - i] == 2.0
+
+
+def test_update_merges_centres_that_move_within_merge_distance() -> None:
+    """Centres at 0 and 0.25 (> ω₁ = 0.2 apart). Sample z = 0.1 (x axis): the winner is the
+    origin (0.1 < 0.15); with centre_rate 0.6 it moves to 0.06, now 0.19 < 0.2 from the
+    other → they merge at (0.06 + 0.25)/2 = 0.155 with weight 1 + 2 = 3."""
+    obs = RBFObserver(_cfg(centre_rate=0.6))
+    obs.centres = [[0.0, 0.0, 0.0], [0.25, 0.0, 0.0]]
+    obs.weights = [1.0, 2.0]
+    obs.update([0.1, 0.0, 0.0], 0.0, 0.0)
+    assert obs.n_neurons == 1 and obs.merged == 1
+    assert obs.centres[0][0] == pytest.approx(0.155, rel=1e-12)
+    assert obs.weights[0] == pytest.approx(3.0, rel=1e-12)
+
+
+def test_weights_bounded_by_projection_under_random_s() -> None:
+    """With a large gain and |s| = 10 of random sign, every |w| ≤ max_weight always."""
+    obs = RBFObserver(_cfg(gain=1e4, max_weight=5.0))
+    rng = random.Random(0)
+    for _ in range(5000):
+        obs.update([0.0, 0.0, 0.0], rng.choice((-10.0, 10.0)), DT)
+        assert all(abs(w) <= 5.0 for w in obs.weights)
+
+
+def test_sigma_modification_bounds_the_weight() -> None:
+    """Single unit at z (h = 1), no projection: w⁺ = (1 − Γdtσ)w + Γdt·s. With constant
+    s₀ the fixed point is w* = s₀/σ; with |s| ≤ s₀ of any sign, |w| ≤ Γdt s₀/(Γdtσ) = s₀/σ
+    for ever (geometric series). Γ = 100, σ = 1 → Γdtσ = 0.1, s₀ = 2 → bound 2."""
+    cfg = _cfg(gain=100.0, leakage=1.0, max_weight=1e12, learn_error_max=1e12)
+    obs = RBFObserver(cfg)
+    rng = random.Random(1)
+    for _ in range(20_000):
+        obs.update([0.0, 0.0, 0.0], rng.choice((-2.0, 2.0)), DT)
+        assert abs(obs.weights[0]) <= 2.0 + 1e-12
+    obs = RBFObserver(cfg)
+    for _ in range(500):  # 0.9^500 ≈ 1e-23
+        obs.update([0.0, 0.0, 0.0], 2.0, DT)
+    assert obs.weights[0] == pytest.approx(2.0 / 1.0, rel=1e-9)
+
+
+def test_weight_law_learns_from_clipped_s() -> None:
+    """The weight law uses s clipped to ±learn_error_max: one period at h = 1 from w = 0
+    gives w = Γ·dt·sat(s/s_max)·s_max, i.e. 100·1e-3·0.3 = 0.03 for s = 5 and −0.03 for −5."""
+    for s_val in (5.0, -5.0):
+        obs = RBFObserver(_cfg(learn_error_max=0.3))
+        obs.update([0.0, 0.0, 0.0], s_val, DT)
+        assert obs.weights[0] == pytest.approx(math.copysign(100.0 * DT * 0.3, s_val),
+                                               rel=1e-12)
+
+
+def test_observer_reset() -> None:
+    obs = RBFObserver(_cfg(), initial_centre=[0.1, 0.2, 0.3])
+    obs.update([2.0, 0.0, 0.0], 1.0, DT)
+    obs.reset()
+    assert obs.centres == [[0.1, 0.2, 0.3]] and obs.weights == [0.0] and obs.added == 0
+    with pytest.raises(ValueError):
+        RBFObserver(_cfg(), initial_centre=[0.0, 0.0])
+
+
+# --------------------------------------------------------------------------- walking
+
+
+def _ref(heading: float = 0.0, speed: float = 0.0, yaw_rate: float = 0.0) -> ReferenceSample:
+    return ReferenceSample(t=0.0, x_m=0.0, y_m=0.0, heading_rad=heading, speed_mps=speed,
+                           yaw_rate_radps=yaw_rate, accel_mps2=0.0, yaw_accel_radps2=0.0)
+
+
+def _controller(name: str) -> WalkingController:
+    return WalkingController(name, NOMINAL, tuned=TUNED if name == "pid-tuned" else None)
+
+
+@pytest.mark.parametrize("name", CONTROLLERS)
+def test_zero_error_zero_reference_gives_zero_command(name: str) -> None:
+    ctl = _controller(name)
+    m = Measurement(omega_left=0.0, omega_right=0.0, heading=0.0, yaw_rate=0.0)
+    for _ in range(50):
+        u_l, u_r = ctl.step(m, _ref(), DT)
+        assert u_l == 0.0 and u_r == 0.0
+    assert ctl.diag.delta == 0.0
+
+
+def test_unknown_controller_name() -> None:
+    with pytest.raises(ValueError) as info:
+        WalkingController("lqr", NOMINAL)
+    msg = str(info.value)
+    assert "lqr" in msg
+    for name in CONTROLLERS:
+        assert name in msg
+
+
+@pytest.mark.parametrize("name", CONTROLLERS)
+def test_heading_left_of_reference_turns_right(name: str) -> None:
+    """Heading 1e-4 rad left of the reference (e_φ > 0) must give ω_ref,R − ω_ref,L < 0
+    (a right turn, ω_z < 0) and so u_R < u_L from standstill.
+
+    First step values: PID (paper gains) Δ = −(13 e + 8 e dt) (the filtered derivative
+    starts at 0), ω_ref,R − ω_ref,L = 2Δ. SMC/SMC-SO (F̂ = 0 at start): s = e(1 + k₁dt),
+    Δ = −(k₁e + 16 s + 2 s/Φ)/g_φ with g_φ = 0.0583."""
+    e = 1e-4
+    ctl = _controller(name)
+    m = Measurement(omega_left=0.0, omega_right=0.0, heading=e, yaw_rate=0.0)
+    u_l, u_r = ctl.step(m, _ref(heading=0.0), DT)
+    diff = ctl.diag.omega_ref_right - ctl.diag.omega_ref_left
+    assert diff < 0.0
+    assert u_r < u_l
+    assert ctl.diag.heading_error == pytest.approx(e, rel=1e-12)
+    if name == "pid":
+        assert diff == pytest.approx(2.0 * -(13.0 * e + 8.0 * e * DT), rel=1e-9)
+    elif name == "pid-tuned":
+        assert diff == pytest.approx(2.0 * -(3.0 * e + 0.5 * e * DT), rel=1e-9)
+    else:
+        s = e * (1.0 + 0.6 * DT)
+        delta = -(0.6 * e + 16.0 * s + 2.0 * s / 0.2) / NOMINAL.g_heading
+        assert abs(delta) < DELTA_LIMIT
+        assert diff == pytest.approx(2.0 * delta, rel=1e-9)
+
+
+@pytest.mark.parametrize("name", CONTROLLERS)
+def test_heading_right_of_reference_turns_left(name: str) -> None:
+    ctl = _controller(name)
+    m = Measurement(omega_left=0.0, omega_right=0.0, heading=-1e-4, yaw_rate=0.0)
+    ctl.step(m, _ref(heading=0.0), DT)
+    assert ctl.diag.omega_ref_right - ctl.diag.omega_ref_left > 0.0
+
+
+def test_feed_forward_track_speeds_of_a_turn() -> None:
+    """Zero heading error, reference v = 0.2 m/s and ω_z = 0.05 rad/s: the motor-speed
+    references are the kinematic ones, V_L,R = v ∓ ω_z χB/2 = 0.2 ∓ 0.048 m/s, divided by
+    r/n_m = 0.056 (Δ = 0 on the first step, as the error is 0)."""
+    ctl = _controller("smc")
+    m = Measurement(omega_left=0.0, omega_right=0.0, heading=0.0, yaw_rate=0.0)
+    ctl.step(m, _ref(speed=0.2, yaw_rate=0.05), DT)
+    assert ctl.diag.omega_ref_left == pytest.approx((0.2 - 0.05 * 1.92 / 2) / 0.056, rel=1e-9)
+    assert ctl.diag.omega_ref_right == pytest.approx((0.2 + 0.05 * 1.92 / 2) / 0.056,
+                                                     rel=1e-9)
+
+
+def test_wrap_angle() -> None:
+    assert wrap_angle(3.0 * math.pi / 2.0) == pytest.approx(-math.pi / 2.0, abs=1e-12)
+    assert wrap_angle(-3.0 * math.pi / 2.0) == pytest.approx(math.pi / 2.0, abs=1e-12)
+    assert wrap_angle(0.1 + 8.0 * math.pi) == pytest.approx(0.1, abs=1e-12)
+    assert wrap_angle(-0.1) == pytest.approx(-0.1, abs=1e-15)
+
+
+def test_wrap_angle_range_edge() -> None:
+    for a in (math.pi, -math.pi, 3.0 * math.pi):
+        assert wrap_angle(a) == pytest.approx(math.pi, abs=1e-12)
+
+
+def test_heading_filter_converges_to_a_constant_heading() -> None:
+    """Zero yaw rate, constant measurement φ_m = 0.5 after starting at 0: with α = dt/τ
+    = 1e-3/0.2, v_n = 0.5·(1 − (1 − α)^n) exactly (first-order, τ = 0.2 s)."""
+    f = HeadingFilter(0.2)
+    assert f.update(0.0, 0.0, DT) == 0.0  # first call: the measurement itself
+    alpha = DT / 0.2
+    v = 0.0
+    for n in range(1, 3001):
+        v = f.update(0.5, 0.0, DT)
+        if n in (1, 100, 1000, 3000):
+            assert v == pytest.approx(0.5 * (1.0 - (1.0 - alpha) ** n), rel=1e-9)
+    assert v == pytest.approx(0.5, abs=1e-6)  # (1 − 0.005)^3000 ≈ 3e-7
+
+
+def test_heading_filter_integrates_the_yaw_rate_and_stays_unwrapped() -> None:
+    """Measured heading (wrapped) and gyro consistent with φ = 3 + 1·t: the prediction
+    v + ω dt lands exactly on the new heading, so the filter follows it with zero error
+    and keeps going past π (unwrapped): after 1 s, 4.0 rad."""
+    f = HeadingFilter(0.2)
+    v = f.update(3.0, 1.0, DT)
+    for k in range(1, 1001):
+        v = f.update(wrap_angle(3.0 + k * DT), 1.0, DT)
+    assert v == pytest.approx(4.0, abs=1e-9)
+    # with a huge τ the correction vanishes and the output is the gyro's integral
+    g = HeadingFilter(1e12)
+    g.update(0.0, 0.0, DT)
+    for _ in range(1000):
+        w = g.update(0.0, 0.3, DT)
+    assert w == pytest.approx(0.3, rel=1e-9)
+
+
+def test_walking_controller_reset_clears_state() -> None:
+    ctl = _controller("smc-so")
+    m = Measurement(omega_left=1.0, omega_right=2.0, heading=0.01, yaw_rate=0.0,
+                    pressure_left=2.0, pressure_right=3.0)
+    first = ctl.step(m, _ref(speed=0.1), DT)
+    for _ in range(100):
+        ctl.step(m, _ref(speed=0.1), DT)
+    ctl.reset()
+    assert ctl.step(m, _ref(speed=0.1), DT) == pytest.approx(first, rel=1e-12)

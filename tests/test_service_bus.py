@@ -1,0 +1,255 @@
+"""ServiceRuntime on a real python-can ``virtual`` bus, in-process, in real time.
+
+Each test uses its own channel. The runs last about a second; assertions are on counts,
+contents and ordering, never on durations (the watchdogs are widened so that a loaded CI
+machine cannot trip them).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+import can
+import pytest
+
+from wecs_service.daemon import MonotonicClock, ServiceConfig, ServiceCore, ServiceRuntime
+from wecs_service.daemon.cli import main
+from wecs_service.protocol import (
+    DecodedFrame,
+    FrameValidator,
+    ServiceState,
+    ValveMode,
+    default_codec,
+)
+
+CODEC = default_codec()
+VALVE = CODEC.frame_id("ValveCommand")
+STATUS = CODEC.frame_id("ServiceStatus")
+SPEEDS = CODEC.frame_id("MotorSpeeds")
+RELAXED: dict[str, Any] = {
+    "speed_timeout_s": 5.0, "attitude_timeout_s": 5.0, "pressure_timeout_s": 5.0}
+
+
+class FakeVehicle:
+    """Valid sensor frames, one rolling counter per message."""
+
+    def __init__(self) -> None:
+        self.counters: dict[str, int] = {}
+
+    def encode(self, name: str, **signals: float) -> tuple[int, bytes]:
+        counter = self.counters.get(name, 0)
+        self.counters[name] = (counter + 1) % 16
+        return CODEC.frame_id(name), CODEC.encode(name, signals, counter)
+
+    def speeds(self) -> tuple[int, bytes]:
+        return self.encode("MotorSpeeds", LeftSpeed=5.0, RightSpeed=5.0)
+
+    def attitude(self) -> tuple[int, bytes]:
+        return self.encode("Attitude", Heading=0.0, YawRate=0.0, Pitch=0.0, Roll=0.0)
+
+    def pressures(self) -> tuple[int, bytes]:
+        return self.encode("LoadPressures", LeftPressure=3.0, RightPressure=3.0)
+
+
+def channel() -> str:
+    """A fresh channel; it ends in digits on purpose: log writers turn a channel name into a
+    channel number from its trailing digits (BLF: 16 bits), which must not break logging."""
+    return f"wecs-test-{uuid.uuid4().hex}-{uuid.uuid4().int % 10**9:09d}"
+
+
+class VehicleThread(threading.Thread):
+    """Sends sensor frames (~every ms) and collects whatever the service sends."""
+
+    def __init__(self, bus: can.BusABC, duration_s: float = 1.0) -> None:
+        super().__init__(daemon=True)
+        self.bus, self.duration_s = bus, duration_s
+        self.fake = FakeVehicle()
+        self.sent: list[can.Message] = []
+        self.received: list[can.Message] = []
+        self.halt = threading.Event()
+
+    def send(self, frame: tuple[int, bytes]) -> None:
+        msg = can.Message(arbitration_id=frame[0], data=frame[1], is_extended_id=False)
+        self.bus.send(msg)
+        self.sent.append(msg)
+
+    def run(self) -> None:
+        end = time.monotonic() + self.duration_s
+        k = 0
+        while time.monotonic() < end and not self.halt.is_set():
+            self.send(self.fake.speeds())
+            if k % 5 == 0:
+                self.send(self.fake.attitude())
+            if k % 10 == 0:
+                self.send(self.fake.pressures())
+            self.drain()
+            k += 1
+            time.sleep(0.001)
+
+    def drain(self, timeout: float = 0.0) -> None:
+        while (msg := self.bus.recv(timeout)) is not None:
+            self.received.append(msg)
+
+
+def decode(msgs: list[can.Message], arbitration_id: int) -> list[dict[str, Any]]:
+    out = []
+    for msg in msgs:
+        if msg.arbitration_id == arbitration_id:
+            frame = CODEC.decode_message(msg)
+            assert isinstance(frame, DecodedFrame), frame
+            out.append(frame.signals)
+    return out
+
+
+def wait_for(predicate: Any, timeout_s: float = 5.0) -> None:
+    end = time.monotonic() + timeout_s
+    while not predicate():
+        assert time.monotonic() < end, "condition not reached"
+        time.sleep(0.01)
+
+
+def run_service(log_writers: list[can.Listener] | None = None,
+                telemetry: Any = None, **config: Any) -> tuple[VehicleThread, ServiceRuntime]:
+    ch = channel()
+    service_bus = can.Bus(interface="virtual", channel=ch)
+    vehicle_bus = can.Bus(interface="virtual", channel=ch)
+    core = ServiceCore(ServiceConfig(autostart=True, **{**RELAXED, **config}))
+    runtime = ServiceRuntime(service_bus, core, MonotonicClock(), log_writers or [],
+                             telemetry=telemetry)
+    vehicle = VehicleThread(vehicle_bus)
+    runtime.start()
+    vehicle.start()
+    vehicle.join()
+    # let the service take every frame sent, then stop it
+    wait_for(lambda: sum(s.received for s in core.stats.values()) >= len(vehicle.sent))
+    runtime.stop()
+    vehicle.drain(timeout=0.05)
+    service_bus.shutdown()
+    vehicle_bus.shutdown()
+    return vehicle, runtime
+
+
+def test_sensor_frames_in_valve_commands_out() -> None:
+    vehicle, runtime = run_service(controller="smc-so", scenario="curve")
+    core = runtime.core
+    assert core.stats["MotorSpeeds"].accepted == sum(m.arbitration_id == SPEEDS
+                                                     for m in vehicle.sent)
+    valves = decode(vehicle.received, VALVE)
+    assert len(valves) > 100
+    assert any(v["Mode"] == ValveMode.ACTIVE for v in valves)  # autostart reached RUNNING
+    assert all(-1.0 <= v["LeftSpool"] <= 1.0 for v in valves)
+    checker = FrameValidator(CODEC)  # the vehicle's view: E2E intact, no gap in the counters
+    for msg in vehicle.received:
+        assert isinstance(checker.validate_message(msg), DecodedFrame)
+    assert checker.stats["ValveCommand"].lost == 0
+    states = [s["State"] for s in decode(vehicle.received, STATUS)]
+    assert ServiceState.RUNNING in states
+    assert core.cycle_stats.count >= len(valves) - 3  # +3 neutral frames on stop
+
+
+def test_stop_sends_neutral_commands_last() -> None:
+    vehicle, _ = run_service()
+    names = [CODEC.name_of(m.arbitration_id) for m in vehicle.received]
+    assert names[-4:] == ["ValveCommand"] * 3 + ["ServiceStatus"]
+    valves = decode(vehicle.received, VALVE)
+    assert any(v["Mode"] == ValveMode.ACTIVE for v in valves)
+    assert all(v == {"Mode": ValveMode.NEUTRAL, "LeftSpool": 0.0, "RightSpool": 0.0}
+               for v in valves[-3:])
+    assert decode(vehicle.received, STATUS)[-1]["State"] == ServiceState.INIT
+
+
+def test_telemetry_hook_gets_snapshots_and_cannot_stop_control() -> None:
+    snapshots: list[dict[str, Any]] = []
+
+    def hook(snapshot: dict[str, Any]) -> None:
+        snapshots.append(snapshot)
+        if len(snapshots) == 20:
+            raise RuntimeError("publisher broke")
+
+    vehicle, runtime = run_service(telemetry=hook)
+    assert len(snapshots) == 20  # disabled after it raised
+    assert {"state", "faults", "output", "cycle", "rx"} <= snapshots[-1].keys()
+    assert runtime.error is None
+    assert runtime.core.cycle_stats.count > 200  # control went on
+
+
+@pytest.mark.parametrize("suffix", [".asc", ".blf"])
+def test_log_can_records_every_frame_received_and_sent(tmp_path: Path, suffix: str) -> None:
+    path = tmp_path / f"run{suffix}"
+    vehicle, runtime = run_service([can.Logger(path)])
+    logged = list(can.LogReader(path))
+    rx = [m for m in logged if m.is_rx]
+    tx = [m for m in logged if not m.is_rx]
+    assert [bytes(m.data) for m in rx] == [bytes(m.data) for m in vehicle.sent]
+    assert [m.arbitration_id for m in rx] == [m.arbitration_id for m in vehicle.sent]
+    assert [bytes(m.data) for m in tx] == [bytes(m.data) for m in vehicle.received]
+    assert runtime.recorder is not None and runtime.recorder.dropped == 0
+
+
+def test_send_errors_are_counted_and_do_not_break_the_counter_sequence() -> None:
+    ch = channel()
+    service_bus = can.Bus(interface="virtual", channel=ch)
+    vehicle_bus = can.Bus(interface="virtual", channel=ch)
+    real_send = service_bus.send
+    calls = {"n": 0}
+
+    def flaky_send(msg: can.Message, timeout: float | None = None) -> None:
+        calls["n"] += 1
+        if 50 <= calls["n"] < 60:
+            raise can.CanOperationError("transmit buffer full")
+        real_send(msg, timeout)
+
+    service_bus.send = flaky_send  # type: ignore[method-assign]
+    core = ServiceCore(ServiceConfig(autostart=True, **RELAXED))
+    runtime = ServiceRuntime(service_bus, core, MonotonicClock())
+    vehicle = VehicleThread(vehicle_bus, duration_s=0.5)
+    runtime.start()
+    vehicle.start()
+    vehicle.join()
+    runtime.stop()
+    vehicle.drain(timeout=0.05)
+    assert core.cycle_stats.send_errors == 10
+    checker = FrameValidator(CODEC)
+    for msg in vehicle.received:
+        assert isinstance(checker.validate_message(msg), DecodedFrame)
+    assert checker.stats["ValveCommand"].rejected_total == 0
+    assert checker.stats["ValveCommand"].lost == 0
+    service_bus.shutdown()
+    vehicle_bus.shutdown()
+
+
+def test_cli_sigterm_stops_cleanly_with_neutral_commands(tmp_path: Path) -> None:
+    ch = channel()
+    vehicle_bus = can.Bus(interface="virtual", channel=ch)
+    vehicle = VehicleThread(vehicle_bus, duration_s=30.0)
+    log_file = tmp_path / "cli.asc"
+
+    def drive() -> None:
+        # wait until the service answers with ACTIVE commands, then SIGTERM ourselves
+        vehicle.start()
+        wait_for(lambda: any(v["Mode"] == ValveMode.ACTIVE
+                             for v in decode(list(vehicle.received), VALVE)), 20.0)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    driver = threading.Thread(target=drive, daemon=True)
+    before = signal.getsignal(signal.SIGTERM)
+    driver.start()
+    status = main(["--interface", "virtual", "--channel", ch, "--autostart",
+                   "--controller", "pid", "--log-can", str(log_file), "--duration", "60",
+                   "--log-level", "WARNING"])
+    vehicle.halt.set()
+    vehicle.join()
+    vehicle.drain(timeout=0.05)
+    driver.join()
+    assert status == 0
+    valves = decode(vehicle.received, VALVE)
+    assert valves[-1] == {"Mode": ValveMode.NEUTRAL, "LeftSpool": 0.0, "RightSpool": 0.0}
+    assert any(m.arbitration_id == VALVE and not m.is_rx for m in can.LogReader(log_file))
+    assert signal.getsignal(signal.SIGTERM) is before  # handler restored
+    vehicle_bus.shutdown()

@@ -1,0 +1,100 @@
+"""The vehicle node in real time (NodeRuntime) and the ``wecs-sim`` CLI, on virtual buses
+(in-process only: nothing reaches a network)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from dataclasses import replace
+from pathlib import Path
+
+import can
+import pytest
+
+from vehicle_sim.node import VehicleNode
+from vehicle_sim.node_cli import build_parser, bus_kwargs, main
+from vehicle_sim.node_runtime import NodeRuntime
+from wecs_service.protocol import TxCounter, default_codec
+from wecs_service.scenario import FaultSpec, load_scenario
+
+CODEC = default_codec()
+SCENARIO = replace(load_scenario("step"), faults=FaultSpec())
+
+
+# --- real-time runtime and CLI (virtual bus: in-process only) -------------------------------
+
+
+def test_runtime_on_virtual_bus() -> None:
+    channel = f"wecs-test-{uuid.uuid4().hex}"
+    node = VehicleNode(SCENARIO)
+    with can.Bus(interface="virtual", channel=channel) as node_bus, \
+            can.Bus(interface="virtual", channel=channel) as peer:
+        runtime = NodeRuntime(node, node_bus, duration_s=0.5)
+        runtime.start()
+        counter, counts = TxCounter(), {0x110: 0, 0x120: 0, 0x130: 0}
+        t_end = time.perf_counter() + 5.0
+        while not runtime.wait(0.0) and time.perf_counter() < t_end:
+            peer.send(CODEC.encode_message("ValveCommand", {"Mode": 1, "LeftSpool": 0.5,
+                                                            "RightSpool": 0.5}, counter.next()))
+            while (msg := peer.recv(timeout=0.0)) is not None:
+                counts[msg.arbitration_id] = counts.get(msg.arbitration_id, 0) + 1
+            time.sleep(1e-3)
+        runtime.join(2.0)
+    assert runtime.error is None and runtime.stats.ticks == 500
+    assert counts[0x110] >= 450 and counts[0x120] >= 90 and counts[0x130] >= 45
+    assert runtime.stats.received > 50
+    assert node.truth().spool_left > 0.2  # the peer's commands reached the valves
+
+
+def test_cli_parser_and_bus_kwargs() -> None:
+    args = build_parser().parse_args(["--channel", "vcan0", "--fault", "stop:Attitude@1",
+                                      "--fault", "stick:left@2=0.1"])
+    assert bus_kwargs(args) == {"channel": "vcan0"}
+    assert args.fault == ["stop:Attitude@1", "stick:left@2=0.1"]
+    args = build_parser().parse_args(["-i", "socketcan", "-c", "can0", "-b", "1000000"])
+    assert bus_kwargs(args) == {"interface": "socketcan", "channel": "can0", "bitrate": 1000000}
+
+
+@pytest.mark.parametrize("argv", [
+    ["--fault", "stop:Nothing@1"], ["--scenario", "no-such-scenario"], ["--duration", "-1"],
+])
+def test_cli_bad_arguments_exit_2_one_line(argv: list[str], capsys: pytest.CaptureFixture[str],
+                                           ) -> None:
+    assert main(["--interface", "virtual", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("wecs-sim: error: ") and "\n" not in err
+
+
+def test_cli_bad_flag_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as info:
+        main(["--bogus"])
+    assert info.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("wecs-sim: error: ") and "\n" not in err
+
+
+def test_cli_runs_for_duration_on_virtual() -> None:
+    assert main(["--interface", "virtual", "--channel", f"x-{uuid.uuid4().hex}",
+                 "--duration", "0.2", "--fault", "crc:Attitude@0.1", "--log-level",
+                 "WARNING"]) == 0
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_cli_signal_exits_cleanly(signum: int) -> None:
+    script = Path(sys.executable).with_name("wecs-sim")
+    proc = subprocess.Popen([str(script), "--interface", "virtual", "--channel", "sig-test"],
+                            stderr=subprocess.PIPE, text=True, env={**os.environ})
+    try:
+        time.sleep(1.5)
+        assert proc.poll() is None
+        proc.send_signal(signum)
+        _, err = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert "ticks" in err

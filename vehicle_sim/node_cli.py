@@ -1,0 +1,137 @@
+"""``wecs-sim``: the simulated vehicle on a CAN bus, in real time.
+
+Examples (see ``docs/vehicle_sim.md``)::
+
+    wecs-sim --interface socketcan --channel vcan0 --scenario step
+    wecs-sim --interface udp_multicast --channel 239.74.163.2 --scenario curve \\
+        --fault stop:MotorSpeeds@5 --duration 10
+
+Only the bus options given are passed to ``can.Bus``, so python-can's configuration file and
+``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_BITRATE`` environment variables fill in the rest.
+Exit status: 0 on the end of ``--duration``, SIGINT or SIGTERM; 2 on a bad argument (a
+one-line message on stderr); 1 if the bus cannot be opened or the tick loop fails.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+from types import FrameType
+from typing import Any, NoReturn
+
+import can
+
+from vehicle_sim.faults import GRAMMAR, FaultSpecError, InjectedFault, parse_fault
+from vehicle_sim.node import VehicleNode
+from vehicle_sim.node_runtime import NodeRuntime
+from wecs_service.scenario import ScenarioError, builtin_scenarios, load_scenario
+
+log = logging.getLogger("wecs-sim")
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose errors are one line: ``wecs-sim: error: ...``, status 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``wecs-sim`` argument parser."""
+    parser = _Parser(
+        prog="wecs-sim",
+        description="Simulated tracked drilling robot on a CAN bus: reads ValveCommand, "
+        "sends MotorSpeeds (1 ms), Attitude (5 ms) and LoadPressures (10 ms).",
+    )
+    bus = parser.add_argument_group("CAN bus (python-can; unset options come from its config)")
+    bus.add_argument("-i", "--interface", help="python-can interface, e.g. socketcan, "
+                     "pcan, kvaser, vector, slcan, virtual, udp_multicast")
+    bus.add_argument("-c", "--channel", help="channel, e.g. can0, vcan0, 239.74.163.2")
+    bus.add_argument("-b", "--bitrate", type=int, help="bit rate, bit/s (e.g. 1000000)")
+    parser.add_argument(
+        "--scenario", default="step",
+        help=f"built-in scenario ({'|'.join(builtin_scenarios())}) or a TOML file "
+        "(default: step)",
+    )
+    parser.add_argument(
+        "--fault", action="append", default=[], metavar="SPEC",
+        help=f"inject a fault (repeatable): {GRAMMAR}; e.g. stop:MotorSpeeds@2.0, "
+        "crc:Attitude@1.0=4, freeze:MotorSpeeds@2, delay:LoadPressures@0=20ms, "
+        "stick:left@3.0=0.4",
+    )
+    parser.add_argument("--duration", type=float, metavar="S",
+                        help="stop after S seconds (default: run until SIGINT/SIGTERM)")
+    parser.add_argument("--log-level", default="INFO",
+                        choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="default: INFO")
+    return parser
+
+
+def bus_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    """The ``can.Bus`` keyword arguments that were given on the command line."""
+    return {
+        key: value
+        for key, value in (("interface", args.interface), ("channel", args.channel),
+                           ("bitrate", args.bitrate))
+        if value is not None
+    }
+
+
+def _error(message: str, status: int) -> int:
+    sys.stderr.write(f"wecs-sim: error: {message}\n")
+    return status
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``wecs-sim``; return the exit status."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s "
+                        "%(message)s", stream=sys.stderr)
+    try:
+        faults: list[InjectedFault] = [parse_fault(spec) for spec in args.fault]
+        scenario = load_scenario(args.scenario)
+    except (FaultSpecError, ScenarioError) as exc:
+        return _error(str(exc), 2)
+    if args.duration is not None and not args.duration > 0:
+        return _error(f"--duration must be > 0, got {args.duration!r}", 2)
+    node = VehicleNode(scenario, faults)
+    try:
+        bus = can.Bus(**bus_kwargs(args))
+    except Exception as exc:  # noqa: BLE001 -- any backend failure is a one-line error
+        return _error(f"cannot open CAN bus {bus_kwargs(args)}: {exc}", 1)
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
+        log.info("signal %d: stopping", signum)
+        stop.set()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    runtime = NodeRuntime(node, bus, duration_s=args.duration)
+    try:
+        log.info("scenario %s on %s, faults: %s", scenario.name, bus.channel_info,
+                 ", ".join(args.fault) or "none")
+        gc.collect()
+        gc.freeze()  # setup objects out of the collector's way: shorter GC pauses in the loop
+        runtime.start()
+        while not stop.is_set() and not runtime.wait(0.1):
+            pass
+        runtime.join(2.0)
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        bus.shutdown()
+    s = runtime.stats
+    log.info("ticks %d, late %d (max %.1f ms), resynced %d, received %d, send errors %d, "
+             "sent %s", s.ticks, s.late_ticks, s.max_lateness_s * 1e3, s.resyncs, s.received,
+             s.send_errors, node.stats.sent)
+    if runtime.error is not None:
+        return _error(f"tick loop failed: {runtime.error!r}", 1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

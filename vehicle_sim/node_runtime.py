@@ -1,0 +1,174 @@
+"""Run a :class:`~vehicle_sim.node.VehicleNode` in real time on a python-can bus.
+
+One tick thread runs the node at 1 kHz from its own clock (``time.perf_counter``): it sleeps
+until shortly before each tick and busy-waits the last :data:`SPIN_S`. Received frames reach
+it through a ``can.Notifier`` feeding a ``can.BufferedReader`` (a queue); the tick thread
+drains the queue, so the node is only ever touched by one thread.
+
+Each tick k at node time ``t = k·dt``, in the same order as the lockstep runner:
+
+1. send the sensor frames the previous step produced (they are the samples of ``t``; at
+   tick 0 the node's :meth:`~vehicle_sim.node.VehicleNode.power_on` frames);
+2. drain the receive queue into ``node.on_message(msg, t)``;
+3. ``node.step(t)`` — advance the vehicle over ``[t, t + dt]``, keep its frames for tick k+1.
+
+If a tick comes late, the following ones run back to back until the schedule is met again;
+beyond :data:`MAX_LAG_S` behind, the schedule is re-based instead (node time stays
+continuous, wall time is skipped) and the skipped ticks are counted in
+:attr:`RuntimeStats.resyncs`.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Final
+
+import can
+
+from vehicle_sim.node import VehicleNode
+
+log = logging.getLogger(__name__)
+
+SPIN_S: Final = 1e-4
+"""Busy-wait tail before each tick, s (sleep covers the rest)."""
+MAX_LAG_S: Final = 0.05
+"""How far behind schedule the loop catches up by running ticks back to back, s."""
+LATE_TICK_S: Final = 1e-3
+"""A tick that starts more than this after its due time counts as late, s."""
+
+
+@dataclass
+class RuntimeStats:
+    """Real-time statistics of one run."""
+
+    ticks: int = 0
+    """Node steps done."""
+    late_ticks: int = 0
+    """Ticks that started more than :data:`LATE_TICK_S` after their due time."""
+    max_lateness_s: float = 0.0
+    """Largest start delay of a tick against its due time, s."""
+    resyncs: int = 0
+    """Ticks of wall time skipped because the loop fell more than :data:`MAX_LAG_S` behind."""
+    received: int = 0
+    """Frames taken from the receive queue."""
+    send_errors: int = 0
+    """Frames the bus refused (``can.CanError``)."""
+
+
+class NodeRuntime:
+    """Tick ``node`` at its period on ``bus`` in real time (see module docstring)."""
+
+    def __init__(
+        self,
+        node: VehicleNode,
+        bus: can.BusABC,
+        *,
+        duration_s: float | None = None,
+        clock: Callable[[], float] = time.perf_counter,
+        spin_s: float = SPIN_S,
+    ) -> None:
+        """Run ``node`` on ``bus`` (not owned: the caller shuts it down) for ``duration_s``
+        node seconds (None: until :meth:`stop`); ``clock`` returns seconds."""
+        self.node = node
+        self.bus = bus
+        self.duration_s = duration_s
+        self.clock = clock
+        self.spin_s = spin_s
+        self.stats = RuntimeStats()
+        self.error: BaseException | None = None
+        """The exception that ended the tick thread, if any."""
+        self._stop = threading.Event()
+        self._done = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    # -- thread control ---------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Start the tick thread (returns at once)."""
+        if self._thread is not None:
+            raise RuntimeError("NodeRuntime already started")
+        self._thread = threading.Thread(target=self._thread_main, name="wecs-sim-tick",
+                                        daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Ask the tick thread to stop after the current tick (safe from any thread)."""
+        self._stop.set()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Wait until the run ends (duration reached, :meth:`stop`, or an error); True if it
+        ended."""
+        return self._done.wait(timeout)
+
+    def join(self, timeout: float | None = None) -> None:
+        """Stop and wait for the tick thread."""
+        self.stop()
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+    def _thread_main(self) -> None:
+        try:
+            self.run()
+        except BaseException as exc:  # noqa: BLE001 -- reported through .error
+            self.error = exc
+            log.exception("tick thread failed")
+        finally:
+            self._done.set()
+
+    # -- the loop ---------------------------------------------------------------------------
+
+    def _wait_until(self, deadline: float) -> None:
+        """Sleep, then busy-wait, until ``clock() >= deadline``."""
+        clock = self.clock
+        remaining = deadline - clock()
+        if remaining > self.spin_s:
+            time.sleep(remaining - self.spin_s)
+        while clock() < deadline:
+            pass
+
+    def run(self) -> RuntimeStats:
+        """Run the loop in the calling thread until the duration or :meth:`stop`."""
+        node, bus, stats = self.node, self.bus, self.stats
+        dt = node.period_s
+        reader = can.BufferedReader()
+        notifier = can.Notifier(bus, [reader], timeout=0.1)
+        pending = node.power_on(0.0)  # the sensors report as soon as the node is up
+        n_max = None if self.duration_s is None else round(self.duration_s / dt)
+        try:
+            t0 = self.clock()
+            k = 0
+            while not self._stop.is_set() and (n_max is None or k < n_max):
+                due = t0 + k * dt
+                self._wait_until(due)
+                lateness = self.clock() - due
+                if lateness > LATE_TICK_S:
+                    stats.late_ticks += 1
+                stats.max_lateness_s = max(stats.max_lateness_s, lateness)
+                if lateness > MAX_LAG_S:
+                    skipped = int(lateness / dt)
+                    t0 += skipped * dt
+                    stats.resyncs += skipped
+                t = k * dt
+                for msg in pending:
+                    self._send(msg)
+                while (rx := reader.get_message(timeout=0.0)) is not None:
+                    stats.received += 1
+                    node.on_message(rx, t)
+                pending = node.step(t)
+                stats.ticks += 1
+                k += 1
+        finally:
+            notifier.stop()
+        return stats
+
+    def _send(self, msg: can.Message) -> None:
+        try:
+            self.bus.send(msg)
+        except can.CanError as exc:
+            self.stats.send_errors += 1
+            if self.stats.send_errors in (1, 10, 100) or self.stats.send_errors % 1000 == 0:
+                log.warning("send failed (%d so far): %s", self.stats.send_errors, exc)

@@ -1,0 +1,30 @@
+"""The WECS service daemon: pure core, clocks, real-time runtime, config and CLI.
+
+- :class:`ServiceCore` (``core.py``): state machine, watchdogs, limits, controller; driven by
+  ``on_frame(arbitration_id, data, t)`` and ``cycle(t) -> list[can.Message]``.
+- :class:`MonotonicClock`, :class:`ManualClock` (``clock.py``).
+- :class:`ServiceRuntime` (``runtime.py``): python-can Notifier + 1 kHz control thread.
+- :class:`ServiceConfig`, :func:`load_config` (``config.py``); ``wecs-service`` (``cli.py``).
+
+See ``docs/service.md``.
+"""
+
+from wecs_service.daemon.clock import Clock, ManualClock, MonotonicClock
+from wecs_service.daemon.config import ConfigError, ServiceConfig, load_config
+from wecs_service.daemon.core import CommandStats, CycleStats, ServiceCore, ValveOutput
+from wecs_service.daemon.runtime import FrameRecorder, ServiceRuntime
+
+__all__ = [
+    "Clock",
+    "CommandStats",
+    "ConfigError",
+    "CycleStats",
+    "FrameRecorder",
+    "ManualClock",
+    "MonotonicClock",
+    "ServiceConfig",
+    "ServiceCore",
+    "ServiceRuntime",
+    "ValveOutput",
+    "load_config",
+]

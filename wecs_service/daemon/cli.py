@@ -1,0 +1,150 @@
+"""``wecs-service``: run the WECS walking controller on a CAN bus.
+
+Examples (see ``docs/service.md``)::
+
+    wecs-service --interface socketcan --channel vcan0 --controller smc-so \\
+        --scenario curve --autostart
+    wecs-service --interface virtual --channel test --duration 2 --log-can run.blf
+
+Exit status: 0 after a clean stop (SIGINT/SIGTERM or ``--duration``), 2 for a bad argument
+or configuration (one line on stderr, nothing started), 1 if the bus cannot be opened or
+the control thread failed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+from types import FrameType
+from typing import Any, NoReturn
+
+import can
+
+from wecs_service.control.walking import CONTROLLERS
+from wecs_service.daemon.config import ConfigError, load_config
+from wecs_service.daemon.core import ServiceCore
+from wecs_service.daemon.runtime import ServiceRuntime
+from wecs_service.scenario import ScenarioError
+
+PROG = "wecs-service"
+log = logging.getLogger("wecs_service.daemon")
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose errors are one line: ``wecs-service: error: ...``."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line parser (flags left out fall back to env, config file, defaults)."""
+    p = _Parser(prog=PROG, description="WECS walking-control service: reads speed, attitude "
+                "and pressure frames from a CAN bus, writes valve commands at 1 kHz.")
+    bus = p.add_argument_group("CAN bus (unset: python-can's config, CAN_INTERFACE, ...)")
+    bus.add_argument("--interface", help="python-can interface (socketcan, pcan, virtual, ...)")
+    bus.add_argument("--channel", help="CAN channel (can0, vcan0, ...)")
+    bus.add_argument("--bitrate", type=int, help="bit rate, bit/s (the WECS bus: 1000000)")
+    ctl = p.add_argument_group("control")
+    ctl.add_argument("--controller", choices=CONTROLLERS, help="walking controller")
+    ctl.add_argument("--scenario", metavar="step|curve|PATH.toml",
+                     help="scenario whose reference is followed")
+    ctl.add_argument("--autostart", action=argparse.BooleanOptionalAction, default=None,
+                     help="START by itself the first time READY is reached")
+    ctl.add_argument("--robot-id", help="robot name for telemetry")
+    run = p.add_argument_group("run")
+    run.add_argument("--log-can", metavar="FILE",
+                     help="record all frames received and sent (.asc, .blf, .log, .csv, ...)")
+    run.add_argument("--config", metavar="FILE.toml", help="TOML file of service settings")
+    run.add_argument("--duration", type=_positive_float, metavar="S",
+                     help="stop after S seconds (default: run until SIGINT/SIGTERM)")
+    run.add_argument("--rt-priority", type=int, metavar="1..99",
+                     help="run the control thread under SCHED_FIFO (Linux, root/CAP_SYS_NICE)")
+    run.add_argument("--log-level", default="INFO",
+                     choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="logging level")
+    return p
+
+
+def _cli_values(args: argparse.Namespace) -> dict[str, Any]:
+    keys = ("interface", "channel", "bitrate", "controller", "scenario", "autostart",
+            "robot_id", "log_can", "rt_priority")
+    return {key: getattr(args, key) for key in keys}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the service; return the exit status (see the module docstring)."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse: --help (0) or a bad flag (2, message printed)
+        return int(exc.code or 0) if not isinstance(exc.code, str) else 2
+    logging.basicConfig(level=args.log_level, stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+    def fail(message: str, status: int = 2) -> int:
+        sys.stderr.write(f"{PROG}: error: {' '.join(message.split())}\n")
+        return status
+
+    try:
+        config = load_config(_cli_values(args), config_file=args.config)
+        core = ServiceCore(config)
+    except (ConfigError, ScenarioError, ValueError) as exc:
+        return fail(str(exc))
+    writers: list[can.Listener] = []
+    if config.log_can is not None:
+        try:
+            writers.append(can.Logger(config.log_can))
+        except (ValueError, OSError) as exc:
+            return fail(f"log_can: {exc}")
+    try:
+        bus = can.Bus(**config.bus_kwargs())
+    except Exception as exc:  # noqa: BLE001 - any backend failure is "cannot open"
+        for writer in writers:
+            writer.stop()
+        return fail(f"cannot open CAN bus {config.bus_kwargs()}: {exc}", 1)
+    with bus:
+        runtime = ServiceRuntime(bus, core, log_writers=writers, rt_priority=config.rt_priority)
+        previous = _install_signal_handlers(runtime)
+        try:
+            runtime.run(duration_s=args.duration)
+        finally:
+            _restore_signal_handlers(previous)
+    return 1 if runtime.error is not None else 0
+
+
+_Handler = Any
+
+
+def _install_signal_handlers(runtime: ServiceRuntime) -> dict[int, _Handler]:
+    """SIGINT/SIGTERM → clean stop (only possible from the main thread)."""
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+
+    def handler(signum: int, frame: FrameType | None) -> None:
+        log.info("%s received, stopping", signal.Signals(signum).name)
+        runtime.request_stop()
+
+    return {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+
+def _restore_signal_handlers(previous: dict[int, _Handler]) -> None:
+    for sig, handler in previous.items():
+        signal.signal(sig, handler)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

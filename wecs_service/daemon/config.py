@@ -1,0 +1,247 @@
+"""Service configuration: :class:`ServiceConfig` and its loading with precedence.
+
+Sources, highest first (see ``docs/service.md``):
+
+1. command-line flags (``wecs-service --controller smc ...``);
+2. environment variables ``WECS_<KEY>`` (``WECS_CONTROLLER=smc``, ``WECS_INTERFACE=...``;
+   booleans as ``1/0/true/false/yes/no/on/off``; an empty value unsets an optional key);
+3. a TOML file given by ``--config FILE`` (or ``WECS_CONFIG``), flat ``key = value`` pairs
+   with the field names of :class:`ServiceConfig`;
+4. the defaults below.
+
+Every error is a :class:`ConfigError` with a one-line message naming where the value came
+from and the field, e.g. ``WECS_CONTROLLER: controller: unknown controller 'x' (...)``.
+
+The CAN bus is opened only from :meth:`ServiceConfig.bus_kwargs`, which passes on only what
+is set, so python-can's own configuration (``~/.canrc``, ``CAN_INTERFACE``, ``CAN_CHANNEL``,
+``CAN_BITRATE``; see ``can.util.load_config``) fills in whatever is left unset here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, Final
+
+from wecs_service.control.walking import CONTROLLERS
+from wecs_service.scenario import ScenarioError, load_scenario
+
+ENV_PREFIX: Final = "WECS_"
+"""Environment variables ``WECS_<FIELD IN CAPITALS>`` set fields of :class:`ServiceConfig`."""
+ENV_CONFIG_FILE: Final = "WECS_CONFIG"
+"""Environment variable naming the TOML config file when ``--config`` is not given."""
+
+
+class ConfigError(ValueError):
+    """An invalid configuration value. The message is one line naming origin and field."""
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """Everything the service needs to run (times in s, rates in 1/s)."""
+
+    interface: str | None = None
+    """python-can interface (``socketcan``, ``pcan``, ``virtual``, ...); None: python-can's."""
+    channel: str | None = None
+    """python-can channel (``can0``, ``vcan0``, ...); None: python-can's config."""
+    bitrate: int | None = None
+    """Bit rate, bit/s (the WECS bus runs at 1 Mbit/s); None: the interface's default."""
+    controller: str = "smc-so"
+    """Walking controller: ``pid``, ``pid-tuned``, ``smc`` or ``smc-so``."""
+    scenario: str = "step"
+    """Scenario whose reference the service follows: a built-in name or a TOML path."""
+    autostart: bool = False
+    """START by itself the first time READY is reached (not again after STOP or RESET)."""
+    log_can: str | None = None
+    """Record every frame received and sent to this file (.asc, .blf, .log, .csv, ...)."""
+    robot_id: str = "wecs-1"
+    """Name of this robot, for telemetry."""
+    cycle_period_s: float = 0.001
+    """Control cycle period, s (1 kHz)."""
+    status_period_s: float = 0.1
+    """ServiceStatus period, s."""
+    speed_timeout_s: float = 0.020
+    """MotorSpeeds watchdog, s: FAULT when the last valid frame is older than this."""
+    attitude_timeout_s: float = 0.050
+    """Attitude watchdog, s."""
+    pressure_timeout_s: float = 0.100
+    """LoadPressures watchdog, s (counted from READY entry if none has arrived yet)."""
+    estop_release_s: float = 0.100
+    """An EStop source counts as released after this long without an Active=1 frame, s."""
+    spool_rate_per_s: float = 50.0
+    """Largest spool change, full strokes per second (50/s = 0.05 per 1 ms cycle)."""
+    late_threshold_s: float = 0.0005
+    """A cycle starting later than this after its slot counts as late, s."""
+    rt_priority: int | None = None
+    """SCHED_FIFO priority 1..99 of the control thread (Linux, root/CAP_SYS_NICE); None: off."""
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            problem = check_field(f.name, getattr(self, f.name))
+            if problem is not None:
+                raise ConfigError(f"{f.name}: {problem}")
+
+    def bus_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments for ``can.Bus``: only ``interface``/``channel``/``bitrate`` set."""
+        pairs = (("interface", self.interface), ("channel", self.channel),
+                 ("bitrate", self.bitrate))
+        return {key: value for key, value in pairs if value is not None}
+
+    def replace(self, **changes: Any) -> ServiceConfig:
+        """A copy with ``changes`` applied (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+
+FIELD_TYPES: Final[dict[str, type]] = {
+    "interface": str, "channel": str, "bitrate": int, "controller": str, "scenario": str,
+    "autostart": bool, "log_can": str, "robot_id": str, "rt_priority": int,
+}
+"""Type of each non-float field; every other field is a float (times and rates)."""
+OPTIONAL_FIELDS: Final = frozenset({"interface", "channel", "bitrate", "log_can", "rt_priority"})
+FIELD_NAMES: Final = tuple(f.name for f in fields(ServiceConfig))
+
+
+def field_type(name: str) -> type:
+    """Python type of field ``name``."""
+    return FIELD_TYPES.get(name, float)
+
+
+def check_field(name: str, value: Any) -> str | None:
+    """Return the problem with ``value`` for field ``name`` (type and range), or None."""
+    if value is None:
+        return None if name in OPTIONAL_FIELDS else "must be set"
+    tp = field_type(name)
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            return f"must be a number, got {type(value).__name__}"
+        if not math.isfinite(value) or value <= 0:
+            return f"must be > 0, got {value!r}"
+        return None
+    if tp is int and (isinstance(value, bool) or not isinstance(value, int)):
+        return f"must be an integer, got {type(value).__name__}"
+    if not isinstance(value, tp):
+        return f"must be a {'boolean' if tp is bool else 'string'}, got {type(value).__name__}"
+    if name == "bitrate" and isinstance(value, int) and value <= 0:
+        return f"must be > 0, got {value!r}"
+    if name == "rt_priority" and isinstance(value, int) and not 1 <= value <= 99:
+        return f"must be 1..99, got {value!r}"
+    if name == "controller" and value not in CONTROLLERS:
+        return f"unknown controller {value!r} (choose from {', '.join(CONTROLLERS)})"
+    if name == "interface":
+        import can
+
+        valid = sorted(can.VALID_INTERFACES)
+        if value not in valid:
+            return f"unknown python-can interface {value!r} (choose from {', '.join(valid)})"
+    if name in ("channel", "scenario", "robot_id", "log_can", "interface") and not value:
+        return "must not be empty"
+    return None
+
+
+_TRUE: Final = frozenset({"1", "true", "yes", "on"})
+_FALSE: Final = frozenset({"0", "false", "no", "off"})
+
+
+def parse_env_value(name: str, text: str) -> Any:
+    """Turn the environment string ``text`` into a value of field ``name``; raises ValueError."""
+    text = text.strip()
+    tp = field_type(name)
+    if text == "" and name in OPTIONAL_FIELDS:
+        return None
+    if tp is bool:
+        if text.lower() in _TRUE:
+            return True
+        if text.lower() in _FALSE:
+            return False
+        raise ValueError(f"must be a boolean (1/0/true/false/yes/no/on/off), got {text!r}")
+    if tp is int:
+        try:
+            return int(text)
+        except ValueError:
+            raise ValueError(f"must be an integer, got {text!r}") from None
+    if tp is float:
+        try:
+            return float(text)
+        except ValueError:
+            raise ValueError(f"must be a number, got {text!r}") from None
+    return text
+
+
+def read_config_file(path: str | Path) -> dict[str, Any]:
+    """Read a TOML config file: flat ``key = value`` pairs; raises :class:`ConfigError`."""
+    origin = str(path)
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"{origin}: cannot read config file: {exc.strerror or exc}") from exc
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        detail = str(exc).replace("\n", " ")
+        raise ConfigError(f"{origin}: invalid TOML: {detail}") from exc
+    for key in data:
+        if key not in FIELD_NAMES:
+            raise ConfigError(
+                f"{origin}: unknown key {key!r} (known: {', '.join(FIELD_NAMES)})"
+            )
+    return data
+
+
+def _environment_values(env: Mapping[str, str]) -> dict[str, tuple[Any, str]]:
+    out: dict[str, tuple[Any, str]] = {}
+    for name in FIELD_NAMES:
+        var = ENV_PREFIX + name.upper()
+        if var not in env:
+            continue
+        try:
+            out[name] = (parse_env_value(name, env[var]), var)
+        except ValueError as exc:
+            raise ConfigError(f"{var}: {exc}") from None
+    return out
+
+
+def load_config(
+    cli: Mapping[str, Any] | None = None,
+    env: Mapping[str, str] | None = None,
+    config_file: str | Path | None = None,
+    *,
+    check_scenario: bool = True,
+) -> ServiceConfig:
+    """Merge the sources (CLI > environment > config file > defaults) and validate.
+
+    ``cli`` maps field names to values; None values count as "not given". ``env`` defaults to
+    :data:`os.environ`. ``config_file`` defaults to ``$WECS_CONFIG`` if set. With
+    ``check_scenario`` the scenario is loaded once, so that a bad one fails here
+    (``ScenarioError`` message, one line). Raises :class:`ConfigError`.
+    """
+    env = os.environ if env is None else env
+    if config_file is None and env.get(ENV_CONFIG_FILE):
+        config_file = env[ENV_CONFIG_FILE]
+    merged: dict[str, tuple[Any, str]] = {}
+    if config_file is not None:
+        for key, value in read_config_file(config_file).items():
+            merged[key] = (value, f"{config_file}: {key}")
+    merged.update(_environment_values(env))
+    for key, value in (cli or {}).items():
+        if key not in FIELD_NAMES:
+            raise ConfigError(f"unknown setting {key!r}")
+        if value is not None:
+            merged[key] = (value, "--" + key.replace("_", "-"))
+    values: dict[str, Any] = {}
+    for key, (value, origin) in merged.items():
+        problem = check_field(key, value)
+        if problem is not None:
+            raise ConfigError(f"{origin}: {problem}")
+        values[key] = float(value) if field_type(key) is float else value
+    config = ServiceConfig(**values)
+    if check_scenario:
+        try:
+            load_scenario(config.scenario)
+        except ScenarioError as exc:
+            raise ConfigError(f"scenario: {exc}") from None
+    return config

@@ -1,0 +1,448 @@
+"""The service's logic, pure and bus-agnostic: :class:`ServiceCore`.
+
+No threads, no sockets, no clock: the caller passes the time ``t`` (s, any origin, monotonic)
+to every call. The real-time runtime (:mod:`wecs_service.daemon.runtime`) and a lockstep
+driver (simulated time, e.g. ``wecs-experiment --via-can``) use it the same way::
+
+    core = ServiceCore(ServiceConfig(controller="smc-so", scenario="curve", autostart=True))
+    for k in range(n):
+        t = k * 1e-3
+        for arbitration_id, data in frames_received_since_last_cycle:
+            core.on_frame(arbitration_id, data, t)        # or core.on_message(msg, t)
+        for msg in core.cycle(t):                         # list[can.Message], encoded
+            bus.send(msg)                                 # ValveCommand (+ ServiceStatus)
+
+Stable API: ``on_frame(arbitration_id, data, t)``, ``on_message(msg, t)``,
+``cycle(t) -> list[can.Message]`` (always a ValveCommand first, a ServiceStatus every
+``status_period_s``, the first one in the first cycle), ``neutral_command(t)``,
+``shutdown(t)``, ``send_failed(msg)``, ``report_bus_error(active)``, the read-only
+``state``, ``faults``, ``controller_name``, ``output``, ``stats``, ``cycle_stats``,
+``command_stats``, ``snapshot(t)``, and the attributes ``config``, ``scenario``,
+``nominal`` and ``controller`` (a driver may replace the latter while not RUNNING).
+
+State machine (see ``docs/service.md``)::
+
+    INIT --MotorSpeeds and Attitude fresh--> READY --START / autostart--> RUNNING
+    RUNNING --STOP--> READY;  READY/RUNNING --watchdog or non-finite output--> FAULT
+    any --EStop Active=1--> ESTOP;  FAULT/ESTOP --RESET, cause gone--> INIT (--> READY ...)
+
+- Received frames go through :class:`~wecs_service.protocol.FrameValidator` (CRC, counter,
+  DLC, ranges); rejected ones are counted there and never used. Commands and EStop act in
+  :meth:`on_frame` at once, so the very next :meth:`cycle` reflects them.
+- Watchdogs (READY and RUNNING): the last valid MotorSpeeds older than ``speed_timeout_s``,
+  Attitude older than ``attitude_timeout_s``, or LoadPressures older than
+  ``pressure_timeout_s`` (counted from READY entry while none has arrived) → FAULT with the
+  matching ``*_TIMEOUT`` bit, neutral in that same cycle. "Older than" is strict:
+  ``t − t_rx > timeout`` (with 1 ns slack against float rounding).
+- RESET in FAULT/ESTOP succeeds only if the cause is gone at that moment: every EStop
+  source released it (a frame with Active=0) or sent no Active=1 frame for
+  ``estop_release_s``, and the sensor of every latched ``*_TIMEOUT`` bit is fresh again.
+  Otherwise RESET is rejected (counted, logged) and the state stays latched.
+- START only from READY; STOP only from RUNNING (a no-op in READY); SELECT_CONTROLLER only
+  when not RUNNING. Rejected commands are counted in ``command_stats``.
+- autostart issues one START the first time READY is reached, never again after a STOP or
+  a RESET: restarting a 15 t machine after a fault stays an operator decision.
+- Outside RUNNING the ValveCommand is NEUTRAL with both spools 0, every cycle. In RUNNING
+  the controller output (V) is scaled to spool fractions (u / u_max), clamped to ±1 and
+  rate-limited to ``spool_rate_per_s · cycle_period_s`` per cycle; leaving RUNNING goes to
+  0 at once and resets the controller. The reference time is ``t − t_start``, with
+  ``t_start`` the time RUNNING was entered.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import asdict, dataclass
+from typing import Any, Final, cast
+
+import can
+
+from vehicle_sim.params import PlantParams
+from wecs_service.control.nominal import MachineParams, NominalModel
+from wecs_service.control.walking import CONTROLLERS, Measurement, WalkingController
+from wecs_service.daemon.config import ServiceConfig
+from wecs_service.protocol import (
+    ESTOP_FAULT,
+    Codec,
+    ControllerId,
+    EStopSource,
+    Fault,
+    FrameValidator,
+    MessageStats,
+    Rejection,
+    ServiceCommand,
+    ServiceState,
+    ValveMode,
+    default_codec,
+)
+from wecs_service.reference import Reference, ReferenceSample
+from wecs_service.scenario import Scenario, load_scenario
+
+log = logging.getLogger(__name__)
+
+CONTROLLER_IDS: Final[dict[str, ControllerId]] = dict(zip(CONTROLLERS, ControllerId, strict=True))
+"""Controller name → ``ControllerId`` on the bus."""
+SENSOR_MESSAGES: Final = ("MotorSpeeds", "Attitude", "LoadPressures")
+TIMEOUT_FAULTS: Final = {"MotorSpeeds": Fault.SPEED_TIMEOUT, "Attitude": Fault.ATTITUDE_TIMEOUT,
+                         "LoadPressures": Fault.PRESSURE_TIMEOUT}
+_TIMEOUT_FIELDS: Final = {"MotorSpeeds": "speed_timeout_s", "Attitude": "attitude_timeout_s",
+                          "LoadPressures": "pressure_timeout_s"}
+_SLACK_S: Final = 1e-9
+"""Slack on time comparisons, s (against the rounding of ``k * 1e-3``)."""
+
+
+@dataclass
+class CycleStats:
+    """Control-cycle counts; ``count`` by the core, the rest by the real-time runtime.
+
+    count: cycles run. late: cycles started more than ``late_threshold_s`` after their slot.
+    overruns: cycles that ended after the next slot began. skipped: slots skipped to get
+    back on the grid after an overrun. send_errors: ``bus.send`` failures (retried next
+    cycle). max_lateness_s: largest start delay, s. max_exec_s: longest cycle, s.
+    """
+
+    count: int = 0
+    late: int = 0
+    overruns: int = 0
+    skipped: int = 0
+    send_errors: int = 0
+    max_lateness_s: float = 0.0
+    max_exec_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class ValveOutput:
+    """The valve command of one cycle: mode and spools (fractions of full stroke, −1..1)."""
+
+    mode: ValveMode = ValveMode.NEUTRAL
+    left: float = 0.0
+    right: float = 0.0
+
+
+NEUTRAL: Final = ValveOutput()
+
+
+@dataclass
+class CommandStats:
+    """ServiceControl commands acted on and refused; ``last_rejection`` says why."""
+
+    accepted: int = 0
+    rejected: int = 0
+    last_rejection: str = ""
+
+
+class ServiceCore:
+    """State machine, watchdogs, limits and the walking controller of the service."""
+
+    def __init__(
+        self, config: ServiceConfig, *, scenario: Scenario | None = None,
+        codec: Codec | None = None,
+    ) -> None:
+        """Build from ``config``; ``scenario`` overrides ``config.scenario`` (already loaded).
+
+        Raises ``ValueError`` if the controller cannot be built (e.g. missing tuned gains)
+        and :class:`~wecs_service.scenario.ScenarioError` for a bad scenario.
+        """
+        self.config = config
+        self.codec = codec if codec is not None else default_codec()
+        self.validator = FrameValidator(self.codec)
+        self.scenario = scenario if scenario is not None else load_scenario(config.scenario)
+        self.reference = Reference.from_spec(self.scenario.reference)
+        # cast: PlantParams is frozen, MachineParams declares plain (settable) attributes
+        self.nominal = NominalModel.from_params(cast(MachineParams, PlantParams()))
+        self.controller = self._build_controller(config.controller)
+        self.command_stats = CommandStats()
+        self.cycle_stats = CycleStats()
+        self._state = ServiceState.INIT
+        self._faults = Fault.NONE
+        self._bus_error = False
+        self._latest: dict[str, tuple[float, dict[str, int | float]]] = {}
+        self._estop: dict[int, float] = {}
+        self._ready_since = -math.inf
+        self._run_start = 0.0
+        self._autostarted = False
+        self._last_t: float | None = None
+        self._next_status: float | None = None
+        self._output = NEUTRAL
+        self._ref: ReferenceSample | None = None
+        self._tx_counter = 0
+        self._valve_id = self.codec.frame_id("ValveCommand")
+
+    # -- read-only views ---------------------------------------------------------------
+
+    @property
+    def state(self) -> ServiceState:
+        """Current state."""
+        return self._state
+
+    @property
+    def faults(self) -> Fault:
+        """Latched fault bits (cleared by a successful RESET), plus BUS_ERROR while reported."""
+        return self._faults | (Fault.BUS_ERROR if self._bus_error else Fault.NONE)
+
+    @property
+    def controller_name(self) -> str:
+        """Name of the selected controller (``pid``, ``pid-tuned``, ``smc``, ``smc-so``)."""
+        return self.controller.name
+
+    @property
+    def output(self) -> ValveOutput:
+        """The valve command of the last cycle."""
+        return self._output
+
+    @property
+    def stats(self) -> dict[str, MessageStats]:
+        """Receive statistics per message name, plus ``"unknown"`` for unknown IDs."""
+        return {**self.validator.stats, "unknown": self.validator.unknown}
+
+    def age(self, name: str, t: float) -> float:
+        """Time since the last valid ``name`` frame at ``t``, s (``inf`` if none yet)."""
+        latest = self._latest.get(name)
+        return math.inf if latest is None else t - latest[0]
+
+    # -- input -------------------------------------------------------------------------
+
+    def on_frame(self, arbitration_id: int, data: bytes, t: float) -> None:
+        """Take one received frame (ID, payload) at time ``t`` s; never raises."""
+        self._accept(self.validator.validate(arbitration_id, data), t)
+
+    def on_message(self, msg: can.Message, t: float) -> None:
+        """:meth:`on_frame` for a ``can.Message`` (extended/remote/error/FD frames rejected)."""
+        self._accept(self.validator.validate_message(msg), t)
+
+    def report_bus_error(self, active: bool) -> None:
+        """Set or clear the BUS_ERROR bit (informational: it does not change the state)."""
+        self._bus_error = active
+
+    def _accept(self, result: Any, t: float) -> None:
+        if isinstance(result, Rejection):
+            log.debug("dropped frame: %s %s", result.reason.value, result.detail)
+            return
+        name, signals = result.name, result.signals
+        if name in SENSOR_MESSAGES:
+            self._latest[name] = (t, signals)
+        elif name == "EStop":
+            self._on_estop(int(signals["Source"]), int(signals["Active"]) == 1, t)
+        elif name == "ServiceControl":
+            self._on_command(int(signals["Command"]), int(signals["Controller"]), t)
+
+    def _on_estop(self, source: int, active: bool, t: float) -> None:
+        if not active:
+            self._estop.pop(source, None)
+            return
+        self._estop[source] = t
+        self._faults |= ESTOP_FAULT[EStopSource(source)]
+        if self._state is not ServiceState.ESTOP:
+            log.warning("emergency stop from %s", EStopSource(source).name)
+            self._enter(ServiceState.ESTOP, t)
+
+    def _on_command(self, command: int, controller: int, t: float) -> None:
+        cmd = ServiceCommand(command)
+        state = self._state
+        why = ""
+        if cmd is ServiceCommand.START:
+            if state is ServiceState.READY:
+                self._enter(ServiceState.RUNNING, t)
+            elif state is not ServiceState.RUNNING:
+                why = f"START refused in {state.name}"
+        elif cmd is ServiceCommand.STOP:
+            if state is ServiceState.RUNNING:
+                self._enter(ServiceState.READY, t)
+            elif state is not ServiceState.READY:
+                why = f"STOP ignored in {state.name}"
+        elif cmd is ServiceCommand.RESET:
+            if state in (ServiceState.FAULT, ServiceState.ESTOP):
+                why = self._reset_blocker(t)
+                if not why:
+                    self._faults = Fault.NONE
+                    self._estop.clear()
+                    self.validator.resync()
+                    self._enter(ServiceState.INIT, t)
+        elif cmd is ServiceCommand.SELECT_CONTROLLER:
+            name = CONTROLLERS[ControllerId(controller)]
+            if state is ServiceState.RUNNING:
+                why = "SELECT_CONTROLLER refused while RUNNING"
+            elif name != self.controller.name:
+                try:
+                    self.controller = self._build_controller(name)
+                    log.info("controller %s selected", name)
+                except ValueError as exc:
+                    why = str(exc)
+        if why:
+            self.command_stats.rejected += 1
+            self.command_stats.last_rejection = why
+            log.warning("command %s rejected: %s", cmd.name, why)
+        else:
+            self.command_stats.accepted += 1
+
+    def _reset_blocker(self, t: float) -> str:
+        """Why a RESET cannot clear the latched state at ``t`` (empty if it can)."""
+        for source, t_last in self._estop.items():
+            if t - t_last < self.config.estop_release_s - _SLACK_S:
+                return f"EStop still active from {EStopSource(source).name}"
+        for name, bit in TIMEOUT_FAULTS.items():
+            if self._faults & bit and self.age(name, t) > self._timeout(name) + _SLACK_S:
+                return f"{name} not fresh"
+        return ""
+
+    # -- the control cycle -------------------------------------------------------------
+
+    def cycle(self, t: float) -> list[can.Message]:
+        """Run one control cycle at time ``t`` s; return the frames to send now, encoded."""
+        self.cycle_stats.count += 1
+        period = self.config.cycle_period_s
+        dt = period if self._last_t is None else t - self._last_t
+        if not 0.0 < dt <= 10.0 * period:
+            dt = period
+        self._last_t = t
+        if self._state in (ServiceState.READY, ServiceState.RUNNING):
+            lost = self._timeouts(t)
+            if lost:
+                self._faults |= lost
+                for name, bit in TIMEOUT_FAULTS.items():
+                    if lost & bit:
+                        self.validator.resync(name)
+                log.warning("watchdog: %s", lost.name or int(lost))
+                self._enter(ServiceState.FAULT, t)
+        if (self._state is ServiceState.INIT and self._fresh("MotorSpeeds", t)
+                and self._fresh("Attitude", t)):
+            self._enter(ServiceState.READY, t)
+        if self._state is ServiceState.READY and self.config.autostart and not self._autostarted:
+            self._enter(ServiceState.RUNNING, t)
+        self._output = self._control(t, dt) if self._state is ServiceState.RUNNING else NEUTRAL
+        frames = [self._valve_message(self._output, t)]
+        if self._next_status is None or t >= self._next_status - _SLACK_S:
+            base = t if self._next_status is None else self._next_status
+            self._next_status = base + self.config.status_period_s
+            if self._next_status <= t:
+                self._next_status = t + self.config.status_period_s
+            frames.append(self.status_message(t))
+        return frames
+
+    def _timeout(self, name: str) -> float:
+        return float(getattr(self.config, _TIMEOUT_FIELDS[name]))
+
+    def _fresh(self, name: str, t: float) -> bool:
+        return self.age(name, t) <= self._timeout(name) + _SLACK_S
+
+    def _timeouts(self, t: float) -> Fault:
+        lost = Fault.NONE
+        for name in ("MotorSpeeds", "Attitude"):
+            if not self._fresh(name, t):
+                lost |= TIMEOUT_FAULTS[name]
+        pressure_age = self.age("LoadPressures", t)
+        if math.isinf(pressure_age):  # none yet: the watchdog runs from READY entry
+            pressure_age = t - self._ready_since
+        if pressure_age > self.config.pressure_timeout_s + _SLACK_S:
+            lost |= Fault.PRESSURE_TIMEOUT
+        return lost
+
+    def _control(self, t: float, dt: float) -> ValveOutput:
+        speeds = self._latest["MotorSpeeds"][1]
+        attitude = self._latest["Attitude"][1]
+        pressures = self._latest.get("LoadPressures", (0.0, {}))[1]
+        m = Measurement(
+            omega_left=float(speeds["LeftSpeed"]), omega_right=float(speeds["RightSpeed"]),
+            heading=float(attitude["Heading"]), yaw_rate=float(attitude["YawRate"]),
+            pressure_left=float(pressures.get("LeftPressure", 0.0)),
+            pressure_right=float(pressures.get("RightPressure", 0.0)),
+        )
+        self._ref = self.reference.sample(t - self._run_start)
+        try:
+            u_left, u_right = self.controller.step(m, self._ref, dt)
+        except Exception:  # a controller bug must stop the machine, not the service
+            log.exception("controller %s raised", self.controller.name)
+            u_left = u_right = math.nan
+        if not (math.isfinite(u_left) and math.isfinite(u_right)):
+            self._faults |= Fault.CONTROL_NONFINITE
+            log.warning("controller output not finite: %r, %r", u_left, u_right)
+            self._enter(ServiceState.FAULT, t)
+            return NEUTRAL
+        step = self.config.spool_rate_per_s * self.config.cycle_period_s
+        u_max = self.nominal.u_max
+        prev = self._output
+        return ValveOutput(ValveMode.ACTIVE, _limit(u_left / u_max, prev.left, step),
+                           _limit(u_right / u_max, prev.right, step))
+
+    def _enter(self, state: ServiceState, t: float) -> None:
+        old = self._state
+        if state is old:
+            return
+        self._state = state
+        if state is ServiceState.READY:
+            self._ready_since = t
+        if state is ServiceState.RUNNING:
+            self._autostarted = True
+            self._run_start = t
+        if old is ServiceState.RUNNING or state is ServiceState.RUNNING:
+            self.controller.reset()
+        if state is not ServiceState.RUNNING:
+            self._output = NEUTRAL
+        log.info("%s -> %s at t=%.3f s", old.name, state.name, t)
+
+    # -- output ------------------------------------------------------------------------
+
+    def _valve_message(self, out: ValveOutput, t: float) -> can.Message:
+        signals = {"Mode": int(out.mode), "LeftSpool": out.left, "RightSpool": out.right}
+        counter, self._tx_counter = self._tx_counter, (self._tx_counter + 1) % 16
+        return self.codec.encode_message("ValveCommand", signals, counter, t)
+
+    def send_failed(self, msg: can.Message) -> None:
+        """Tell the core that ``msg`` (from :meth:`cycle`) could not be sent.
+
+        A failed ValveCommand is not resent (it would be stale): if it is the last one
+        issued, its E2E counter is handed out again, so the receiver sees no counter gap
+        when the next cycle's fresh command goes through.
+        """
+        if msg.arbitration_id != self._valve_id:
+            return
+        decoded = self.codec.decode_message(msg)
+        if decoded.counter is not None and decoded.counter == (self._tx_counter - 1) % 16:
+            self._tx_counter = decoded.counter
+
+    def status_message(self, t: float) -> can.Message:
+        """A ServiceStatus frame of the current state, controller and faults."""
+        signals = {"State": int(self._state), "Faults": int(self.faults),
+                   "Controller": int(CONTROLLER_IDS[self.controller.name])}
+        return self.codec.encode_message("ServiceStatus", signals, None, t)
+
+    def neutral_command(self, t: float) -> can.Message:
+        """A NEUTRAL ValveCommand (spools 0) with the next counter, whatever the state."""
+        self._output = NEUTRAL
+        return self._valve_message(NEUTRAL, t)
+
+    def shutdown(self, t: float) -> list[can.Message]:
+        """Leave service: back to INIT (controller reset); return [neutral command, status]."""
+        self._enter(ServiceState.INIT, t)
+        return [self.neutral_command(t), self.status_message(t)]
+
+    def snapshot(self, t: float | None = None) -> dict[str, Any]:
+        """Plain-data view of the service for telemetry (ages at ``t``, default last cycle)."""
+        t = self._last_t if t is None else t
+        now, out, running = (t or 0.0), self._output, self._state is ServiceState.RUNNING
+        return {
+            "t": t, "robot_id": self.config.robot_id, "state": self._state.name,
+            "controller": self.controller.name, "faults": int(self.faults),
+            "fault_names": [f.name for f in Fault if f and f in self.faults],
+            "output": {"mode": out.mode.name, "left": out.left, "right": out.right},
+            "sensors": {name: dict(v[1]) for name, v in self._latest.items()},
+            "ages_s": {name: self.age(name, now) for name in SENSOR_MESSAGES},
+            "reference": None if self._ref is None else asdict(self._ref),
+            "run_time_s": now - self._run_start if running else None,
+            "diag": asdict(self.controller.diag), "cycle": asdict(self.cycle_stats),
+            "commands": asdict(self.command_stats),
+            "rx": {name: s.as_dict() for name, s in self.stats.items()},
+        }
+
+    def _build_controller(self, name: str) -> WalkingController:
+        try:
+            return WalkingController(name, self.nominal)
+        except (OSError, KeyError, ValueError) as exc:
+            raise ValueError(f"controller {name!r} cannot be built: {exc}") from exc
+
+
+def _limit(target: float, previous: float, step: float) -> float:
+    """``target`` clamped to ±1, moved from ``previous`` by at most ``step`` (fractions)."""
+    target = min(1.0, max(-1.0, target))
+    return min(1.0, max(-1.0, previous + min(step, max(-step, target - previous))))

@@ -1,0 +1,341 @@
+"""Real-time adapter: a python-can ``Notifier`` in, a 1 kHz control thread out.
+
+:class:`ServiceRuntime` wires a :class:`~wecs_service.daemon.core.ServiceCore` to a
+``can.BusABC`` (taken as an argument; the CLI builds it from the config):
+
+- a ``can.Notifier`` reads the bus in its own thread; its :class:`_RxListener` only stamps
+  each frame with the clock and puts it in a queue;
+- the control thread wakes on a fixed grid of ``cycle_period_s`` slots, drains the queue
+  into the core (so the core stays single-threaded), runs ``core.cycle(t)`` and sends the
+  returned frames with ``bus.send``. Times handed to the core are ``clock.now() − t0`` s.
+  A cycle starting more than ``late_threshold_s`` after its slot is *late*; one ending after
+  the next slot began is an *overrun*, after which missed slots are skipped (never run in a
+  burst). A ``can.CanError`` on send is counted and sets BUS_ERROR; the frame is retried
+  next cycle (a ValveCommand by a fresh one with the same E2E counter);
+- with ``log_writers`` (python-can writers, e.g. ``can.Logger("run.blf")``) every frame
+  received and sent is recorded by a :class:`FrameRecorder` thread, so file I/O never
+  delays a cycle;
+- :meth:`ServiceRuntime.stop` ends the control thread, sends NEUTRAL ValveCommands and a
+  last ServiceStatus, stops the notifier, then flushes and closes the writers.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterable
+from typing import Any, Final
+
+import can
+
+from wecs_service.daemon.clock import Clock, MonotonicClock
+from wecs_service.daemon.core import ServiceCore
+
+log = logging.getLogger(__name__)
+
+NEUTRAL_FRAMES_ON_STOP: Final = 3
+"""NEUTRAL ValveCommands sent on stop (one per cycle period), so the vehicle sees one."""
+MAX_RETRY: Final = 8
+"""Unsent unprotected frames kept for the next cycle; older ones are dropped."""
+
+
+class FrameRecorder:
+    """Record frames to python-can writers (``can.Listener``) from a thread of its own."""
+
+    def __init__(self, writers: Iterable[can.Listener], max_queue: int = 100_000,
+                 flush_period_s: float = 0.5) -> None:
+        """``writers`` are stopped (flushed, closed) by :meth:`stop`; queue bounded."""
+        self.writers = list(writers)
+        self.dropped = 0
+        """Frames not recorded because the queue was full."""
+        self._queue: queue.Queue[can.Message | None] = queue.Queue(max_queue)
+        self._flush_period_s = flush_period_s
+        self._thread = threading.Thread(target=self._run, name="wecs-can-log", daemon=True)
+
+    def start(self) -> None:
+        """Start the writer thread."""
+        self._thread.start()
+
+    def record(self, msg: can.Message) -> None:
+        """Queue ``msg`` for writing; never blocks (a full queue drops and counts)."""
+        try:
+            self._queue.put_nowait(msg)
+        except queue.Full:
+            self.dropped += 1
+
+    def _run(self) -> None:
+        next_flush = time.monotonic() + self._flush_period_s
+        while True:
+            try:
+                msg = self._queue.get(timeout=self._flush_period_s)
+            except queue.Empty:
+                msg = None
+            else:
+                if msg is None:
+                    return
+                msg = _loggable(msg)
+                for writer in self.writers:
+                    try:
+                        writer.on_message_received(msg)
+                    except Exception:  # noqa: BLE001 - a log failure must not stop control
+                        log.exception("CAN log writer %r failed", writer)
+            if time.monotonic() >= next_flush:
+                next_flush = time.monotonic() + self._flush_period_s
+                self._flush()
+
+    def _flush(self) -> None:
+        for writer in self.writers:
+            file = getattr(writer, "file", None)
+            if file is not None and hasattr(file, "flush"):
+                try:
+                    file.flush()
+                except (OSError, ValueError):
+                    pass
+
+    def stop(self) -> None:
+        """Write what is queued, then stop (flush and close) every writer."""
+        if self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join()
+        for writer in self.writers:
+            writer.stop()
+
+
+def _loggable(msg: can.Message) -> can.Message:
+    """``msg``, or a copy without channel if its channel cannot be a log channel number.
+
+    Writers map the channel to a small number (``can.util.channel2int``: ``"can0"`` → 0);
+    a name such as a virtual channel ending in a long digit string would overflow the BLF
+    field, so such frames are logged without channel (the writer's default, channel 1).
+    """
+    number = can.util.channel2int(msg.channel)
+    if msg.channel is None or (number is not None and 0 <= number < 255):
+        return msg
+    return can.Message(timestamp=msg.timestamp, arbitration_id=msg.arbitration_id,
+                       is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
+                       is_error_frame=msg.is_error_frame, dlc=msg.dlc, data=msg.data,
+                       is_fd=msg.is_fd, is_rx=msg.is_rx, bitrate_switch=msg.bitrate_switch,
+                       error_state_indicator=msg.error_state_indicator)
+
+
+class _RxListener(can.Listener):
+    """Stamps received frames with the runtime's clock and queues them for the core."""
+
+    def __init__(self, runtime: ServiceRuntime) -> None:
+        self._runtime = runtime
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self._runtime._received(msg)
+
+    def on_error(self, exc: Exception) -> None:
+        self._runtime.rx_errors += 1
+        log.warning("CAN receive error: %s", exc)
+
+
+class ServiceRuntime:
+    """Run a :class:`ServiceCore` in real time on a python-can bus (see module docstring)."""
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        core: ServiceCore,
+        clock: Clock | None = None,
+        log_writers: Iterable[can.Listener] = (),
+        *,
+        send_timeout_s: float = 2e-4,
+        rt_priority: int | None = None,
+        telemetry: Callable[[dict[str, Any]], None] | None = None,
+        telemetry_every: int = 10,
+    ) -> None:
+        """Prepare (nothing starts before :meth:`start`).
+
+        ``clock`` defaults to :class:`MonotonicClock`. ``log_writers`` record every frame
+        received and sent. ``send_timeout_s`` is passed to ``bus.send``. ``rt_priority``
+        (1..99) runs the control thread under ``SCHED_FIFO`` at that priority (Linux; needs
+        root or CAP_SYS_NICE; a refusal is logged and the thread runs normally).
+        ``telemetry``, if given, is called from the control thread with ``core.snapshot()``
+        every ``telemetry_every`` cycles and must not block (e.g. ``queue.put_nowait``); if
+        it raises, it is logged and disabled.
+        """
+        self.bus = bus
+        self.core = core
+        self.clock: Clock = clock if clock is not None else MonotonicClock()
+        self.send_timeout_s = send_timeout_s
+        self.rt_priority = rt_priority
+        self.telemetry = telemetry
+        self.telemetry_every = max(1, telemetry_every)
+        writers = list(log_writers)
+        self.recorder = FrameRecorder(writers) if writers else None
+        self.rx_errors = 0
+        """Errors reported by the notifier's receive thread."""
+        self.error: BaseException | None = None
+        """The exception that ended the control thread, if any."""
+        self._rx: queue.SimpleQueue[tuple[float, can.Message]] = queue.SimpleQueue()
+        self._stop = threading.Event()
+        self._stop_requested = threading.Event()
+        self._retry: list[can.Message] = []
+        self._t0 = 0.0
+        self._notifier: can.Notifier | None = None
+        self._thread: threading.Thread | None = None
+        self._stopped = False
+        self._valve_id = core.codec.frame_id("ValveCommand")
+
+    # -- lifecycle ---------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Start recording, the notifier and the control thread."""
+        if self._thread is not None:
+            raise RuntimeError("runtime already started")
+        self._t0 = self.clock.now()
+        if self.recorder is not None:
+            self.recorder.start()
+        self._notifier = can.Notifier(self.bus, [_RxListener(self)], timeout=0.05)
+        self._thread = threading.Thread(target=self._control_loop, name="wecs-control",
+                                        daemon=True)
+        self._thread.start()
+        log.info("service running on %s (controller %s, scenario %s)",
+                 self.bus.channel_info, self.core.controller_name, self.core.scenario.name)
+
+    def request_stop(self) -> None:
+        """Ask :meth:`run` to stop (safe from a signal handler or another thread)."""
+        self._stop_requested.set()
+
+    @property
+    def stop_requested(self) -> bool:
+        """True once :meth:`request_stop` was called or the control thread failed."""
+        return self._stop_requested.is_set()
+
+    def run(self, duration_s: float | None = None) -> None:
+        """Start, wait for :meth:`request_stop` (or ``duration_s`` of real time), stop."""
+        self.start()
+        deadline = None if duration_s is None else time.monotonic() + duration_s
+        try:
+            while not self._stop_requested.is_set():
+                wait = 0.1 if deadline is None else min(0.1, deadline - time.monotonic())
+                if wait <= 0:
+                    break
+                self._stop_requested.wait(wait)
+        finally:
+            self.stop()
+
+    def stop(self) -> None:
+        """Stop the control thread, send NEUTRAL, stop the notifier, close the logs."""
+        if self._stopped or self._thread is None:
+            return
+        self._stopped = True
+        self._stop.set()
+        self._thread.join()
+        period = self.core.config.cycle_period_s
+        now = self.clock.now() - self._t0
+        frames = self.core.shutdown(now)
+        frames[1:1] = [self.core.neutral_command(now) for _ in range(NEUTRAL_FRAMES_ON_STOP - 1)]
+        for msg in frames:
+            self._send_one(msg)
+            if msg.arbitration_id == self._valve_id:
+                time.sleep(period)
+        if self._notifier is not None:
+            self._notifier.stop(timeout=1.0)
+        if self.recorder is not None:
+            self.recorder.stop()
+        stats = self.core.cycle_stats
+        log.info("service stopped: %d cycles, %d late, %d overruns, %d send errors",
+                 stats.count, stats.late, stats.overruns, stats.send_errors)
+
+    def __enter__(self) -> ServiceRuntime:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # -- threads -----------------------------------------------------------------------
+
+    def _received(self, msg: can.Message) -> None:
+        """Notifier thread: stamp and queue (and record) one received frame."""
+        self._rx.put((self.clock.now() - self._t0, msg))
+        if self.recorder is not None:
+            self.recorder.record(msg)
+
+    def _control_loop(self) -> None:
+        if self.rt_priority is not None:
+            _set_realtime(self.rt_priority)
+        try:
+            self._loop()
+        except BaseException as exc:  # noqa: BLE001 - reported, then the runtime stops
+            log.exception("control thread failed")
+            self.error = exc
+            self._stop_requested.set()
+
+    def _loop(self) -> None:
+        core, clock, stats = self.core, self.clock, self.core.cycle_stats
+        period = core.config.cycle_period_s
+        late_after = core.config.late_threshold_s
+        k = 0
+        while not self._stop.is_set():
+            slot = self._t0 + k * period
+            clock.sleep_until(slot)
+            start = clock.now()
+            lateness = start - slot
+            stats.max_lateness_s = max(stats.max_lateness_s, lateness)
+            if lateness > late_after:
+                stats.late += 1
+            t = start - self._t0
+            while True:
+                try:
+                    t_rx, msg = self._rx.get_nowait()
+                except queue.Empty:
+                    break
+                core.on_message(msg, t_rx)
+            retry, self._retry = self._retry, []
+            ok = all([self._send_one(m) for m in retry + core.cycle(t)])
+            core.report_bus_error(not ok)
+            if self.telemetry is not None and stats.count % self.telemetry_every == 0:
+                try:
+                    self.telemetry(core.snapshot(t))
+                except Exception:  # noqa: BLE001 - telemetry never stops control
+                    log.exception("telemetry hook failed; disabled")
+                    self.telemetry = None
+            end = clock.now()
+            stats.max_exec_s = max(stats.max_exec_s, end - start)
+            k += 1
+            if end > self._t0 + k * period:
+                stats.overruns += 1
+                k_next = int((end - self._t0) / period) + 1
+                stats.skipped += k_next - k
+                k = k_next
+
+    def _send_one(self, msg: can.Message) -> bool:
+        """Send ``msg``; on failure count it and arrange the retry. True if sent."""
+        try:
+            self.bus.send(msg, timeout=self.send_timeout_s)
+        except can.CanError as exc:
+            stats = self.core.cycle_stats
+            stats.send_errors += 1
+            if stats.send_errors in (1, 10, 100) or stats.send_errors % 1000 == 0:
+                log.warning("CAN send failed (%d so far): %s", stats.send_errors, exc)
+            if msg.arbitration_id == self._valve_id:
+                self.core.send_failed(msg)  # superseded by next cycle's, same counter
+            else:
+                self._retry = (self._retry + [msg])[-MAX_RETRY:]
+            return False
+        if self.recorder is not None:
+            sent = can.Message(
+                timestamp=time.time(), arbitration_id=msg.arbitration_id,
+                is_extended_id=msg.is_extended_id, data=msg.data, is_rx=False,
+                channel=msg.channel,
+            )
+            self.recorder.record(sent)
+        return True
+
+
+def _set_realtime(priority: int) -> None:
+    """Put the calling thread under SCHED_FIFO at ``priority``; log if refused."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError, ValueError) as exc:
+        log.warning("cannot set SCHED_FIFO priority %d: %s", priority, exc)
+    else:
+        log.info("control thread runs under SCHED_FIFO, priority %d", priority)
