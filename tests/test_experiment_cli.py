@@ -333,3 +333,19 @@ def test_pid_tuned_uses_loaded_gains(tmp_path: pathlib.Path, monkeypatch: pytest
                      "--out", str(out), "--quiet", "--no-figures"]) == 0
     assert list(_strict_json(out / "results.json")["controllers"]) == ["pid-tuned"]
     assert "pid-tuned" in capsys.readouterr().out
+
+
+def test_via_can_matches_direct(tmp_path: pathlib.Path) -> None:
+    """``--via-can`` runs the service core and vehicle node over a virtual bus; its metrics
+    agree with the direct run to the protocol's quantisation (see can_runner's docstring:
+    each mae within 3 % or 0.1 mm)."""
+    common = ["--scenario", "step", "--controllers", "smc-so", "--duration", "2",
+              "--no-figures", "--quiet"]
+    assert cli.main([*common, "--out", str(tmp_path / "direct")]) == 0
+    assert cli.main([*common, "--via-can", "--out", str(tmp_path / "can")]) == 0
+    direct = json.loads((tmp_path / "direct" / "results.json").read_text())
+    can = json.loads((tmp_path / "can" / "results.json").read_text())
+    for key in ("mae_x_mm", "mae_longitudinal_mm"):
+        a = direct["controllers"]["smc-so"][key]
+        b = can["controllers"]["smc-so"][key]
+        assert abs(a - b) <= max(0.1, 0.03 * abs(a)), (key, a, b)

@@ -145,6 +145,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override the scenarios' random seed (>= 0)")
     p.add_argument("--duration", type=_positive_duration, metavar="S",
                    help="override the scenarios' duration, simulated s (> 0)")
+    p.add_argument("--via-can", action="store_true",
+                   help="run the real service core and vehicle node over a python-can "
+                        "'virtual' bus in lockstep instead of calling them directly")
     p.add_argument("--no-figures", action="store_true", help="do not write the PNG figures")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument("--tune", choices=("pid",),
@@ -289,8 +292,17 @@ def _period_counter(bar: tqdm[Any]) -> Callable[[int], None]:
 
 def run_scenario(scenario: Scenario, controllers: Sequence[str],
                  tuned: dict[str, PIDGains] | None, *,
-                 quiet: bool) -> tuple[dict[str, Trace], dict[str, Metrics]]:
-    """Run each controller on ``scenario`` (sequentially); return traces and metrics."""
+                 quiet: bool, via_can: bool = False) -> tuple[dict[str, Trace], dict[str, Metrics]]:
+    """Run each controller on ``scenario`` (sequentially); return traces and metrics.
+
+    ``via_can``: through the service core, the DBC and the vehicle node on a virtual bus
+    (:func:`wecs_experiments.can_runner.run_via_can`), else direct (:func:`run_direct`).
+    """
+    runner = run_direct
+    if via_can:
+        from wecs_experiments.can_runner import run_via_can
+
+        runner = run_via_can
     periods = round(scenario.duration_s / CONTROL_PERIOD_S)
     traces: dict[str, Trace] = {}
     metrics: dict[str, Metrics] = {}
@@ -298,7 +310,7 @@ def run_scenario(scenario: Scenario, controllers: Sequence[str],
                        quiet) as bar:
         for name in controllers:
             bar.set_postfix_str(name, refresh=False)
-            trace = run_direct(scenario, name, tuned=tuned, progress=_period_counter(bar))
+            trace = runner(scenario, name, tuned=tuned, progress=_period_counter(bar))
             traces[name] = trace
             metrics[name] = compute_metrics(trace, scenario.reference.start_time_s)
     return traces, metrics
@@ -328,7 +340,8 @@ def _compare(p: Plan, args: argparse.Namespace, command: str) -> int:
     written: list[pathlib.Path] = []
     entries: list[IndexEntry] = []
     for scenario, out_dir in zip(p.scenarios, p.dirs, strict=True):
-        traces, metrics = run_scenario(scenario, p.controllers, p.tuned, quiet=args.quiet)
+        traces, metrics = run_scenario(scenario, p.controllers, p.tuned, quiet=args.quiet,
+                                       via_can=args.via_can)
         paths, combined = _write_scenario(scenario, out_dir, traces, metrics,
                                           figures=not args.no_figures, command=command)
         written += paths
