@@ -35,8 +35,9 @@ quantisation is fed back harder). Over the full 20 s step / 25 s curve: SMC-SO 0
 With the service's real default limit (``config=ServiceConfig()``, 50 strokes/s) SMC-SO
 stays within about 1 mm of the direct run (the limit binds only in the first milliseconds of
 the speed step; the ±5 % settling time on ``curve`` may still jump, 0.14 → 3.0 s in one
-measurement, as the speed grazes the band edge), while the PID, whose command chatters at ~430 V/s, is changed much more
-(mae_x about +50 % on ``step``): a finding about the rate limit, not about the bus.
+measurement, as the speed grazes the band edge), while the PID, whose command chatters
+at ~430 V/s, is changed much more (mae_x about +50 % on ``step``): a finding about the
+rate limit, not about the bus.
 """
 
 from __future__ import annotations
