@@ -89,8 +89,18 @@ def test_cli_signal_exits_cleanly(signum: int) -> None:
     proc = subprocess.Popen([str(script), "--interface", "virtual", "--channel", "sig-test"],
                             stderr=subprocess.PIPE, text=True, env={**os.environ})
     try:
-        time.sleep(1.5)
-        assert proc.poll() is None
+        # wait until the node is up (its handlers are installed before this line is
+        # logged), however long the imports take on a loaded machine
+        assert proc.stderr is not None
+        head = []
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline:
+            line = proc.stderr.readline()
+            head.append(line)
+            if not line or " scenario " in line:
+                break
+        assert proc.poll() is None, "".join(head)
+        time.sleep(0.3)
         proc.send_signal(signum)
         _, err = proc.communicate(timeout=10)
     finally:

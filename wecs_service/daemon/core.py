@@ -54,6 +54,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import asdict, dataclass
+from collections.abc import Callable
 from typing import Any, Final, cast
 
 import can
@@ -78,6 +79,7 @@ from wecs_service.protocol import (
 )
 from wecs_service.reference import Reference, ReferenceSample
 from wecs_service.scenario import Scenario, load_scenario
+from wecs_service.telemetry.schema import CycleSample, ServiceEvent
 
 log = logging.getLogger(__name__)
 
@@ -168,6 +170,9 @@ class ServiceCore:
         self._ref: ReferenceSample | None = None
         self._tx_counter = 0
         self._valve_id = self.codec.frame_id("ValveCommand")
+        self.on_event: Callable[[ServiceEvent], None] | None = None
+        """Called with every state change and fault change (from the calling thread;
+        must not block, e.g. ``TelemetryPublisher.push_event``)."""
 
     # -- read-only views ---------------------------------------------------------------
 
@@ -232,33 +237,37 @@ class ServiceCore:
             self._estop.pop(source, None)
             return
         self._estop[source] = t
-        self._faults |= ESTOP_FAULT[EStopSource(source)]
+        cause = f"EStop from {EStopSource(source).name}"
+        self._latch(ESTOP_FAULT[EStopSource(source)], t, cause)
         if self._state is not ServiceState.ESTOP:
             log.warning("emergency stop from %s", EStopSource(source).name)
-            self._enter(ServiceState.ESTOP, t)
+            self._enter(ServiceState.ESTOP, t, cause)
 
-    def _on_command(self, command: int, controller: int, t: float) -> None:
+    def _on_command(self, command: int, controller: int, t: float, origin: str = "CAN") -> str:
+        """Act on one ServiceControl command; return why it was refused ("" if accepted)."""
         cmd = ServiceCommand(command)
+        cause = f"{cmd.name} ({origin})"
         state = self._state
         why = ""
         if cmd is ServiceCommand.START:
             if state is ServiceState.READY:
-                self._enter(ServiceState.RUNNING, t)
+                self._enter(ServiceState.RUNNING, t, cause)
             elif state is not ServiceState.RUNNING:
                 why = f"START refused in {state.name}"
         elif cmd is ServiceCommand.STOP:
             if state is ServiceState.RUNNING:
-                self._enter(ServiceState.READY, t)
+                self._enter(ServiceState.READY, t, cause)
             elif state is not ServiceState.READY:
                 why = f"STOP ignored in {state.name}"
         elif cmd is ServiceCommand.RESET:
             if state in (ServiceState.FAULT, ServiceState.ESTOP):
                 why = self._reset_blocker(t)
                 if not why:
+                    self._emit_faults(self._faults, Fault.NONE, t, cause)
                     self._faults = Fault.NONE
                     self._estop.clear()
                     self.validator.resync()
-                    self._enter(ServiceState.INIT, t)
+                    self._enter(ServiceState.INIT, t, cause)
         elif cmd is ServiceCommand.SELECT_CONTROLLER:
             name = CONTROLLERS[ControllerId(controller)]
             if state is ServiceState.RUNNING:
@@ -275,6 +284,57 @@ class ServiceCore:
             log.warning("command %s rejected: %s", cmd.name, why)
         else:
             self.command_stats.accepted += 1
+        return why
+
+    def operator_command(self, name: str, value: str | None, t: float) -> str:
+        """An operator command from outside the bus (remote control) at ``t`` s.
+
+        ``name``: ``start``, ``stop``, ``reset``, ``estop`` (EStop source OPERATOR, acted
+        on at once), ``controller`` or ``scenario`` (``value`` = the name; only when not
+        RUNNING). Returns why it was refused, "" if accepted. Never raises.
+        """
+        if name == "estop":
+            self._on_estop(int(EStopSource.OPERATOR), True, t)
+            return ""
+        simple = {"start": ServiceCommand.START, "stop": ServiceCommand.STOP,
+                  "reset": ServiceCommand.RESET}
+        if name in simple:
+            return self._on_command(int(simple[name]), 0, t, "remote")
+        if name == "controller":
+            if value not in CONTROLLER_IDS:
+                return f"unknown controller {value!r}"
+            return self._on_command(int(ServiceCommand.SELECT_CONTROLLER),
+                                    int(CONTROLLER_IDS[value]), t, "remote")
+        if name == "scenario":
+            if self._state is ServiceState.RUNNING:
+                return "scenario change refused while RUNNING"
+            try:
+                scenario = load_scenario(str(value))
+                reference = Reference.from_spec(scenario.reference)
+            except Exception as exc:  # noqa: BLE001 - ScenarioError and bad specs
+                return f"scenario {value!r}: {exc}"
+            self.scenario, self.reference = scenario, reference
+            log.info("scenario %s selected", scenario.name)
+            return ""
+        return f"unknown command {name!r}"
+
+    def _latch(self, bits: Fault, t: float, cause: str) -> None:
+        """Latch fault ``bits`` and report the change."""
+        old = self._faults
+        self._faults |= bits
+        self._emit_faults(old, self._faults, t, cause)
+
+    def _emit_faults(self, old: Fault, new: Fault, t: float, cause: str) -> None:
+        if old != new:
+            self._emit(ServiceEvent(t, "fault", fault_names(old), fault_names(new), cause))
+
+    def _emit(self, event: ServiceEvent) -> None:
+        if self.on_event is not None:
+            try:
+                self.on_event(event)
+            except Exception:  # noqa: BLE001 - an observer must not stop control
+                log.exception("event hook failed; disabled")
+                self.on_event = None
 
     def _reset_blocker(self, t: float) -> str:
         """Why a RESET cannot clear the latched state at ``t`` (empty if it can)."""
@@ -299,17 +359,18 @@ class ServiceCore:
         if self._state in (ServiceState.READY, ServiceState.RUNNING):
             lost = self._timeouts(t)
             if lost:
-                self._faults |= lost
+                cause = f"watchdog: {lost.name or int(lost)}"
+                self._latch(lost, t, cause)
                 for name, bit in TIMEOUT_FAULTS.items():
                     if lost & bit:
                         self.validator.resync(name)
                 log.warning("watchdog: %s", lost.name or int(lost))
-                self._enter(ServiceState.FAULT, t)
+                self._enter(ServiceState.FAULT, t, cause)
         if (self._state is ServiceState.INIT and self._fresh("MotorSpeeds", t)
                 and self._fresh("Attitude", t)):
-            self._enter(ServiceState.READY, t)
+            self._enter(ServiceState.READY, t, "sensors fresh")
         if self._state is ServiceState.READY and self.config.autostart and not self._autostarted:
-            self._enter(ServiceState.RUNNING, t)
+            self._enter(ServiceState.RUNNING, t, "autostart")
         self._output = self._control(t, dt) if self._state is ServiceState.RUNNING else NEUTRAL
         frames = [self._valve_message(self._output, t)]
         if self._next_status is None or t >= self._next_status - _SLACK_S:
@@ -355,9 +416,9 @@ class ServiceCore:
             log.exception("controller %s raised", self.controller.name)
             u_left = u_right = math.nan
         if not (math.isfinite(u_left) and math.isfinite(u_right)):
-            self._faults |= Fault.CONTROL_NONFINITE
+            self._latch(Fault.CONTROL_NONFINITE, t, "controller output not finite")
             log.warning("controller output not finite: %r, %r", u_left, u_right)
-            self._enter(ServiceState.FAULT, t)
+            self._enter(ServiceState.FAULT, t, "controller output not finite")
             return NEUTRAL
         step = self.config.spool_rate_per_s * self.config.cycle_period_s
         u_max = self.nominal.u_max
@@ -365,7 +426,7 @@ class ServiceCore:
         return ValveOutput(ValveMode.ACTIVE, _limit(u_left / u_max, prev.left, step),
                            _limit(u_right / u_max, prev.right, step))
 
-    def _enter(self, state: ServiceState, t: float) -> None:
+    def _enter(self, state: ServiceState, t: float, cause: str = "") -> None:
         old = self._state
         if state is old:
             return
@@ -380,6 +441,7 @@ class ServiceCore:
         if state is not ServiceState.RUNNING:
             self._output = NEUTRAL
         log.info("%s -> %s at t=%.3f s", old.name, state.name, t)
+        self._emit(ServiceEvent(t, "state", old.name, state.name, cause))
 
     # -- output ------------------------------------------------------------------------
 
@@ -414,7 +476,7 @@ class ServiceCore:
 
     def shutdown(self, t: float) -> list[can.Message]:
         """Leave service: back to INIT (controller reset); return [neutral command, status]."""
-        self._enter(ServiceState.INIT, t)
+        self._enter(ServiceState.INIT, t, "shutdown")
         return [self.neutral_command(t), self.status_message(t)]
 
     def snapshot(self, t: float | None = None) -> dict[str, Any]:
@@ -423,7 +485,7 @@ class ServiceCore:
         now, out, running = (t or 0.0), self._output, self._state is ServiceState.RUNNING
         return {
             "t": t, "robot_id": self.config.robot_id, "state": self._state.name,
-            "controller": self.controller.name, "faults": int(self.faults),
+            "controller": self.controller.name, "scenario": self.scenario.name, "faults": int(self.faults),
             "fault_names": [f.name for f in Fault if f and f in self.faults],
             "output": {"mode": out.mode.name, "left": out.left, "right": out.right},
             "sensors": {name: dict(v[1]) for name, v in self._latest.items()},
@@ -435,11 +497,34 @@ class ServiceCore:
             "rx": {name: s.as_dict() for name, s in self.stats.items()},
         }
 
+    def telemetry_sample(self) -> CycleSample:
+        """This cycle's telemetry sample (cheap: one tuple; NaN where undefined)."""
+        nan = math.nan
+        speeds = self._latest.get("MotorSpeeds")
+        attitude = self._latest.get("Attitude")
+        d, out = self.controller.diag, self._output
+        ref = self._ref if self._state is ServiceState.RUNNING else None
+        return CycleSample(
+            nan if self._last_t is None else self._last_t,
+            float(speeds[1]["LeftSpeed"]) if speeds else nan,
+            float(speeds[1]["RightSpeed"]) if speeds else nan,
+            d.omega_ref_left, d.omega_ref_right,
+            float(attitude[1]["Heading"]) if attitude else nan,
+            ref.heading_rad if ref else nan, out.left, out.right,
+            d.s_left, d.s_right, d.s_heading, d.f_hat_left, d.f_hat_right, d.f_hat_heading,
+            d.neurons_left, d.neurons_right, d.neurons_heading,
+            ref.x_m if ref else nan, ref.y_m if ref else nan, ref.speed_mps if ref else nan)
+
     def _build_controller(self, name: str) -> WalkingController:
         try:
             return WalkingController(name, self.nominal)
         except (OSError, KeyError, ValueError) as exc:
             raise ValueError(f"controller {name!r} cannot be built: {exc}") from exc
+
+
+def fault_names(faults: Fault) -> str:
+    """Names of the bits set in ``faults``, joined by ``|`` ("" for none)."""
+    return "|".join(bit.name or "" for bit in Fault if bit in faults)
 
 
 def _limit(target: float, previous: float, step: float) -> float:

@@ -12,6 +12,13 @@
   the next slot began is an *overrun*, after which missed slots are skipped (never run in a
   burst). A ``can.CanError`` on send is counted and sets BUS_ERROR; the frame is retried
   next cycle (a ValveCommand by a fresh one with the same E2E counter);
+- operator commands from outside the bus (:meth:`ServiceRuntime.submit_command`, e.g.
+  zenoh queryables) wait in a thread-safe queue that the control thread drains at the start
+  of each cycle, after the received frames and before ``core.cycle`` (so an E-stop acts in
+  that same cycle); the caller gets a ``Future`` of the refusal reason ("" = accepted);
+- ``cycle_hook(core, t, exec_prev_s)``, if given, is called by the control thread after
+  each cycle's frames are sent and must not block (the telemetry publisher appends one
+  sample to a bounded queue); ``exec_prev_s`` is the previous cycle's execution time, s;
 - with ``log_writers`` (python-can writers, e.g. ``can.Logger("run.blf")``) every frame
   received and sent is recorded by a :class:`FrameRecorder` thread, so file I/O never
   delays a cycle;
@@ -27,6 +34,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable, Iterable
+from concurrent.futures import Future
 from typing import Any, Final
 
 import can
@@ -149,6 +157,7 @@ class ServiceRuntime:
         rt_priority: int | None = None,
         telemetry: Callable[[dict[str, Any]], None] | None = None,
         telemetry_every: int = 10,
+        cycle_hook: Callable[[ServiceCore, float, float], None] | None = None,
     ) -> None:
         """Prepare (nothing starts before :meth:`start`).
 
@@ -158,7 +167,8 @@ class ServiceRuntime:
         root or CAP_SYS_NICE; a refusal is logged and the thread runs normally).
         ``telemetry``, if given, is called from the control thread with ``core.snapshot()``
         every ``telemetry_every`` cycles and must not block (e.g. ``queue.put_nowait``); if
-        it raises, it is logged and disabled.
+        it raises, it is logged and disabled. ``cycle_hook`` (see the module docstring) is
+        disabled the same way.
         """
         self.bus = bus
         self.core = core
@@ -167,6 +177,9 @@ class ServiceRuntime:
         self.rt_priority = rt_priority
         self.telemetry = telemetry
         self.telemetry_every = max(1, telemetry_every)
+        self.cycle_hook = cycle_hook
+        self._commands: queue.SimpleQueue[tuple[str, str | None, Future[str]]] = \
+            queue.SimpleQueue()
         writers = list(log_writers)
         self.recorder = FrameRecorder(writers) if writers else None
         self.rx_errors = 0
@@ -199,6 +212,33 @@ class ServiceRuntime:
         log.info("service running on %s (controller %s, scenario %s)",
                  self.bus.channel_info, self.core.controller_name, self.core.scenario.name)
 
+    def now(self) -> float:
+        """Service run time, s (the ``t`` the core sees)."""
+        return self.clock.now() - self._t0
+
+    def submit_command(self, name: str, value: str | None = None) -> Future[str]:
+        """Queue an operator command for the control thread (any thread; never blocks).
+
+        See :meth:`ServiceCore.operator_command` for ``name``/``value``. The future's result
+        is the refusal reason, "" if accepted ("service not running" once stopped).
+        """
+        future: Future[str] = Future()
+        if self._stopped or self._thread is None:
+            future.set_result("service not running")
+        else:
+            self._commands.put((name, value, future))
+        return future
+
+    def _drain_commands(self, t: float) -> None:
+        while True:
+            try:
+                name, value, future = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            reason = "service not running" if t < 0 else \
+                self.core.operator_command(name, value, t)
+            future.set_result(reason)
+
     def request_stop(self) -> None:
         """Ask :meth:`run` to stop (safe from a signal handler or another thread)."""
         self._stop_requested.set()
@@ -228,6 +268,7 @@ class ServiceRuntime:
         self._stopped = True
         self._stop.set()
         self._thread.join()
+        self._drain_commands(-1.0)
         period = self.core.config.cycle_period_s
         now = self.clock.now() - self._t0
         frames = self.core.shutdown(now)
@@ -274,6 +315,7 @@ class ServiceRuntime:
         period = core.config.cycle_period_s
         late_after = core.config.late_threshold_s
         k = 0
+        exec_prev = float("nan")
         while not self._stop.is_set():
             slot = self._t0 + k * period
             clock.sleep_until(slot)
@@ -289,6 +331,7 @@ class ServiceRuntime:
                 except queue.Empty:
                     break
                 core.on_message(msg, t_rx)
+            self._drain_commands(t)
             retry, self._retry = self._retry, []
             ok = all([self._send_one(m) for m in retry + core.cycle(t)])
             core.report_bus_error(not ok)
@@ -298,8 +341,15 @@ class ServiceRuntime:
                 except Exception:  # noqa: BLE001 - telemetry never stops control
                     log.exception("telemetry hook failed; disabled")
                     self.telemetry = None
+            if self.cycle_hook is not None:
+                try:
+                    self.cycle_hook(core, t, exec_prev)
+                except Exception:  # noqa: BLE001 - telemetry never stops control
+                    log.exception("cycle hook failed; disabled")
+                    self.cycle_hook = None
             end = clock.now()
-            stats.max_exec_s = max(stats.max_exec_s, end - start)
+            exec_prev = end - start
+            stats.max_exec_s = max(stats.max_exec_s, exec_prev)
             k += 1
             if end > self._t0 + k * period:
                 stats.overruns += 1

@@ -1,0 +1,177 @@
+"""``wecs-dashboard``: the WECS web dashboard (viser), fed by zenoh telemetry.
+
+Examples (see ``docs/dashboard.md``)::
+
+    wecs-dashboard                                   # http://127.0.0.1:8080, client of
+                                                     # tcp/127.0.0.1:7447
+    wecs-dashboard --port 8090 --zenoh-connect tcp/10.0.0.5:7447
+    wecs-dashboard --host 0.0.0.0                    # other machines: warned, use with care
+
+The page binds to ``127.0.0.1`` unless ``--host`` says otherwise. zenoh scouting is always
+off; endpoints are explicit (:mod:`wecs_service.telemetry.zconfig`). Exit status: 0 on
+SIGINT/SIGTERM or the end of ``--duration``, 2 for a bad argument, 1 if zenoh cannot be
+opened.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+from types import FrameType
+from typing import NoReturn
+
+import zenoh
+
+from dashboard.app import Dashboard, is_loopback
+from dashboard.model import FleetModel
+from dashboard.zenoh_io import Commander, ZenohFeed
+from wecs_service.telemetry.zconfig import (
+    ZenohConfigError,
+    add_zenoh_args,
+    config_from_args,
+    describe,
+)
+
+PROG = "wecs-dashboard"
+log = logging.getLogger("dashboard")
+
+
+class _Parser(argparse.ArgumentParser):
+    """Errors are one line: ``wecs-dashboard: error: ...``, status 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``wecs-dashboard`` argument parser."""
+    p = _Parser(prog=PROG, description="WECS dashboard: the robots on zenoh in 3D, live "
+                "plots, metrics and operator controls in the browser.")
+    add_web_args(p)
+    add_zenoh_args(p)
+    p.add_argument("--duration", type=float, metavar="S",
+                   help="stop after S seconds (default: until SIGINT/SIGTERM)")
+    p.add_argument("--log-level", default="INFO",
+                   choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="default: INFO")
+    return p
+
+
+def add_web_args(parser: argparse.ArgumentParser) -> None:
+    """``--host``, ``--port`` and the plot settings (shared with ``wecs-demo``)."""
+    web = parser.add_argument_group("web page")
+    web.add_argument("--host", default="127.0.0.1",
+                     help="address to serve the page on (default 127.0.0.1; anything else "
+                     "is reachable from other machines)")
+    web.add_argument("--port", type=int, default=8080,
+                     help="HTTP port (default 8080; the next free one if taken)")
+    web.add_argument("--window", type=float, default=30.0, metavar="S",
+                     help="plot window, s (default 30)")
+    web.add_argument("--max-points", type=int, default=1000, metavar="N",
+                     help="points per plot at most (default 1000)")
+
+
+def install_stop_signals(stop: threading.Event) -> dict[int, object]:
+    """SIGINT/SIGTERM set ``stop``; returns the previous handlers."""
+
+    def handler(signum: int, _frame: FrameType | None) -> None:
+        log.info("%s received, stopping", signal.Signals(signum).name)
+        stop.set()
+
+    return {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+
+
+class ZenohLink:
+    """The dashboard's zenoh session, opened in the background until it succeeds.
+
+    A zenoh client's ``open`` fails at once when its router is not up; the page is served
+    anyway (with the "zenoh unreachable" banner) and the link retries every
+    ``retry_s`` s. Once open, zenoh reconnects by itself.
+    """
+
+    def __init__(self, conf: zenoh.Config, model: FleetModel, app: Dashboard,
+                 retry_s: float = 2.0) -> None:
+        """Open ``conf`` for ``model`` and ``app`` (call :meth:`start`)."""
+        self.conf, self.model, self.app, self.retry_s = conf, model, app, retry_s
+        self.session: zenoh.Session | None = None
+        self.feed: ZenohFeed | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="wecs-dashboard-zenoh",
+                                        daemon=True)
+
+    def start(self) -> None:
+        """Start opening in the background."""
+        self._thread.start()
+
+    def peers(self) -> int:
+        """Connected zenoh peers and routers (0 while not open)."""
+        return 0 if self.feed is None else self.feed.peers()
+
+    def _run(self) -> None:
+        warned = False
+        while not self._stop.is_set():
+            try:
+                session = zenoh.open(self.conf)
+            except Exception as exc:  # noqa: BLE001 - zenoh raises ZError
+                if not warned:
+                    log.warning("cannot open zenoh (%s): %s; retrying every %g s",
+                                describe(self.conf), exc, self.retry_s)
+                    warned = True
+                self._stop.wait(self.retry_s)
+                continue
+            self.session = session
+            self.feed = ZenohFeed(session, self.model)
+            self.app.commander = Commander(session)
+            log.info("zenoh open: %s", describe(self.conf))
+            return
+
+    def close(self) -> None:
+        """Stop retrying; undeclare and close the session."""
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        if self.feed is not None:
+            self.feed.close()
+        if self.session is not None:
+            self.session.close()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the dashboard; return the exit status."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level, stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if args.duration is not None and not args.duration > 0:
+        sys.stderr.write(f"{PROG}: error: --duration must be > 0\n")
+        return 2
+    try:
+        conf = config_from_args(args)
+    except ZenohConfigError as exc:
+        sys.stderr.write(f"{PROG}: error: {exc}\n")
+        return 2
+    if not is_loopback(args.host):
+        print(f"{PROG}: WARNING: serving on {args.host}, reachable from other machines",
+              file=sys.stderr)
+    stop = threading.Event()
+    previous = install_stop_signals(stop)
+    try:
+        model = FleetModel()
+        app = Dashboard(model, None, host=args.host, port=args.port, window_s=args.window,
+                        max_points=args.max_points)
+        link = ZenohLink(conf, model, app)
+        app.peers = link.peers
+        link.start()
+        with app:
+            print(f"{PROG}: {app.url}  ({describe(conf)})", flush=True)
+            stop.wait(args.duration)
+        link.close()
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)  # type: ignore[arg-type]
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
