@@ -6,6 +6,10 @@ Examples (see ``docs/vehicle_sim.md``)::
     wecs-sim --interface udp_multicast --channel 239.74.163.2 --scenario curve \\
         --fault stop:MotorSpeeds@5 --duration 10
 
+Ground truth goes to zenoh (``wecs/<robot-id>/sim/truth``, ``docs/telemetry.md``) unless
+``--no-telemetry``: by default as a client of tcp/127.0.0.1:7447, retried in the background
+while nobody listens (the vehicle never waits for it).
+
 Only the bus options given are passed to ``can.Bus``, so python-can's configuration file and
 ``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_BITRATE`` environment variables fill in the rest.
 Exit status: 0 on the end of ``--duration``, SIGINT or SIGTERM; 2 on a bad argument (a
@@ -30,6 +34,8 @@ from vehicle_sim.faults import GRAMMAR, FaultSpecError, InjectedFault, parse_fau
 from vehicle_sim.node import VehicleNode
 from vehicle_sim.node_runtime import NodeRuntime
 from wecs_service.scenario import ScenarioError, builtin_scenarios, load_scenario
+from wecs_service.telemetry.schema import valid_robot_id
+from wecs_service.telemetry.zconfig import ZenohConfigError, add_zenoh_args, config_from_args
 
 log = logging.getLogger("wecs-sim")
 
@@ -68,6 +74,11 @@ def build_parser() -> argparse.ArgumentParser:
                         help="stop after S seconds (default: run until SIGINT/SIGTERM)")
     parser.add_argument("--log-level", default="INFO",
                         choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="default: INFO")
+    parser.add_argument("--robot-id", default="wecs-1",
+                        help="robot name in the zenoh keys (default: wecs-1)")
+    tel = add_zenoh_args(parser)
+    tel.add_argument("--no-telemetry", dest="telemetry", action="store_false",
+                     help="do not publish the ground truth on zenoh")
     return parser
 
 
@@ -98,6 +109,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _error(str(exc), 2)
     if args.duration is not None and not args.duration > 0:
         return _error(f"--duration must be > 0, got {args.duration!r}", 2)
+    if not valid_robot_id(args.robot_id):
+        return _error(f"--robot-id {args.robot_id!r}: letters, digits, '_', '.', '-' only", 2)
+    truth = None
+    if args.telemetry:
+        from vehicle_sim.truth_publisher import TruthPublisher
+
+        try:
+            truth = TruthPublisher(args.robot_id, config_from_args(args))
+        except ZenohConfigError as exc:
+            return _error(str(exc), 2)
     node = VehicleNode(scenario, faults)
     try:
         bus = can.Bus(**bus_kwargs(args))
@@ -110,7 +131,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         stop.set()
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    runtime = NodeRuntime(node, bus, duration_s=args.duration)
+    runtime = NodeRuntime(node, bus, duration_s=args.duration,
+                          on_step=truth.on_step if truth is not None else None)
+    if truth is not None:
+        truth.start()
     try:
         log.info("scenario %s on %s, faults: %s", scenario.name, bus.channel_info,
                  ", ".join(args.fault) or "none")
@@ -121,6 +145,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             pass
         runtime.join(2.0)
     finally:
+        if truth is not None:
+            truth.stop()
         for signum, handler in previous.items():
             signal.signal(signum, handler)
         bus.shutdown()

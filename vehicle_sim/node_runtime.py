@@ -10,7 +10,9 @@ Each tick k at node time ``t = k·dt``, in the same order as the lockstep runner
 1. send the sensor frames the previous step produced (they are the samples of ``t``; at
    tick 0 the node's :meth:`~vehicle_sim.node.VehicleNode.power_on` frames);
 2. drain the receive queue into ``node.on_message(msg, t)``;
-3. ``node.step(t)`` — advance the vehicle over ``[t, t + dt]``, keep its frames for tick k+1.
+3. ``node.step(t)`` — advance the vehicle over ``[t, t + dt]``, keep its frames for tick k+1;
+4. ``on_step(node, t + dt)`` if given (e.g. the truth publisher's queue append: it must not
+   block; an exception disables it).
 
 If a tick comes late, the following ones run back to back until the schedule is met again;
 beyond :data:`MAX_LAG_S` behind, the schedule is re-based instead (node time stays
@@ -70,9 +72,12 @@ class NodeRuntime:
         duration_s: float | None = None,
         clock: Callable[[], float] = time.perf_counter,
         spin_s: float = SPIN_S,
+        on_step: Callable[[VehicleNode, float], None] | None = None,
     ) -> None:
         """Run ``node`` on ``bus`` (not owned: the caller shuts it down) for ``duration_s``
-        node seconds (None: until :meth:`stop`); ``clock`` returns seconds."""
+        node seconds (None: until :meth:`stop`); ``clock`` returns seconds; ``on_step``
+        is called after each step with the node time at its end, s."""
+        self.on_step = on_step
         self.node = node
         self.bus = bus
         self.duration_s = duration_s
@@ -159,6 +164,12 @@ class NodeRuntime:
                     stats.received += 1
                     node.on_message(rx, t)
                 pending = node.step(t)
+                if self.on_step is not None:
+                    try:
+                        self.on_step(node, t + dt)
+                    except Exception:  # noqa: BLE001 - telemetry never stops the vehicle
+                        log.exception("on_step hook failed; disabled")
+                        self.on_step = None
                 stats.ticks += 1
                 k += 1
         finally:

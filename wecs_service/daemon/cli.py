@@ -5,6 +5,11 @@ Examples (see ``docs/service.md``)::
     wecs-service --interface socketcan --channel vcan0 --controller smc-so \\
         --scenario curve --autostart
     wecs-service --interface virtual --channel test --duration 2 --log-can run.blf
+    wecs-service --interface socketcan --channel can0 --zenoh-connect tcp/127.0.0.1:7447 \\
+        --allow-remote-control --remote-token-file /etc/wecs/token
+
+Telemetry (``docs/telemetry.md``) is on by default: a zenoh client of tcp/127.0.0.1:7447
+(the session is retried in the background while nobody listens; control never waits).
 
 Exit status: 0 after a clean stop (SIGINT/SIGTERM or ``--duration``), 2 for a bad argument
 or configuration (one line on stderr, nothing started), 1 if the bus cannot be opened or
@@ -25,10 +30,16 @@ from typing import Any, NoReturn
 import can
 
 from wecs_service.control.walking import CONTROLLERS
-from wecs_service.daemon.config import ConfigError, load_config
+from wecs_service.daemon.config import ConfigError, ServiceConfig, load_config
 from wecs_service.daemon.core import ServiceCore
 from wecs_service.daemon.runtime import ServiceRuntime
 from wecs_service.scenario import ScenarioError
+from wecs_service.telemetry.zconfig import (
+    ZenohConfigError,
+    add_zenoh_args,
+    make_config,
+    split_endpoints,
+)
 
 PROG = "wecs-service"
 log = logging.getLogger("wecs_service.daemon")
@@ -76,13 +87,27 @@ def build_parser() -> argparse.ArgumentParser:
                      help="run the control thread under SCHED_FIFO (Linux, root/CAP_SYS_NICE)")
     run.add_argument("--log-level", default="INFO",
                      choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="logging level")
+    tel = add_zenoh_args(p)
+    tel.add_argument("--no-telemetry", dest="telemetry", action="store_false", default=None,
+                     help="no zenoh at all: no telemetry, no remote commands (not even E-stop)")
+    tel.add_argument("--allow-remote-control", action="store_true", default=None,
+                     help="accept start/stop/reset/controller/scenario queries carrying the "
+                     "token (E-stop is always accepted)")
+    tel.add_argument("--remote-token-file", metavar="FILE",
+                     help="file whose first line is the remote-control token "
+                     "(default: $WECS_REMOTE_TOKEN)")
     return p
 
 
 def _cli_values(args: argparse.Namespace) -> dict[str, Any]:
     keys = ("interface", "channel", "bitrate", "controller", "scenario", "autostart",
-            "robot_id", "log_can", "rt_priority")
-    return {key: getattr(args, key) for key in keys}
+            "robot_id", "log_can", "rt_priority", "telemetry", "zenoh_config",
+            "allow_remote_control", "remote_token_file")
+    values = {key: getattr(args, key) for key in keys}
+    for key in ("zenoh_connect", "zenoh_listen"):
+        given = split_endpoints(getattr(args, key))
+        values[key] = ",".join(given) if given else None
+    return values
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -102,7 +127,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         config = load_config(_cli_values(args), config_file=args.config)
         core = ServiceCore(config)
-    except (ConfigError, ScenarioError, ValueError) as exc:
+        telemetry = _telemetry_setup(config)
+    except (ConfigError, ScenarioError, ZenohConfigError, ValueError) as exc:
         return fail(str(exc))
     writers: list[can.Listener] = []
     if config.log_can is not None:
@@ -118,12 +144,38 @@ def main(argv: Sequence[str] | None = None) -> int:
         return fail(f"cannot open CAN bus {config.bus_kwargs()}: {exc}", 1)
     with bus:
         runtime = ServiceRuntime(bus, core, log_writers=writers, rt_priority=config.rt_priority)
+        publisher = None
+        if telemetry is not None:
+            from wecs_service.telemetry.commands import wire_service
+
+            publisher, _ = wire_service(runtime, *telemetry)
+            publisher.start()
         previous = _install_signal_handlers(runtime)
         try:
             runtime.run(duration_s=args.duration)
         finally:
             _restore_signal_handlers(previous)
+            if publisher is not None:
+                publisher.stop()
     return 1 if runtime.error is not None else 0
+
+
+def _telemetry_setup(config: ServiceConfig) -> tuple[Any, Any] | None:
+    """(zenoh config, remote policy) from ``config``, or None with ``--no-telemetry``.
+
+    Raises ``ValueError`` subclasses (one line, never containing the token).
+    """
+    if not config.telemetry:
+        if config.allow_remote_control:
+            raise ConfigError("--allow-remote-control needs zenoh (drop --no-telemetry)")
+        return None
+    from wecs_service.telemetry.commands import RemotePolicy, load_token
+
+    token = load_token(config.remote_token_file) if config.allow_remote_control else None
+    policy = RemotePolicy(config.allow_remote_control, token)
+    conf = make_config(split_endpoints(config.zenoh_connect),
+                       split_endpoints(config.zenoh_listen), config.zenoh_config)
+    return conf, policy
 
 
 _Handler = Any

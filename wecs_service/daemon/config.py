@@ -79,6 +79,18 @@ class ServiceConfig:
     """A cycle starting later than this after its slot counts as late, s."""
     rt_priority: int | None = None
     """SCHED_FIFO priority 1..99 of the control thread (Linux, root/CAP_SYS_NICE); None: off."""
+    telemetry: bool = True
+    """Publish zenoh telemetry and serve the command queryables (docs/telemetry.md)."""
+    zenoh_connect: str | None = None
+    """Zenoh endpoints to connect to, comma-separated; None: tcp/127.0.0.1:7447."""
+    zenoh_listen: str | None = None
+    """Zenoh endpoints to listen on, comma-separated (makes this process the router)."""
+    zenoh_config: str | None = None
+    """Zenoh JSON5 config file (scouting is forced off whatever it says)."""
+    allow_remote_control: bool = False
+    """Accept start/stop/reset/controller/scenario over zenoh (with the token)."""
+    remote_token_file: str | None = None
+    """File holding the remote-control token; None: ``$WECS_REMOTE_TOKEN``."""
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -100,9 +112,13 @@ class ServiceConfig:
 FIELD_TYPES: Final[dict[str, type]] = {
     "interface": str, "channel": str, "bitrate": int, "controller": str, "scenario": str,
     "autostart": bool, "log_can": str, "robot_id": str, "rt_priority": int,
+    "telemetry": bool, "zenoh_connect": str, "zenoh_listen": str, "zenoh_config": str,
+    "allow_remote_control": bool, "remote_token_file": str,
 }
 """Type of each non-float field; every other field is a float (times and rates)."""
-OPTIONAL_FIELDS: Final = frozenset({"interface", "channel", "bitrate", "log_can", "rt_priority"})
+OPTIONAL_FIELDS: Final = frozenset({"interface", "channel", "bitrate", "log_can", "rt_priority",
+                                    "zenoh_connect", "zenoh_listen", "zenoh_config",
+                                    "remote_token_file"})
 FIELD_NAMES: Final = tuple(f.name for f in fields(ServiceConfig))
 
 
@@ -138,8 +154,14 @@ def check_field(name: str, value: Any) -> str | None:
         valid = sorted(can.VALID_INTERFACES)
         if value not in valid:
             return f"unknown python-can interface {value!r} (choose from {', '.join(valid)})"
-    if name in ("channel", "scenario", "robot_id", "log_can", "interface") and not value:
+    if name in ("channel", "scenario", "robot_id", "log_can", "interface", "zenoh_config",
+                "remote_token_file") and not value:
         return "must not be empty"
+    if name == "robot_id":
+        from wecs_service.telemetry.schema import valid_robot_id
+
+        if not valid_robot_id(value):
+            return f"{value!r} is not 1..64 of letters, digits, '_', '.', '-'"
     return None
 
 

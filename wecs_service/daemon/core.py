@@ -53,8 +53,8 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import asdict, dataclass
 from collections.abc import Callable
+from dataclasses import asdict, dataclass
 from typing import Any, Final, cast
 
 import can
@@ -485,7 +485,8 @@ class ServiceCore:
         now, out, running = (t or 0.0), self._output, self._state is ServiceState.RUNNING
         return {
             "t": t, "robot_id": self.config.robot_id, "state": self._state.name,
-            "controller": self.controller.name, "scenario": self.scenario.name, "faults": int(self.faults),
+            "controller": self.controller.name, "scenario": self.scenario.name,
+            "faults": int(self.faults),
             "fault_names": [f.name for f in Fault if f and f in self.faults],
             "output": {"mode": out.mode.name, "left": out.left, "right": out.right},
             "sensors": {name: dict(v[1]) for name, v in self._latest.items()},

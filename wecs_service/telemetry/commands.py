@@ -151,9 +151,16 @@ class CommandServer:
     def attach(self, session: zenoh.Session) -> None:
         """Declare the queryables on ``session`` (an ``on_session`` hook of the publisher)."""
         for command in COMMANDS:
-            key = schema.key(self.robot_id, f"cmd/{command}")
             self._queryables.append(session.declare_queryable(
-                key, lambda query, c=command, k=key: self._on_query(query, c, k)))
+                schema.key(self.robot_id, f"cmd/{command}"), self._callback(command)))
+
+    def _callback(self, command: str) -> Callable[[zenoh.Query], None]:
+        key = schema.key(self.robot_id, f"cmd/{command}")
+
+        def on_query(query: zenoh.Query) -> None:
+            self._on_query(query, command, key)
+
+        return on_query
 
     def _on_query(self, query: zenoh.Query, command: str, key: str) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any, Final, NamedTuple
 
 SCHEMA_VERSION: Final = 1
@@ -140,7 +140,7 @@ def finite_or_none(value: float) -> float | None:
     return value if math.isfinite(value) else None
 
 
-def columns(rows: list[tuple[Any, ...]], names: tuple[str, ...]) -> dict[str, list[Any]]:
+def columns(rows: Sequence[tuple[Any, ...]], names: tuple[str, ...]) -> dict[str, list[Any]]:
     """Columnar ``{name: [values...]}`` of ``rows``; non-finite floats become None."""
     cols: dict[str, list[Any]] = {}
     for name, values in zip(names, zip(*rows, strict=True) if rows else [()] * len(names),

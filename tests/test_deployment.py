@@ -1,0 +1,52 @@
+"""The deployment examples in deploy/ load with the code that will read them on a robot.
+
+Nothing here opens a socket: the zenoh files are parsed by zenoh's own config loader
+(which rejects unknown or ill-typed keys), the service settings by the service's config
+loader, the path by the scenario loader, and the systemd unit by a strict INI parser.
+"""
+
+from __future__ import annotations
+
+import configparser
+import pathlib
+
+import zenoh
+
+from wecs_service.daemon.config import load_config
+from wecs_service.scenario import load_scenario
+
+DEPLOY = pathlib.Path(__file__).resolve().parent.parent / "deploy"
+
+
+def test_zenoh_router_and_robot_configs_load() -> None:
+    for name in ("zenoh-router.json5", "zenoh-robot.json5"):
+        conf = zenoh.Config.from_file(str(DEPLOY / name))
+        assert conf.get_json("scouting/multicast/enabled") == "false"
+        assert conf.get_json("transport/link/protocols") == '["tls"]'
+        assert conf.get_json("transport/link/tls/enable_mtls") == "true"
+    router = zenoh.Config.from_file(str(DEPLOY / "zenoh-router.json5"))
+    assert router.get_json("access_control/enabled") == "true"
+    assert router.get_json("access_control/default_permission") == '"deny"'
+
+
+def test_service_settings_and_path_load(tmp_path: pathlib.Path) -> None:
+    path = load_scenario(DEPLOY / "path.toml")
+    assert path.reference.kind == "waypoints"
+    text = (DEPLOY / "service.toml").read_text().replace(
+        "/etc/wecs/path.toml", str(DEPLOY / "path.toml"))
+    settings = tmp_path / "service.toml"
+    settings.write_text(text)
+    cfg = load_config(env={}, config_file=settings)
+    assert (cfg.interface, cfg.channel, cfg.bitrate) == ("socketcan", "can0", 1_000_000)
+    assert cfg.controller == "smc-so" and cfg.speed_timeout_s == 0.02
+
+
+def test_systemd_unit_restarts_and_stops_cleanly() -> None:
+    unit = configparser.ConfigParser(strict=True, interpolation=None)
+    unit.optionxform = str  # type: ignore[assignment,method-assign]
+    unit.read(DEPLOY / "wecs-service.service")
+    service = unit["Service"]
+    assert service["Restart"] == "on-failure"
+    assert service["KillSignal"] == "SIGTERM"
+    assert service["ExecStart"].startswith("/opt/wecs/.venv/bin/wecs-service ")
+    assert unit["Install"]["WantedBy"] == "multi-user.target"
