@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: demo test lint setup
+.PHONY: demo test lint setup browser
 
 setup: $(STAMP)
 
@@ -22,6 +22,11 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy wecs_service vehicle_sim wecs_experiments dashboard
 
+# Debian's chromium for the browser test (tests/test_browser.py); Playwright never downloads
+# a browser of its own.
+browser:
+	command -v chromium || (apt-get update && apt-get install -y chromium)
+
 # The whole test suite (what CI runs through .ci/run).
-test: lint
+test: lint browser
 	$(BIN)/pytest

@@ -43,8 +43,11 @@ from wecs_service.scenario import builtin_scenarios
 
 log = logging.getLogger(__name__)
 
-RATE_HZ: Final = 12.0
-"""GUI update rate, Hz (plots, scene, panels)."""
+RATE_HZ: Final = 10.0
+"""GUI update rate, Hz (plots, panels)."""
+SCENE_RATE_HZ: Final = 5.0
+"""3D scene update rate, Hz (robot poses, paths, camera follow). Each update makes every
+browser render a frame: kept lower than the plots' rate for browsers without a GPU."""
 PEER_CHECK_PERIOD_S: Final = 1.0
 """How often the zenoh connection is checked, s."""
 
@@ -70,6 +73,7 @@ class Dashboard:
         host: str = "127.0.0.1",
         port: int = 8080,
         rate_hz: float = RATE_HZ,
+        scene_rate_hz: float = SCENE_RATE_HZ,
         window_s: float = WINDOW_S,
         max_points: int = MAX_POINTS,
         stale_after_s: float = STALE_AFTER_S,
@@ -91,6 +95,8 @@ class Dashboard:
         self.model = model
         self.commander = commander
         self.rate_hz = rate_hz
+        self.scene_period_s = 1.0 / scene_rate_hz
+        self._next_scene = 0.0
         self.window_s = window_s
         self.max_points = max_points
         self.stale_after_s = stale_after_s
@@ -180,7 +186,8 @@ class Dashboard:
             except Exception:  # noqa: BLE001 - keep the page alive; log and go on
                 log.exception("dashboard update failed")
             self.tick_time_s = time.monotonic() - started
-            next_tick = max(next_tick + period, time.monotonic())
+            # never more than a third of the time (of the GIL the 1 kHz threads need too)
+            next_tick = max(next_tick + period, time.monotonic() + 2.0 * self.tick_time_s)
             self._stop.wait(max(0.0, next_tick - time.monotonic()))
 
     def _banner(self, robot_ids: list[str], views: dict[str, RobotView],
@@ -220,22 +227,31 @@ class Dashboard:
                     continue
                 if robot_id in wanted:
                     views[robot_id] = build_view(robot, now, window_s=self.window_s,
-                                                 max_points=self.max_points,
                                                  stale_after_s=self.stale_after_s)
-                scene_data[robot_id] = (robot.pose(), robot.path.points(), robot.path.version,
-                                        robot.trail.points(), robot.trail.version)
+                if now >= self._next_scene:
+                    scene_data[robot_id] = (robot.pose(), robot.path.points(),
+                                            robot.path.version, robot.trail.points(),
+                                            robot.trail.version)
+        for robot_view in views.values():  # decimation outside the lock
+            robot_view.finish(self.max_points)
+        scene_due = now >= self._next_scene
+        if scene_due:
+            self._next_scene = max(self._next_scene + self.scene_period_s, now)
         for robot_id, (pose, path, path_v, trail, trail_v) in scene_data.items():
+            if not scene_due:
+                break
             scene = self._scenes.get(robot_id)
             if scene is None:
                 scene = self._scenes[robot_id] = RobotScene(self.server.scene, robot_id)
             xyh = (0.0, 0.0, 0.0) if pose is None else pose[:3]
             scene.set_pose(*xyh)
-            scene.set_path(path, path_v, xyh)
-            scene.set_trail(trail, trail_v)
+            scene.set_path(path, path_v, xyh, now)
+            scene.set_trail(trail, trail_v, now)
         for panel in panels:
             try:
                 view = views.get(panel.selected) if panel.selected else None
-                panel.show(view, banner_html(self._banner(robot_ids, views, panel.selected)))
+                panel.show(view, banner_html(self._banner(robot_ids, views, panel.selected)),
+                           follow=scene_due)
             except Exception:  # noqa: BLE001 - a closing page must not stop the others
                 log.debug("panel update failed", exc_info=True)
         self.ticks += 1

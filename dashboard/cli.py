@@ -8,18 +8,21 @@ Examples (see ``docs/dashboard.md``)::
     wecs-dashboard --host 0.0.0.0                    # other machines: warned, use with care
 
 The page binds to ``127.0.0.1`` unless ``--host`` says otherwise. zenoh scouting is always
-off; endpoints are explicit (:mod:`wecs_service.telemetry.zconfig`). Exit status: 0 on
-SIGINT/SIGTERM or the end of ``--duration``, 2 for a bad argument, 1 if zenoh cannot be
-opened.
+off; endpoints are explicit (:mod:`wecs_service.telemetry.zconfig`). The page is served
+even while zenoh cannot be opened (its router is not up yet): it shows "zenoh unreachable"
+and the session is retried every 2 s. Exit status: 0 on SIGINT/SIGTERM or the end of
+``--duration``, 2 for a bad argument or zenoh setting.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
+import warnings
 from collections.abc import Sequence
 from types import FrameType
 from typing import NoReturn
@@ -55,6 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_zenoh_args(p)
     p.add_argument("--duration", type=float, metavar="S",
                    help="stop after S seconds (default: until SIGINT/SIGTERM)")
+    p.add_argument("--exit-with-parent", action="store_true",
+                   help="stop when the parent process exits (used by wecs-demo)")
     p.add_argument("--log-level", default="INFO",
                    choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="default: INFO")
     return p
@@ -70,8 +75,8 @@ def add_web_args(parser: argparse.ArgumentParser) -> None:
                      help="HTTP port (default 8080; the next free one if taken)")
     web.add_argument("--window", type=float, default=30.0, metavar="S",
                      help="plot window, s (default 30)")
-    web.add_argument("--max-points", type=int, default=1000, metavar="N",
-                     help="points per plot at most (default 1000)")
+    web.add_argument("--max-points", type=int, default=600, metavar="N",
+                     help="points per plot at most (default 600)")
 
 
 def install_stop_signals(stop: threading.Event) -> dict[int, object]:
@@ -82,6 +87,19 @@ def install_stop_signals(stop: threading.Event) -> dict[int, object]:
         stop.set()
 
     return {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+
+
+def watch_parent(stop: threading.Event, period_s: float = 1.0) -> None:
+    """Set ``stop`` once the parent process is gone (this process was re-parented)."""
+    parent = os.getppid()
+
+    def run() -> None:
+        while not stop.wait(period_s):
+            if os.getppid() != parent:
+                log.info("parent %d exited: stopping", parent)
+                stop.set()
+
+    threading.Thread(target=run, name="wecs-dashboard-parent", daemon=True).start()
 
 
 class ZenohLink:
@@ -154,6 +172,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not is_loopback(args.host):
         print(f"{PROG}: WARNING: serving on {args.host}, reachable from other machines",
               file=sys.stderr)
+    warnings.filterwarnings("ignore", message="Queued a GuiUpdateMessage on a closed")
     stop = threading.Event()
     previous = install_stop_signals(stop)
     try:
@@ -163,6 +182,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         link = ZenohLink(conf, model, app)
         app.peers = link.peers
         link.start()
+        if args.exit_with_parent:
+            watch_parent(stop)
         with app:
             print(f"{PROG}: {app.url}  ({describe(conf)})", flush=True)
             stop.wait(args.duration)

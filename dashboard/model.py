@@ -6,13 +6,18 @@ from the zenoh callbacks) and read by the GUI thread (``robot(id)``, ``robot_ids
 lock; writers only append to bounded buffers, so a zenoh callback never waits long.
 
 Memory is bounded over hours: every series lives in a fixed-size numpy ring buffer
-(:class:`RingBuffer`), the trail and the reference path are thinned by distance and kept
-in ring buffers too, events in a bounded deque.
+(:class:`~dashboard.buffers.RingBuffer`), the trail and the reference path are thinned by
+distance and kept in ring buffers too, events in a bounded deque.
 
-Times: ``t`` in a telemetry message is the publisher's clock, s (state samples: the
-service's, sim truth: the simulator's; the two are compared on the same time axis). ``now``
-arguments are the dashboard's monotonic clock (:func:`time.monotonic`), s, used only for
-staleness.
+Times: ``t`` in a telemetry message is the publisher's clock, s: state samples carry the
+service's run time, sim truth the simulator's node time. The two clocks start at different
+instants and drift apart when the simulator skips wall time under load, so truth is put on
+the service's time axis through the ``wall_time`` (unix s) each batch carries: a
+:class:`ClockOffset` per stream estimates ``wall_time − t`` (the minimum over recent
+batches: publication latency only adds), and a truth sample at ``t`` is compared with the
+reference at ``t + offset_truth − offset_state``. Without ``wall_time`` the clocks are
+taken as one. ``now`` arguments are the dashboard's monotonic clock
+(:func:`time.monotonic`), s, used only for staleness.
 
 Running metrics (:class:`RunningMetrics`) use the definitions of
 :mod:`wecs_experiments.metrics` (DESIGN.md §6), evaluated online from the speed step (the
@@ -27,39 +32,31 @@ from __future__ import annotations
 import math
 import threading
 from collections import deque
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Final
 
 import numpy as np
-from numpy.typing import NDArray
 
+from dashboard.buffers import (
+    ClockOffset,
+    FloatArray,
+    PathBuffer,
+    RingBuffer,
+    rows_from_samples,
+)
 from wecs_experiments.metrics import SETTLING_BAND, SETTLING_WINDOW_S, _track_errors
+from wecs_service.telemetry.schema import STATE_COLUMNS, TRUTH_COLUMNS
 
-FloatArray = NDArray[np.float64]
+__all__ = ["STATE_COLUMNS", "TRUTH_COLUMNS", "FleetModel", "RobotModel", "RunningMetrics",
+           "is_stale", "parse_key"]
 
-STATE_COLUMNS: Final = (
-    "t", "omega_left", "omega_right", "omega_ref_left", "omega_ref_right", "heading",
-    "heading_ref", "u_left", "u_right", "s_left", "s_right", "s_heading", "f_hat_left",
-    "f_hat_right", "f_hat_heading", "neurons_left", "neurons_right", "neurons_heading",
-    "x_ref", "y_ref", "speed_ref",
-)
-"""Columns of ``wecs/<id>/telemetry/state`` samples (schema ``wecs.telemetry.state/1``)."""
-TRUTH_COLUMNS: Final = (
-    "t", "x", "y", "heading", "speed", "track_speed_left", "track_speed_right",
-    "disturbance_left", "disturbance_right",
-)
-"""Columns of ``wecs/<id>/sim/truth`` samples (schema ``wecs.sim.truth/1``)."""
 TOPICS: Final = ("telemetry/state", "status", "events", "sim/truth")
 """The topics under ``wecs/<robot_id>/`` the dashboard subscribes to."""
 STALE_AFTER_S: Final = 1.0
 """A robot's telemetry is stale when its last message is older than this, s."""
 SAMPLE_CAPACITY: Final = 65_536
 """Rows kept per series buffer (≥ 30 s at 1 kHz; ~11 min at 100 Hz)."""
-PATH_CAPACITY: Final = 8_192
-"""Points kept of the driven trail and of the reference path."""
-PATH_SPACING_M: Final = 0.02
-"""A trail/path point is added when it is this far from the previous one, m."""
 EVENT_CAPACITY: Final = 200
 """Events kept per robot."""
 
@@ -80,152 +77,6 @@ def parse_key(key: str) -> tuple[str, str] | None:
 def is_stale(last_rx: float | None, now: float, timeout_s: float = STALE_AFTER_S) -> bool:
     """True when nothing arrived (``last_rx`` None) or the last arrival is > ``timeout_s`` old."""
     return last_rx is None or now - last_rx > timeout_s
-
-
-class RingBuffer:
-    """A fixed-capacity table of float rows (named columns); the oldest rows are overwritten."""
-
-    def __init__(self, columns: Sequence[str], capacity: int) -> None:
-        """``columns``: names, the first one the time ``t`` (non-decreasing); ``capacity`` > 0."""
-        if capacity <= 0:
-            raise ValueError(f"capacity must be > 0, got {capacity!r}")
-        self.columns = tuple(columns)
-        self.capacity = capacity
-        self.index = {name: i for i, name in enumerate(self.columns)}
-        self._data = np.zeros((capacity, len(self.columns)))
-        self._head = 0  # next row to write
-        self._size = 0
-        self.total = 0
-        """Rows appended since creation (or :meth:`clear`), including overwritten ones."""
-
-    def __len__(self) -> int:
-        return self._size
-
-    def clear(self) -> None:
-        """Drop every row."""
-        self._head = self._size = self.total = 0
-
-    def extend(self, rows: FloatArray) -> None:
-        """Append ``rows`` (shape ``(n, len(columns))``), oldest first."""
-        rows = np.asarray(rows, dtype=float).reshape(-1, len(self.columns))
-        n = rows.shape[0]
-        self.total += n
-        if n >= self.capacity:
-            self._data[:] = rows[-self.capacity:]
-            self._head, self._size = 0, self.capacity
-            return
-        end = self._head + n
-        if end <= self.capacity:
-            self._data[self._head:end] = rows
-        else:
-            split = self.capacity - self._head
-            self._data[self._head:] = rows[:split]
-            self._data[:n - split] = rows[split:]
-        self._head = end % self.capacity
-        self._size = min(self.capacity, self._size + n)
-
-    def ordered(self) -> FloatArray:
-        """A copy of every row, oldest first, shape ``(len, len(columns))``."""
-        if self._size < self.capacity:
-            return self._data[:self._size].copy()
-        return np.concatenate((self._data[self._head:], self._data[:self._head]))
-
-    def last(self) -> FloatArray | None:
-        """The newest row (a copy), or None if empty."""
-        return None if self._size == 0 else self._data[(self._head - 1) % self.capacity].copy()
-
-    def since(self, t_min: float) -> FloatArray:
-        """The rows with ``t >= t_min``, oldest first (a copy)."""
-        data = self.ordered()
-        return data[np.searchsorted(data[:, 0], t_min, side="left"):]
-
-    def column(self, rows: FloatArray, name: str) -> FloatArray:
-        """Column ``name`` of ``rows`` (as returned by :meth:`ordered`/:meth:`since`)."""
-        return rows[:, self.index[name]]
-
-
-def rows_from_samples(samples: Mapping[str, Any], columns: Sequence[str]) -> FloatArray:
-    """The ``samples`` mapping of column → list as an ``(n, len(columns))`` array.
-
-    Missing columns are NaN; lists of different lengths are cut to the shortest ``t``-aligned
-    length. Raises ``ValueError`` if ``t`` is missing or a value is not numeric.
-    """
-    t = np.asarray(samples["t"], dtype=float).ravel()
-    n = t.shape[0]
-    out = np.full((n, len(columns)), np.nan)
-    for i, name in enumerate(columns):
-        if name in samples:
-            col = np.asarray(samples[name], dtype=float).ravel()
-            m = min(n, col.shape[0])
-            out[:m, i] = col[:m]
-    return out
-
-
-def decimate(rows: FloatArray, max_points: int) -> FloatArray:
-    """At most ``max_points`` rows of ``rows`` keeping each column's extremes (min/max).
-
-    The rows are cut into ``max_points // 2`` buckets of equal size (the oldest
-    ``len(rows) mod buckets`` rows are left out); each bucket gives two rows, at its first
-    and last time, holding each column's minimum and maximum in the order they occur, so
-    spikes and chattering stay visible. Column 0 (time) is not decimated this way. Up to
-    ``max_points`` rows are returned unchanged. NaN values propagate to their bucket.
-    """
-    n, n_cols = rows.shape
-    if n <= max_points or max_points < 2:
-        return rows
-    buckets = max_points // 2
-    size = n // buckets
-    blocks = rows[n - buckets * size:].reshape(buckets, size, n_cols)
-    out = np.empty((2 * buckets, n_cols))
-    out[0::2, 0] = blocks[:, 0, 0]
-    out[1::2, 0] = blocks[:, -1, 0]
-    values = blocks[:, :, 1:]
-    i_lo, i_hi = np.argmin(values, axis=1), np.argmax(values, axis=1)
-    lo = np.take_along_axis(values, i_lo[:, None, :], axis=1)[:, 0, :]
-    hi = np.take_along_axis(values, i_hi[:, None, :], axis=1)[:, 0, :]
-    lo_first = i_lo <= i_hi
-    out[0::2, 1:] = np.where(lo_first, lo, hi)
-    out[1::2, 1:] = np.where(lo_first, hi, lo)
-    return out
-
-
-class PathBuffer:
-    """A polyline thinned by distance (points closer than ``spacing_m`` are skipped)."""
-
-    def __init__(self, capacity: int = PATH_CAPACITY, spacing_m: float = PATH_SPACING_M) -> None:
-        """Keep at most ``capacity`` points spaced at least ``spacing_m`` m apart."""
-        self._ring = RingBuffer(("x", "y"), capacity)
-        self.spacing_m = spacing_m
-        self._last: tuple[float, float] | None = None
-        self.version = 0
-        """Incremented whenever a point is added or the path cleared (for redraws)."""
-
-    def __len__(self) -> int:
-        return len(self._ring)
-
-    def clear(self) -> None:
-        """Forget every point."""
-        self._ring.clear()
-        self._last = None
-        self.version += 1
-
-    def extend(self, xs: Iterable[float], ys: Iterable[float]) -> None:
-        """Add the points (x, y), m, that lie ``spacing_m`` from the last one kept."""
-        added = []
-        for x, y in zip(xs, ys, strict=False):
-            if not (math.isfinite(x) and math.isfinite(y)):
-                continue
-            if self._last is None or math.hypot(x - self._last[0],
-                                                y - self._last[1]) >= self.spacing_m:
-                self._last = (x, y)
-                added.append((x, y))
-        if added:
-            self._ring.extend(np.asarray(added))
-            self.version += 1
-
-    def points(self) -> FloatArray:
-        """The points, oldest first, shape ``(n, 2)``, m."""
-        return self._ring.ordered()
 
 
 @dataclass
@@ -359,26 +210,40 @@ class RobotModel:
         """Messages that could not be decoded."""
         self.runs = 0
         """Times the robot entered RUNNING (each one resets metrics, trail and path)."""
+        self.state_clock = ClockOffset()
+        self.truth_clock = ClockOffset()
         self._metrics_t = -math.inf  # truth samples up to this time are in the metrics
 
     # -- writers (zenoh callbacks, under the lock) -------------------------------------
 
-    def add_state(self, samples: Mapping[str, Any]) -> None:
+    def add_state(self, samples: Mapping[str, Any], wall_time: Any = None) -> None:
         """Append a ``telemetry/state`` batch (a time going backwards clears the buffer)."""
         rows = rows_from_samples(samples, STATE_COLUMNS)
-        self._append(self.state, rows)
+        if self._append(self.state, rows):
+            self.state_clock.reset()
+        if rows.shape[0]:
+            self.state_clock.add(wall_time, float(rows[-1, 0]))
         self.path.extend(rows[:, STATE_COLUMNS.index("x_ref")],
                          rows[:, STATE_COLUMNS.index("y_ref")])
 
-    def add_truth(self, samples: Mapping[str, Any]) -> None:
+    def add_truth(self, samples: Mapping[str, Any], wall_time: Any = None) -> None:
         """Append a ``sim/truth`` batch (a time going backwards clears the buffer)."""
         rows = rows_from_samples(samples, TRUTH_COLUMNS)
         if self._append(self.truth, rows):
+            self.truth_clock.reset()
             self._metrics_t = -math.inf
+        if rows.shape[0]:
+            self.truth_clock.add(wall_time, float(rows[-1, 0]))
         self.trail.extend(rows[:, 1], rows[:, 2])
 
     def _append(self, ring: RingBuffer, rows: FloatArray) -> bool:
-        """Append rows; True if time went backwards and the buffer was cleared first."""
+        """Append rows; True if time went backwards and the buffer was cleared first.
+
+        Rows without a finite time are dropped; the rows of one batch are taken in order.
+        """
+        rows = rows[np.isfinite(rows[:, 0])]
+        if rows.shape[0] > 1 and np.any(np.diff(rows[:, 0]) < 0):
+            rows = rows[np.argsort(rows[:, 0], kind="stable")]
         if rows.shape[0] == 0:
             return False
         last = ring.last()
@@ -421,19 +286,28 @@ class RobotModel:
         """True if sim truth samples are present."""
         return len(self.truth) > 0
 
-    def reference_at(self, t: FloatArray) -> dict[str, FloatArray]:
-        """``x_ref``, ``y_ref``, ``heading_ref``, ``speed_ref`` interpolated at times ``t``.
+    def truth_shift(self) -> float:
+        """Add this to a truth time to put it on the state (service) time axis, s."""
+        a, b = self.truth_clock.value, self.state_clock.value
+        return 0.0 if a is None or b is None else a - b
 
-        NaN outside the span of the state buffer (no extrapolation).
+    def reference_at(self, t: FloatArray) -> dict[str, FloatArray]:
+        """``x_ref``, ``y_ref``, ``heading_ref``, ``speed_ref`` at state times ``t``, s.
+
+        Interpolated; NaN outside the span of the state buffer (no extrapolation).
         """
-        rows = self.state.ordered()
+        names = ("x_ref", "y_ref", "heading_ref", "speed_ref")
+        if t.shape[0] == 0:
+            return {name: np.zeros(0) for name in names}
+        margin = 0.5  # s: the state rows just around the requested times
+        rows = self.state.since(float(np.min(t)) - margin, float(np.max(t)) + margin,
+                                ("t", *names))
         out = {}
-        for name in ("x_ref", "y_ref", "heading_ref", "speed_ref"):
+        for i, name in enumerate(names, start=1):
             if rows.shape[0] < 2:
                 out[name] = np.full(t.shape, np.nan)
-                continue
-            ts, vs = rows[:, 0], rows[:, STATE_COLUMNS.index(name)]
-            out[name] = np.interp(t, ts, vs, left=np.nan, right=np.nan)
+            else:
+                out[name] = np.interp(t, rows[:, 0], rows[:, i], left=np.nan, right=np.nan)
         return out
 
     def update_metrics(self) -> None:
@@ -441,11 +315,12 @@ class RobotModel:
         last_ref = self.state.last()
         if last_ref is None:
             return
+        shift = self.truth_shift()
         rows = self.truth.since(self._metrics_t)
-        rows = rows[(rows[:, 0] > self._metrics_t) & (rows[:, 0] <= last_ref[0])]
+        rows = rows[(rows[:, 0] > self._metrics_t) & (rows[:, 0] + shift <= last_ref[0])]
         if rows.shape[0] == 0:
             return
-        ref = self.reference_at(rows[:, 0])
+        ref = self.reference_at(rows[:, 0] + shift)
         covered = np.isfinite(ref["x_ref"])
         rows = rows[covered]
         if rows.shape[0] == 0:
@@ -501,9 +376,9 @@ class FleetModel:
             robot.last_rx[topic] = now
             try:
                 if topic == "telemetry/state":
-                    robot.add_state(message["samples"])
+                    robot.add_state(message["samples"], message.get("wall_time"))
                 elif topic == "sim/truth":
-                    robot.add_truth(message["samples"])
+                    robot.add_truth(message["samples"], message.get("wall_time"))
                 elif topic == "status":
                     robot.set_status(message)
                 else:

@@ -14,14 +14,13 @@ The panel never reads the model: :meth:`ClientPanel.show` is handed a
 from __future__ import annotations
 
 import logging
-import threading
 from collections.abc import Callable, Sequence
 from typing import Any, Final, cast
 
 import numpy as np
 import viser
 
-from dashboard.views import NO_ROBOT, PLOTS, RobotView, banner_html
+from dashboard.views import NO_ROBOT, PLOTS, RobotView, banner_html, placeholder
 from dashboard.zenoh_io import CommandResult
 
 log = logging.getLogger(__name__)
@@ -36,9 +35,12 @@ def _style(estop_uuid: str, token_uuid: str) -> str:
     """CSS: a big sticky E-stop; the token input masked like a password field."""
     return (
         "<style>"
-        f"div:has(> #{estop_uuid}) {{ position: sticky; top: 0; z-index: 50; "
+        # sticky needs every ancestor up to the panel's scroll area to not clip-scroll:
+        # `overflow: clip` clips like `hidden` without being a scroll container
+        f'div:has(> div > div > div > [id="{estop_uuid}"]) {{ overflow: clip !important; }}'
+        f'div:has(> [id="{estop_uuid}"]) {{ position: sticky; top: 0; z-index: 50; '
         "background: var(--mantine-color-body); padding-top: 0.4em; }"
-        f"#{estop_uuid} {{ height: 3.4rem; font-size: 1.3rem; font-weight: 800; "
+        f'[id="{estop_uuid}"] {{ height: 3.4rem !important; font-size: 1.3rem; font-weight: 800; '
         "letter-spacing: 0.04em; }"
         f'div:has(> div > p > label[for="{token_uuid}"]) input, '
         f'div:has(> div > div > label[for="{token_uuid}"]) input '
@@ -59,7 +61,7 @@ class ClientPanel:
         self._robot_ids: tuple[str, ...] = ()
         self._shown: dict[str, Any] = {}
         self._camera_ready = False
-        self._busy = threading.Lock()
+        self._synced: str | None = None  # robot whose controller/scenario the dropdowns show
         gui = client.gui
         self.style = gui.add_html("")
         self.estop = gui.add_button("EMERGENCY STOP", color="red",
@@ -93,7 +95,7 @@ class ClientPanel:
         with self.plot_panel.add_tab("Live plots", viser.Icon.CHART_LINE):
             self.samples_html = gui.add_html("")
             for spec in PLOTS:
-                empty = tuple(np.zeros(0) for _ in spec.series)
+                empty = tuple(np.ascontiguousarray(c) for c in placeholder(len(spec.series)).T)
                 self.plots[spec.key] = gui.add_uplot(
                     empty, cast(Any, spec.series), title=spec.title, scales=spec.scales,
                     axes=cast(Any, spec.axes),
@@ -164,11 +166,19 @@ class ClientPanel:
             self._camera_ready = False
         cast(Any, self.robot).value = self.selected or NO_ROBOT
 
-    def show(self, view: RobotView | None, banner: str) -> None:
-        """Show ``view`` (the selected robot's) and the ``banner`` HTML ("" hides it)."""
+    def show(self, view: RobotView | None, banner: str, *, follow: bool = True) -> None:
+        """Show ``view`` (the selected robot's) and the ``banner`` HTML ("" hides it);
+        with ``follow``, also move the camera after the robot (if the box is ticked)."""
         self._set("banner", self.banner, banner)
         if view is None:
             return
+        if self._synced != view.robot_id and view.controller and view.scenario:
+            # show the robot's current controller and scenario once (then the user's choice)
+            self._synced = view.robot_id
+            if view.controller in self.controller.options:
+                cast(Any, self.controller).value = view.controller
+            if view.scenario in self.scenario.options:
+                cast(Any, self.scenario).value = view.scenario
         self._set("state", self.state_html, view.state_html)
         self._set("pose", self.pose_html, view.pose_html)
         self._set("metrics", self.metrics_html, view.metrics_html)
@@ -180,7 +190,7 @@ class ClientPanel:
             self._shown["plot_version"] = view.plot_version
             for key, data in view.plots.items():
                 self.plots[key].data = data
-        if view.pose is not None and self.follow.value:
+        if follow and view.pose is not None and self.follow.value:
             self._follow(view.pose)
 
     def _set(self, key: str, handle: viser.GuiHtmlHandle, content: str) -> None:

@@ -24,7 +24,7 @@ import numpy as np
 import viser
 from numpy.typing import NDArray
 
-from dashboard.model import FloatArray
+from dashboard.buffers import PATH_SPACING_M, FloatArray
 
 ROADWAY_WIDTH_M: Final = 4.0
 """Width of the roadway between the walls, m."""
@@ -34,6 +34,10 @@ LOOKAHEAD_M: Final = 6.0
 """The roadway is drawn this far ahead of the reference (along its heading), m."""
 BEHIND_M: Final = 4.0
 """... and this far behind the start of the path, m."""
+REDRAW_PERIOD_S: Final = 1.0
+"""The reference path and the trail are sent again at most this often, s."""
+ROAD_REBUILD_M: Final = 1.0
+"""The roadway mesh is rebuilt when the path has grown by this much, m."""
 WALL_SPACING_M: Final = 0.25
 """Wall vertices are at least this far apart along the path, m."""
 TRACK_GAUGE_M: Final = 1.6
@@ -72,17 +76,13 @@ def polyline_segments(points: FloatArray, z: float) -> NDArray[np.float32]:
 
 
 def thin(points: FloatArray, spacing: float) -> FloatArray:
-    """``points`` keeping only those at least ``spacing`` from the previous kept one."""
+    """``points`` resampled along their arc length every ``spacing`` (first and last kept)."""
     if points.shape[0] < 3:
         return points
-    keep = [0]
-    last = points[0]
-    for i in range(1, points.shape[0] - 1):
-        if float(np.hypot(*(points[i] - last))) >= spacing:
-            keep.append(i)
-            last = points[i]
-    keep.append(points.shape[0] - 1)
-    return points[keep]
+    arc = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(points, axis=0).T))))
+    idx = np.unique(np.searchsorted(arc, np.arange(0.0, arc[-1], spacing)))
+    idx = np.unique(np.append(idx[idx < points.shape[0]], points.shape[0] - 1))
+    return points[idx]
 
 
 def roadway_centreline(path: FloatArray, pose: tuple[float, float, float]) -> FloatArray:
@@ -120,26 +120,37 @@ def roadway_mesh(centre: FloatArray) -> tuple[NDArray[Any], ...]:
         verts.append(np.column_stack((side, np.zeros(n))))
         verts.append(np.column_stack((side, np.full(n, WALL_HEIGHT_M))))
     wall_v = np.vstack(verts)
+    i = np.arange(n - 1)
     faces = []
     for w in range(2):
         base, top = 2 * w * n, (2 * w + 1) * n
-        for i in range(n - 1):
-            faces.append((base + i, base + i + 1, top + i + 1))
-            faces.append((base + i, top + i + 1, top + i))
+        faces.append(np.column_stack((base + i, base + i + 1, top + i + 1)))
+        faces.append(np.column_stack((base + i, top + i + 1, top + i)))
     floor_v = np.vstack((np.column_stack((left, np.full(n, 0.005))),
                          np.column_stack((right, np.full(n, 0.005)))))
-    floor_f = [(i, n + i, n + i + 1) for i in range(n - 1)]
-    floor_f += [(i, n + i + 1, i + 1) for i in range(n - 1)]
-    return (wall_v.astype(np.float32), np.asarray(faces, dtype=np.uint32),
+    floor_f = np.vstack((np.column_stack((i, n + i, n + i + 1)),
+                         np.column_stack((i, n + i + 1, i + 1))))
+    return (wall_v.astype(np.float32), np.vstack(faces).astype(np.uint32),
             floor_v.astype(np.float32), np.asarray(floor_f, dtype=np.uint32))
 
 
 def add_floor(scene: viser.SceneApi) -> None:
-    """The floor grid (0.5 m cells, 5 m sections) and the lights' up direction."""
+    """Up direction, cheap lighting (no shadows, no environment map) and the floor grid.
+
+    Shadows and image-based lighting multiply the cost of every frame; in a browser
+    without a GPU (software WebGL) they would take the page down to a few frames per
+    second, so the scene uses one hemisphere and one directional light without shadows.
+    """
     scene.set_up_direction("+z")
-    scene.add_grid("/floor", width=400.0, height=400.0, plane="xy", cell_size=0.5,
-                   section_size=5.0, infinite_grid=True, fade_distance=80.0,
-                   cell_color=(180, 180, 180), section_color=(120, 120, 120))
+    scene.configure_default_lights(enabled=False, cast_shadow=False)
+    scene.configure_environment_map(None)
+    scene.add_light_hemisphere("/lights/sky", sky_color=(255, 255, 255),
+                               ground_color=(90, 90, 100), intensity=2.0)
+    scene.add_light_directional("/lights/sun", color=(255, 255, 255), intensity=1.5,
+                                cast_shadow=False, position=(-20.0, -30.0, 40.0))
+    scene.add_grid("/floor", width=120.0, height=120.0, plane="xy", cell_size=0.5,
+                   section_size=5.0, infinite_grid=False, shadow_opacity=0.0,
+                   cell_color=(190, 190, 190), section_color=(110, 110, 110))
 
 
 class RobotScene:
@@ -158,22 +169,25 @@ class RobotScene:
         h = TRACK_HEIGHT_M
         for side, y in (("left", TRACK_GAUGE_M / 2), ("right", -TRACK_GAUGE_M / 2)):
             scene.add_box(f"{self.root}/track_{side}", color=TRACK_COLOR,
-                          dimensions=(TRACK_LENGTH_M, TRACK_WIDTH_M, h), position=(0, y, h / 2))
+                          dimensions=(TRACK_LENGTH_M, TRACK_WIDTH_M, h), position=(0, y, h / 2),
+                          cast_shadow=False, receive_shadow=False)
         bl, bw, bh = BODY_DIMS_M
         scene.add_box(f"{self.root}/body", color=BODY_COLOR, dimensions=BODY_DIMS_M,
-                      position=(-0.1, 0.0, h + bh / 2 - 0.1))
+                      position=(-0.1, 0.0, h + bh / 2 - 0.1), cast_shadow=False,
+                      receive_shadow=False)
         mx, my, mz = MAST_DIMS_M
         scene.add_box(f"{self.root}/mast", color=(200, 60, 40), dimensions=MAST_DIMS_M,
-                      position=(bl / 2 - mx, 0.0, h + bh - 0.1 + mz / 2))
+                      position=(bl / 2 - mx, 0.0, h + bh - 0.1 + mz / 2), cast_shadow=False,
+                      receive_shadow=False)
         top = h + bh + 0.05
         scene.add_arrows(f"{self.root}/heading", points=np.array([[[0, 0, top], [2.6, 0, top]]]),
                          colors=(220, 30, 30), shaft_radius=0.05, head_radius=0.14,
                          head_length=0.35)
         self.label = scene.add_label(f"{self.root}/label", robot_id,
                                      position=(0.0, 0.0, top + 2.4))
-        self._path_version = -1
-        self._trail_version = -1
-        self._road_key: tuple[int, int] | None = None
+        self._path_version = self._trail_version = -1
+        self._path_count = self._trail_count = self._road_count = -1
+        self._path_drawn = self._trail_drawn = -math.inf
         self._path_handle: viser.LineSegmentsHandle | None = None
         self._trail_handle: viser.LineSegmentsHandle | None = None
 
@@ -185,29 +199,40 @@ class RobotScene:
         self.frame.wxyz = heading_wxyz(heading)
 
     def set_path(self, points: FloatArray, version: int,
-                 pose: tuple[float, float, float]) -> None:
-        """Redraw the reference path and the roadway if ``version`` changed."""
+                 pose: tuple[float, float, float], now: float) -> None:
+        """Redraw the reference path (at most every :data:`REDRAW_PERIOD_S`, or at once
+        when it was cleared) and the roadway (when the path grew by :data:`ROAD_REBUILD_M`
+        or was cleared). ``now``: monotonic time, s."""
+        n = points.shape[0]
         if version == self._path_version:
             return
-        self._path_version = version
+        cleared = n < self._path_count
+        if not cleared and now - self._path_drawn < REDRAW_PERIOD_S:
+            return
+        self._path_version, self._path_count, self._path_drawn = version, n, now
         self._path_handle = self._polyline(self._path_name, self._path_handle, points,
                                            PATH_COLOR, 0.02, 0.03)
-        key = (version // 25, points.shape[0] // 25) if points.shape[0] else (-1, -1)
-        if key != self._road_key or points.shape[0] < 2:
-            self._road_key = key
+        grown = (n - self._road_count) * PATH_SPACING_M >= ROAD_REBUILD_M
+        if cleared or grown or self._road_count < 0 or n < 2:
+            self._road_count = n
             wall_v, wall_f, floor_v, floor_f = roadway_mesh(roadway_centreline(points, pose))
             self.scene.add_mesh_simple(f"{self._road_name}/walls", wall_v, wall_f,
                                        color=WALL_COLOR, opacity=0.45, side="double",
-                                       flat_shading=True, cast_shadow=False)
+                                       flat_shading=True, cast_shadow=False,
+                                       receive_shadow=False)
             self.scene.add_mesh_simple(f"{self._road_name}/floor", floor_v, floor_f,
                                        color=FLOOR_COLOR, opacity=0.35, side="double",
-                                       cast_shadow=False, receive_shadow=0.3)
+                                       cast_shadow=False, receive_shadow=False)
 
-    def set_trail(self, points: FloatArray, version: int) -> None:
-        """Redraw the driven trail if ``version`` changed."""
+    def set_trail(self, points: FloatArray, version: int, now: float) -> None:
+        """Redraw the driven trail (at most every :data:`REDRAW_PERIOD_S`, or at once when
+        it was cleared). ``now``: monotonic time, s."""
+        n = points.shape[0]
         if version == self._trail_version:
             return
-        self._trail_version = version
+        if n >= self._trail_count and now - self._trail_drawn < REDRAW_PERIOD_S:
+            return
+        self._trail_version, self._trail_count, self._trail_drawn = version, n, now
         self._trail_handle = self._polyline(self._trail_name, self._trail_handle, points,
                                             TRAIL_COLOR, 0.04, 0.05)
 

@@ -19,7 +19,8 @@ from typing import Any, Final
 
 import numpy as np
 
-from dashboard.model import FloatArray, RobotModel, decimate
+from dashboard.buffers import FloatArray, decimate
+from dashboard.model import RobotModel
 from wecs_experiments.metrics import _track_errors
 
 NO_ROBOT: Final = "(waiting for robots)"
@@ -28,7 +29,7 @@ STATE_COLOURS: Final = {"RUNNING": "#2f9e44", "READY": "#1c7ed6", "FAULT": "#e03
 """Badge colour per service state (others grey)."""
 WINDOW_S: Final = 30.0
 """Rolling plot window, s."""
-MAX_POINTS: Final = 1000
+MAX_POINTS: Final = 600
 """Points per plot at most, after decimation."""
 
 
@@ -39,7 +40,7 @@ class PlotSpec:
     key: str
     title: str
     series: tuple[dict[str, Any], ...]
-    scales: dict[str, Any] | None = None
+    scales: dict[str, Any] | None = field(default_factory=lambda: {"x": {"time": False}})
     axes: tuple[dict[str, Any], ...] | None = None
 
 
@@ -85,7 +86,25 @@ class RobotView:
     samples_html: str
     events_md: str
     plot_version: tuple[int, int]
+    controller: str = ""
+    scenario: str = ""
     plots: dict[str, tuple[FloatArray, ...]] = field(default_factory=dict)
+    """Chart data per plot key: x then one array per series (after :meth:`finish`)."""
+    tables: dict[str, FloatArray] = field(default_factory=dict, repr=False)
+    """The raw windows (rows: t, series...) copied under the lock, before decimation."""
+    t_end: float = 0.0
+    window_s: float = WINDOW_S
+
+    def finish(self, max_points: int = MAX_POINTS) -> RobotView:
+        """Decimate :attr:`tables` into :attr:`plots` (outside the fleet lock)."""
+        for key, table in self.tables.items():
+            table = decimate(_hold_gaps(table[np.isfinite(table[:, 0])]), max_points)
+            if table.shape[0] < 2 or not table[-1, 0] > table[0, 0]:
+                table = placeholder(table.shape[1], self.t_end, self.window_s)
+            self.plots[key] = tuple(np.ascontiguousarray(table[:, i])
+                                    for i in range(table.shape[1]))
+        self.tables = {}
+        return self
 
 
 def banner_html(text: str) -> str:
@@ -171,8 +190,12 @@ def _events_md(robot: RobotModel) -> str:
 
 
 def build_view(robot: RobotModel, now: float, *, window_s: float = WINDOW_S,
-               max_points: int = MAX_POINTS, stale_after_s: float = 1.0) -> RobotView:
-    """The view of ``robot`` at monotonic time ``now`` s (call under the fleet lock)."""
+               stale_after_s: float = 1.0) -> RobotView:
+    """The view of ``robot`` at monotonic time ``now`` s (call under the fleet lock).
+
+    Only copies and cheap arithmetic happen here; call :meth:`RobotView.finish` after
+    releasing the lock to get the decimated :attr:`RobotView.plots`.
+    """
     last = max(robot.last_rx.values(), default=None)
     age = math.inf if last is None else now - last
     stale = age > stale_after_s
@@ -188,51 +211,78 @@ def build_view(robot: RobotModel, now: float, *, window_s: float = WINDOW_S,
                       f"</span> · window {window_s:g} s</div>"),
         events_md=_events_md(robot),
         plot_version=(robot.state.total, robot.truth.total),
+        controller=str(robot.status.get("controller") or ""),
+        scenario=str(robot.status.get("scenario") or ""),
     )
-    view.plots = _plots(robot, window_s, max_points)
+    view.t_end, view.tables = _plot_tables(robot, window_s)
+    view.window_s = window_s
     return view
 
 
-def _plots(robot: RobotModel, window_s: float,
-           max_points: int) -> dict[str, tuple[FloatArray, ...]]:
+def placeholder(n_cols: int, t_end: float = 0.0, window_s: float = WINDOW_S) -> FloatArray:
+    """Two rows of zeros spanning the window: what a chart shows when it has no data.
+
+    A uPlot chart of viser must never get empty data or a zero time span: viser keeps the
+    x range relative to the previous data's span, and an empty span (±inf) turns that range
+    into NaN for the rest of the chart's life (an empty plot that never recovers).
+    """
+    t1 = t_end if np.isfinite(t_end) else window_s
+    out = np.zeros((2, n_cols))
+    out[:, 0] = (t1 - window_s, t1)
+    return out
+
+
+def _hold_gaps(table: FloatArray) -> FloatArray:
+    """``table`` with each non-finite value replaced by the last finite one above it in its
+    column (0 before the first): the reference is undefined outside RUNNING, and a line
+    that holds its last value reads better than one that drops to zero."""
+    values = table[:, 1:]
+    bad = ~np.isfinite(values)
+    if not bad.any():
+        return table
+    idx = np.where(bad, 0, np.arange(values.shape[0])[:, None])
+    np.maximum.accumulate(idx, axis=0, out=idx)
+    filled = np.take_along_axis(values, idx, axis=0)
+    filled[~np.isfinite(filled)] = 0.0
+    out = table.copy()
+    out[:, 1:] = filled
+    return out
+
+
+def _plot_tables(robot: RobotModel, window_s: float) -> tuple[float, dict[str, FloatArray]]:
+    """(end time of the window, raw rows per plot), state time axis, s."""
     st, tr = robot.state, robot.truth
     last = st.last()
     t_end = float(last[0]) if last is not None else -math.inf
     last_truth = tr.last()
-    if last_truth is not None:
-        t_end = max(t_end, float(last_truth[0]))
-    rows = st.since(t_end - window_s)
-    truth = tr.since(t_end - window_s)
-    c, k = st.index, tr.index
+    if last is None and last_truth is not None:
+        t_end = float(last_truth[0]) + robot.truth_shift()
+    shift = robot.truth_shift()
+    t0 = t_end - window_s
 
-    def cols(table: FloatArray, index: dict[str, int], *names: str) -> FloatArray:
-        return table[:, [0, *(index[n] for n in names)]]
+    def window(*names: str) -> FloatArray:
+        return st.since(t0, columns=("t", *names))
 
     plots: dict[str, FloatArray] = {
-        "speeds": cols(rows, c, "omega_left", "omega_ref_left", "omega_right",
-                       "omega_ref_right"),
-        "heading": cols(rows, c, "heading", "heading_ref"),
-        "valves": cols(rows, c, "u_left", "u_right"),
+        "speeds": window("omega_left", "omega_ref_left", "omega_right", "omega_ref_right"),
+        "heading": window("heading", "heading_ref"),
+        "valves": window("u_left", "u_right"),
     }
-    if truth.shape[0] and rows.shape[0] >= 2:
-        ref = robot.reference_at(truth[:, 0])
+    truth = tr.since(t0 - shift, columns=("t", "x", "y", "disturbance_left",
+                                          "disturbance_right"))
+    truth_t = truth[:, 0] + shift  # on the state time axis
+    if truth.shape[0] and plots["heading"].shape[0] >= 2:
+        ref = robot.reference_at(truth_t)
         ok = np.isfinite(ref["x_ref"])
-        e_s, e_d = _track_errors(truth[ok, k["x"]] - ref["x_ref"][ok],
-                                 truth[ok, k["y"]] - ref["y_ref"][ok], ref["heading_ref"][ok])
-        plots["errors"] = np.column_stack((truth[ok, 0], e_s * 1e3, e_d * 1e3))
+        e_s, e_d = _track_errors(truth[ok, 1] - ref["x_ref"][ok], truth[ok, 2] - ref["y_ref"][ok],
+                                 ref["heading_ref"][ok])
+        plots["errors"] = np.column_stack((truth_t[ok], e_s * 1e3, e_d * 1e3))
     else:
         plots["errors"] = np.zeros((0, 3))
-    obs = cols(rows, c, "f_hat_left", "f_hat_right")
+    obs = window("f_hat_left", "f_hat_right")
     if truth.shape[0]:
-        dist = [np.interp(obs[:, 0], truth[:, 0], truth[:, k[name]])
-                for name in ("disturbance_left", "disturbance_right")]
+        dist = [np.interp(obs[:, 0], truth_t, truth[:, i]) for i in (3, 4)]
     else:
         dist = [np.zeros(obs.shape[0]), np.zeros(obs.shape[0])]
     plots["observer"] = np.column_stack((obs, *dist))
-    out = {}
-    for key, table in plots.items():
-        table = table[np.isfinite(table[:, 0])]
-        table[:, 1:] = np.nan_to_num(table[:, 1:], nan=0.0, posinf=0.0, neginf=0.0)
-        table = decimate(table, max_points)
-        out[key] = tuple(np.ascontiguousarray(table[:, i]) for i in range(table.shape[1]))
-    return out
+    return t_end, plots

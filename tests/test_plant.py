@@ -79,11 +79,11 @@ def test_plant_inertia_matrix_reaches_the_motors() -> None:
     p0 = 1e6
     s = [0.0] * len(plant.state)
     s[PL] = s[PR] = p0
-    d = plant._derivatives(s)
+    d = plant.derivatives(s)
     assert p.motor_displacement * p0 / d[WL] == pytest.approx(common_mode_inertia(p), rel=1e-9)
     assert d[WR] == pytest.approx(d[WL], rel=1e-12)
     s[PL] = -p0
-    d = plant._derivatives(s)
+    d = plant.derivatives(s)
     assert p.motor_displacement * p0 / d[WR] == pytest.approx(steering_mode_inertia(p), rel=1e-9)
     assert d[WL] == pytest.approx(-d[WR], rel=1e-12)
 
@@ -125,7 +125,7 @@ def test_linearised_plant_common_mode_is_eq9_10() -> None:
         s[PR] += dp
         s[WL] += dw
         s[WR] += dw
-        d = plant._derivatives(s)
+        d = plant.derivatives(s)
         return d[PL], d[WL]
 
     hp, hw = 10.0, 1e-5  # Pa, rad/s

@@ -138,8 +138,9 @@ def test_values_clamped_to_dbc_range_and_nan_not_sent() -> None:
                                              "Roll": -0.512})
     assert got["LoadPressures"] == {"LeftPressure": 35.0, "RightPressure": -35.0}
     assert node.stats.saturated == 8
-    node.vehicle.step = lambda *a, **k: replace(  # type: ignore[method-assign]
-        wild, motor_speeds=(math.nan, 0.0))
+    nan_sample = SensorSample(t=wild.t, motor_speeds=(math.nan, 0.0),
+                              attitude=wild.attitude, pressures_mpa=wild.pressures_mpa)
+    node.vehicle.step = lambda *a, **k: nan_sample  # type: ignore[method-assign]
     names = [CODEC.name_of(m.arbitration_id) for m in node.step(DT)]
     assert "MotorSpeeds" not in names and node.stats.not_finite == 1
 

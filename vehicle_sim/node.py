@@ -42,7 +42,7 @@ import can
 
 from vehicle_sim.faults import FaultInjector, InjectedFault, faults_from_spec
 from vehicle_sim.params import PlantParams
-from vehicle_sim.plant import Truth
+from vehicle_sim.plant import Pose, Truth
 from vehicle_sim.sensors import AttitudeReading
 from vehicle_sim.vehicle import SPEED_PERIOD_S, SensorSample, Vehicle
 from wecs_service.protocol import (
@@ -203,6 +203,10 @@ class VehicleNode:
     def truth(self) -> Truth:
         """The vehicle's true state (for metrics and telemetry)."""
         return self.vehicle.truth()
+
+    def pose(self) -> Pose:
+        """The vehicle's true pose and speeds (the light part of :meth:`truth`)."""
+        return self.vehicle.pose()
 
     # -- transmit --------------------------------------------------------------------------
 

@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from vehicle_sim.params import PlantParams
 from vehicle_sim.roadway import Roadway, slip_factor, step_load_torque
@@ -58,6 +59,20 @@ ORIFICE_LINEAR_DP = 0.2e6
 # indices into the state vector
 XL, XR, VXL, VXR, PL, PR, WL, WR, TL, TR, X, Y, PHI = range(13)
 N_STATES = 13
+_INDICES = range(N_STATES)
+
+
+class Pose(NamedTuple):
+    """Where the chassis is and how it moves at one instant (the light part of Truth)."""
+
+    t: float
+    x_m: float
+    y_m: float
+    heading_rad: float
+    speed_mps: float
+    yaw_rate_radps: float
+    omega_left: float
+    omega_right: float
 
 
 @dataclass(frozen=True)
@@ -110,11 +125,16 @@ class Plant:
         self.stuck: list[float | None] = [None, None]  # stuck spool positions (fault)
         self._cmd = (0.0, 0.0)
         self._ext = (0.0, 0.0)  # external torques (grade + step load) held per period
-        self._slip = 1.0
         self._precompute()
+        self._set_slip(1.0)
 
     # ------------------------------------------------------------------ parameters
     def _precompute(self) -> None:
+        """Constants of the equations, computed once from the parameters.
+
+        Each is a sub-expression made of parameters only, written as the equations below
+        used to compute it on every call, so the arithmetic (and every rounding) is the same.
+        """
         p = self.p
         k = p.track_per_motor
         eta = p.reducer_efficiency
@@ -127,79 +147,112 @@ class Plant:
         self._minv = (m11 / det, -m12 / det)  # symmetric inverse: [[a, b], [b, a]]
         self._k = k
         self._load_per_force = k / eta
+        w = p.weight
+        # valve: ω_v² and 2ζ_v ω_v
+        self._wv2 = p.valve_natural_freq * p.valve_natural_freq
+        self._valve_damp = 2.0 * p.valve_damping * p.valve_natural_freq
+        # orifice and continuity
+        self._supply = p.supply_pressure
+        self._rated_flow = p.rated_flow
+        self._linear_root = math.sqrt(ORIFICE_LINEAR_DP * p.supply_pressure)
+        self._hg = p.hydraulic_gain
+        self._dm = p.motor_displacement
+        self._leak = p.leakage
+        self._bm = p.viscous_damping
+        # resistances
+        self._weight = w
+        self._half_w = 0.5 * w
+        self._roll = p.rolling_coeff * 0.5 * w  # f·(W/2)
+        self._eps = p.smoothing_speed
+        self._two_eps = 2.0 * p.smoothing_speed
+        self._icr_spacing = spacing
+        self._gauge = p.track_gauge
+        self._mu_max = p.lateral_coeff_max
+        self._mass = p.mass
+        self._length = p.contact_length
+        self._half_l = 0.5 * p.contact_length
+
+    def _set_slip(self, factor: float) -> None:
+        """Hold the slip factor of the period and the slip constants that follow from it."""
+        p = self.p
+        self._slip = factor
+        self._slip_gain = p.slip_per_traction * factor  # k_s
+        self._ground_spacing = (1.0 + (p.icr_expansion - 1.0) * factor) * p.track_gauge  # χB
 
     # ------------------------------------------------------------------ dynamics
     def _resistances(self, vl: float, vr: float) -> tuple[float, float, float, float]:
         """Track resistance forces (F_res_L, F_res_R, N), turning shift x_0 (m), μ_t."""
-        p = self.p
-        w = p.weight
-        eps = p.smoothing_speed
-        spacing = p.icr_spacing
+        eps = self._eps
+        w = self._weight
         vx = 0.5 * (vl + vr)
-        wz = (vr - vl) / spacing
+        wz = (vr - vl) / self._icr_spacing
         # rolling resistance, Wong: R_i = f (W/2) sgn(V_i), sgn smoothed near standstill
-        roll_l = p.rolling_coeff * 0.5 * w * math.tanh(vl / eps)
-        roll_r = p.rolling_coeff * 0.5 * w * math.tanh(vr / eps)
+        roll_l = self._roll * math.tanh(vl / eps)
+        roll_r = self._roll * math.tanh(vr / eps)
         # lateral coefficient, Wong: μ_t = μ_max/(0.925 + 0.15 R/B), R = |v_x/ω_z|,
         # written as μ_max|ω_z|/(0.925|ω_z| + 0.15|v_x|/B) so it is finite going straight
         awz = abs(wz)
-        mu_t = p.lateral_coeff_max * awz / (0.925 * awz + 0.15 * abs(vx) / p.track_gauge + 1e-9)
+        mu_t = self._mu_max * awz / (0.925 * awz + 0.15 * abs(vx) / self._gauge + 1e-9)
         # centrifugal force and turning-centre shift x_0 = F_c L/(2 μ_t W) (≤ L/2)
-        f_c = p.mass * vx * wz
-        half_l = 0.5 * p.contact_length
-        x0 = min(abs(f_c) * p.contact_length / (2.0 * mu_t * w + 1e-9), half_l)
+        f_c = self._mass * vx * wz
+        half_l = self._half_l
+        x0 = abs(f_c) * self._length / (2.0 * mu_t * w + 1e-9)
+        x0 = half_l if half_l < x0 else x0  # min(x0, L/2)
         # steering resistance moment M_r = μ_t (W L/4)(1 − (2 x_0/L)²), against ω_z
-        m_r = mu_t * w * p.contact_length / 4.0 * (1.0 - (x0 / half_l) ** 2)
-        m_r *= math.tanh(wz * p.track_gauge / (2.0 * eps))
-        steer = m_r / p.track_gauge  # (F_R − F_L)·B/2 = M_r  →  ±M_r/B per track
+        m_r = mu_t * w * self._length / 4.0 * (1.0 - (x0 / half_l) ** 2)
+        m_r *= math.tanh(wz * self._gauge / self._two_eps)
+        steer = m_r / self._gauge  # (F_R − F_L)·B/2 = M_r  →  ±M_r/B per track
         return roll_l - steer, roll_r + steer, x0, mu_t
 
     def _flow(self, x: float, pres: float) -> float:
         """Valve flow to the motor, m³/s (nonlinear orifice law, DESIGN §4)."""
-        p = self.p
-        dp = p.supply_pressure - pres if x >= 0.0 else p.supply_pressure + pres
+        ps = self._supply
+        dp = ps - pres if x >= 0.0 else ps + pres
         if dp >= ORIFICE_LINEAR_DP:
-            root = math.sqrt(dp / p.supply_pressure)
+            root = math.sqrt(dp / ps)
         elif dp > 0.0:
-            root = dp / math.sqrt(ORIFICE_LINEAR_DP * p.supply_pressure)
+            root = dp / self._linear_root
         else:
             root = 0.0
-        return p.rated_flow * x * root
+        return self._rated_flow * x * root
 
-    def _derivatives(self, s: list[float]) -> list[float]:
-        p = self.p
-        wv = p.valve_natural_freq
-        zv = p.valve_damping
-        k = self._k
+    def derivatives(self, s: list[float]) -> list[float]:
+        """Right-hand side ds/dt at state ``s`` with the inputs held (:meth:`hold_inputs`).
+
+        Exposed so that another integrator can run the same equations (``wecs-bench``).
+        """
+        xl, xr, vxl, vxr, pl, pr, wl, wr = s[XL], s[XR], s[VXL], s[VXR], s[PL], s[PR], s[WL], s[WR]
         ul, ur = self._cmd
         # valve spools (a stuck spool has no dynamics)
-        dvxl = wv * wv * (ul - s[XL]) - 2.0 * zv * wv * s[VXL]
-        dvxr = wv * wv * (ur - s[XR]) - 2.0 * zv * wv * s[VXR]
+        wv2, damp = self._wv2, self._valve_damp
+        dvxl = wv2 * (ul - xl) - damp * vxl
+        dvxr = wv2 * (ur - xr) - damp * vxr
         if self.stuck[0] is not None:
             dvxl = 0.0
         if self.stuck[1] is not None:
             dvxr = 0.0
         # continuity (eq. 6) with the relief valves
-        pl, pr = s[PL], s[PR]
-        wl, wr = s[WL], s[WR]
-        hg = p.hydraulic_gain
-        dpl = hg * (self._flow(s[XL], pl) - p.motor_displacement * wl - p.leakage * pl
-                    - _relief(pl))
-        dpr = hg * (self._flow(s[XR], pr) - p.motor_displacement * wr - p.leakage * pr
-                    - _relief(pr))
+        hg, dm, leak = self._hg, self._dm, self._leak
+        relief_l = _relief(pl) if pl > RELIEF_PRESSURE or pl < -RELIEF_PRESSURE else 0.0
+        relief_r = _relief(pr) if pr > RELIEF_PRESSURE or pr < -RELIEF_PRESSURE else 0.0
+        dpl = hg * (self._flow(xl, pl) - dm * wl - leak * pl - relief_l)
+        dpr = hg * (self._flow(xr, pr) - dm * wr - leak * pr - relief_r)
         # motors + chassis through the reducer: M_eff ω̇ = τ − (r/(n η)) F_res − T_ext
+        k = self._k
         vl, vr = k * wl, k * wr
-        fres_l, fres_r, x0, mu_t = self._resistances(vl, vr)
-        lpf = self._load_per_force
-        tau_l = p.motor_displacement * pl - p.viscous_damping * wl - lpf * fres_l - self._ext[0]
-        tau_r = p.motor_displacement * pr - p.viscous_damping * wr - lpf * fres_r - self._ext[1]
+        fres_l, fres_r, x0, _ = self._resistances(vl, vr)
+        lpf, bm = self._load_per_force, self._bm
+        ext_l, ext_r = self._ext
+        tau_l = dm * pl - bm * wl - lpf * fres_l - ext_l
+        tau_r = dm * pr - bm * wr - lpf * fres_r - ext_r
         a, b = self._minv
         dwl = a * tau_l + b * tau_r
         dwr = b * tau_l + a * tau_r
         vx, vy, wz = self._ground_motion(vl, vr, fres_l, fres_r, x0)
-        c, sn = math.cos(s[PHI]), math.sin(s[PHI])
+        phi = s[PHI]
+        c, sn = math.cos(phi), math.sin(phi)
         return [
-            s[VXL], s[VXR], dvxl, dvxr, dpl, dpr, dwl, dwr, wl, wr,
+            vxl, vxr, dvxl, dvxr, dpl, dpr, dwl, dwr, wl, wr,
             vx * c - vy * sn, vx * sn + vy * c, wz,
         ]
 
@@ -211,73 +264,98 @@ class Plant:
         Ground speed of each track with the longitudinal slip V·(1 − k_s·F/(W/2)), then
         the ICR form with y_L,R = ±χB/2 (DESIGN §4 item 3) and the side slip −ω_z·x_0.
         """
-        p = self.p
-        half_w = 0.5 * p.weight
-        slip = p.slip_per_traction * self._slip
-        vgl = vl * (1.0 - _clip(slip * fres_l / half_w, 0.3))
-        vgr = vr * (1.0 - _clip(slip * fres_r / half_w, 0.3))
-        spacing = (1.0 + (p.icr_expansion - 1.0) * self._slip) * p.track_gauge
-        wz = (vgr - vgl) / spacing
+        half_w = self._half_w
+        slip = self._slip_gain
+        slip_l = slip * fres_l / half_w  # k_s·F/(W/2), bounded to ±0.3
+        slip_r = slip * fres_r / half_w
+        slip_l = 0.3 if slip_l > 0.3 else (-0.3 if slip_l < -0.3 else slip_l)
+        slip_r = 0.3 if slip_r > 0.3 else (-0.3 if slip_r < -0.3 else slip_r)
+        vgl = vl * (1.0 - slip_l)
+        vgr = vr * (1.0 - slip_r)
+        wz = (vgr - vgl) / self._ground_spacing
         return 0.5 * (vgl + vgr), -wz * x0, wz
 
     # ------------------------------------------------------------------ stepping
-    def _hold_inputs(self, u_left: float, u_right: float) -> None:
-        p = self.p
-        fs = p.command_full_scale_v
+    def hold_inputs(self, u_left: float, u_right: float) -> None:
+        """Hold the valve commands (V) and the period's external loads and slip at ``t``."""
+        fs = self.p.command_full_scale_v
         self._cmd = (_clip(u_left / fs, 1.0), _clip(u_right / fs, 1.0))
         step_l, step_r = step_load_torque(self.disturbance, self.t)
-        half_w = 0.5 * p.weight
+        half_w = self._half_w
         grade_l = half_w * self.roadway.slope(0, self._k * self.state[TL]) * self._load_per_force
         grade_r = half_w * self.roadway.slope(1, self._k * self.state[TR]) * self._load_per_force
         self._ext = (grade_l + step_l, grade_r + step_r)
-        self._slip = slip_factor(self.disturbance, self.t)
+        self._set_slip(slip_factor(self.disturbance, self.t))
 
     def step(self, u_left: float, u_right: float, dt: float) -> None:
         """Hold the valve commands (V) for ``dt`` s and integrate (RK4 sub-steps)."""
-        self._hold_inputs(u_left, u_right)
+        self.hold_inputs(u_left, u_right)
         n = max(1, round(dt / self.substep_s))
         h = dt / n
+        half_h = 0.5 * h
+        sixth_h = h / 6.0
         s = self.state
-        f = self._derivatives
+        f = self.derivatives
+        stuck_l, stuck_r = self.stuck
+        idx = _INDICES
         for _ in range(n):
             k1 = f(s)
-            k2 = f([si + 0.5 * h * ki for si, ki in zip(s, k1, strict=True)])
-            k3 = f([si + 0.5 * h * ki for si, ki in zip(s, k2, strict=True)])
-            k4 = f([si + h * ki for si, ki in zip(s, k3, strict=True)])
-            s = [
-                si + h / 6.0 * (a + 2.0 * b + 2.0 * c + d)
-                for si, a, b, c, d in zip(s, k1, k2, k3, k4, strict=True)
-            ]
+            k2 = f([s[i] + half_h * k1[i] for i in idx])
+            k3 = f([s[i] + half_h * k2[i] for i in idx])
+            k4 = f([s[i] + h * k3[i] for i in idx])
+            s = [s[i] + sixth_h * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]) for i in idx]
             # spool end stops
-            for i, vi in ((XL, VXL), (XR, VXR)):
-                if s[i] > 1.0 or s[i] < -1.0:
-                    s[i] = _clip(s[i], 1.0)
-                    s[vi] = 0.0
-            for side, i in ((0, XL), (1, XR)):
-                stuck = self.stuck[side]
-                if stuck is not None:
-                    s[i] = stuck
-                    s[i + 2] = 0.0
+            if s[XL] > 1.0 or s[XL] < -1.0:
+                s[XL] = _clip(s[XL], 1.0)
+                s[VXL] = 0.0
+            if s[XR] > 1.0 or s[XR] < -1.0:
+                s[XR] = _clip(s[XR], 1.0)
+                s[VXR] = 0.0
+            if stuck_l is not None:
+                s[XL] = stuck_l
+                s[VXL] = 0.0
+            if stuck_r is not None:
+                s[XR] = stuck_r
+                s[VXR] = 0.0
         self.state = s
         self.t += dt
 
     # ------------------------------------------------------------------ observation
-    def truth(self) -> Truth:
-        """The true state of the vehicle now."""
+    def body_velocity(self) -> tuple[float, float]:
+        """Forward speed v_x (m/s) and yaw rate ω_z (rad/s) of the chassis now."""
         s = self.state
-        p = self.p
         k = self._k
         vl, vr = k * s[WL], k * s[WR]
         fres_l, fres_r, x0, _ = self._resistances(vl, vr)
         vx, _, wz = self._ground_motion(vl, vr, fres_l, fres_r, x0)
+        return vx, wz
+
+    def tilt(self) -> tuple[float, float]:
+        """Pitch and roll of the chassis now (rad), from the floor under the tracks."""
+        s = self.state
+        k = self._k
         road = self.roadway
         sl, sr = k * s[TL], k * s[TR]
-        half_l = 0.5 * p.contact_length
+        half_l = self._half_l
         pitch = 0.5 * (
             (road.height(0, sl + half_l) - road.height(0, sl - half_l))
             + (road.height(1, sr + half_l) - road.height(1, sr - half_l))
-        ) / p.contact_length
-        roll = (road.height(1, sr) - road.height(0, sl)) / p.track_gauge
+        ) / self._length
+        roll = (road.height(1, sr) - road.height(0, sl)) / self._gauge
+        return math.atan(pitch), math.atan(roll)
+
+    def pose(self) -> Pose:
+        """Where the chassis is and how fast it moves now (cheaper than :meth:`truth`)."""
+        s = self.state
+        vx, wz = self.body_velocity()
+        return Pose(self.t, s[X], s[Y], s[PHI], vx, wz, s[WL], s[WR])
+
+    def truth(self) -> Truth:
+        """The true state of the vehicle now."""
+        s = self.state
+        k = self._k
+        vx, wz = self.body_velocity()
+        pitch, roll = self.tilt()
         return Truth(
             t=self.t,
             x_m=s[X],
@@ -293,10 +371,10 @@ class Plant:
             pressure_right_pa=s[PR],
             spool_left=s[XL],
             spool_right=s[XR],
-            track_speed_left_mps=vl,
-            track_speed_right_mps=vr,
-            pitch_rad=math.atan(pitch),
-            roll_rad=math.atan(roll),
+            track_speed_left_mps=k * s[WL],
+            track_speed_right_mps=k * s[WR],
+            pitch_rad=pitch,
+            roll_rad=roll,
             load_torque_left=self._ext[0],
             load_torque_right=self._ext[1],
         )

@@ -55,25 +55,28 @@ class EncoderMT:
             self._count = count
             self._edges = [(t, count)]
             return 0.0
+        edges = self._edges
         if count != self._count:
             step = 1 if count > self._count else -1
+            offset = 0 if step > 0 else 1  # a downward edge at c is the top of count c
             dtheta = theta - theta_prev
+            span = t - t_prev
             for c in range(self._count + step, count + step, step):
-                edge_angle = (c if step > 0 else c + 1) * _COUNT
-                frac = (edge_angle - theta_prev) / dtheta if dtheta != 0.0 else 1.0
-                te = t_prev + min(max(frac, 0.0), 1.0) * (t - t_prev)
+                frac = ((c + offset) * _COUNT - theta_prev) / dtheta if dtheta != 0.0 else 1.0
+                frac = 0.0 if frac < 0.0 else (1.0 if frac > 1.0 else frac)
+                te = t_prev + frac * span
                 te = round(te / TIMER_RESOLUTION_S) * TIMER_RESOLUTION_S
-                self._edges.append((te, c))
+                edges.append((te, c))
             self._count = count
-        last_t, last_c = self._edges[-1]
+        last_t, last_c = edges[-1]
         if t - last_t > MT_TIMEOUT_S:
-            self._edges = [self._edges[-1]]
+            self._edges = [edges[-1]]
             self.speed = 0.0
             return 0.0
         # oldest edge that still leaves a window of at least MT_MIN_WINDOW_S
-        while len(self._edges) > 2 and last_t - self._edges[1][0] >= MT_MIN_WINDOW_S:
-            self._edges.pop(0)
-        first_t, first_c = self._edges[0]
+        while len(edges) > 2 and last_t - edges[1][0] >= MT_MIN_WINDOW_S:
+            del edges[0]
+        first_t, first_c = edges[0]
         if last_t > first_t and last_c != first_c:
             self.speed = (last_c - first_c) * _COUNT / (last_t - first_t)
         return self.speed
@@ -101,13 +104,13 @@ class SensorSuite:
         theta: tuple[float, float],
     ) -> tuple[float, float]:
         """Measured (left, right) motor speed, rad/s."""
-        out = []
-        for enc, a0, a1 in zip(self.encoders, theta_prev, theta, strict=True):
-            w = enc.sample(t_prev, a0, t, a1)
-            if self.speed_noise > 0.0:
-                w += self._rng.gauss(0.0, self.speed_noise)
-            out.append(w)
-        return out[0], out[1]
+        left, right = self.encoders
+        w_l = left.sample(t_prev, theta_prev[0], t, theta[0])
+        w_r = right.sample(t_prev, theta_prev[1], t, theta[1])
+        if self.speed_noise > 0.0:  # drawn left first, then right
+            w_l += self._rng.gauss(0.0, self.speed_noise)
+            w_r += self._rng.gauss(0.0, self.speed_noise)
+        return w_l, w_r
 
     def attitude(self, heading: float, yaw_rate: float, pitch: float,
                  roll: float) -> AttitudeReading:

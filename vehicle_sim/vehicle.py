@@ -6,10 +6,10 @@ commands for one period, then read whatever sensor samples fell due in it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 from vehicle_sim.params import PlantParams
-from vehicle_sim.plant import Plant, Truth
+from vehicle_sim.plant import PHI, PL, PR, TL, TR, Plant, Pose, Truth
 from vehicle_sim.sensors import AttitudeReading, SensorSuite
 from wecs_service.scenario import Scenario
 
@@ -19,8 +19,7 @@ ATTITUDE_PERIOD_S = 5e-3
 PRESSURE_PERIOD_S = 10e-3
 
 
-@dataclass(frozen=True)
-class SensorSample:
+class SensorSample(NamedTuple):
     """The samples that fell due in the last period (None: not due)."""
 
     t: float
@@ -50,26 +49,36 @@ class Vehicle:
         return self.plant.t
 
     def truth(self) -> Truth:
-        """The true state now (computed once per step)."""
+        """The true state now (computed at most once per step)."""
         if self._truth is None or self._truth.t != self.plant.t:
             self._truth = self.plant.truth()
         return self._truth
 
+    def pose(self) -> Pose:
+        """Where the chassis is and how it moves now (the light part of :meth:`truth`)."""
+        return self.plant.pose()
+
     def step(self, u_left: float, u_right: float, dt: float = SPEED_PERIOD_S) -> SensorSample:
-        """Hold the valve commands (V) for dt, then sample the sensors that are due."""
-        t_prev = self.plant.t
-        self.plant.step(u_left, u_right, dt)
+        """Hold the valve commands (V) for dt, then sample the sensors that are due.
+
+        Only what a sample needs is computed: the encoder angles every period, the yaw
+        rate and the floor's tilt only when the attitude sample is due.
+        """
+        plant = self.plant
+        t_prev = plant.t
+        plant.step(u_left, u_right, dt)
         self._tick += 1
-        tr = self.truth()
-        theta = (tr.theta_left, tr.theta_right)
-        speeds = self.sensors.motor_speeds(t_prev, self._theta, tr.t, theta)
+        t = plant.t
+        s = plant.state
+        theta = (s[TL], s[TR])
+        speeds = self.sensors.motor_speeds(t_prev, self._theta, t, theta)
         self._theta = theta
-        ticks_per = round(ATTITUDE_PERIOD_S / dt)
         att = None
-        if self._tick % max(1, ticks_per) == 0:
-            att = self.sensors.attitude(tr.heading_rad, tr.yaw_rate_radps, tr.pitch_rad,
-                                        tr.roll_rad)
+        if self._tick % max(1, round(ATTITUDE_PERIOD_S / dt)) == 0:
+            _, yaw_rate = plant.body_velocity()
+            pitch, roll = plant.tilt()
+            att = self.sensors.attitude(s[PHI], yaw_rate, pitch, roll)
         pres = None
         if self._tick % max(1, round(PRESSURE_PERIOD_S / dt)) == 0:
-            pres = self.sensors.pressures(tr.pressure_left_pa, tr.pressure_right_pa)
-        return SensorSample(t=tr.t, motor_speeds=speeds, attitude=att, pressures_mpa=pres)
+            pres = self.sensors.pressures(s[PL], s[PR])
+        return SensorSample(t, speeds, att, pres)

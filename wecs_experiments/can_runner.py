@@ -101,7 +101,8 @@ def run_via_can(
     ref = Reference.from_spec(scenario.reference)
     dt = CONTROL_PERIOD_S
     n = round(duration / dt)
-    cols: dict[str, list[float]] = {name: [] for name in Trace.field_names()}
+    rows: list[tuple[float, ...]] = []  # one per period, in Trace.field_names() order
+    record = rows.append
     channel = f"wecs-via-can-{uuid.uuid4().hex}"
     with can.Bus(interface="virtual", channel=channel) as service_bus, \
             can.Bus(interface="virtual", channel=channel) as vehicle_bus:
@@ -117,25 +118,19 @@ def run_via_can(
             for msg in _drain(vehicle_bus):
                 node.on_frame(msg.arbitration_id, msg.data, t)
             r = ref.sample(t)
-            tr = node.truth()
+            pose = node.pose()
             d = core.controller.diag
             spool_l, spool_r = node.spools(t)
-            for name, value in (
-                ("t", t), ("x", tr.x_m), ("y", tr.y_m), ("heading", tr.heading_rad),
-                ("x_ref", r.x_m), ("y_ref", r.y_m), ("heading_ref", r.heading_rad),
-                ("speed", tr.speed_mps), ("speed_ref", r.speed_mps),
-                ("omega_left", tr.omega_left), ("omega_right", tr.omega_right),
-                ("omega_ref_left", d.omega_ref_left), ("omega_ref_right", d.omega_ref_right),
-                ("u_left", spool_l * SPOOL_VOLTS), ("u_right", spool_r * SPOOL_VOLTS),
-                ("f_hat_left", d.f_hat_left), ("f_hat_right", d.f_hat_right),
-                ("f_hat_heading", d.f_hat_heading),
-                ("neurons_left", d.neurons_left), ("neurons_right", d.neurons_right),
-                ("neurons_heading", d.neurons_heading),
-            ):
-                cols[name].append(value)
+            record((
+                t, pose.x_m, pose.y_m, pose.heading_rad, r.x_m, r.y_m, r.heading_rad,
+                pose.speed_mps, r.speed_mps, pose.omega_left, pose.omega_right,
+                d.omega_ref_left, d.omega_ref_right, spool_l * SPOOL_VOLTS, spool_r * SPOOL_VOLTS,
+                d.f_hat_left, d.f_hat_right, d.f_hat_heading,
+                d.neurons_left, d.neurons_right, d.neurons_heading,
+            ))
             outgoing = node.step(t)
             if progress is not None and (k + 1) % progress_every == 0:
                 progress(progress_every)
     if progress is not None and n % progress_every:
         progress(n % progress_every)
-    return Trace.from_columns(cols)
+    return Trace.from_rows(rows)

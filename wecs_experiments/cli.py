@@ -5,6 +5,8 @@ Usage::
     wecs-experiment [--scenario step|curve|PATH.toml ...] [--controllers pid,smc,smc-so]
                     [--out DIR] [--seed N] [--duration S] [--no-figures] [--quiet]
     wecs-experiment --tune pid [--scenario ...] [--duration S] [--out DIR]
+    wecs-experiment --monte-carlo N --scenario step|curve|PATH.toml [--workers K]
+                    [--controllers ...] [--seed N] [--duration S] [--out DIR]
 
 Every controller runs on every scenario, sequentially in this process (lockstep, no CAN;
 deterministic for a given seed). With one scenario the outputs go straight into ``DIR``
@@ -12,7 +14,11 @@ deterministic for a given seed). With one scenario the outputs go straight into 
 ``DIR/report.md`` is a summary linking them. ``--tune pid`` runs
 ``wecs_experiments.tune.tune_pid`` on the scenarios instead and writes the gains to
 ``DIR/pid_tuned.json``, or, without ``--out``, to the shipped
-``wecs_service/tuned/pid_tuned.json`` that ``pid-tuned`` loads.
+``wecs_service/tuned/pid_tuned.json`` that ``pid-tuned`` loads. ``--monte-carlo N`` runs
+the robustness study of ``wecs_experiments.montecarlo`` instead (N robots with sampled
+plant scales and seeds, every controller on the same robots, the batch simulator on
+``--workers`` processes) and writes ``DIR/montecarlo.json``, ``DIR/report.md`` and box
+plots (docs/montecarlo.md).
 
 Bad input (unknown scenario or file, invalid TOML or key, bad ``--duration``/``--seed``,
 unknown controller, ``--out`` an existing file, ...) is reported as one line
@@ -124,6 +130,16 @@ def _seed(text: str) -> int:
     return value
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``wecs-experiment`` (errors: one line, exit status 2)."""
     p = _Parser(
@@ -153,6 +169,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tune", choices=("pid",),
                    help="instead of comparing: tune the pid-tuned gains on the scenarios and "
                         f"write them to DIR/{TUNED_FILE} (without --out: to {SHIPPED_TUNED})")
+    p.add_argument("--monte-carlo", type=_positive_int, metavar="N", dest="monte_carlo",
+                   help="instead of comparing: a Monte Carlo robustness study of N robots "
+                        "(sampled plant scales and seeds) on one --scenario; writes "
+                        "DIR/montecarlo.json, DIR/report.md and box plots")
+    p.add_argument("--workers", type=_positive_int, metavar="K",
+                   help="worker processes for --monte-carlo (default: the CPU count, at "
+                        "most 2)")
     return p
 
 
@@ -392,6 +415,46 @@ def _tune(p: Plan, args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_monte_carlo_args(args: argparse.Namespace) -> None:
+    """--monte-carlo: exactly one scenario, not with --tune or --via-can."""
+    if args.tune is not None or args.via_can:
+        raise UsageError("--monte-carlo does not combine with --tune or --via-can")
+    if not args.scenario or len(args.scenario) != 1:
+        raise UsageError("--monte-carlo needs exactly one --scenario (a built-in or a file)")
+
+
+def _monte_carlo(p: Plan, args: argparse.Namespace, command: str) -> int:
+    """``--monte-carlo N``: run ``wecs_experiments.montecarlo`` and write its outputs."""
+    from wecs_experiments import montecarlo
+
+    for w in p.warnings:
+        print(f"{PROG}: warning: {w}", file=sys.stderr)
+    scenario = p.scenarios[0]
+    workers = args.workers if args.workers is not None else max(1, min(2, os.cpu_count() or 1))
+    n = args.monte_carlo
+    with tqdm(total=n, desc=f"monte carlo {scenario.name}", unit="robot", disable=args.quiet,
+              file=sys.stderr, mininterval=0.2 if sys.stderr.isatty() else 1.0) as bar:
+        result = montecarlo.run_montecarlo(scenario, n, p.controllers, workers=workers,
+                                           tuned=p.tuned, progress=bar.update)
+    written = montecarlo.write_outputs(result, p.out, command=command,
+                                       figures=not args.no_figures)
+    summary = montecarlo.summarize(result)
+    per = summary["controllers"]
+    assert isinstance(per, dict)
+    print(f"\n{scenario.name}: {n} robots × {len(p.controllers)} controllers, "
+          f"{scenario.duration_s:g} s each, {result.wall_time_s:.1f} s wall on {workers} "
+          f"worker(s) ({result.robot_seconds_per_s:.0f} robot-s/s; "
+          f"{result.cpu_time_s:.1f} s CPU, {result.robot_seconds_per_cpu_s:.0f} robot-s/CPU-s)")
+    for name, entry in per.items():
+        print(f"  {name:10s} stable {100.0 * entry['stable_share']:5.1f} %  "
+              f"mae_x p50 {montecarlo._fmt(entry['mae_x_mm']['p50'])} mm  "
+              f"p95 {montecarlo._fmt(entry['mae_x_mm']['p95'])} mm")
+    print("\nwritten:")
+    for path in written:
+        print(f"  {path}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``wecs-experiment``; returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -404,9 +467,15 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.tune is not None and args.controllers is not None:
             raise UsageError("--controllers does not apply to --tune")
+        if args.monte_carlo is not None:
+            _check_monte_carlo_args(args)
+        elif args.workers is not None:
+            raise UsageError("--workers applies only to --monte-carlo")
         p = plan(args)
         if args.tune is not None:
             return _tune(p, args)
+        if args.monte_carlo is not None:
+            return _monte_carlo(p, args, command)
         return _compare(p, args, command)
     except UsageError as exc:
         print(f"{PROG}: error: {_one_line(str(exc))}", file=sys.stderr)

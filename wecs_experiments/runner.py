@@ -49,30 +49,24 @@ def run_direct(
     ref = Reference.from_spec(scenario.reference)
     dt = CONTROL_PERIOD_S
     n = round(duration / dt)
-    cols: dict[str, list[float]] = {name: [] for name in Trace.field_names()}
+    rows: list[tuple[float, ...]] = []  # one per period, in Trace.field_names() order
+    record = rows.append
     meas = Measurement(0.0, 0.0, 0.0, 0.0)
     heading, yaw_rate = 0.0, 0.0
     pressures = (0.0, 0.0)
-    d = ctrl.diag
     for k in range(n):
         t = k * dt
         r = ref.sample(t)
         u_l, u_r = ctrl.step(meas, r, dt)
-        tr = vehicle.truth()
+        pose = vehicle.pose()
         d = ctrl.diag
-        for name, value in (
-            ("t", t), ("x", tr.x_m), ("y", tr.y_m), ("heading", tr.heading_rad),
-            ("x_ref", r.x_m), ("y_ref", r.y_m), ("heading_ref", r.heading_rad),
-            ("speed", tr.speed_mps), ("speed_ref", r.speed_mps),
-            ("omega_left", tr.omega_left), ("omega_right", tr.omega_right),
-            ("omega_ref_left", d.omega_ref_left), ("omega_ref_right", d.omega_ref_right),
-            ("u_left", u_l), ("u_right", u_r),
-            ("f_hat_left", d.f_hat_left), ("f_hat_right", d.f_hat_right),
-            ("f_hat_heading", d.f_hat_heading),
-            ("neurons_left", d.neurons_left), ("neurons_right", d.neurons_right),
-            ("neurons_heading", d.neurons_heading),
-        ):
-            cols[name].append(value)
+        record((
+            t, pose.x_m, pose.y_m, pose.heading_rad, r.x_m, r.y_m, r.heading_rad,
+            pose.speed_mps, r.speed_mps, pose.omega_left, pose.omega_right,
+            d.omega_ref_left, d.omega_ref_right, u_l, u_r,
+            d.f_hat_left, d.f_hat_right, d.f_hat_heading,
+            d.neurons_left, d.neurons_right, d.neurons_heading,
+        ))
         sample = vehicle.step(u_l, u_r, dt)
         if sample.attitude is not None:
             heading, yaw_rate = sample.attitude.heading, sample.attitude.yaw_rate
@@ -85,4 +79,4 @@ def run_direct(
             progress(progress_every)
     if progress is not None and n % progress_every:
         progress(n % progress_every)
-    return Trace.from_columns(cols)
+    return Trace.from_rows(rows)

@@ -59,3 +59,14 @@ class Trace:
     def from_columns(cls, columns: dict[str, list[float]]) -> Trace:
         """Build a trace from equally long per-field lists."""
         return cls(**{name: np.asarray(columns[name], dtype=float) for name in cls.field_names()})
+
+    @classmethod
+    def from_rows(cls, rows: list[tuple[float, ...]]) -> Trace:
+        """Build a trace from one tuple per sample, the values in :meth:`field_names` order.
+
+        This is what the runners record: one tuple per control period costs less than an
+        append to every column.
+        """
+        names = cls.field_names()
+        table = np.asarray(rows, dtype=float).reshape(len(rows), len(names))
+        return cls(**{name: np.ascontiguousarray(table[:, i]) for i, name in enumerate(names)})

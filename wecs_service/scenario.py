@@ -135,6 +135,26 @@ class FaultSpec:
 
 
 @dataclass(frozen=True)
+class MonteCarloSpec:
+    """Sampling ranges of ``wecs-experiment --monte-carlo`` (ignored by everything else).
+
+    spread: half-width of the default range of each plant scale, relative to its
+        ``[plant]`` value: the scale is drawn uniformly from value × [1 − spread,
+        1 + spread] (0.3: ±30 %; 0 <= spread < 1).
+    mass_scale, bulk_modulus_scale, leakage_scale, viscous_damping_scale, slip_scale:
+        ``[low, high]``, the range of that scale (absolute factors, 0 < low <= high);
+        unset: the default range above.
+    """
+
+    spread: float = 0.3
+    mass_scale: tuple[float, float] | None = None
+    bulk_modulus_scale: tuple[float, float] | None = None
+    leakage_scale: tuple[float, float] | None = None
+    viscous_damping_scale: tuple[float, float] | None = None
+    slip_scale: tuple[float, float] | None = None
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A complete scenario (see module docstring)."""
 
@@ -146,6 +166,7 @@ class Scenario:
     plant: PlantScales = field(default_factory=PlantScales)
     sensors: SensorSpec = field(default_factory=SensorSpec)
     faults: FaultSpec = field(default_factory=FaultSpec)
+    montecarlo: MonteCarloSpec = field(default_factory=MonteCarloSpec)
 
 
 # ---------------------------------------------------------------------------------------
@@ -162,6 +183,7 @@ TABLES: dict[str, type[Any]] = {
     "plant": PlantScales,
     "sensors": SensorSpec,
     "faults": FaultSpec,
+    "montecarlo": MonteCarloSpec,
 }
 
 MAX_SPEED_MPS = 0.35
@@ -225,6 +247,13 @@ def _optional(rule: Rule) -> Rule:
     return lambda value: None if value is None else rule(value)
 
 
+def _scale_range(value: Any) -> str | None:
+    lo, hi = value
+    if 0.0 < lo <= hi <= MAX_SCALE:
+        return None
+    return f"must be [low, high] with 0 < low <= high <= {MAX_SCALE:g}, got [{lo!r}, {hi!r}]"
+
+
 _positive_scale = _interval(0.0, MAX_SCALE, lo_open=True)
 _non_negative = _interval(0.0, None, lo_open=False)
 
@@ -258,6 +287,10 @@ RULES: dict[str, Rule] = {
     "faults.delay_ms": _interval(0.0, 1000.0, lo_open=False),
     "faults.stick_time_s": _non_negative,
     "faults.stick_position": _interval(-1.0, 1.0, lo_open=False),
+    "montecarlo.spread": _interval(0.0, 1.0, lo_open=False, hi_open=True),
+    **{f"montecarlo.{name}": _optional(_scale_range)
+       for name in ("mass_scale", "bulk_modulus_scale", "leakage_scale",
+                    "viscous_damping_scale", "slip_scale")},
 }
 
 

@@ -62,7 +62,7 @@ class PIDLaw:
             u = -(g.kp * e + g.ki * self.integral + g.kd * self.derivative)
         else:
             self.integral = trial
-        self.output = max(-lim, min(lim, u))
+        self.output = clamp(u, lim)
         return self.output
 
 
@@ -85,6 +85,13 @@ class SMCGains:
 def sat(x: float) -> float:
     """The saturation function: x clipped to [−1, 1]."""
     return 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
+
+
+def clamp(x: float, lim: float) -> float:
+    """x clipped to [−lim, lim]: ``max(-lim, min(lim, x))`` (the same result, NaN → lim
+    included) without the cost of two builtin calls per control period."""
+    x = x if x < lim else lim
+    return x if x > -lim else -lim
 
 
 class SlidingModeLaw:
@@ -160,5 +167,5 @@ class SlidingModeLaw:
         self.f_hat = f_hat
         if not math.isfinite(u):
             u = 0.0
-        self.output = max(-lim, min(lim, u))
+        self.output = clamp(u, lim)
         return self.output

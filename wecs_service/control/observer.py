@@ -100,19 +100,26 @@ class RBFObserver:
     def activations(self, z: list[float]) -> list[float]:
         """h_j(z) for every unit (eq. 16)."""
         k = self._inv_2b2
+        exp = math.exp
+        inputs = range(len(z))
         out = []
         for c in self.centres:
             d2 = 0.0
-            for zi, ci in zip(z, c, strict=True):
-                d2 += (zi - ci) * (zi - ci)
-            out.append(math.exp(-d2 * k))
+            for i in inputs:
+                diff = z[i] - c[i]
+                d2 += diff * diff
+            out.append(exp(-d2 * k))
         return out
 
     def estimate(self, z: list[float]) -> float:
         """F̂(z) = Ŵᵀ h(z) (eq. 20); remembers h(z) for the following :meth:`update`."""
         h = self.activations(z)
         self._last = (z, h)
-        return sum(w * hj for w, hj in zip(self.weights, h, strict=True))
+        w = self.weights
+        f_hat = 0.0  # summed in unit order, as sum() did up to Python 3.11
+        for j in range(len(h)):
+            f_hat += w[j] * h[j]
+        return f_hat
 
     def update(self, z: list[float], s: float, dt: float) -> None:
         """One period of learning: weights (eq. 38) at h(z), then structure (eq. 17–18).
@@ -127,31 +134,50 @@ class RBFObserver:
         lim = cfg.max_weight
         g = cfg.gain * dt
         if cfg.normalised:
-            g /= max(sum(hj * hj for hj in h), 0.1)
+            h2 = 0.0
+            for hj in h:
+                h2 += hj * hj
+            g /= 0.1 if 0.1 > h2 else h2  # max(h2, 0.1)
         sig = cfg.leakage
-        s_learn = max(-cfg.learn_error_max, min(cfg.learn_error_max, s))
-        self.weights = [
-            max(-lim, min(lim, w + g * (hj * s_learn - sig * w)))
-            for w, hj in zip(self.weights, h, strict=True)
-        ]
+        s_max = cfg.learn_error_max
+        s_learn = s if s < s_max else s_max  # max(-s_max, min(s_max, s))
+        s_learn = s_learn if s_learn > -s_max else -s_max
+        old = self.weights
+        weights = []
+        for j in range(len(old)):
+            w = old[j]
+            w += g * (h[j] * s_learn - sig * w)
+            # projection onto |w| <= lim, i.e. max(-lim, min(lim, w)) (also for NaN)
+            w = w if w < lim else lim
+            weights.append(w if w > -lim else -lim)
+        self.weights = weights
         self._adapt_structure(z, s)
 
     def _adapt_structure(self, z: list[float], s: float) -> None:
         cfg = self.config
-        dists = [math.dist(z, c) for c in self.centres]
-        winner = min(range(len(dists)), key=dists.__getitem__)  # eq. 17
+        centres = self.centres
+        # eq. 17: the nearest centre (the first of equally near ones)
+        dist = math.dist
+        winner, nearest = 0, dist(z, centres[0])
+        for j in range(1, len(centres)):
+            d = dist(z, centres[j])
+            if d < nearest:
+                winner, nearest = j, d
         if (
-            dists[winner] > cfg.add_distance
+            nearest > cfg.add_distance
             and abs(s) > cfg.add_error
-            and len(self.centres) < cfg.max_neurons
+            and len(centres) < cfg.max_neurons
         ):
-            self.centres.append(list(z))
+            centres.append(list(z))
             self.weights.append(0.0)
             self.added += 1
             return
-        c = self.centres[winner]
+        c = centres[winner]
         rate = cfg.centre_rate
-        self.centres[winner] = [ci + rate * (zi - ci) for zi, ci in zip(z, c, strict=True)]
+        moved = []
+        for i in range(len(z)):
+            moved.append(c[i] + rate * (z[i] - c[i]))
+        centres[winner] = moved
         self._merge_close(winner)
 
     def _merge_close(self, moved: int) -> None:

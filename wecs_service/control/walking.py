@@ -211,7 +211,8 @@ class HeadingFilter:
             self.value = heading
             return heading
         v = self.value + yaw_rate * dt
-        v += min(1.0, dt / self.tau) * wrap_angle(heading - v)
+        gain = dt / self.tau
+        v += (gain if gain < 1.0 else 1.0) * wrap_angle(heading - v)  # min(1, dt/τ)
         self.value = v
         return v
 

@@ -148,7 +148,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if telemetry is not None:
             from wecs_service.telemetry.commands import wire_service
 
-            publisher, _ = wire_service(runtime, *telemetry)
+            publisher, _ = wire_service(runtime, *telemetry, core=core)
             publisher.start()
         previous = _install_signal_handlers(runtime)
         try:

@@ -19,6 +19,9 @@ Stable API: ``on_frame(arbitration_id, data, t)``, ``on_message(msg, t)``,
 ``state``, ``faults``, ``controller_name``, ``output``, ``stats``, ``cycle_stats``,
 ``command_stats``, ``snapshot(t)``, and the attributes ``config``, ``scenario``,
 ``nominal`` and ``controller`` (a driver may replace the latter while not RUNNING).
+For telemetry and remote control (``docs/telemetry.md``): ``telemetry_sample()`` (this
+cycle's :class:`~wecs_service.telemetry.schema.CycleSample`), ``on_event`` (called with
+every state and fault change) and ``operator_command(name, value, t)``.
 
 State machine (see ``docs/service.md``)::
 
@@ -505,7 +508,7 @@ class ServiceCore:
         attitude = self._latest.get("Attitude")
         d, out = self.controller.diag, self._output
         ref = self._ref if self._state is ServiceState.RUNNING else None
-        return CycleSample(
+        return CycleSample._make((  # _make: tuple.__new__, skips the per-field __new__
             nan if self._last_t is None else self._last_t,
             float(speeds[1]["LeftSpeed"]) if speeds else nan,
             float(speeds[1]["RightSpeed"]) if speeds else nan,
@@ -514,7 +517,7 @@ class ServiceCore:
             ref.heading_rad if ref else nan, out.left, out.right,
             d.s_left, d.s_right, d.s_heading, d.f_hat_left, d.f_hat_right, d.f_hat_heading,
             d.neurons_left, d.neurons_right, d.neurons_heading,
-            ref.x_m if ref else nan, ref.y_m if ref else nan, ref.speed_mps if ref else nan)
+            ref.x_m if ref else nan, ref.y_m if ref else nan, ref.speed_mps if ref else nan))
 
     def _build_controller(self, name: str) -> WalkingController:
         try:

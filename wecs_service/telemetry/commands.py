@@ -45,6 +45,7 @@ from wecs_service.telemetry.publisher import TelemetryPublisher
 from wecs_service.telemetry.schema import COMMANDS, VALUE_COMMANDS, ServiceEvent
 
 if TYPE_CHECKING:
+    from wecs_service.daemon.core import ServiceCore
     from wecs_service.daemon.runtime import ServiceRuntime
 
 log = logging.getLogger(__name__)
@@ -57,6 +58,8 @@ MAX_NONCES: Final = 10_000
 """Nonces remembered (those older than the skew window are forgotten first)."""
 REPLY_TIMEOUT_S: Final = 1.0
 """How long a query waits for the control thread's answer, s."""
+POLL_S: Final = 0.005
+"""Period at which the command thread polls the queryables' channels, s."""
 
 
 class TokenError(ValueError):
@@ -146,21 +149,47 @@ class CommandServer:
         self.guard = guard if guard is not None else ReplayGuard()
         self.reply_timeout_s = reply_timeout_s
         self.counts = {"accepted": 0, "refused": 0}
-        self._queryables: list[Any] = []
+        self._queryables: list[tuple[str, str, Any]] = []
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
 
     def attach(self, session: zenoh.Session) -> None:
-        """Declare the queryables on ``session`` (an ``on_session`` hook of the publisher)."""
+        """Declare the queryables on ``session`` and start serving them (an
+        ``on_session`` hook of the publisher).
+
+        The queryables use channels polled by a thread of this server every
+        :data:`POLL_S`, not Python callbacks: zenoh runs each Python callback in a thread of
+        its own that can still be inside zenoh when the interpreter exits (seen to abort
+        the process when the router had just gone away); this thread is joined by
+        :meth:`close`.
+        """
+        self.close()
         for command in COMMANDS:
-            self._queryables.append(session.declare_queryable(
-                schema.key(self.robot_id, f"cmd/{command}"), self._callback(command)))
+            key = schema.key(self.robot_id, f"cmd/{command}")
+            queryable = session.declare_queryable(key, zenoh.handlers.RingChannel(16))
+            self._queryables.append((command, key, queryable))
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._serve, daemon=True,
+                                        name=f"wecs-commands-{self.robot_id}")
+        self._thread.start()
 
-    def _callback(self, command: str) -> Callable[[zenoh.Query], None]:
-        key = schema.key(self.robot_id, f"cmd/{command}")
-
-        def on_query(query: zenoh.Query) -> None:
-            self._on_query(query, command, key)
-
-        return on_query
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            idle = True
+            for command, key, queryable in self._queryables:
+                try:
+                    query = queryable.try_recv()
+                except Exception:  # noqa: BLE001 - undeclared under us
+                    continue
+                if query is not None:
+                    idle = False
+                    try:
+                        with query:  # leaving it finalises the query: the reply is complete
+                            self._on_query(query, command, key)
+                    except Exception:  # noqa: BLE001 - keep serving the other commands
+                        log.exception("remote command %s failed", command)
+            if idle:
+                self._stop.wait(POLL_S)
 
     def _on_query(self, query: zenoh.Query, command: str, key: str) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
@@ -225,8 +254,12 @@ class CommandServer:
             return "service did not answer in time"
 
     def close(self) -> None:
-        """Undeclare the queryables."""
-        for queryable in self._queryables:
+        """Stop serving (join the thread) and undeclare the queryables."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+        for _, _, queryable in self._queryables:
             try:
                 queryable.undeclare()
             except Exception:  # noqa: BLE001 - session already closed
@@ -246,20 +279,24 @@ def _builtin_scenarios() -> list[str]:
     return builtin_scenarios()
 
 
-def wire_service(runtime: ServiceRuntime, conf: zenoh.Config, policy: RemotePolicy,
-                 **publisher_kwargs: Any) -> tuple[TelemetryPublisher, CommandServer]:
+def wire_service(runtime: ServiceRuntime, conf: zenoh.Config, policy: RemotePolicy, *,
+                 core: ServiceCore | None = None, **publisher_kwargs: Any,
+                 ) -> tuple[TelemetryPublisher, CommandServer]:
     """Connect telemetry and remote control to a (not yet started) runtime.
 
-    Sets ``runtime.cycle_hook`` and ``runtime.core.on_event``, and declares the command
-    queryables whenever the publisher's session opens. The caller starts the publisher
-    (:meth:`TelemetryPublisher.start`) and stops it after the runtime.
+    Sets ``runtime.cycle_hook`` and ``core.on_event`` (``core`` defaults to
+    ``runtime.core``), and declares the command queryables whenever the publisher's session
+    opens. The caller starts the publisher (:meth:`TelemetryPublisher.start`) and stops it
+    after the runtime.
     """
-    core = runtime.core
+    core = runtime.core if core is None else core
     publisher = TelemetryPublisher(core.config.robot_id, conf, remote_control=policy.allow,
                                    **publisher_kwargs)
     runtime.cycle_hook = publisher.on_cycle
     core.on_event = publisher.push_event
-    server = CommandServer(core.config.robot_id, runtime.submit_command, policy,
-                           on_event=publisher.push_event, service_time=runtime.now)
+    server = CommandServer(core.config.robot_id,
+                           lambda name, value: runtime.submit_command(name, value), policy,
+                           on_event=publisher.push_event, service_time=lambda: runtime.now())
     publisher.on_session.append(server.attach)
+    publisher.on_close.append(server.close)
     return publisher, server

@@ -8,7 +8,9 @@ batches what it finds every ``batch_period_s`` and puts it, JSON with encoding
 The session is opened in that thread. If it cannot be opened (no router on the endpoint,
 bad port) a warning is logged and the open is retried every ``retry_period_s`` while the
 control loop runs on; whatever is queued meanwhile is discarded and counted in
-``telemetry_drops``. An open client session reconnects by itself when its router returns.
+``telemetry_drops``. A client whose router goes away (``session.info.routers_zid()``
+empty) counts what it would have sent as dropped too, with a warning; zenoh reconnects the
+session by itself when the router returns, and publishing resumes.
 
 Wiring in the service (what ``wecs-service`` does)::
 
@@ -42,8 +44,8 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 T = TypeVar("T")
-BATCH_PERIOD_S: Final = 0.02
-"""State/truth batch period, s (50 Hz)."""
+BATCH_PERIOD_S: Final = 0.01
+"""State/truth batch period, s (100 Hz: the schema's ≥ 50 Hz with margin under load)."""
 STATUS_PERIOD_S: Final = 0.2
 """Status period, s (5 Hz)."""
 RETRY_PERIOD_S: Final = 1.0
@@ -95,7 +97,8 @@ class SessionWorker:
 
     Subclasses implement :meth:`work` (called every ``period_s`` with the open session, or
     None while there is none; once more before the session closes). ``on_session`` callbacks
-    run in the worker thread once per opened session (e.g. to declare queryables).
+    run in the worker thread once per opened session (e.g. to declare queryables),
+    ``on_close`` callbacks before it closes.
     """
 
     def __init__(self, conf: zenoh.Config, *, name: str, liveliness_key: str | None = None,
@@ -108,6 +111,9 @@ class SessionWorker:
         self.period_s = period_s
         self.retry_period_s = retry_period_s
         self.on_session: list[Callable[[zenoh.Session], None]] = []
+        self.on_close: list[Callable[[], None]] = []
+        """Called in the worker thread before the session closes (e.g. undeclare the
+        queryables, so no zenoh thread still holds a Python callback at interpreter exit)."""
         self.session: zenoh.Session | None = None
         self.open_failures = 0
         """Failed attempts to open the session."""
@@ -115,6 +121,10 @@ class SessionWorker:
         """Puts that raised (e.g. session closed under us)."""
         self.connected = threading.Event()
         """Set once a session is open."""
+        self.outages = 0
+        """Times a client session lost its router."""
+        self._client = json.loads(conf.get_json("mode")) == "client"
+        self._linked = False
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._main, name=name, daemon=True)
         self._token: Any = None
@@ -131,21 +141,42 @@ class SessionWorker:
 
     def _main(self) -> None:
         next_open = 0.0
+        due = time.monotonic()
         try:
             while not self._stop.is_set():
                 if self.session is None and time.monotonic() >= next_open:
                     if not self._open():
                         next_open = time.monotonic() + self.retry_period_s
                 self._work()
-                self._stop.wait(self.period_s)
+                due += self.period_s  # a fixed grid: the rate does not sag with the work
+                now = time.monotonic()
+                if due < now - self.period_s:
+                    due = now  # fell behind (e.g. a long put): re-base, no burst
+                self._stop.wait(max(0.0, due - now))
         finally:
             self._close()
 
     def _work(self) -> None:
         try:
-            self.work(self.session)
+            self.work(self._usable())
         except Exception:  # noqa: BLE001 - telemetry must outlive a bad sample
             log.exception("%s: publishing failed", self.name)
+
+    def _usable(self) -> zenoh.Session | None:
+        """The session if data put on it can reach anyone (a client needs its router)."""
+        session = self.session
+        if session is None or not self._client:
+            return session
+        linked = bool(list(session.info.routers_zid()))
+        if linked != self._linked:
+            self._linked = linked
+            if not linked:
+                self.outages += 1
+                log.warning("%s: zenoh router unreachable (%s); telemetry dropped until "
+                            "it returns", self.name, describe(self.conf))
+            elif self.outages:
+                log.info("%s: zenoh router back", self.name)
+        return session if linked else None
 
     def _open(self) -> bool:
         try:
@@ -160,6 +191,7 @@ class SessionWorker:
                     str(exc).split(" at ")[0])
             return False
         self.session = session
+        self._linked = True
         if self.liveliness_key is not None:
             self._token = session.liveliness().declare_token(self.liveliness_key)
         for hook in self.on_session:
@@ -176,6 +208,11 @@ class SessionWorker:
         session, self.session = self.session, None
         if session is None:
             return
+        for hook in self.on_close:
+            try:
+                hook()
+            except Exception:  # noqa: BLE001
+                log.exception("%s: on_close hook failed", self.name)
         try:
             if self._token is not None:
                 self._token.undeclare()
@@ -206,7 +243,7 @@ class StatusSnap(NamedTuple):
 
     t: float
     state: str
-    faults: list[str]
+    faults: int
     controller: str
     scenario: str
     cycles: int
@@ -261,11 +298,10 @@ class TelemetryPublisher(SessionWorker):
         self._k += 1
         if self._k >= self.status_every:
             self._k = 0
-            stats, faults = core.cycle_stats, core.faults
-            self._snap = StatusSnap(
-                t, core.state.name, [f.name or "" for f in Fault if f in faults],
-                core.controller_name, core.scenario.name, stats.count, stats.late,
-                stats.overruns,
+            stats = core.cycle_stats
+            self._snap = StatusSnap(  # fault names are looked up later (Flag ops are slow)
+                t, core.state.name, int(core.faults), core.controller_name,
+                core.scenario.name, stats.count, stats.late, stats.overruns,
                 {name: {"received": s.received, "invalid": s.rejected_total}
                  for name, s in core.stats.items()})
 
@@ -326,7 +362,8 @@ class TelemetryPublisher(SessionWorker):
             p99 = ordered[min(len(ordered) - 1, math.ceil(0.99 * len(ordered)) - 1)] * 1e6
         return {
             "schema": schema.STATUS_SCHEMA, "robot_id": self.robot_id, "t": snap.t,
-            "wall_time": time.time(), "state": snap.state, "faults": snap.faults,
+            "wall_time": time.time(), "state": snap.state,
+            "faults": [f.name or "" for f in Fault if f & snap.faults],
             "controller": snap.controller, "scenario": snap.scenario, "loop_rate_hz": rate,
             "cycle_time_us_p99": p99, "cycles": snap.cycles, "overruns": snap.overruns,
             "late_cycles": snap.late, "frames": snap.frames, "telemetry_drops": self.drops,

@@ -1,0 +1,192 @@
+"""The batch simulator (wecs_experiments.batch*) against the single-robot code it mirrors.
+
+Agreement reached (float64, the same random streams as the scalar code): trajectories
+within ~1e-15 m, motor speeds ~1e-15 rad/s, valve commands ~1e-14 V, identical neuron
+counts and settling times (see docs/montecarlo.md). The tolerances below are 1e-6 (m,
+rad/s, V) — a million times that, and still 100 times tighter than 0.1 mm — so that a
+platform whose numpy ``tanh``/``exp`` round differently from this one still passes.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from vehicle_sim.params import PlantParams
+from vehicle_sim.plant import Plant
+from vehicle_sim.roadway import Roadway
+from vehicle_sim.sensors import EncoderMT
+from wecs_experiments.batch import run_batch, simulate
+from wecs_experiments.batch_control import BatchPID, BatchSMC, py_clamp, wrap
+from wecs_experiments.batch_params import BatchRoadway, robot_params
+from wecs_experiments.batch_plant import PHI, TL, WL, XL, BatchPlant
+from wecs_experiments.batch_sensors import BatchEncoder, GaussStreams
+from wecs_experiments.metrics import compute_metrics
+from wecs_experiments.runner import run_direct
+from wecs_service.angles import wrap_angle
+from wecs_service.control.laws import PIDGains, PIDLaw, SlidingModeLaw, SMCGains
+from wecs_service.scenario import DisturbanceSpec, PlantScales, load_scenario
+
+TOL = 1e-6
+SCALES = [PlantScales(), PlantScales(1.3, 0.7, 1.2, 0.8, 1.3),
+          PlantScales(0.7, 1.3, 0.8, 1.2, 0.7)]
+SEEDS = [1, 11, 23]
+FIELDS = ("x", "y", "heading", "speed", "omega_left", "omega_right", "omega_ref_left",
+          "omega_ref_right", "u_left", "u_right", "f_hat_left", "f_hat_right",
+          "f_hat_heading", "neurons_left", "neurons_right", "neurons_heading")
+
+
+@pytest.mark.parametrize(("scenario", "controller"),
+                         [("step", "smc-so"), ("curve", "smc-so"), ("curve", "pid-tuned")])
+def test_agrees_with_run_direct(scenario: str, controller: str) -> None:
+    """Robot by robot, 3 s: every trace field and every metric as the scalar run."""
+    sc = load_scenario(scenario)
+    res = run_batch(sc, controller, 3, scales=SCALES, seeds=SEEDS, duration_s=3.0,
+                    record=[0, 1, 2])
+    for i in range(3):
+        ref = run_direct(replace(sc, plant=SCALES[i], seed=SEEDS[i]), controller,
+                         duration_s=3.0)
+        got = res.traces[(controller, i)]
+        assert len(got) == len(ref) == 3000
+        for name in FIELDS:
+            np.testing.assert_allclose(getattr(got, name), getattr(ref, name), rtol=0,
+                                       atol=TOL, err_msg=name)
+        want = compute_metrics(ref, sc.reference.start_time_s)
+        have = res.robot_metrics(controller, i)
+        assert have["stable"] == want["stable"]
+        assert have["settling_time_s"] == pytest.approx(want["settling_time_s"], abs=1e-12)
+        for key, value in want.items():
+            if key not in ("stable", "settling_time_s"):
+                assert have[key] == pytest.approx(value, rel=1e-9, abs=1e-12), key
+        # the streaming metrics equal compute_metrics of the batch's own trace
+        own = compute_metrics(got, sc.reference.start_time_s)
+        for key, value in own.items():
+            assert have[key] == pytest.approx(value, rel=1e-9, abs=1e-12, nan_ok=True), key
+
+
+def test_mixed_batch_equals_separate_batches() -> None:
+    """Several controllers in one batch give each controller's own results."""
+    sc = load_scenario("step")
+    both = simulate(sc, ("pid", "smc"), 2, scales=SCALES[1:], seeds=SEEDS[1:],
+                    duration_s=1.0)
+    for name in ("pid", "smc"):
+        alone = run_batch(sc, name, 2, scales=SCALES[1:], seeds=SEEDS[1:], duration_s=1.0)
+        for key, value in alone.metrics[name].items():
+            np.testing.assert_array_equal(both.metrics[name][key], value, err_msg=key)
+
+
+def test_plant_open_loop_matches_scalar_plant() -> None:
+    """Saturating, reversing commands, a step load and a slip change: same states."""
+    dist = DisturbanceSpec(roughness=1.5, load_torque_Nm=400.0, load_time_s=0.4,
+                           load_side="right", slip_change_time_s=0.7, slip_change_scale=1.6)
+    nominal = PlantParams()
+    bp = BatchPlant(nominal, robot_params(SCALES), BatchRoadway(1.5, SEEDS, 3.0),
+                    np.arange(3), dist)
+    plants = [Plant(nominal.scaled(s), dist, seed=seed) for s, seed in zip(SCALES, SEEDS,
+                                                                             strict=True)]
+    rng = np.random.default_rng(3)
+    for k in range(1200):
+        u = np.vstack([8.0 * np.sin(k * 0.004) + rng.normal(0, 2.0, 3),
+                       6.0 + 6.0 * np.cos(k * 0.003) + rng.normal(0, 2.0, 3)])
+        bp.step(u)
+        for i, p in enumerate(plants):
+            p.step(float(u[0, i]), float(u[1, i]), 1e-3)
+    for i, p in enumerate(plants):
+        st = p.state
+        tr = p.truth()
+        np.testing.assert_allclose(bp.s[XL:WL + 2, i], st[0:8], rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(bp.s[TL:TL + 2, i], st[8:10], rtol=1e-12, atol=1e-12)
+        assert bp.s[PHI, i] == pytest.approx(st[12], abs=1e-12)
+        assert (bp.x[i], bp.y[i]) == pytest.approx((st[10], st[11]), abs=1e-12)
+        assert bp.speed[i] == pytest.approx(tr.speed_mps, abs=1e-12)
+        assert bp.yaw_rate[i] == pytest.approx(tr.yaw_rate_radps, abs=1e-12)
+
+
+def test_roadway_window_and_fallback() -> None:
+    """Slopes in the stored window and outside it (forward, backward) as Roadway's."""
+    road = BatchRoadway(1.0, [4, 9], forward_m=2.0)
+    scalar = [Roadway(1.0, 4), Roadway(1.0, 9)]
+    s = np.array([[0.0, 0.37, 1.99, -0.5, 5.0, 400.2, -3.0],
+                  [0.001, 1.2, 2.5, -0.999, 0.011, 12.0, 399.995]])
+    for col in range(s.shape[1]):
+        robots = np.array([col % 2] * 1)
+        got = road.slope(s[:, col:col + 1], robots)
+        for side in range(2):
+            want = scalar[col % 2].slope(side, float(s[side, col]))
+            assert got[side, 0] == pytest.approx(want, rel=1e-15, abs=1e-18)
+
+
+def test_gauss_streams_are_random_gauss() -> None:
+    """The same normal draws as random.Random(seed).gauss, across odd block sizes."""
+    seeds = [0, 7919, 123456789, 2**31 - 1]
+    streams = GaussStreams(seeds)
+    z = np.concatenate([streams.draw(7), streams.draw(1), streams.draw(12)], axis=1)
+    rngs = [random.Random(s) for s in seeds]
+    want = np.array([[r.gauss(0.0, 1.0) for _ in range(20)] for r in rngs])
+    np.testing.assert_allclose(z, want, rtol=1e-14, atol=0)
+
+
+def test_encoder_matches_encoder_mt() -> None:
+    """Standstill, creep, walking, fast, reversal and a timeout, channel by channel."""
+    m = 7
+    enc = BatchEncoder(m, capacity=4)  # small: the ring has to grow
+    ref = [EncoderMT() for _ in range(m)]
+    rng = np.random.default_rng(5)
+    base = np.array([0.0, 0.02, 0.3, 3.6, -2.5, 12.0, 40.0])
+    theta = np.full(m, 0.0123)
+    t = 0.0
+    for k in range(2500):
+        t_prev, th_prev = t, theta.copy()
+        t = (k + 1) * 1e-3
+        w = base * (1.0 + 0.3 * np.sin(k * 0.01)) + rng.normal(0, 0.05, m)
+        if k > 1200:
+            w[3] = 4.0 * math.sin(k * 0.004)  # reversals
+            w[1] = 0.0  # timeout
+        theta = theta + w * 1e-3
+        got = enc.sample(t_prev, th_prev, t, theta)
+        want = [e.sample(t_prev, a, t, b) for e, a, b in zip(ref, th_prev, theta, strict=True)]
+        np.testing.assert_array_equal(got, want)
+    assert enc.cap > 4
+
+
+def test_laws_match_scalar_laws() -> None:
+    """PID and SMC over random errors with saturation, NaN input handled like Python."""
+    rng = np.random.default_rng(9)
+    gains = PIDGains(13.0, 8.0, 0.06)
+    pids = [PIDLaw(gains, 10.0) for _ in range(4)]
+    smcs = [SlidingModeLaw(SMCGains(), 0.8, 10.0) for _ in range(4)]
+    bpid = BatchPID([gains] * 4, 10.0)
+    bsmc = BatchSMC(SMCGains(), 0.8, 10.0, 4)
+    for _ in range(400):
+        e = rng.normal(0.0, 2.0, 4)
+        f0 = rng.normal(0.0, 5.0, 4)
+        got = bpid.step(e, 1e-3)
+        np.testing.assert_array_equal(got, [p.step(float(x), 1e-3) for p, x in
+                                            zip(pids, e, strict=True)])
+        got = bsmc.step(e, f0, 0.0, 1e-3)
+        want = [law.step(float(x), float(f), 0.0, 1e-3) for law, x, f in
+                zip(smcs, e, f0, strict=True)]
+        np.testing.assert_array_equal(got, want)
+    assert py_clamp(np.array([np.nan, 20.0, -20.0, 1.0]), 10.0).tolist() == [10.0, 10.0,
+                                                                               -10.0, 1.0]
+    a = np.array([-7.0, -math.pi, 0.0, math.pi, 3.5, 100.0])
+    assert wrap(a).tolist() == [wrap_angle(float(x)) for x in a]
+
+
+def test_run_batch_defaults_and_errors() -> None:
+    sc = load_scenario("step")
+    res = run_batch(sc, "smc", 2, duration_s=0.6)
+    assert res.seeds == [sc.seed, sc.seed + 1]
+    assert res.scales == [sc.plant, sc.plant]
+    assert set(res.metrics["smc"]) >= {"mae_x_mm", "settling_time_s", "stable"}
+    assert res.metrics["smc"]["mae_x_mm"].shape == (2,)
+    with pytest.raises(ValueError, match="at least one robot"):
+        run_batch(sc, "smc", 0)
+    with pytest.raises(ValueError, match="n=2"):
+        run_batch(sc, "smc", 2, seeds=[1])
+    with pytest.raises(ValueError, match="unknown controller"):
+        run_batch(sc, "nope", 1, duration_s=0.6)

@@ -1,0 +1,135 @@
+"""The metrics of ``wecs_experiments.metrics``, accumulated online for N robots.
+
+The definitions are those of :func:`wecs_experiments.metrics.compute_metrics` (errors from
+the speed step on, settling of the 100 ms trailing mean of the walking speed in ±5 %,
+stability over the whole run), evaluated sample by sample at the full control rate —
+nothing is decimated, so the settling time is exact (same trailing window, same judged
+samples, same "first judged sample after the last one outside"). Sums are accumulated in
+time order where ``compute_metrics`` uses numpy's pairwise ``mean``, so the MAE/RMSE
+values differ by rounding only (≲ 1e-12 relative; ``tests/test_batch.py`` checks it).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from wecs_experiments import metrics as mt
+
+Array = NDArray[np.float64]
+
+#: The per-robot metric keys, in ``compute_metrics`` order.
+METRIC_KEYS = (
+    "settling_time_s",
+    *(f"{kind}_{q}_{unit}" for q, unit in (("x", "mm"), ("y", "mm"), ("heading", "rad"),
+                                            ("longitudinal", "mm"), ("lateral", "mm"))
+      for kind in ("mae", "rmse", "max")),
+    "rmse_speed_radps", "control_tv_per_s", "stable",
+)
+_ERRORS = (("x", 1e3), ("y", 1e3), ("heading", 1.0), ("longitudinal", 1e3), ("lateral", 1e3))
+
+
+class StreamingMetrics:
+    """Online ``compute_metrics`` for N robots sampled on the common time grid ``t``.
+
+    Call :meth:`add` once per control period k with the robots' samples at t[k] and the
+    reference at t[k]; :meth:`result` gives every metric as an array (N,).
+    """
+
+    def __init__(self, t: Array, speed_ref: Array, step_time_s: float, n: int) -> None:
+        self.t = t
+        self.step_time = step_time_s
+        self.n = n
+        self.evaluated = t >= step_time_s
+        if not self.evaluated.any():
+            raise ValueError(f"no samples at or after step_time_s={step_time_s!r}")
+        self.first_eval = int(np.argmax(self.evaluated))
+        self.n_eval = int(self.evaluated.sum())
+        # settling: the trailing window's first sample for every k (as metrics does)
+        self.win_first = np.searchsorted(t, t - mt.SETTLING_WINDOW_S, side="right")
+        self.judged = np.flatnonzero(self.evaluated & (speed_ref != 0.0))
+        self._judged_pos = np.full(t.shape[0], -1)
+        self._judged_pos[self.judged] = np.arange(self.judged.size)
+        span = int((np.arange(t.shape[0]) + 1 - self.win_first).max())
+        self._ring = span + 2
+        self._csum_hist = np.zeros((self._ring, n))
+        self._csum = np.zeros(n)
+        self._last_out = np.full(n, -1)
+        self._sum = np.zeros((5, n))
+        self._sq = np.zeros((5, n))
+        self._max = np.zeros((5, n))
+        self._all_max = np.zeros((4, n))  # |e_d|, |dφ|, |ω_L|, |ω_R| over every sample
+        self._speed_sq = np.zeros(n)
+        self._tv = np.zeros(n)
+        self._u_prev = np.zeros((2, n))
+        self._nan = np.zeros(n)
+
+    def add(self, k: int, x: Array, y: Array, heading: Array, speed: Array, omega: Array,
+            omega_ref: Array, u: Array, f_hat: Array, ref_x: float, ref_y: float,
+            ref_heading: float, speed_ref: float) -> None:
+        """Sample k: pose (m, m, rad), speed (m/s), ω and ω_ref (2, N) rad/s, u (2, N) V,
+        f_hat (3, N), and the reference pose and speed at t[k]."""
+        # trailing mean of the walking speed (cumulative sum, as metrics._trailing_mean)
+        self._csum += speed
+        ring = self._ring
+        self._csum_hist[(k + 1) % ring] = self._csum
+        first = int(self.win_first[k])
+        mean = (self._csum - self._csum_hist[first % ring]) / (k + 1 - first)
+        pos = int(self._judged_pos[k])
+        if pos >= 0:
+            inside = np.abs(mean - speed_ref) <= mt.SETTLING_BAND * abs(speed_ref)
+            self._last_out[~inside] = pos
+        dx = x - ref_x
+        dy = y - ref_y
+        c, s = float(np.cos(ref_heading)), float(np.sin(ref_heading))
+        e_d = -s * dx + c * dy
+        d_phi = heading - ref_heading
+        np.maximum(self._all_max[0], np.abs(e_d), out=self._all_max[0])
+        np.maximum(self._all_max[1], np.abs(d_phi), out=self._all_max[1])
+        np.maximum(self._all_max[2:], np.abs(omega), out=self._all_max[2:])
+        self._nan += 0.0 * (f_hat[0] + f_hat[1] + f_hat[2] + u[0] + u[1] + omega_ref[0]
+                            + omega_ref[1] + speed)
+        if not self.evaluated[k]:
+            return
+        e_s = c * dx + s * dy
+        for i, err in enumerate((dx, dy, d_phi, e_s, e_d)):
+            a = np.abs(err)
+            self._sum[i] += a
+            self._sq[i] += a * a
+            np.maximum(self._max[i], a, out=self._max[i])
+        e_w = omega - omega_ref
+        self._speed_sq += e_w[0] * e_w[0] + e_w[1] * e_w[1]
+        if k > self.first_eval:
+            self._tv += np.abs(u[0] - self._u_prev[0]) + np.abs(u[1] - self._u_prev[1])
+        self._u_prev = u.copy()
+
+    def result(self) -> dict[str, Array]:
+        """Every metric of ``compute_metrics`` per robot (``stable`` as 0/1 floats)."""
+        out: dict[str, Array] = {}
+        judged = self.judged
+        if judged.size == 0:
+            settle = np.full(self.n, math.nan)
+        else:
+            last = self._last_out
+            k = np.where(last < 0, 0, np.minimum(last + 1, judged.size - 1))
+            settle = self.t[judged[k]] - self.step_time
+            settle[last == judged.size - 1] = math.nan
+        out["settling_time_s"] = settle
+        m = self.n_eval
+        for i, (name, scale) in enumerate(_ERRORS):
+            unit = "rad" if name == "heading" else "mm"
+            out[f"mae_{name}_{unit}"] = self._sum[i] * scale / m
+            out[f"rmse_{name}_{unit}"] = np.sqrt(self._sq[i] * (scale * scale) / m)
+            out[f"max_{name}_{unit}"] = self._max[i] * scale
+        out["rmse_speed_radps"] = np.sqrt(self._speed_sq / (2 * m))
+        span = float(self.t[self.evaluated][-1] - self.t[self.first_eval])
+        out["control_tv_per_s"] = self._tv / span / 2.0 if span > 0.0 else np.full(
+            self.n, math.nan)
+        am = self._all_max
+        stable = (np.isfinite(self._nan) & (am[0] < mt.STABLE_MAX_LATERAL_M)
+                  & (am[1] < mt.STABLE_MAX_HEADING_RAD) & (am[2] < mt.STABLE_MAX_OMEGA_RADPS)
+                  & (am[3] < mt.STABLE_MAX_OMEGA_RADPS))
+        out["stable"] = stable.astype(float)
+        return {key: out[key] for key in METRIC_KEYS}

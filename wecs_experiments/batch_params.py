@@ -1,0 +1,185 @@
+"""Per-robot inputs of the batch plant: true parameters and roadway slopes (numpy).
+
+:class:`RobotParams` holds, per robot, the constants :class:`vehicle_sim.plant.Plant`
+derives from its ``PlantParams`` (computed with the scalar ``scaled`` and the scalar
+``_precompute`` arithmetic, so they are bit-identical). :class:`BatchRoadway` holds each
+robot's roadway slope, made exactly as ``vehicle_sim.roadway.Roadway`` makes it, but only
+over the distance a run can cover: N = 1000 robots × 2 tracks × the full 40,000-sample
+profile would be 640 MB in float64; a 25 s run needs ≈ 16 m forward + 1 m back, 1,700
+samples, ≈ 27 MB for 1000 robots. A lookup outside the window falls back to the full
+profile (regenerated and cached for that robot), so results stay exact.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from vehicle_sim import roadway as rw
+from vehicle_sim.params import PlantParams
+from wecs_service.scenario import PlantScales
+
+Array = NDArray[np.float64]
+
+#: Bound on a track's speed used to size the stored roadway window, m/s. The valves pass
+#: at most 1.5 × the rated flow (supply + relief pressure across the land), ≈ 0.53 m/s.
+TRACK_SPEED_BOUND_MPS = 0.6
+#: Extra distance stored beyond that bound, forward and backward, m.
+WINDOW_MARGIN_M = 1.0
+
+
+@dataclass(frozen=True)
+class RobotParams:
+    """Per-robot constants of the true plant, arrays of shape (N,) (SI units)."""
+
+    hydraulic_gain: Array  #: 4β_e/V_t, Pa/m³
+    leakage: Array  #: C_m, m³/(s·Pa)
+    viscous_damping: Array  #: B_m, N·m·s/rad
+    minv_a: Array  #: diagonal of the inverse 2×2 motor mass matrix, 1/(kg·m²)
+    minv_b: Array  #: off-diagonal of it, 1/(kg·m²)
+    weight: Array  #: W = M g, N
+    rolling: Array  #: f·W/2, N
+    inv_spacing: Array  #: 1/(χB), 1/m
+    mass: Array  #: M, kg
+    two_weight: Array  #: 2W, N
+    steer_moment: Array  #: W·L/(4B) (M_r/μ_t per track force lever), N
+    half_weight: Array  #: W/2, N
+    slip: Array  #: k_s, per unit traction
+    icr_expansion: Array  #: χ
+
+    @classmethod
+    def from_scales(cls, nominal: PlantParams, scales: Sequence[PlantScales]) -> RobotParams:
+        """Constants of every robot, computed with the scalar code's own ``scaled``."""
+        cols: dict[str, list[float]] = {name: [] for name in cls.__dataclass_fields__}
+        for sc in scales:
+            p = nominal.scaled(sc)
+            k = p.track_per_motor
+            eta = p.reducer_efficiency
+            spacing = p.icr_spacing
+            a_d = p.mass / 4.0 + p.yaw_inertia / (spacing * p.track_gauge)
+            a_o = p.mass / 4.0 - p.yaw_inertia / (spacing * p.track_gauge)
+            m11 = p.motor_inertia + k * k / eta * a_d
+            m12 = k * k / eta * a_o
+            det = m11 * m11 - m12 * m12
+            w = p.weight
+            for name, value in (
+                ("hydraulic_gain", p.hydraulic_gain), ("leakage", p.leakage),
+                ("viscous_damping", p.viscous_damping), ("minv_a", m11 / det),
+                ("minv_b", -m12 / det), ("weight", w),
+                ("rolling", p.rolling_coeff * 0.5 * w), ("inv_spacing", 1.0 / spacing),
+                ("mass", p.mass), ("two_weight", 2.0 * w),
+                ("steer_moment", w * p.contact_length / 4.0 / p.track_gauge),
+                ("half_weight", 0.5 * w), ("slip", p.slip_per_traction),
+                ("icr_expansion", p.icr_expansion),
+            ):
+                cols[name].append(value)
+        return cls(**{name: np.asarray(v, dtype=float) for name, v in cols.items()})
+
+
+class BatchRoadway:
+    """The roadway slope under each robot's tracks, from each robot's seed.
+
+    Profiles are made exactly as ``vehicle_sim.roadway.Roadway`` makes them (same numpy
+    generator, same draws), but only the slope over ``[-back_m, forward_m]`` of track
+    distance is kept, float64, shape (N, 2, W). A lookup outside it falls back to the
+    full profile (regenerated and cached for that robot).
+    """
+
+    def __init__(self, roughness: float, seeds: Sequence[int], forward_m: float,
+                 back_m: float = WINDOW_MARGIN_M) -> None:
+        self.roughness = roughness
+        self.seeds = list(seeds)
+        self.n = int(rw.PROFILE_LENGTH_M / rw.PROFILE_STEP_M)
+        self.n_fwd = min(self.n - 2, math.ceil(forward_m / rw.PROFILE_STEP_M) + 2)
+        self.n_back = min(self.n - self.n_fwd - 1, math.ceil(back_m / rw.PROFILE_STEP_M) + 1)
+        width = self.n_fwd + 1 + self.n_back
+        self.table = np.zeros((len(self.seeds), 2, width))
+        self._full: dict[int, Array] = {}
+        if roughness != 0.0:
+            for r, seed in enumerate(self.seeds):
+                full = self.full_slopes(seed)
+                self.table[r, :, : self.n_fwd + 1] = full[:, : self.n_fwd + 1]
+                self.table[r, :, self.n_fwd + 1:] = full[:, self.n - self.n_back:]
+        self._flat = self.table.reshape(-1)
+        self._width = width
+        self._base = (np.arange(len(self.seeds)) * 2 * width)[None, :] + (
+            np.arange(2) * width)[:, None]
+
+    def full_slopes(self, seed: int) -> Array:
+        """Both slope profiles of one seed, (2, n), as ``Roadway`` computes them."""
+        rng = np.random.default_rng(seed)
+        scale = rw.SLOPE_RMS * self.roughness
+        out = np.empty((2, self.n))
+        for side in range(2):
+            height = scale * rw._band_limited_profile(rng, self.n, rw.PROFILE_STEP_M)
+            out[side] = np.gradient(height, rw.PROFILE_STEP_M)
+        return out
+
+    def slope(self, s: Array, robots: NDArray[np.int64] | None = None) -> Array:
+        """Slope under the left (row 0) and right (row 1) track at distances s (2, N), m."""
+        base = self._base if robots is None else self._base[:, robots]
+        if float(s.min()) >= 0.0 and float(s.max()) < self.n_fwd * rw.PROFILE_STEP_M:
+            # fast path: inside the forward window, no wrap (x % n == x for 0 <= x < n)
+            pos = s / rw.PROFILE_STEP_M
+            i = pos.astype(np.int64)
+            frac = pos - i
+            idx = base + i
+            ti = self._flat[idx]
+            fast: Array = ti + frac * (self._flat[idx + 1] - ti)
+            return fast
+        finite = np.isfinite(s)
+        if not finite.all():  # a diverged robot: no roadway (it is unstable anyway)
+            s = np.where(finite, s, 0.0)
+        n = self.n
+        pos = np.remainder(s / rw.PROFILE_STEP_M, n)
+        i = pos.astype(np.int64)
+        frac = pos - i
+        j = i + 1
+        j[j >= n] = 0
+        inside_i = (i <= self.n_fwd) | (i >= n - self.n_back)
+        inside_j = (j <= self.n_fwd) | (j >= n - self.n_back)
+        ok = inside_i & inside_j
+        shift = n - self.n_fwd - 1 - self.n_back
+        wi = np.where(i <= self.n_fwd, i, i - shift)
+        wj = np.where(j <= self.n_fwd, j, j - shift)
+        if not ok.all():
+            wi = np.where(ok, wi, 0)
+            wj = np.where(ok, wj, 0)
+        ti = self._flat[base + wi]
+        tj = self._flat[base + wj]
+        out: Array = ti + frac * (tj - ti)
+        if not ok.all():
+            for side, col in zip(*np.nonzero(~ok), strict=True):
+                r = int(col if robots is None else robots[col])
+                out[side, col] = self._slow_slope(r, side, float(s[side, col]))
+        if not finite.all():
+            out[~finite] = 0.0
+        return out
+
+    def _slow_slope(self, r: int, side: int, s: float) -> float:
+        """The scalar lookup on the full profile (outside the stored window)."""
+        if self.roughness == 0.0:
+            return 0.0
+        full = self._full.get(r)
+        if full is None:
+            full = self._full[r] = self.full_slopes(self.seeds[r])
+        n = self.n
+        pos = (s / rw.PROFILE_STEP_M) % n
+        i = int(pos)
+        frac = pos - i
+        j = i + 1 if i + 1 < n else 0
+        return float(full[side, i] + frac * (full[side, j] - full[side, i]))
+
+
+def roadway_forward_m(duration_s: float) -> float:
+    """Track distance a run of ``duration_s`` can cover (sizes the roadway window), m."""
+    return TRACK_SPEED_BOUND_MPS * duration_s + WINDOW_MARGIN_M
+
+
+def robot_params(scales: Sequence[PlantScales], nominal: PlantParams | None = None) -> RobotParams:
+    """Per-robot constants for ``scales`` (nominal: ``PlantParams()``)."""
+    return RobotParams.from_scales(nominal if nominal is not None else PlantParams(), scales)
