@@ -114,10 +114,13 @@ def _run_once(netns: str, tmp_path: Path) -> list[dict[str, Any]]:
                                  "--scenario", "step", "--autostart"],
                          tmp_path / "service.log")
         procs.append(service)
-        time.sleep(1.0)  # let the service come up first (it idles in INIT without sensors)
+        # let the service come up first (it idles in INIT without sensors); wait for its
+        # log line, however long the imports take on a loaded machine
+        _wait_for_log(tmp_path / "service.log", "service running on", service)
         sim = _spawn(netns, [str(BIN / "wecs-sim"), *bus, "--scenario", "step"],
                      tmp_path / "sim.log")
         procs.append(sim)
+        _wait_for_log(tmp_path / "sim.log", " scenario ", sim)
         time.sleep(RUN_S)
         assert sim.poll() is None and service.poll() is None, (tmp_path / "sim.log").read_text()
         sim.send_signal(signal.SIGKILL)
@@ -130,6 +133,18 @@ def _run_once(netns: str, tmp_path: Path) -> list[dict[str, Any]]:
         for proc in procs:
             _stop(proc, signal.SIGKILL)
     return [json.loads(line) for line in out.read_text().splitlines()]
+
+
+def _wait_for_log(path: Path, text: str, proc: subprocess.Popen[str],
+                  timeout_s: float = 60.0) -> None:
+    """Block until ``text`` appears in the process's log file (it is up), or fail."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path.exists() and text in path.read_text(errors="replace"):
+            return
+        assert proc.poll() is None, path.read_text(errors="replace")[-2000:]
+        time.sleep(0.05)
+    raise AssertionError(f"{path.name}: no {text!r} within {timeout_s} s")
 
 
 def stall_before_kill(records: list[dict[str, Any]]) -> str | None:
