@@ -299,38 +299,44 @@ def test_liveliness_tokens_of_service_and_sim(hub: tuple[zenoh.Session, str]) ->
     liveliness.undeclare()
 
 
-def _run_for(svc: Service, seconds: float) -> tuple[int, int]:
-    time.sleep(seconds)
-    stats = svc.core.cycle_stats
-    return stats.count, stats.late
-
-
 def test_stalled_subscriber_does_not_slow_control(hub: tuple[zenoh.Session, str]) -> None:
+    """Cycle counts with and without a stalled subscriber, in interleaved windows of one run
+    (so the machine's changing load hits both alike)."""
     session, endpoint = hub
-    with Service(endpoint, max_samples=8) as svc:  # tiny queue: drops forced
-        assert svc.publisher is not None
-        wait_for(svc.publisher.connected.is_set)
-        baseline = _run_for(svc, 1.5)
+    stall = threading.Event()
     stalls = []
 
-    def stalled(sample: zenoh.Sample) -> None:  # blocks the router's receive path
-        stalls.append(1)
-        time.sleep(0.5)
+    def stalled(sample: zenoh.Sample) -> None:
+        if stall.is_set():  # blocks the router's own receive thread (indirect=False)
+            stalls.append(1)
+            time.sleep(0.2)
 
-    sub = session.declare_subscriber("wecs/**", stalled)
-    with Service(endpoint, max_samples=8) as svc2:
-        assert svc2.publisher is not None
-        wait_for(svc2.publisher.connected.is_set)
-        stalled_run = _run_for(svc2, 1.5)
-        wait_for(lambda: len(stalls) > 0)
+    sub = session.declare_subscriber("wecs/**", zenoh.handlers.Callback(stalled,
+                                                                         indirect=False))
+    totals = {False: [0, 0], True: [0, 0]}  # stalled? -> [cycles, late]
+    with Service(endpoint, max_samples=8) as svc:  # tiny queue: drops forced
+        publisher = svc.publisher
+        assert publisher is not None
+        wait_for(publisher.connected.is_set)
+        stats = svc.core.cycle_stats
+        for k in range(8):
+            on = k % 2 == 1
+            stall.set() if on else stall.clear()
+            count, late = stats.count, stats.late
+            time.sleep(0.4)
+            totals[on][0] += stats.count - count
+            totals[on][1] += stats.late - late
+        stall.clear()
+        published = publisher.published["state"]
+        wait_for(lambda: publisher.published["state"] > published)  # the publisher goes on
     sub.undeclare()
+    (free, free_late), (held, held_late) = totals[False], totals[True]
+    assert stalls
     # Generous (this machine's timing is noisy): a control thread held up by publishing
-    # would run a handful of cycles in 1.5 s, nearly all late.
-    assert stalled_run[0] >= 0.5 * baseline[0]
-    assert stalled_run[1] / stalled_run[0] <= baseline[1] / baseline[0] + 0.3
-    assert svc2.publisher.samples.dropped > 0 and svc2.publisher.drops > 0
-    assert svc.publisher is not None and svc.publisher.drops > 0
-    assert svc2.publisher.published["state"] > 0  # the publisher itself kept going
+    # would run a handful of cycles in a stalled window, nearly all late.
+    assert held >= 0.5 * free
+    assert held_late / held <= free_late / free + 0.3
+    assert publisher.samples.dropped > 0 and publisher.drops > 0
 
 
 def test_zenoh_unreachable_control_runs_drops_counted(caplog: pytest.LogCaptureFixture) -> None:
