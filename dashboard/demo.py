@@ -1,6 +1,6 @@
 """``wecs-demo``: the whole system in one command, in real time, with the dashboard.
 
-One process, threads (see ``docs/dashboard.md``):
+One process with threads, plus the dashboard as a child process (``docs/dashboard.md``):
 
 - a zenoh **router** session listening on ``--zenoh-listen`` (default
   ``tcp/127.0.0.1:7447``, scouting off): the hub other tools connect to, e.g. a second
@@ -38,7 +38,6 @@ import sys
 import threading
 import time
 import uuid
-import warnings
 from collections.abc import Iterator, Sequence
 from typing import NoReturn
 
@@ -62,10 +61,10 @@ PROG = "wecs-demo"
 FIRST_SCENARIO = "curve"
 DEMO_WATCHDOGS = {"speed_timeout_s": 0.1, "attitude_timeout_s": 0.15,
                   "pressure_timeout_s": 0.3}
-"""The demo's sensor watchdogs, s: five times the service's defaults (20/50/100 ms on a
-dedicated controller), because here the service shares one Python interpreter (GIL) with
-the simulator, the publishers and the web server, on whatever else the machine runs.
-``--strict-watchdogs`` keeps the defaults."""
+"""The demo's sensor watchdogs, s, against the service's 20/50/100 ms on a dedicated
+controller: here the service shares one Python interpreter (GIL) with the simulator and
+the publishers, on whatever else the machine runs. ``--strict-watchdogs`` keeps the
+service's values."""
 DASHBOARD_NICENESS = 5
 """The dashboard child runs this much nicer than the demo (set before it starts threads)."""
 log = logging.getLogger("wecs-demo")
@@ -119,16 +118,18 @@ class LoopMeter:
         self._t0 = self._t = time.monotonic()
         self._n0 = self._n = runtime.core.cycle_stats.count
 
-    def report(self) -> str:
-        """One line: rate since the last report, overall rate, late cycles, overruns."""
+    def report(self, final: bool = False) -> str:
+        """One line: rate since the last report (not when ``final``), overall rate, late
+        cycles, overruns, skipped slots, longest cycle."""
         stats = self.runtime.core.cycle_stats
         now, n = time.monotonic(), stats.count
         rate = (n - self._n) / max(now - self._t, 1e-9)
         overall = (n - self._n0) / max(now - self._t0, 1e-9)
         self._t, self._n = now, n
-        return (f"service loop {rate:7.1f} Hz (since start {overall:7.1f} Hz, {n} cycles, "
+        window = "" if final else f"{rate:6.1f} Hz (since start "
+        return (f"service loop {window}{overall:6.1f} Hz{'' if final else ')'}: {n} cycles, "
                 f"late {stats.late}, overruns {stats.overruns}, skipped {stats.skipped}, "
-                f"max cycle {stats.max_exec_s * 1e3:.2f} ms)")
+                f"max cycle {stats.max_exec_s * 1e3:.2f} ms")
 
 
 class Sequencer:
@@ -258,7 +259,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.stderr.write(f"{PROG}: error: {exc}\n")
         return 2
     token = args.token or secrets.token_urlsafe(12)
-    warnings.filterwarnings("ignore", message="Queued a GuiUpdateMessage on a closed")
     try:
         router = zenoh.open(router_conf)
     except Exception as exc:  # noqa: BLE001 - zenoh raises ZError
@@ -297,7 +297,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         deadline = None if args.duration is None else time.monotonic() + args.duration
         next_report = time.monotonic() + args.report_every
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
-            stop.wait(0.1)
+            if stop.wait(0.1):
+                break  # Ctrl-C (the dashboard child gets it too and exits)
             if runtime.error is not None or node_rt.error is not None:
                 sys.stderr.write(f"{PROG}: error: {runtime.error or node_rt.error!r}\n")
                 status = 1
@@ -311,7 +312,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             if time.monotonic() >= next_report:
                 next_report += args.report_every
                 _say(f"{PROG}: {meter.report()}")
-        _say(f"{PROG}: stopping; {meter.report()}")
+        _say(f"{PROG}: stopping; {meter.report(final=True)}")
     except RuntimeError as exc:
         sys.stderr.write(f"{PROG}: error: {exc}\n")
         status = 1

@@ -213,6 +213,8 @@ class RobotModel:
         self.state_clock = ClockOffset()
         self.truth_clock = ClockOffset()
         self._metrics_t = -math.inf  # truth samples up to this time are in the metrics
+        self._run_t0 = -math.inf  # start of the current run, state time axis, s
+        self._state_events = False
 
     # -- writers (zenoh callbacks, under the lock) -------------------------------------
 
@@ -223,8 +225,9 @@ class RobotModel:
             self.state_clock.reset()
         if rows.shape[0]:
             self.state_clock.add(wall_time, float(rows[-1, 0]))
-        self.path.extend(rows[:, STATE_COLUMNS.index("x_ref")],
-                         rows[:, STATE_COLUMNS.index("y_ref")])
+        run = rows[rows[:, 0] >= self._run_t0]  # the path of this run only
+        self.path.extend(run[:, STATE_COLUMNS.index("x_ref")],
+                         run[:, STATE_COLUMNS.index("y_ref")])
 
     def add_truth(self, samples: Mapping[str, Any], wall_time: Any = None) -> None:
         """Append a ``sim/truth`` batch (a time going backwards clears the buffer)."""
@@ -234,7 +237,8 @@ class RobotModel:
             self._metrics_t = -math.inf
         if rows.shape[0]:
             self.truth_clock.add(wall_time, float(rows[-1, 0]))
-        self.trail.extend(rows[:, 1], rows[:, 2])
+        run = rows[rows[:, 0] + self.truth_shift() >= self._run_t0]  # late ones of the last
+        self.trail.extend(run[:, 1], run[:, 2])                         # run stay out
 
     def _append(self, ring: RingBuffer, rows: FloatArray) -> bool:
         """Append rows; True if time went backwards and the buffer was cleared first.
@@ -254,27 +258,40 @@ class RobotModel:
         return restarted
 
     def set_status(self, status: dict[str, Any]) -> None:
-        """Take a ``status`` message; entering RUNNING starts a new run."""
+        """Take a ``status`` message. Entering RUNNING starts a new run, unless the robot
+        sends state events (they are exact; a status at 5 Hz can miss a quick
+        RUNNING → READY → RUNNING)."""
         old = self.status.get("state")
         self.status = status
-        if status.get("state") == "RUNNING" and old != "RUNNING":
+        if status.get("state") == "RUNNING" and old != "RUNNING" and not self._state_events:
             self.new_run()
 
     def add_event(self, event: dict[str, Any]) -> None:
-        """Take an ``events`` message; a transition to RUNNING starts a new run."""
+        """Take an ``events`` message; a state event into RUNNING starts a new run."""
         self.events.append(event)
-        if event.get("to") == "RUNNING" and self.status.get("state") != "RUNNING":
+        if event.get("kind", "state") != "state":
+            return
+        self._state_events = True
+        if event.get("to") == "RUNNING":
             self.status = {**self.status, "state": "RUNNING"}
-            self.new_run()
+            t = event.get("t")
+            self.new_run(float(t) if isinstance(t, (int, float)) else None)
 
-    def new_run(self) -> None:
-        """Reset what belongs to one run: metrics, trail, reference path."""
+    def new_run(self, t_start: float | None = None) -> None:
+        """Reset what belongs to one run: metrics, trail, reference path.
+
+        ``t_start``: when the run began, on the state (service) time axis, s; samples from
+        before it are kept out of the new run (default: the latest state sample's time).
+        """
         self.runs += 1
         self.metrics = RunningMetrics()
         self.trail.clear()
         self.path.clear()
-        last = self.truth.last()
-        self._metrics_t = -math.inf if last is None else float(last[0])
+        if t_start is None:
+            last = self.state.last()
+            t_start = -math.inf if last is None else float(last[0])
+        self._run_t0 = t_start
+        self._metrics_t = t_start - self.truth_shift()
 
     # -- readers (GUI thread, under the lock) ------------------------------------------
 

@@ -388,3 +388,35 @@ def test_zenoh_feed_discovers_robots_and_commands_get_replies() -> None:
         feed.close()
     finally:
         session.close()
+
+
+def test_a_new_run_seen_only_in_events_resets_and_keeps_late_samples_out() -> None:
+    """Stop → start within one status period: the status stays RUNNING, the state event
+    starts the run; truth samples from before the event's time (late batches of the last
+    run) stay out of the new run's trail and metrics."""
+    fleet = FleetModel()
+    t = np.arange(0.0, 2.0, 1e-3)
+    ref = {"x_ref": 0.2 * t, "y_ref": 0 * t, "heading_ref": 0 * t, "speed_ref": 0 * t + 0.2}
+    fleet.ingest("wecs/r1/status", {"state": "RUNNING"}, 0.0)
+    _feed(fleet, "r1", t, ref, {"x": 0.2 * t + 0.5, "y": 0 * t, "heading": 0 * t,
+                                "speed": 0 * t + 0.2})
+    robot = fleet.robot("r1")
+    assert robot is not None and robot.metrics.mae_x_mm == pytest.approx(500.0)
+    runs = robot.runs  # 1: the first RUNNING status (no state events seen yet)
+    fleet.ingest("wecs/r1/events", {"kind": "state", "t": 2.0, "from": "READY",
+                                    "to": "RUNNING"}, 1.0)
+    fleet.ingest("wecs/r1/status", {"state": "RUNNING"}, 1.0)
+    assert robot.runs == runs + 1 and robot.metrics.n == 0 and len(robot.trail) == 0
+    late = {name: [0.0] for name in TRUTH_COLUMNS} | {"t": [1.999], "x": [9.0]}
+    fleet.ingest("wecs/r1/sim/truth", {"samples": late}, 1.0)  # from the last run
+    assert len(robot.trail) == 0
+    t2 = np.arange(2.0, 3.0, 1e-3)
+    _feed(fleet, "r1", t2, {"x_ref": 0.2 * (t2 - 2.0), "y_ref": 0 * t2,
+                            "heading_ref": 0 * t2, "speed_ref": 0 * t2 + 0.2},
+          {"x": 0.2 * (t2 - 2.0) - 0.01, "y": 0 * t2, "heading": 0 * t2,
+           "speed": 0 * t2 + 0.2})
+    assert robot.metrics.mae_x_mm == pytest.approx(10.0, abs=0.05)
+    assert robot.trail.points()[:, 0].max() < 1.0
+    fleet.ingest("wecs/r1/events", {"kind": "fault", "t": 3.0, "from": "",
+                                    "to": "SPEED_TIMEOUT"}, 2.0)
+    assert robot.runs == runs + 1
