@@ -8,7 +8,9 @@ DBC) and CRC-checks (its own CRC-8) every frame. Then the vehicle is SIGKILLed a
 service must drive the valves to neutral within its 20 ms speed watchdog plus one cycle of
 the last sensor frame, as seen by the sniffer.
 
-Timing tolerance: these machines are noisy (2 cores shared by three busy processes), so the
+Both run with ``--no-telemetry``: this test is about the bus, and in the namespace no zenoh
+router can be reached (telemetry's own tests cover an unreachable router). Timing
+tolerance: these machines are noisy (2 cores shared by three busy processes), so the
 neutral command may come up to :data:`JITTER_S` (25 ms) later than the nominal 21 ms; rates
 are checked to ±30 %. When other work on the machine stalls a process of the loop for longer
 than the 20 ms watchdog before the kill (the service then faults, correctly), the run is
@@ -111,14 +113,14 @@ def _run_once(netns: str, tmp_path: Path) -> list[dict[str, Any]]:
         assert sniffer.stdout is not None and sniffer.stdout.readline().strip() == "ready"
         bus = ["--interface", "udp_multicast", "--channel", GROUP]
         service = _spawn(netns, [str(BIN / "wecs-service"), *bus, "--controller", "smc-so",
-                                 "--scenario", "step", "--autostart"],
+                                 "--scenario", "step", "--autostart", "--no-telemetry"],
                          tmp_path / "service.log")
         procs.append(service)
         # let the service come up first (it idles in INIT without sensors); wait for its
         # log line, however long the imports take on a loaded machine
         _wait_for_log(tmp_path / "service.log", "service running on", service)
-        sim = _spawn(netns, [str(BIN / "wecs-sim"), *bus, "--scenario", "step"],
-                     tmp_path / "sim.log")
+        sim = _spawn(netns, [str(BIN / "wecs-sim"), *bus, "--scenario", "step",
+                             "--no-telemetry"], tmp_path / "sim.log")
         procs.append(sim)
         _wait_for_log(tmp_path / "sim.log", " scenario ", sim)
         time.sleep(RUN_S)

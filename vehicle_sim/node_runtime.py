@@ -1,15 +1,16 @@
 """Run a :class:`~vehicle_sim.node.VehicleNode` in real time on a python-can bus.
 
 One tick thread runs the node at 1 kHz from its own clock (``time.perf_counter``): it sleeps
-until shortly before each tick and busy-waits the last :data:`SPIN_S`. Received frames reach
-it through a ``can.Notifier`` feeding a ``can.BufferedReader`` (a queue); the tick thread
-drains the queue, so the node is only ever touched by one thread.
+until shortly before each tick and busy-waits the last :data:`SPIN_S`. It also reads the bus
+itself (``bus.recv(timeout=0)`` until the receive buffer is empty, at most
+:data:`MAX_RX_PER_TICK` frames), so the node is only ever touched by one thread and no
+receive thread can fall behind the ticks on a busy machine.
 
 Each tick k at node time ``t = k·dt``, in the same order as the lockstep runner:
 
 1. send the sensor frames the previous step produced (they are the samples of ``t``; at
    tick 0 the node's :meth:`~vehicle_sim.node.VehicleNode.power_on` frames);
-2. drain the receive queue into ``node.on_message(msg, t)``;
+2. read the waiting frames into ``node.on_message(msg, t)``;
 3. ``node.step(t)`` — advance the vehicle over ``[t, t + dt]``, keep its frames for tick k+1;
 4. ``on_step(node, t + dt)`` if given (e.g. the truth publisher's queue append: it must not
    block; an exception disables it).
@@ -39,6 +40,8 @@ SPIN_S: Final = 1e-4
 """Busy-wait tail before each tick, s (sleep covers the rest)."""
 MAX_LAG_S: Final = 0.05
 """How far behind schedule the loop catches up by running ticks back to back, s."""
+MAX_RX_PER_TICK: Final = 256
+"""Frames read from the bus per tick at most; the rest wait for the next tick."""
 LATE_TICK_S: Final = 1e-3
 """A tick that starts more than this after its due time counts as late, s."""
 
@@ -56,7 +59,9 @@ class RuntimeStats:
     resyncs: int = 0
     """Ticks of wall time skipped because the loop fell more than :data:`MAX_LAG_S` behind."""
     received: int = 0
-    """Frames taken from the receive queue."""
+    """Frames read from the bus."""
+    rx_errors: int = 0
+    """Errors raised by ``bus.recv`` (``can.CanError``)."""
     send_errors: int = 0
     """Frames the bus refused (``can.CanError``)."""
 
@@ -137,44 +142,53 @@ class NodeRuntime:
 
     def run(self) -> RuntimeStats:
         """Run the loop in the calling thread until the duration or :meth:`stop`."""
-        node, bus, stats = self.node, self.bus, self.stats
+        node, stats = self.node, self.stats
         dt = node.period_s
-        reader = can.BufferedReader()
-        notifier = can.Notifier(bus, [reader], timeout=0.1)
         pending = node.power_on(0.0)  # the sensors report as soon as the node is up
         n_max = None if self.duration_s is None else round(self.duration_s / dt)
-        try:
-            t0 = self.clock()
-            k = 0
-            while not self._stop.is_set() and (n_max is None or k < n_max):
-                due = t0 + k * dt
-                self._wait_until(due)
-                lateness = self.clock() - due
-                if lateness > LATE_TICK_S:
-                    stats.late_ticks += 1
-                stats.max_lateness_s = max(stats.max_lateness_s, lateness)
-                if lateness > MAX_LAG_S:
-                    skipped = int(lateness / dt)
-                    t0 += skipped * dt
-                    stats.resyncs += skipped
-                t = k * dt
-                for msg in pending:
-                    self._send(msg)
-                while (rx := reader.get_message(timeout=0.0)) is not None:
-                    stats.received += 1
-                    node.on_message(rx, t)
-                pending = node.step(t)
-                if self.on_step is not None:
-                    try:
-                        self.on_step(node, t + dt)
-                    except Exception:  # noqa: BLE001 - telemetry never stops the vehicle
-                        log.exception("on_step hook failed; disabled")
-                        self.on_step = None
-                stats.ticks += 1
-                k += 1
-        finally:
-            notifier.stop()
+        t0 = self.clock()
+        k = 0
+        while not self._stop.is_set() and (n_max is None or k < n_max):
+            due = t0 + k * dt
+            self._wait_until(due)
+            lateness = self.clock() - due
+            if lateness > LATE_TICK_S:
+                stats.late_ticks += 1
+            stats.max_lateness_s = max(stats.max_lateness_s, lateness)
+            if lateness > MAX_LAG_S:
+                skipped = int(lateness / dt)
+                t0 += skipped * dt
+                stats.resyncs += skipped
+            t = k * dt
+            for msg in pending:
+                self._send(msg)
+            self._read_bus(t)
+            pending = node.step(t)
+            if self.on_step is not None:
+                try:
+                    self.on_step(node, t + dt)
+                except Exception:  # noqa: BLE001 - telemetry never stops the vehicle
+                    log.exception("on_step hook failed; disabled")
+                    self.on_step = None
+            stats.ticks += 1
+            k += 1
         return stats
+
+    def _read_bus(self, t: float) -> None:
+        """Hand every frame waiting on the bus to the node at node time ``t``."""
+        stats = self.stats
+        for _ in range(MAX_RX_PER_TICK):
+            try:
+                rx = self.bus.recv(timeout=0.0)
+            except can.CanError as exc:
+                stats.rx_errors += 1
+                if stats.rx_errors in (1, 10, 100) or stats.rx_errors % 1000 == 0:
+                    log.warning("receive failed (%d so far): %s", stats.rx_errors, exc)
+                return
+            if rx is None:
+                return
+            stats.received += 1
+            self.node.on_message(rx, t)
 
     def _send(self, msg: can.Message) -> None:
         try:

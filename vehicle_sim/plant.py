@@ -58,8 +58,7 @@ ORIFICE_LINEAR_DP = 0.2e6
 
 # indices into the state vector
 XL, XR, VXL, VXR, PL, PR, WL, WR, TL, TR, X, Y, PHI = range(13)
-N_STATES = 13
-_INDICES = range(N_STATES)
+N_STATES = 13  # _axpy and _rk4_combine below are written out for these 13
 
 
 class Pose(NamedTuple):
@@ -285,7 +284,9 @@ class Plant:
         grade_l = half_w * self.roadway.slope(0, self._k * self.state[TL]) * self._load_per_force
         grade_r = half_w * self.roadway.slope(1, self._k * self.state[TR]) * self._load_per_force
         self._ext = (grade_l + step_l, grade_r + step_r)
-        self._set_slip(slip_factor(self.disturbance, self.t))
+        slip = slip_factor(self.disturbance, self.t)
+        if slip != self._slip:
+            self._set_slip(slip)
 
     def step(self, u_left: float, u_right: float, dt: float) -> None:
         """Hold the valve commands (V) for ``dt`` s and integrate (RK4 sub-steps)."""
@@ -297,13 +298,12 @@ class Plant:
         s = self.state
         f = self.derivatives
         stuck_l, stuck_r = self.stuck
-        idx = _INDICES
         for _ in range(n):
             k1 = f(s)
-            k2 = f([s[i] + half_h * k1[i] for i in idx])
-            k3 = f([s[i] + half_h * k2[i] for i in idx])
-            k4 = f([s[i] + h * k3[i] for i in idx])
-            s = [s[i] + sixth_h * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]) for i in idx]
+            k2 = f(_axpy(s, half_h, k1))
+            k3 = f(_axpy(s, half_h, k2))
+            k4 = f(_axpy(s, h, k3))
+            s = _rk4_combine(s, sixth_h, k1, k2, k3, k4)
             # spool end stops
             if s[XL] > 1.0 or s[XL] < -1.0:
                 s[XL] = _clip(s[XL], 1.0)
@@ -390,3 +390,45 @@ def _relief(pres: float) -> float:
     if excess <= 0.0:
         return 0.0
     return math.copysign(RELIEF_GAIN * excess, pres)
+
+
+# RK4's vector sums, written out over the 13 states: they run eight times per millisecond,
+# and a list display is about half the interpreter work of a comprehension over range(13).
+
+def _axpy(s: list[float], c: float, k: list[float]) -> list[float]:
+    """The RK4 stage state s + c·k."""
+    return [
+        s[0] + c * k[0],  # XL
+        s[1] + c * k[1],  # XR
+        s[2] + c * k[2],  # VXL
+        s[3] + c * k[3],  # VXR
+        s[4] + c * k[4],  # PL
+        s[5] + c * k[5],  # PR
+        s[6] + c * k[6],  # WL
+        s[7] + c * k[7],  # WR
+        s[8] + c * k[8],  # TL
+        s[9] + c * k[9],  # TR
+        s[10] + c * k[10],  # X
+        s[11] + c * k[11],  # Y
+        s[12] + c * k[12],  # PHI
+    ]
+
+
+def _rk4_combine(s: list[float], c: float, k1: list[float], k2: list[float],
+                 k3: list[float], k4: list[float]) -> list[float]:
+    """The RK4 step s + c·(k1 + 2·k2 + 2·k3 + k4), c = h/6."""
+    return [
+        s[0] + c * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0]),  # XL
+        s[1] + c * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1]),  # XR
+        s[2] + c * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2]),  # VXL
+        s[3] + c * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3]),  # VXR
+        s[4] + c * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4]),  # PL
+        s[5] + c * (k1[5] + 2.0 * k2[5] + 2.0 * k3[5] + k4[5]),  # PR
+        s[6] + c * (k1[6] + 2.0 * k2[6] + 2.0 * k3[6] + k4[6]),  # WL
+        s[7] + c * (k1[7] + 2.0 * k2[7] + 2.0 * k3[7] + k4[7]),  # WR
+        s[8] + c * (k1[8] + 2.0 * k2[8] + 2.0 * k3[8] + k4[8]),  # TL
+        s[9] + c * (k1[9] + 2.0 * k2[9] + 2.0 * k3[9] + k4[9]),  # TR
+        s[10] + c * (k1[10] + 2.0 * k2[10] + 2.0 * k3[10] + k4[10]),  # X
+        s[11] + c * (k1[11] + 2.0 * k2[11] + 2.0 * k3[11] + k4[11]),  # Y
+        s[12] + c * (k1[12] + 2.0 * k2[12] + 2.0 * k3[12] + k4[12]),  # PHI
+    ]

@@ -58,14 +58,15 @@ class BenchConfig:
     latency_s: float = 30.0
     lockstep_s: float | None = None  # None: the scenario's full duration (20 s)
     ivp_s: float = 1.0
-    batch_robots: int = 8
-    batch_s: float = 5.0
+    batch_robots: int = 32
+    batch_s: float = 2.0
     phase_us: float = 100.0
     switch_interval_s: float | None = None
+    spin_us: float = 0.0
 
 
 QUICK = BenchConfig(reps=3, cycles=1000, latency_s=5.0, lockstep_s=2.0, ivp_s=0.2,
-                    batch_robots=4, batch_s=1.0)
+                    batch_robots=8, batch_s=0.5)
 
 
 def _positive(kind: type[int] | type[float]) -> Callable[[str], Any]:
@@ -97,6 +98,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-s", type=_positive(float), help="simulated s of the batch run")
     p.add_argument("--phase-us", type=float,
                    help="service slots start this long after a node tick, µs (default 100)")
+    p.add_argument("--spin-us", type=float,
+                   help="busy-wait tail of the service's and the node's sleeps, µs (default 0: "
+                        "two spinning threads in one process fight over the GIL)")
     p.add_argument("--switch-interval-s", type=_positive(float),
                    help="sys.setswitchinterval during the real-time run (default: Python's)")
     p.add_argument("--only", help=f"comma-separated keys to measure (of: {', '.join(KEYS)})")
@@ -111,7 +115,7 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
     base = QUICK if args.quick else BenchConfig()
     over = {name: getattr(args, name) for name in
             ("reps", "cycles", "latency_s", "lockstep_s", "ivp_s", "batch_robots", "batch_s",
-             "phase_us", "switch_interval_s") if getattr(args, name) is not None}
+             "phase_us", "switch_interval_s", "spin_us") if getattr(args, name) is not None}
     return BenchConfig(**{**asdict(base), **over})
 
 
@@ -143,7 +147,7 @@ def run(config: BenchConfig, only: Sequence[str] = KEYS,
     if want & {"loop_latency_us_p50", "loop_latency_us_p99", "deadline_miss_ratio"}:
         say(f"real-time loop on a virtual bus: {config.latency_s:g} s")
         rt = cases.realtime_loop(config.latency_s, config.reps, config.phase_us,
-                                 config.switch_interval_s)
+                                 config.switch_interval_s, config.spin_us)
         values["loop_latency_us_p50"] = cases.median(rt.p50_us)
         values["loop_latency_us_p99"] = cases.median(rt.p99_us)
         values["deadline_miss_ratio"] = cases.median(rt.miss_ratio)

@@ -149,8 +149,10 @@ def _record_sensor_frames(scenario: Scenario, cycles: int) -> list[list[tuple[in
     return frames
 
 
-def _replay_cycles(scenario: Scenario, frames: list[list[tuple[int, bytes]]]) -> list[float]:
-    """Time every cycle (µs) of a fresh validator + controller fed with ``frames``."""
+def _replay_cycles(scenario: Scenario,
+                   frames: list[list[tuple[int, bytes]]]) -> tuple[list[float], list[float]]:
+    """Wall and CPU (this thread) time of every cycle, µs, of a fresh validator and
+    controller fed with ``frames``."""
     codec = default_codec()
     validator = FrameValidator(codec)
     ctrl = WalkingController(CONTROLLER, NominalModel.from_params(PlantParams()))
@@ -158,10 +160,12 @@ def _replay_cycles(scenario: Scenario, frames: list[list[tuple[int, bytes]]]) ->
     u_max = ctrl.nominal.u_max
     tx = TxCounter()
     dt = CONTROL_PERIOD_S
-    clock = time.perf_counter_ns
+    clock, cpu_clock = time.perf_counter_ns, time.thread_time_ns
     times: list[float] = []
+    cpu_times: list[float] = []
     latest: dict[str, dict[str, int | float]] = {}
     for k, cycle_frames in enumerate(frames):
+        c0 = cpu_clock()
         t0 = clock()
         for arbitration_id, data in cycle_frames:
             result = validator.validate(arbitration_id, data)
@@ -178,24 +182,29 @@ def _replay_cycles(scenario: Scenario, frames: list[list[tuple[int, bytes]]]) ->
             "RightSpool": min(1.0, max(-1.0, u_r / u_max)),
         }, tx.next())
         times.append((clock() - t0) * 1e-3)
+        cpu_times.append((cpu_clock() - c0) * 1e-3)
     rejected = sum(s.rejected_total for s in validator.stats.values())
     if rejected:
         raise RuntimeError(f"control-cycle replay: {rejected} frames rejected")
-    return times
+    return times, cpu_times
 
 
 def control_cycle(reps: int, cycles: int) -> tuple[Figure, Figure]:
     """p50 and p99 of one control cycle (µs), each the median over ``reps`` replays."""
     scenario = load_scenario(SCENARIO)
     frames = _record_sensor_frames(scenario, cycles)
-    p50s, p99s, means = [], [], []
+    p50s, p99s, means, cpu_p50s, cpu_p99s = [], [], [], [], []
     for _ in range(reps):
-        times = _replay_cycles(scenario, frames)
+        times, cpu_times = _replay_cycles(scenario, frames)
         p50s.append(percentile(times, 50))
         p99s.append(percentile(times, 99))
         means.append(statistics.fmean(times))
+        cpu_p50s.append(percentile(cpu_times, 50))
+        cpu_p99s.append(percentile(cpu_times, 99))
     details = {"reps_p50_us": p50s, "reps_p99_us": p99s, "reps_mean_us": means,
-               "cycles_per_rep": cycles, "scenario": SCENARIO, "controller": CONTROLLER}
+               "cpu_p50_us": median(cpu_p50s), "cpu_p99_us": median(cpu_p99s),
+               "reps_cpu_p99_us": cpu_p99s, "cycles_per_rep": cycles, "scenario": SCENARIO,
+               "controller": CONTROLLER}
     return Figure(median(p50s), details), Figure(median(p99s), details)
 
 
@@ -245,7 +254,8 @@ class RealtimeResult:
 
 
 def realtime_loop(duration_s: float, windows: int, phase_us: float = 100.0,
-                  switch_interval_s: float | None = None) -> RealtimeResult:
+                  switch_interval_s: float | None = None,
+                  spin_us: float = 0.0) -> RealtimeResult:
     """Service and vehicle node in real time on a ``virtual`` bus for ``duration_s``.
 
     Loop latency of a control cycle: from the node's ``send`` of the MotorSpeeds frame the
@@ -263,12 +273,13 @@ def realtime_loop(duration_s: float, windows: int, phase_us: float = 100.0,
     if switch_interval_s is not None:
         sys.setswitchinterval(switch_interval_s)
     try:
-        return _realtime_loop(duration_s, windows, phase_us)
+        return _realtime_loop(duration_s, windows, phase_us, spin_us * 1e-6)
     finally:
         sys.setswitchinterval(old_switch)
 
 
-def _realtime_loop(duration_s: float, windows: int, phase_us: float) -> RealtimeResult:
+def _realtime_loop(duration_s: float, windows: int, phase_us: float,
+                   spin_s: float) -> RealtimeResult:
     codec = default_codec()
     scenario = load_scenario(SCENARIO)
     channel = f"wecs-bench-{uuid.uuid4().hex}"
@@ -282,8 +293,8 @@ def _realtime_loop(duration_s: float, windows: int, phase_us: float) -> Realtime
     vehicle_bus = _StampingBus(channel, codec.frame_id("MotorSpeeds"))
     node_clock = _FirstReadingClock()
     node_rt = NodeRuntime(VehicleNode(scenario, period_s=period), vehicle_bus,
-                          clock=node_clock)
-    service_rt = ServiceRuntime(service_bus, core, MonotonicClock())
+                          clock=node_clock, spin_s=spin_s)
+    service_rt = ServiceRuntime(service_bus, core, MonotonicClock(spin_s=spin_s))
     stats = core.cycle_stats
     cpu0 = time.process_time()
     try:
@@ -334,6 +345,7 @@ def _realtime_loop(duration_s: float, windows: int, phase_us: float) -> Realtime
     rx = core.validator.stats["MotorSpeeds"]
     details = {
         "duration_s": duration_s, "windows": windows, "phase_us": phase_us,
+        "spin_us": spin_s * 1e6,
         "switch_interval_s": sys.getswitchinterval(),
         "pooled_p50_us": percentile(all_lat, 50), "pooled_p99_us": percentile(all_lat, 99),
         "pooled_max_us": max(all_lat, default=math.nan),

@@ -22,7 +22,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from importlib import resources
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 from wecs_service.angles import wrap_angle
 from wecs_service.control.laws import PIDGains, PIDLaw, SlidingModeLaw, SMCGains
@@ -65,9 +65,9 @@ SPEED_OBSERVER = ObserverConfig(gain=100.0, learn_error_max=1.0)
 HEADING_OBSERVER = ObserverConfig(gain=10.0)
 
 
-@dataclass(frozen=True)
-class Measurement:
-    """The latest valid sensor values the controller acts on."""
+class Measurement(NamedTuple):
+    """The latest valid sensor values the controller acts on (immutable; a NamedTuple
+    because one is built every control period and a frozen dataclass costs 3× as much)."""
 
     omega_left: float  #: motor speed, rad/s
     omega_right: float  #: motor speed, rad/s

@@ -1,13 +1,18 @@
-"""Real-time adapter: a python-can ``Notifier`` in, a 1 kHz control thread out.
+"""Real-time adapter: one 1 kHz control thread that reads the bus, runs the core, writes.
 
 :class:`ServiceRuntime` wires a :class:`~wecs_service.daemon.core.ServiceCore` to a
 ``can.BusABC`` (taken as an argument; the CLI builds it from the config):
 
-- a ``can.Notifier`` reads the bus in its own thread; its :class:`_RxListener` only stamps
-  each frame with the clock and puts it in a queue;
-- the control thread wakes on a fixed grid of ``cycle_period_s`` slots, drains the queue
-  into the core (so the core stays single-threaded), runs ``core.cycle(t)`` and sends the
-  returned frames with ``bus.send``. Times handed to the core are ``clock.now() − t0`` s.
+- the control thread wakes on a fixed grid of ``cycle_period_s`` slots, reads every frame
+  waiting in the bus's receive buffer (``bus.recv(timeout=0)``, at most
+  :data:`MAX_RX_PER_CYCLE`) into the core, stamped with the cycle's start time, runs
+  ``core.cycle(t)`` and sends the returned frames with ``bus.send``. Times handed to the
+  core are ``clock.now() − t0`` s. There is no receive thread: with one, a busy machine could
+  leave that thread unscheduled (or waiting for the GIL) for longer than the 20 ms speed
+  watchdog while the frames sat in the socket buffer, and the service faulted on a vehicle
+  that was alive. Read in the control thread, a frame that has arrived is always seen by the
+  next cycle; a receive error (``can.CanError``) is counted in :attr:`ServiceRuntime.rx_errors`
+  and logged, and the cycle goes on (the watchdogs catch a bus that stays silent);
   A cycle starting more than ``late_threshold_s`` after its slot is *late*; one ending after
   the next slot began is an *overrun*, after which missed slots are skipped (never run in a
   burst). A ``can.CanError`` on send is counted and sets BUS_ERROR; the frame is retried
@@ -23,7 +28,7 @@
   received and sent is recorded by a :class:`FrameRecorder` thread, so file I/O never
   delays a cycle;
 - :meth:`ServiceRuntime.stop` ends the control thread, sends NEUTRAL ValveCommands and a
-  last ServiceStatus, stops the notifier, then flushes and closes the writers.
+  last ServiceStatus, then flushes and closes the writers.
 """
 
 from __future__ import annotations
@@ -48,6 +53,9 @@ NEUTRAL_FRAMES_ON_STOP: Final = 3
 """NEUTRAL ValveCommands sent on stop (one per cycle period), so the vehicle sees one."""
 MAX_RETRY: Final = 8
 """Unsent unprotected frames kept for the next cycle; older ones are dropped."""
+MAX_RX_PER_CYCLE: Final = 256
+"""Frames read from the bus per cycle at most (a 1 Mbit/s CAN bus carries ≤ 9 per ms); the
+rest wait for the next cycle, so a flood cannot stretch a cycle without bound."""
 
 
 class FrameRecorder:
@@ -129,20 +137,6 @@ def _loggable(msg: can.Message) -> can.Message:
                        error_state_indicator=msg.error_state_indicator)
 
 
-class _RxListener(can.Listener):
-    """Stamps received frames with the runtime's clock and queues them for the core."""
-
-    def __init__(self, runtime: ServiceRuntime) -> None:
-        self._runtime = runtime
-
-    def on_message_received(self, msg: can.Message) -> None:
-        self._runtime._received(msg)
-
-    def on_error(self, exc: Exception) -> None:
-        self._runtime.rx_errors += 1
-        log.warning("CAN receive error: %s", exc)
-
-
 class ServiceRuntime:
     """Run a :class:`ServiceCore` in real time on a python-can bus (see module docstring)."""
 
@@ -183,15 +177,14 @@ class ServiceRuntime:
         writers = list(log_writers)
         self.recorder = FrameRecorder(writers) if writers else None
         self.rx_errors = 0
-        """Errors reported by the notifier's receive thread."""
+        """Errors raised by ``bus.recv`` (each logged; the first, 10th, 100th and every
+        1000th with a warning)."""
         self.error: BaseException | None = None
         """The exception that ended the control thread, if any."""
-        self._rx: queue.SimpleQueue[tuple[float, can.Message]] = queue.SimpleQueue()
         self._stop = threading.Event()
         self._stop_requested = threading.Event()
         self._retry: list[can.Message] = []
         self._t0 = 0.0
-        self._notifier: can.Notifier | None = None
         self._thread: threading.Thread | None = None
         self._stopped = False
         self._valve_id = core.codec.frame_id("ValveCommand")
@@ -199,13 +192,12 @@ class ServiceRuntime:
     # -- lifecycle ---------------------------------------------------------------------
 
     def start(self) -> None:
-        """Start recording, the notifier and the control thread."""
+        """Start recording and the control thread."""
         if self._thread is not None:
             raise RuntimeError("runtime already started")
         self._t0 = self.clock.now()
         if self.recorder is not None:
             self.recorder.start()
-        self._notifier = can.Notifier(self.bus, [_RxListener(self)], timeout=0.05)
         self._thread = threading.Thread(target=self._control_loop, name="wecs-control",
                                         daemon=True)
         self._thread.start()
@@ -262,7 +254,7 @@ class ServiceRuntime:
             self.stop()
 
     def stop(self) -> None:
-        """Stop the control thread, send NEUTRAL, stop the notifier, close the logs."""
+        """Stop the control thread, send NEUTRAL, close the logs."""
         if self._stopped or self._thread is None:
             return
         self._stopped = True
@@ -277,8 +269,6 @@ class ServiceRuntime:
             self._send_one(msg)
             if msg.arbitration_id == self._valve_id:
                 time.sleep(period)
-        if self._notifier is not None:
-            self._notifier.stop(timeout=1.0)
         if self.recorder is not None:
             self.recorder.stop()
         stats = self.core.cycle_stats
@@ -294,11 +284,22 @@ class ServiceRuntime:
 
     # -- threads -----------------------------------------------------------------------
 
-    def _received(self, msg: can.Message) -> None:
-        """Notifier thread: stamp and queue (and record) one received frame."""
-        self._rx.put((self.clock.now() - self._t0, msg))
-        if self.recorder is not None:
-            self.recorder.record(msg)
+    def _read_bus(self, t: float) -> None:
+        """Control thread: hand every waiting frame (stamped ``t``) to the core; record it."""
+        core, recorder = self.core, self.recorder
+        for _ in range(MAX_RX_PER_CYCLE):
+            try:
+                msg = self.bus.recv(timeout=0.0)
+            except can.CanError as exc:
+                self.rx_errors += 1
+                if self.rx_errors in (1, 10, 100) or self.rx_errors % 1000 == 0:
+                    log.warning("CAN receive failed (%d so far): %s", self.rx_errors, exc)
+                return
+            if msg is None:
+                return
+            core.on_message(msg, t)
+            if recorder is not None:
+                recorder.record(msg)
 
     def _control_loop(self) -> None:
         if self.rt_priority is not None:
@@ -325,12 +326,7 @@ class ServiceRuntime:
             if lateness > late_after:
                 stats.late += 1
             t = start - self._t0
-            while True:
-                try:
-                    t_rx, msg = self._rx.get_nowait()
-                except queue.Empty:
-                    break
-                core.on_message(msg, t_rx)
+            self._read_bus(t)
             self._drain_commands(t)
             retry, self._retry = self._retry, []
             ok = all([self._send_one(m) for m in retry + core.cycle(t)])

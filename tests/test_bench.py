@@ -1,0 +1,92 @@
+"""``wecs-bench`` runs a tiny configuration and prints valid JSON with every key.
+
+No timing assertions: the figures depend on the machine (see docs/performance.md); these
+tests check the command's contract only.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from wecs_experiments import bench
+
+TINY = ["--quick", "--reps", "1", "--cycles", "40", "--latency-s", "0.6", "--lockstep-s",
+        "0.05", "--ivp-s", "0.02", "--batch-robots", "2", "--batch-s", "0.05", "--quiet"]
+
+
+def _run(capsys: pytest.CaptureFixture[str], *extra: str) -> tuple[int, str]:
+    code = bench.main([*TINY, *extra])
+    return code, capsys.readouterr().out
+
+
+def _is_number_or_none(value: Any) -> bool:
+    return value is None or (isinstance(value, (int, float)) and not isinstance(value, bool)
+                             and math.isfinite(value))
+
+
+def test_tiny_run_prints_one_json_object_with_every_key(capsys: pytest.CaptureFixture[str],
+                                                        tmp_path: Path) -> None:
+    out_file = tmp_path / "bench.json"
+    code, out = _run(capsys, "--out", str(out_file))
+    assert code == 0
+    result = json.loads(out)  # the whole of stdout is one JSON object
+    for key in bench.KEYS:
+        assert key in result, key
+        assert _is_number_or_none(result[key]), (key, result[key])
+    # every figure this run can produce on any machine was produced
+    for key in ("control_cycle_us_p50", "control_cycle_us_p99", "lockstep_rtf_direct",
+                "lockstep_rtf_can", "solve_ivp_speedup", "bus_load_pct_1mbit"):
+        assert result[key] is not None and result[key] > 0, key
+    assert result["bus_load_pct_1mbit"] == pytest.approx(26.9, abs=0.05)  # docs/protocol.md
+    assert set(result["targets"]) == set(bench.KEYS)
+    for key, judge in result["targets"].items():
+        assert judge["met"] in (True, False, None), key
+        assert {"target", "unit", "what"} <= judge.keys()
+    assert result["targets"]["control_cycle_us_p99"]["target"] == "<= 100"
+    machine = result["machine"]
+    for field in ("platform", "python", "cpu_count", "os_cpu_count", "load_average",
+                  "load_average_after"):
+        assert field in machine, field
+    assert machine["os_cpu_count"] >= 1
+    assert result["config"]["reps"] == 1 and result["config"]["cycles"] == 40
+    assert {"control_cycle", "realtime", "solve_ivp", "bus_load"} <= result["details"].keys()
+    assert result["details"]["solve_ivp"]["rk45_rtol"] > 0
+    if result["batch_robot_seconds_per_s"] is None:  # the batch simulator may be missing
+        assert any("batch" in note for note in result["notes"])
+    assert json.loads(out_file.read_text()) == result
+
+
+def test_markdown_table_follows_the_json(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out = _run(capsys, "--markdown", "--only", "bus_load_pct_1mbit")
+    assert code == 0
+    result, end = json.JSONDecoder().raw_decode(out)
+    table = out[end:].strip().splitlines()
+    assert table[0].startswith("| figure | value |")
+    rows = {line.split("|")[1].strip(" `"): line for line in table[2:2 + len(bench.KEYS)]}
+    assert set(rows) == set(bench.KEYS)
+    assert "yes" in rows["bus_load_pct_1mbit"]
+    # --only: the rest is null and said so
+    assert result["control_cycle_us_p99"] is None
+    assert any("--only" in note for note in result["notes"])
+
+
+def test_bad_arguments_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
+    for argv in (["--only", "no_such_key"], ["--reps", "0"], ["--latency-s", "nan"]):
+        with pytest.raises(SystemExit) as exc:
+            bench.main(argv)
+        assert exc.value.code == 2
+        assert "error" in capsys.readouterr().err
+
+
+def test_parser_defaults_match_the_documented_configuration() -> None:
+    args = bench.build_parser().parse_args([])
+    config = bench.config_from_args(args)
+    assert config.latency_s >= 30.0  # the loop-latency run lasts at least 30 s
+    assert config.reps >= 3
+    quick = bench.config_from_args(bench.build_parser().parse_args(["--quick", "--reps", "2"]))
+    assert quick.latency_s < config.latency_s and quick.reps == 2
