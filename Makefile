@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: demo test lint setup browser
+.PHONY: demo experiment test lint setup browser
 
 setup: $(STAMP)
 
@@ -14,8 +14,12 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
-# The main job: the paper's comparison on the built-in scenarios (step, curve).
+# The main job: the live demo (service + simulated vehicle + dashboard on 127.0.0.1:8080).
 demo: $(STAMP)
+	$(BIN)/wecs-demo
+
+# The paper's comparison on the built-in scenarios (step, curve), in simulated time.
+experiment: $(STAMP)
 	$(BIN)/wecs-experiment --out out
 
 lint: $(STAMP)
