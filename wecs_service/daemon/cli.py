@@ -5,11 +5,14 @@ Examples (see ``docs/service.md``)::
     wecs-service --interface socketcan --channel vcan0 --controller smc-so \\
         --scenario curve --autostart
     wecs-service --interface virtual --channel test --duration 2 --log-can run.blf
+    wecs-service --interface socketcan --channel can0 --autostart --record /var/log/wecs/run1
     wecs-service --interface socketcan --channel can0 --zenoh-connect tcp/127.0.0.1:7447 \\
         --allow-remote-control --remote-token-file /etc/wecs/token
 
 Telemetry (``docs/telemetry.md``) is on by default: a zenoh client of tcp/127.0.0.1:7447
 (the session is retried in the background while nobody listens; control never waits).
+``--record DIR`` writes ``DIR/can.log`` and ``DIR/telemetry.jsonl``, readable after a crash
+(``docs/recording.md``; it does not need zenoh).
 
 Exit status: 0 after a clean stop (SIGINT/SIGTERM or ``--duration``), 2 for a bad argument
 or configuration (one line on stderr, nothing started), 1 if the bus cannot be opened or
@@ -32,6 +35,7 @@ import can
 from wecs_service.control.walking import CONTROLLERS
 from wecs_service.daemon.config import ConfigError, ServiceConfig, load_config
 from wecs_service.daemon.core import ServiceCore
+from wecs_service.daemon.record import RecordError, Recording
 from wecs_service.daemon.runtime import ServiceRuntime
 from wecs_service.scenario import ScenarioError
 from wecs_service.telemetry.zconfig import (
@@ -80,6 +84,9 @@ def build_parser() -> argparse.ArgumentParser:
     run = p.add_argument_group("run")
     run.add_argument("--log-can", metavar="FILE",
                      help="record all frames received and sent (.asc, .blf, .log, .csv, ...)")
+    run.add_argument("--record", metavar="DIR",
+                     help="record CAN traffic (DIR/can.log) and telemetry "
+                     "(DIR/telemetry.jsonl), flushed every 0.5 s, readable after a crash")
     run.add_argument("--config", metavar="FILE.toml", help="TOML file of service settings")
     run.add_argument("--duration", type=_positive_float, metavar="S",
                      help="stop after S seconds (default: run until SIGINT/SIGTERM)")
@@ -136,20 +143,37 @@ def main(argv: Sequence[str] | None = None) -> int:
             writers.append(can.Logger(config.log_can))
         except (ValueError, OSError) as exc:
             return fail(f"log_can: {exc}")
+    recording = None
+    if args.record is not None:
+        try:
+            recording = Recording.create(args.record, config.robot_id, config.channel)
+        except RecordError as exc:
+            for writer in writers:
+                writer.stop()
+            return fail(str(exc))
+        writers.append(recording.can_writer)
     try:
         bus = can.Bus(**config.bus_kwargs())
     except Exception as exc:  # noqa: BLE001 - any backend failure is "cannot open"
+        if recording is not None:
+            recording.discard()
+            writers.remove(recording.can_writer)
         for writer in writers:
             writer.stop()
         return fail(f"cannot open CAN bus {config.bus_kwargs()}: {exc}", 1)
     with bus:
         runtime = ServiceRuntime(bus, core, log_writers=writers, rt_priority=config.rt_priority)
         publisher = None
+        servers: list[Any] = []
         if telemetry is not None:
             from wecs_service.telemetry.commands import wire_service
 
-            publisher, _ = wire_service(runtime, *telemetry, core=core)
+            publisher, server = wire_service(runtime, *telemetry, core=core)
+            servers.append(server)
             publisher.start()
+        if recording is not None:
+            recording.attach(runtime, *servers)
+            recording.start()
         previous = _install_signal_handlers(runtime)
         try:
             runtime.run(duration_s=args.duration)
@@ -157,6 +181,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             _restore_signal_handlers(previous)
             if publisher is not None:
                 publisher.stop()
+            if recording is not None:
+                recording.stop()
     return 1 if runtime.error is not None else 0
 
 
