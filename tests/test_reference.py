@@ -147,3 +147,34 @@ def test_expected_track_speeds_differential_drive() -> None:
     # a right turn slows the right track
     v_left, v_right = expected_track_speeds(0.2, -0.1, 1.92)
     assert v_right < v_left and (v_left - v_right) == pytest.approx(0.192)
+
+
+@pytest.mark.parametrize("kind", ["straight", "arc", "waypoints"])
+def test_anchored_is_the_rigid_motion_of_the_path(kind: str) -> None:
+    """Every sample of the anchored reference is the original sample moved by the rigid
+    motion that takes the path's start pose to the anchor; speeds and timing unchanged."""
+    spec = ReferenceSpec(kind=kind, speed_mps=0.2, start_time_s=0.5, radius_m=4.0,
+                         turn_angle_rad=1.0, run_in_m=0.3,
+                         waypoints=((1.0, 2.0), (4.0, 2.0), (6.0, 5.0)))
+    ref = Reference.from_spec(spec)
+    anchor = (5.7, -1.3, 2.4)
+    moved = ref.anchored(anchor)
+    assert moved.start_pose == pytest.approx(anchor, abs=1e-12)
+    x0, y0, h0 = ref.start_pose
+    turn = anchor[2] - h0
+    for t in (0.0, 0.5, 3.0, 12.0, 30.0, 80.0):
+        a, b = ref.sample(t), moved.sample(t)
+        dx, dy = a.x_m - x0, a.y_m - y0
+        assert b.x_m == pytest.approx(anchor[0] + math.cos(turn) * dx - math.sin(turn) * dy,
+                                      abs=1e-9)
+        assert b.y_m == pytest.approx(anchor[1] + math.sin(turn) * dx + math.cos(turn) * dy,
+                                      abs=1e-9)
+        assert b.heading_rad == pytest.approx(a.heading_rad + turn, abs=1e-12)
+        assert (b.speed_mps, b.yaw_rate_radps) == (a.speed_mps, a.yaw_rate_radps)
+    assert moved.end_time_s == ref.end_time_s
+    # anchored where it starts: the same path
+    same = ref.anchored(ref.start_pose)
+    for t in (0.0, 4.0, 40.0):
+        a, b = ref.sample(t), same.sample(t)
+        assert (b.x_m, b.y_m, b.heading_rad) == pytest.approx((a.x_m, a.y_m, a.heading_rad),
+                                                              abs=1e-12)

@@ -220,6 +220,33 @@ class Reference:
         return cls(segments, spec.speed_mps, spec.start_time_s)
 
     @property
+    def start_pose(self) -> Pose:
+        """Where the path begins (x m, y m, heading rad)."""
+        return self._start_pose
+
+    def anchored(self, pose: Pose) -> Reference:
+        """The same path and timing, moved rigidly so that it begins at ``pose`` (x m,
+        y m, heading rad) instead of :attr:`start_pose`.
+
+        The service anchors the reference at the robot's estimated pose whenever a run
+        starts, so a START after a stop mid-path walks the scenario's path from where the
+        robot stands instead of steering back to the path's original origin. Anchoring at
+        :attr:`start_pose` gives the same path (to rounding).
+        """
+        x0, y0, h0 = self._start_pose
+        xa, ya, ha = pose
+        turn = ha - h0
+        c, s = math.cos(turn), math.sin(turn)
+
+        def move(seg: Segment) -> Segment:
+            dx, dy = seg.x0_m - x0, seg.y0_m - y0
+            return Segment(seg.s0_m, seg.length_m, xa + c * dx - s * dy, ya + s * dx + c * dy,
+                           seg.heading0_rad + turn, seg.curvature_1pm)
+
+        return Reference([move(seg) for seg in self.segments], self.speed_mps,
+                         self.start_time_s)
+
+    @property
     def path_length_m(self) -> float:
         """Total path length, m (``inf`` for ``straight`` and ``arc``, which end in an
         endless straight)."""
