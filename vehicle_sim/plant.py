@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from math import cos, sin, sqrt, tanh
 from typing import NamedTuple
 
 from vehicle_sim.params import PlantParams
@@ -58,7 +59,7 @@ ORIFICE_LINEAR_DP = 0.2e6
 
 # indices into the state vector
 XL, XR, VXL, VXR, PL, PR, WL, WR, TL, TR, X, Y, PHI = range(13)
-N_STATES = 13  # _axpy and _rk4_combine below are written out for these 13
+N_STATES = 13  # Plant.step writes RK4 out over these 13
 
 
 class Pose(NamedTuple):
@@ -179,15 +180,22 @@ class Plant:
         self._ground_spacing = (1.0 + (p.icr_expansion - 1.0) * factor) * p.track_gauge  # χB
 
     # ------------------------------------------------------------------ dynamics
-    def _resistances(self, vl: float, vr: float) -> tuple[float, float, float, float]:
-        """Track resistance forces (F_res_L, F_res_R, N), turning shift x_0 (m), μ_t."""
+    def _track_motion(self, vl: float, vr: float) -> tuple[float, float, float, float, float]:
+        """Resistances and body motion at track speeds V_L, V_R (m/s).
+
+        Returns the track resistance forces F_res_L, F_res_R (N) and the body velocities
+        v_x, v_y (m/s), ω_z (rad/s). Resistances (Wong): rolling, steering with the
+        turning-centre shift x_0; then the ground speed of each track with the
+        longitudinal slip V·(1 − k_s·F/(W/2)), the ICR form with y_L,R = ±χB/2
+        (DESIGN §4 item 3) and the side slip −ω_z·x_0 (eq. 1–3).
+        """
         eps = self._eps
         w = self._weight
         vx = 0.5 * (vl + vr)
         wz = (vr - vl) / self._icr_spacing
         # rolling resistance, Wong: R_i = f (W/2) sgn(V_i), sgn smoothed near standstill
-        roll_l = self._roll * math.tanh(vl / eps)
-        roll_r = self._roll * math.tanh(vr / eps)
+        roll_l = self._roll * tanh(vl / eps)
+        roll_r = self._roll * tanh(vr / eps)
         # lateral coefficient, Wong: μ_t = μ_max/(0.925 + 0.15 R/B), R = |v_x/ω_z|,
         # written as μ_max|ω_z|/(0.925|ω_z| + 0.15|v_x|/B) so it is finite going straight
         awz = abs(wz)
@@ -199,80 +207,72 @@ class Plant:
         x0 = half_l if half_l < x0 else x0  # min(x0, L/2)
         # steering resistance moment M_r = μ_t (W L/4)(1 − (2 x_0/L)²), against ω_z
         m_r = mu_t * w * self._length / 4.0 * (1.0 - (x0 / half_l) ** 2)
-        m_r *= math.tanh(wz * self._gauge / self._two_eps)
+        m_r *= tanh(wz * self._gauge / self._two_eps)
         steer = m_r / self._gauge  # (F_R − F_L)·B/2 = M_r  →  ±M_r/B per track
-        return roll_l - steer, roll_r + steer, x0, mu_t
+        fres_l = roll_l - steer
+        fres_r = roll_r + steer
+        # ground speeds with the longitudinal slip k_s·F/(W/2), bounded to ±0.3
+        half_w = self._half_w
+        slip = self._slip_gain
+        slip_l = slip * fres_l / half_w
+        slip_r = slip * fres_r / half_w
+        slip_l = 0.3 if slip_l > 0.3 else (-0.3 if slip_l < -0.3 else slip_l)
+        slip_r = 0.3 if slip_r > 0.3 else (-0.3 if slip_r < -0.3 else slip_r)
+        vgl = vl * (1.0 - slip_l)
+        vgr = vr * (1.0 - slip_r)
+        wz_g = (vgr - vgl) / self._ground_spacing
+        return fres_l, fres_r, 0.5 * (vgl + vgr), -wz_g * x0, wz_g
 
     def _flow(self, x: float, pres: float) -> float:
         """Valve flow to the motor, m³/s (nonlinear orifice law, DESIGN §4)."""
-        ps = self._supply
-        dp = ps - pres if x >= 0.0 else ps + pres
-        if dp >= ORIFICE_LINEAR_DP:
-            root = math.sqrt(dp / ps)
-        elif dp > 0.0:
-            root = dp / self._linear_root
-        else:
-            root = 0.0
-        return self._rated_flow * x * root
+        return _orifice_flow(x, pres, self._supply, self._rated_flow, self._linear_root)
+
+    def _rhs(self, xl: float, xr: float, vxl: float, vxr: float, pl: float, pr: float,
+             wl: float, wr: float, phi: float) -> tuple[float, ...]:
+        """ds/dt (13 values, state order) from the states the dynamics depend on.
+
+        The motor angles θ and the position X, Y feed back into nothing, so they are not
+        arguments; the inputs are those held by :meth:`hold_inputs`.
+        """
+        ul, ur = self._cmd
+        # valve spools (a stuck spool has no dynamics)
+        wv2, damp = self._wv2, self._valve_damp
+        dvxl = wv2 * (ul - xl) - damp * vxl
+        dvxr = wv2 * (ur - xr) - damp * vxr
+        stuck = self.stuck
+        if stuck[0] is not None:
+            dvxl = 0.0
+        if stuck[1] is not None:
+            dvxr = 0.0
+        # continuity (eq. 6) with the relief valves
+        hg, dm, leak = self._hg, self._dm, self._leak
+        ps, rated, lin = self._supply, self._rated_flow, self._linear_root
+        relief_l = _relief(pl) if pl > RELIEF_PRESSURE or pl < -RELIEF_PRESSURE else 0.0
+        relief_r = _relief(pr) if pr > RELIEF_PRESSURE or pr < -RELIEF_PRESSURE else 0.0
+        dpl = hg * (_orifice_flow(xl, pl, ps, rated, lin) - dm * wl - leak * pl - relief_l)
+        dpr = hg * (_orifice_flow(xr, pr, ps, rated, lin) - dm * wr - leak * pr - relief_r)
+        # motors + chassis through the reducer: M_eff ω̇ = τ − (r/(n η)) F_res − T_ext
+        k = self._k
+        vl, vr = k * wl, k * wr
+        fres_l, fres_r, vx, vy, wz = self._track_motion(vl, vr)
+        lpf, bm = self._load_per_force, self._bm
+        ext_l, ext_r = self._ext
+        tau_l = dm * pl - bm * wl - lpf * fres_l - ext_l
+        tau_r = dm * pr - bm * wr - lpf * fres_r - ext_r
+        a, b = self._minv
+        c, sn = cos(phi), sin(phi)
+        return (
+            vxl, vxr, dvxl, dvxr, dpl, dpr, a * tau_l + b * tau_r, b * tau_l + a * tau_r,
+            wl, wr, vx * c - vy * sn, vx * sn + vy * c, wz,
+        )
 
     def derivatives(self, s: list[float]) -> list[float]:
         """Right-hand side ds/dt at state ``s`` with the inputs held (:meth:`hold_inputs`).
 
         Exposed so that another integrator can run the same equations (``wecs-bench``).
         """
-        xl, xr, vxl, vxr, pl, pr, wl, wr = s[XL], s[XR], s[VXL], s[VXR], s[PL], s[PR], s[WL], s[WR]
-        ul, ur = self._cmd
-        # valve spools (a stuck spool has no dynamics)
-        wv2, damp = self._wv2, self._valve_damp
-        dvxl = wv2 * (ul - xl) - damp * vxl
-        dvxr = wv2 * (ur - xr) - damp * vxr
-        if self.stuck[0] is not None:
-            dvxl = 0.0
-        if self.stuck[1] is not None:
-            dvxr = 0.0
-        # continuity (eq. 6) with the relief valves
-        hg, dm, leak = self._hg, self._dm, self._leak
-        relief_l = _relief(pl) if pl > RELIEF_PRESSURE or pl < -RELIEF_PRESSURE else 0.0
-        relief_r = _relief(pr) if pr > RELIEF_PRESSURE or pr < -RELIEF_PRESSURE else 0.0
-        dpl = hg * (self._flow(xl, pl) - dm * wl - leak * pl - relief_l)
-        dpr = hg * (self._flow(xr, pr) - dm * wr - leak * pr - relief_r)
-        # motors + chassis through the reducer: M_eff ω̇ = τ − (r/(n η)) F_res − T_ext
-        k = self._k
-        vl, vr = k * wl, k * wr
-        fres_l, fres_r, x0, _ = self._resistances(vl, vr)
-        lpf, bm = self._load_per_force, self._bm
-        ext_l, ext_r = self._ext
-        tau_l = dm * pl - bm * wl - lpf * fres_l - ext_l
-        tau_r = dm * pr - bm * wr - lpf * fres_r - ext_r
-        a, b = self._minv
-        dwl = a * tau_l + b * tau_r
-        dwr = b * tau_l + a * tau_r
-        vx, vy, wz = self._ground_motion(vl, vr, fres_l, fres_r, x0)
-        phi = s[PHI]
-        c, sn = math.cos(phi), math.sin(phi)
-        return [
-            vxl, vxr, dvxl, dvxr, dpl, dpr, dwl, dwr, wl, wr,
-            vx * c - vy * sn, vx * sn + vy * c, wz,
-        ]
-
-    def _ground_motion(
-        self, vl: float, vr: float, fres_l: float, fres_r: float, x0: float
-    ) -> tuple[float, float, float]:
-        """Body velocities (v_x, v_y m/s, ω_z rad/s) from the track speeds (eq. 1–3).
-
-        Ground speed of each track with the longitudinal slip V·(1 − k_s·F/(W/2)), then
-        the ICR form with y_L,R = ±χB/2 (DESIGN §4 item 3) and the side slip −ω_z·x_0.
-        """
-        half_w = self._half_w
-        slip = self._slip_gain
-        slip_l = slip * fres_l / half_w  # k_s·F/(W/2), bounded to ±0.3
-        slip_r = slip * fres_r / half_w
-        slip_l = 0.3 if slip_l > 0.3 else (-0.3 if slip_l < -0.3 else slip_l)
-        slip_r = 0.3 if slip_r > 0.3 else (-0.3 if slip_r < -0.3 else slip_r)
-        vgl = vl * (1.0 - slip_l)
-        vgr = vr * (1.0 - slip_r)
-        wz = (vgr - vgl) / self._ground_spacing
-        return 0.5 * (vgl + vgr), -wz * x0, wz
+        return list(self._rhs(s[XL], s[XR], s[VXL], s[VXR], s[PL], s[PR], s[WL], s[WR],
+                              s[PHI]))
 
     # ------------------------------------------------------------------ stepping
     def hold_inputs(self, u_left: float, u_right: float) -> None:
@@ -289,35 +289,58 @@ class Plant:
             self._set_slip(slip)
 
     def step(self, u_left: float, u_right: float, dt: float) -> None:
-        """Hold the valve commands (V) for ``dt`` s and integrate (RK4 sub-steps)."""
+        """Hold the valve commands (V) for ``dt`` s and integrate (RK4 sub-steps).
+
+        Classic RK4, s ← s + h/6·(k1 + 2·k2 + 2·k3 + k4), written out over the states in
+        plain floats (the stage states of θ and X, Y are never needed: nothing depends
+        on them, so only their slopes enter the final sum).
+        """
         self.hold_inputs(u_left, u_right)
         n = max(1, round(dt / self.substep_s))
         h = dt / n
-        half_h = 0.5 * h
-        sixth_h = h / 6.0
-        s = self.state
-        f = self.derivatives
+        hh = 0.5 * h
+        h6 = h / 6.0
+        xl, xr, vxl, vxr, pl, pr, wl, wr, tl, tr, x, y, phi = self.state
+        f = self._rhs
         stuck_l, stuck_r = self.stuck
         for _ in range(n):
-            k1 = f(s)
-            k2 = f(_axpy(s, half_h, k1))
-            k3 = f(_axpy(s, half_h, k2))
-            k4 = f(_axpy(s, h, k3))
-            s = _rk4_combine(s, sixth_h, k1, k2, k3, k4)
+            k1 = f(xl, xr, vxl, vxr, pl, pr, wl, wr, phi)
+            k2 = f(xl + hh * k1[0], xr + hh * k1[1], vxl + hh * k1[2], vxr + hh * k1[3],
+                   pl + hh * k1[4], pr + hh * k1[5], wl + hh * k1[6], wr + hh * k1[7],
+                   phi + hh * k1[12])
+            k3 = f(xl + hh * k2[0], xr + hh * k2[1], vxl + hh * k2[2], vxr + hh * k2[3],
+                   pl + hh * k2[4], pr + hh * k2[5], wl + hh * k2[6], wr + hh * k2[7],
+                   phi + hh * k2[12])
+            k4 = f(xl + h * k3[0], xr + h * k3[1], vxl + h * k3[2], vxr + h * k3[3],
+                   pl + h * k3[4], pr + h * k3[5], wl + h * k3[6], wr + h * k3[7],
+                   phi + h * k3[12])
+            xl = xl + h6 * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
+            xr = xr + h6 * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
+            vxl = vxl + h6 * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
+            vxr = vxr + h6 * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3])
+            pl = pl + h6 * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4])
+            pr = pr + h6 * (k1[5] + 2.0 * k2[5] + 2.0 * k3[5] + k4[5])
+            wl = wl + h6 * (k1[6] + 2.0 * k2[6] + 2.0 * k3[6] + k4[6])
+            wr = wr + h6 * (k1[7] + 2.0 * k2[7] + 2.0 * k3[7] + k4[7])
+            tl = tl + h6 * (k1[8] + 2.0 * k2[8] + 2.0 * k3[8] + k4[8])
+            tr = tr + h6 * (k1[9] + 2.0 * k2[9] + 2.0 * k3[9] + k4[9])
+            x = x + h6 * (k1[10] + 2.0 * k2[10] + 2.0 * k3[10] + k4[10])
+            y = y + h6 * (k1[11] + 2.0 * k2[11] + 2.0 * k3[11] + k4[11])
+            phi = phi + h6 * (k1[12] + 2.0 * k2[12] + 2.0 * k3[12] + k4[12])
             # spool end stops
-            if s[XL] > 1.0 or s[XL] < -1.0:
-                s[XL] = _clip(s[XL], 1.0)
-                s[VXL] = 0.0
-            if s[XR] > 1.0 or s[XR] < -1.0:
-                s[XR] = _clip(s[XR], 1.0)
-                s[VXR] = 0.0
+            if xl > 1.0 or xl < -1.0:
+                xl = _clip(xl, 1.0)
+                vxl = 0.0
+            if xr > 1.0 or xr < -1.0:
+                xr = _clip(xr, 1.0)
+                vxr = 0.0
             if stuck_l is not None:
-                s[XL] = stuck_l
-                s[VXL] = 0.0
+                xl = stuck_l
+                vxl = 0.0
             if stuck_r is not None:
-                s[XR] = stuck_r
-                s[VXR] = 0.0
-        self.state = s
+                xr = stuck_r
+                vxr = 0.0
+        self.state = [xl, xr, vxl, vxr, pl, pr, wl, wr, tl, tr, x, y, phi]
         self.t += dt
 
     # ------------------------------------------------------------------ observation
@@ -325,9 +348,7 @@ class Plant:
         """Forward speed v_x (m/s) and yaw rate ω_z (rad/s) of the chassis now."""
         s = self.state
         k = self._k
-        vl, vr = k * s[WL], k * s[WR]
-        fres_l, fres_r, x0, _ = self._resistances(vl, vr)
-        vx, _, wz = self._ground_motion(vl, vr, fres_l, fres_r, x0)
+        _, _, vx, _, wz = self._track_motion(k * s[WL], k * s[WR])
         return vx, wz
 
     def tilt(self) -> tuple[float, float]:
@@ -392,43 +413,15 @@ def _relief(pres: float) -> float:
     return math.copysign(RELIEF_GAIN * excess, pres)
 
 
-# RK4's vector sums, written out over the 13 states: they run eight times per millisecond,
-# and a list display is about half the interpreter work of a comprehension over range(13).
-
-def _axpy(s: list[float], c: float, k: list[float]) -> list[float]:
-    """The RK4 stage state s + c·k."""
-    return [
-        s[0] + c * k[0],  # XL
-        s[1] + c * k[1],  # XR
-        s[2] + c * k[2],  # VXL
-        s[3] + c * k[3],  # VXR
-        s[4] + c * k[4],  # PL
-        s[5] + c * k[5],  # PR
-        s[6] + c * k[6],  # WL
-        s[7] + c * k[7],  # WR
-        s[8] + c * k[8],  # TL
-        s[9] + c * k[9],  # TR
-        s[10] + c * k[10],  # X
-        s[11] + c * k[11],  # Y
-        s[12] + c * k[12],  # PHI
-    ]
-
-
-def _rk4_combine(s: list[float], c: float, k1: list[float], k2: list[float],
-                 k3: list[float], k4: list[float]) -> list[float]:
-    """The RK4 step s + c·(k1 + 2·k2 + 2·k3 + k4), c = h/6."""
-    return [
-        s[0] + c * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0]),  # XL
-        s[1] + c * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1]),  # XR
-        s[2] + c * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2]),  # VXL
-        s[3] + c * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3]),  # VXR
-        s[4] + c * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4]),  # PL
-        s[5] + c * (k1[5] + 2.0 * k2[5] + 2.0 * k3[5] + k4[5]),  # PR
-        s[6] + c * (k1[6] + 2.0 * k2[6] + 2.0 * k3[6] + k4[6]),  # WL
-        s[7] + c * (k1[7] + 2.0 * k2[7] + 2.0 * k3[7] + k4[7]),  # WR
-        s[8] + c * (k1[8] + 2.0 * k2[8] + 2.0 * k3[8] + k4[8]),  # TL
-        s[9] + c * (k1[9] + 2.0 * k2[9] + 2.0 * k3[9] + k4[9]),  # TR
-        s[10] + c * (k1[10] + 2.0 * k2[10] + 2.0 * k3[10] + k4[10]),  # X
-        s[11] + c * (k1[11] + 2.0 * k2[11] + 2.0 * k3[11] + k4[11]),  # Y
-        s[12] + c * (k1[12] + 2.0 * k2[12] + 2.0 * k3[12] + k4[12]),  # PHI
-    ]
+def _orifice_flow(x: float, pres: float, ps: float, rated_flow: float,
+                  linear_root: float) -> float:
+    """Valve flow q = K_u·x·sqrt((P_s − sgn(x)·p)/P_s), m³/s, linear below
+    ``ORIFICE_LINEAR_DP`` across the land (``linear_root`` = sqrt(ORIFICE_LINEAR_DP·P_s))."""
+    dp = ps - pres if x >= 0.0 else ps + pres
+    if dp >= ORIFICE_LINEAR_DP:
+        root = sqrt(dp / ps)
+    elif dp > 0.0:
+        root = dp / linear_root
+    else:
+        root = 0.0
+    return rated_flow * x * root

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import random
-from dataclasses import dataclass
+from typing import NamedTuple
 
 from wecs_service.angles import wrap_angle
 
@@ -82,8 +82,9 @@ class EncoderMT:
         return self.speed
 
 
-@dataclass(frozen=True)
-class AttitudeReading:
+class AttitudeReading(NamedTuple):
+    """One attitude sample (a NamedTuple: built 200 times per simulated second)."""
+
     heading: float  #: rad, wrapped to (−π, π]
     yaw_rate: float  #: rad/s
     pitch: float  #: rad
