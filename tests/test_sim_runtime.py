@@ -50,6 +50,43 @@ def test_runtime_on_virtual_bus() -> None:
     assert node.truth().spool_left > 0.2  # the peer's commands reached the valves
 
 
+@pytest.mark.parametrize(("stall_s", "duration_s", "unsent", "resyncs"),
+                         [(0.3, 0.5, (240, 400), (0, 0)), (2.5, 1.5, (940, 1400), (1490, 1510))])
+def test_runtime_runs_through_a_stall(stall_s: float, duration_s: float,
+                                      unsent: tuple[int, int], resyncs: tuple[int, int]) -> None:
+    """The process is not scheduled for ``stall_s`` (a clock that jumps at node time 0.1 s):
+    the missed ticks still run, unsent, so node time keeps up with wall time; only what lies
+    beyond MAX_CATCH_UP_S (1 s) is skipped (resyncs). Unsent: at least the ticks more
+    than MAX_LAG_S (50 ms) behind; how many more depends on how fast this machine runs
+    them back to back (at most every tick after the stall)."""
+    offset = [0.0]
+
+    def clock() -> float:
+        return time.perf_counter() + offset[0]
+
+    def stall(node: VehicleNode, t: float) -> None:
+        if abs(t - 0.1) < 1e-9:
+            offset[0] += stall_s
+
+    channel = f"wecs-test-{uuid.uuid4().hex}"
+    node = VehicleNode(SCENARIO)
+    with can.Bus(interface="virtual", channel=channel) as node_bus, \
+            can.Bus(interface="virtual", channel=channel) as peer:
+        runtime = NodeRuntime(node, node_bus, duration_s=duration_s, clock=clock,
+                              on_step=stall)
+        runtime.run()
+        sent = 0
+        while peer.recv(timeout=0.0) is not None:
+            sent += 1
+    stats = runtime.stats
+    assert stats.ticks == round(duration_s * 1000) and runtime.on_step is not None
+    assert unsent[0] <= stats.unsent_ticks <= unsent[1], stats
+    assert resyncs[0] <= stats.resyncs <= resyncs[1], stats
+    # 1000 + 200 + 100 frames per second of sending ticks (MotorSpeeds, Attitude, LoadPressures)
+    sending = stats.ticks - stats.unsent_ticks
+    assert 1.2 * sending <= sent <= 1.35 * sending + 3
+
+
 def test_cli_parser_and_bus_kwargs() -> None:
     args = build_parser().parse_args(["--channel", "vcan0", "--fault", "stop:Attitude@1",
                                       "--fault", "stick:left@2=0.1"])

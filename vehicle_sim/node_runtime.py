@@ -15,10 +15,15 @@ Each tick k at node time ``t = k·dt``, in the same order as the lockstep runner
 4. ``on_step(node, t + dt)`` if given (e.g. the truth publisher's queue append: it must not
    block; an exception disables it).
 
-If a tick comes late, the following ones run back to back until the schedule is met again;
-beyond :data:`MAX_LAG_S` behind, the schedule is re-based instead (node time stays
-continuous, wall time is skipped) and the skipped ticks are counted in
-:attr:`RuntimeStats.resyncs`.
+If a tick comes late, the following ones run back to back until the schedule is met again.
+More than :data:`MAX_LAG_S` behind (the process was not scheduled, e.g. on a loaded
+machine), the ticks it missed are still run back to back — the vehicle keeps moving under
+the valve commands it holds, as a real one would — but their sensor frames are not sent
+(:attr:`RuntimeStats.unsent_ticks`; to the service this looks like a short bus outage), so
+no burst of stale frames reaches the bus. Node time thus stays equal to wall time, and a
+controller's reference, which runs on wall time, is not left ahead of the vehicle by every
+stall. Only beyond :data:`MAX_CATCH_UP_S` behind is the schedule re-based instead (wall time
+skipped, counted in :attr:`RuntimeStats.resyncs`).
 """
 
 from __future__ import annotations
@@ -39,7 +44,10 @@ log = logging.getLogger(__name__)
 SPIN_S: Final = 1e-4
 """Busy-wait tail before each tick, s (sleep covers the rest)."""
 MAX_LAG_S: Final = 0.05
-"""How far behind schedule the loop catches up by running ticks back to back, s."""
+"""How far behind schedule late ticks still send their frames, s (see the module docstring)."""
+MAX_CATCH_UP_S: Final = 1.0
+"""How far behind schedule missed ticks are still run (unsent); beyond, the schedule is
+re-based, s."""
 MAX_RX_PER_TICK: Final = 256
 """Frames read from the bus per tick at most; the rest wait for the next tick."""
 LATE_TICK_S: Final = 1e-3
@@ -56,8 +64,11 @@ class RuntimeStats:
     """Ticks that started more than :data:`LATE_TICK_S` after their due time."""
     max_lateness_s: float = 0.0
     """Largest start delay of a tick against its due time, s."""
+    unsent_ticks: int = 0
+    """Ticks run more than :data:`MAX_LAG_S` behind schedule, their frames not sent."""
     resyncs: int = 0
-    """Ticks of wall time skipped because the loop fell more than :data:`MAX_LAG_S` behind."""
+    """Ticks of wall time skipped because the loop fell more than :data:`MAX_CATCH_UP_S`
+    behind."""
     received: int = 0
     """Frames read from the bus."""
     rx_errors: int = 0
@@ -146,6 +157,7 @@ class NodeRuntime:
         dt = node.period_s
         pending = node.power_on(0.0)  # the sensors report as soon as the node is up
         n_max = None if self.duration_s is None else round(self.duration_s / dt)
+        max_catch_up = round(MAX_CATCH_UP_S / dt)
         t0 = self.clock()
         k = 0
         while not self._stop.is_set() and (n_max is None or k < n_max):
@@ -155,13 +167,17 @@ class NodeRuntime:
             if lateness > LATE_TICK_S:
                 stats.late_ticks += 1
             stats.max_lateness_s = max(stats.max_lateness_s, lateness)
-            if lateness > MAX_LAG_S:
-                skipped = int(lateness / dt)
+            silent = lateness > MAX_LAG_S
+            if silent and lateness > MAX_CATCH_UP_S:
+                skipped = int(lateness / dt) - max_catch_up
                 t0 += skipped * dt
                 stats.resyncs += skipped
             t = k * dt
-            for msg in pending:
-                self._send(msg)
+            if silent:
+                stats.unsent_ticks += 1
+            else:
+                for msg in pending:
+                    self._send(msg)
             self._read_bus(t)
             pending = node.step(t)
             if self.on_step is not None:
