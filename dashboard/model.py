@@ -45,7 +45,7 @@ from dashboard.buffers import (
     RingBuffer,
     rows_from_samples,
 )
-from wecs_experiments.metrics import SETTLING_BAND, SETTLING_WINDOW_S, _track_errors
+from wecs_experiments.metrics import SETTLING_BAND, SETTLING_WINDOW_S, track_errors
 from wecs_service.telemetry.schema import STATE_COLUMNS, TRUTH_COLUMNS
 
 __all__ = ["STATE_COLUMNS", "TRUTH_COLUMNS", "FleetModel", "RobotModel", "RunningMetrics",
@@ -161,7 +161,7 @@ class RunningMetrics:
         if not np.any(m):
             return
         dx, dy = x[m] - x_ref[m], y[m] - y_ref[m]
-        e_s, e_d = _track_errors(dx, dy, heading_ref[m])
+        e_s, e_d = track_errors(dx, dy, heading_ref[m])
         self.n += int(np.count_nonzero(m))
         self.sum_abs_x_mm += float(np.sum(np.abs(dx))) * 1e3
         self.sum_abs_y_mm += float(np.sum(np.abs(dy))) * 1e3

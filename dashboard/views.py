@@ -21,7 +21,7 @@ import numpy as np
 
 from dashboard.buffers import FloatArray, decimate
 from dashboard.model import RobotModel
-from wecs_experiments.metrics import _track_errors
+from wecs_experiments.metrics import track_errors
 
 NO_ROBOT: Final = "(waiting for robots)"
 STATE_COLOURS: Final = {"RUNNING": "#2f9e44", "READY": "#1c7ed6", "FAULT": "#e03131",
@@ -274,7 +274,7 @@ def _plot_tables(robot: RobotModel, window_s: float) -> tuple[float, dict[str, F
     if truth.shape[0] and plots["heading"].shape[0] >= 2:
         ref = robot.reference_at(truth_t)
         ok = np.isfinite(ref["x_ref"])
-        e_s, e_d = _track_errors(truth[ok, 1] - ref["x_ref"][ok], truth[ok, 2] - ref["y_ref"][ok],
+        e_s, e_d = track_errors(truth[ok, 1] - ref["x_ref"][ok], truth[ok, 2] - ref["y_ref"][ok],
                                  ref["heading_ref"][ok])
         plots["errors"] = np.column_stack((truth_t[ok], e_s * 1e3, e_d * 1e3))
     else:

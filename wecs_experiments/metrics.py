@@ -94,7 +94,7 @@ def is_stable(trace: Trace) -> bool:
     :data:`STABLE_MAX_OMEGA_RADPS` in magnitude."""
     if not all(np.all(np.isfinite(getattr(trace, name))) for name in Trace.field_names()):
         return False
-    _, e_d = _track_errors(trace.x - trace.x_ref, trace.y - trace.y_ref, trace.heading_ref)
+    _, e_d = track_errors(trace.x - trace.x_ref, trace.y - trace.y_ref, trace.heading_ref)
     return bool(
         np.max(np.abs(e_d), initial=0.0) < STABLE_MAX_LATERAL_M
         and np.max(np.abs(trace.heading - trace.heading_ref), initial=0.0)
@@ -104,9 +104,12 @@ def is_stable(trace: Trace) -> bool:
     )
 
 
-def _track_errors(dx: FloatArray, dy: FloatArray,
+def track_errors(dx: FloatArray, dy: FloatArray,
                   heading_ref: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Along-track and cross-track errors (same unit as dx, dy)."""
+    """Along-track e_s and cross-track e_d errors (same unit as dx, dy) of a position
+    error (dx, dy) = actual − reference, in the frame of the reference heading (rad):
+    e_s = cos φ_ref·dx + sin φ_ref·dy (+ ahead), e_d = −sin φ_ref·dx + cos φ_ref·dy
+    (+ left). Used by the metrics and by the dashboard."""
     c, s = np.cos(heading_ref), np.sin(heading_ref)
     return c * dx + s * dy, -s * dx + c * dy
 
@@ -129,7 +132,7 @@ def compute_metrics(trace: Trace, step_time_s: float) -> dict[str, float | bool]
         raise ValueError(f"no samples at or after step_time_s={step_time_s!r}")
     dx = trace.x[m] - trace.x_ref[m]
     dy = trace.y[m] - trace.y_ref[m]
-    e_s, e_d = _track_errors(dx, dy, trace.heading_ref[m])
+    e_s, e_d = track_errors(dx, dy, trace.heading_ref[m])
     out: dict[str, float | bool] = {"settling_time_s": settling_time(trace, step_time_s)}
     out |= _stats("x", dx, "mm", 1e3)
     out |= _stats("y", dy, "mm", 1e3)
