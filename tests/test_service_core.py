@@ -66,6 +66,9 @@ class Rig:
     pressures 10 ms) and a manual clock, stepped one 1 ms cycle at a time."""
 
     def __init__(self, **config: Any) -> None:
+        # the fake readings stay constant whatever the valves do, which the plausibility
+        # monitor rightly calls frozen/implausible (tests/test_faults.py): held off here
+        config = {"frozen_time_s": 1e3, "plausibility_time_s": 1e3, **config}
         self.core = ServiceCore(ServiceConfig(**config))
         self.vehicle = FakeVehicle()
         self.clock = ManualClock()
@@ -372,7 +375,7 @@ def junk_after(frame: tuple[int, bytes], name: str) -> list[tuple[int, bytes]]:
 
 
 def test_invalid_frames_are_dropped_counted_and_never_change_the_command() -> None:
-    clean, dirty = running_rig(), running_rig()
+    clean, dirty = running_rig(), running_rig(e2e_error_count=10_000)  # E2E_ERROR off
     for _ in range(400):
         for rig in (clean, dirty):
             rig.sensors()

@@ -77,6 +77,39 @@ class ServiceConfig:
     """Largest spool change, full strokes per second (50/s = 0.05 per 1 ms cycle)."""
     late_threshold_s: float = 0.0005
     """A cycle starting later than this after its slot counts as late, s."""
+    late_cycles_fault: int = 10
+    """This many late cycles in a row → CYCLE_OVERRUN (latched FAULT); fewer are counted."""
+    send_fail_cycles_fault: int = 50
+    """This many cycles in a row with a failed ``bus.send`` → BUS_ERROR latched, FAULT."""
+    bus_reopen_first_s: float = 0.1
+    """After that fault, first attempt to reopen the bus this long after it, s."""
+    bus_reopen_max_s: float = 5.0
+    """Reopen attempts back off (doubling) up to this interval, s."""
+    e2e_error_count: int = 5
+    """More than this many rejected protected frames (CRC, counter, DLC) of one message
+    within ``e2e_window_s`` → E2E_ERROR (latched FAULT); single bad frames are dropped."""
+    e2e_window_s: float = 0.1
+    """Sliding window of the E2E error count, s."""
+    speed_limit_radps: float = 10.0
+    """|motor speed| above this → SPEED_LIMIT, rad/s (the valve's flow allows ≈ 6.3 rad/s
+    unloaded and 8.8 rad/s overrun at full stroke)."""
+    pressure_limit_mpa: float = 30.0
+    """|load pressure| above this → PRESSURE_LIMIT, MPa (relief valves crack at 25 MPa)."""
+    tilt_limit_rad: float = 0.35
+    """|pitch| or |roll| above this → TILT_LIMIT, rad (20°)."""
+    cross_track_limit_m: float = 1.0
+    """Dead-reckoned cross-track error above this → TRACKING_LIMIT, m."""
+    heading_error_limit_rad: float = 0.5
+    """Heading error above this → TRACKING_LIMIT, rad."""
+    plausibility_spool_min: float = 0.1
+    """The plausibility checks need |spool command| above this, fraction of full stroke."""
+    plausibility_speed_ratio: float = 0.25
+    """Speed (in the spool's direction) below this × the speed the valve flow implies
+    counts as no response (stuck valve / dead sensor), 1."""
+    plausibility_time_s: float = 0.3
+    """No response, or motion without command, for longer than this → SENSOR_PLAUSIBILITY, s."""
+    frozen_time_s: float = 0.25
+    """A motor speed reading unchanged for longer than this under command → frozen, s."""
     rt_priority: int | None = None
     """SCHED_FIFO priority 1..99 of the control thread (Linux, root/CAP_SYS_NICE); None: off."""
     telemetry: bool = True
@@ -114,11 +147,15 @@ FIELD_TYPES: Final[dict[str, type]] = {
     "autostart": bool, "log_can": str, "robot_id": str, "rt_priority": int,
     "telemetry": bool, "zenoh_connect": str, "zenoh_listen": str, "zenoh_config": str,
     "allow_remote_control": bool, "remote_token_file": str,
+    "late_cycles_fault": int, "send_fail_cycles_fault": int, "e2e_error_count": int,
 }
 """Type of each non-float field; every other field is a float (times and rates)."""
 OPTIONAL_FIELDS: Final = frozenset({"interface", "channel", "bitrate", "log_can", "rt_priority",
                                     "zenoh_connect", "zenoh_listen", "zenoh_config",
                                     "remote_token_file"})
+COUNT_FIELDS: Final = {"late_cycles_fault": 1, "send_fail_cycles_fault": 1,
+                       "e2e_error_count": 0}
+"""Integer count fields → their smallest allowed value."""
 FIELD_NAMES: Final = tuple(f.name for f in fields(ServiceConfig))
 
 
@@ -144,6 +181,8 @@ def check_field(name: str, value: Any) -> str | None:
         return f"must be a {'boolean' if tp is bool else 'string'}, got {type(value).__name__}"
     if name == "bitrate" and isinstance(value, int) and value <= 0:
         return f"must be > 0, got {value!r}"
+    if name in COUNT_FIELDS and isinstance(value, int) and value < COUNT_FIELDS[name]:
+        return f"must be >= {COUNT_FIELDS[name]}, got {value!r}"
     if name == "rt_priority" and isinstance(value, int) and not 1 <= value <= 99:
         return f"must be 1..99, got {value!r}"
     if name == "controller" and value not in CONTROLLERS:

@@ -15,7 +15,8 @@ driver (simulated time, e.g. ``wecs-experiment --via-can``) use it the same way:
 Stable API: ``on_frame(arbitration_id, data, t)``, ``on_message(msg, t)``,
 ``cycle(t) -> list[can.Message]`` (always a ValveCommand first, a ServiceStatus every
 ``status_period_s``, the first one in the first cycle), ``neutral_command(t)``,
-``shutdown(t)``, ``send_failed(msg)``, ``report_bus_error(active)``, the read-only
+``shutdown(t)``, ``send_failed(msg)``, ``report_bus_error(active)``,
+``report_send_cycle(ok, t)``, ``report_cycle_timing(late, t)``, the read-only
 ``state``, ``faults``, ``controller_name``, ``output``, ``stats``, ``cycle_stats``,
 ``command_stats``, ``snapshot(t)``, and the attributes ``config``, ``scenario``,
 ``nominal`` and ``controller`` (a driver may replace the latter while not RUNNING).
@@ -37,10 +38,22 @@ State machine (see ``docs/service.md``)::
   ``pressure_timeout_s`` (counted from READY entry while none has arrived) → FAULT with the
   matching ``*_TIMEOUT`` bit, neutral in that same cycle. "Older than" is strict:
   ``t − t_rx > timeout`` (with 1 ns slack against float rounding).
+- Fault detectors (:mod:`wecs_service.daemon.monitors`, table in ``docs/faults.md``), in
+  READY and RUNNING: E2E error rate per message (``E2E_ERROR``), speed / pressure / tilt
+  limits of the latest valid frames, CYCLE_OVERRUN after ``late_cycles_fault`` late
+  cycles in a row and BUS_ERROR (latched) after ``send_fail_cycles_fault`` cycles in a row
+  with a failed send (both reported by the runtime); in RUNNING also TRACKING_LIMIT
+  (dead-reckoned pose against the reference) and SENSOR_PLAUSIBILITY (frozen speed, speed
+  disagreeing with the spool command). Each latches its bit and enters FAULT: neutral in
+  that same cycle, an event on ``on_event``.
 - RESET in FAULT/ESTOP succeeds only if the cause is gone at that moment: every EStop
   source released it (a frame with Active=0) or sent no Active=1 frame for
-  ``estop_release_s``, and the sensor of every latched ``*_TIMEOUT`` bit is fresh again.
-  Otherwise RESET is rejected (counted, logged) and the state stays latched.
+  ``estop_release_s``, the sensor of every latched ``*_TIMEOUT`` bit is fresh again, a
+  latched limit's latest value is within its limit again, the E2E error count of every
+  message is back within its threshold, the last cycle was on time (CYCLE_OVERRUN) and
+  its frames were sent (BUS_ERROR). TRACKING_LIMIT and SENSOR_PLAUSIBILITY cannot be
+  re-checked without moving: RESET clears them (the reference starts over at the next
+  START). Otherwise RESET is rejected (counted, logged) and the state stays latched.
 - START only from READY; STOP only from RUNNING (a no-op in READY); SELECT_CONTROLLER only
   when not RUNNING. Rejected commands are counted in ``command_stats``.
 - autostart issues one START the first time READY is reached, never again after a STOP or
@@ -66,6 +79,13 @@ from vehicle_sim.params import PlantParams
 from wecs_service.control.nominal import MachineParams, NominalModel
 from wecs_service.control.walking import CONTROLLERS, Measurement, WalkingController
 from wecs_service.daemon.config import ServiceConfig
+from wecs_service.daemon.monitors import (
+    E2EMonitor,
+    PlausibilityMonitor,
+    StreakCounter,
+    TrackingMonitor,
+    limit_faults,
+)
 from wecs_service.protocol import (
     ESTOP_FAULT,
     Codec,
@@ -93,6 +113,8 @@ TIMEOUT_FAULTS: Final = {"MotorSpeeds": Fault.SPEED_TIMEOUT, "Attitude": Fault.A
                          "LoadPressures": Fault.PRESSURE_TIMEOUT}
 _TIMEOUT_FIELDS: Final = {"MotorSpeeds": "speed_timeout_s", "Attitude": "attitude_timeout_s",
                           "LoadPressures": "pressure_timeout_s"}
+LIMIT_FAULTS: Final = {"MotorSpeeds": Fault.SPEED_LIMIT, "Attitude": Fault.TILT_LIMIT,
+                       "LoadPressures": Fault.PRESSURE_LIMIT}
 _SLACK_S: Final = 1e-9
 """Slack on time comparisons, s (against the rounding of ``k * 1e-3``)."""
 
@@ -105,6 +127,8 @@ class CycleStats:
     overruns: cycles that ended after the next slot began. skipped: slots skipped to get
     back on the grid after an overrun. send_errors: ``bus.send`` failures (retried next
     cycle). max_lateness_s: largest start delay, s. max_exec_s: longest cycle, s.
+    longest_late_streak: most late cycles in a row (by the core, from
+    ``report_cycle_timing``). bus_reopens: bus reopen attempts (runtime).
     """
 
     count: int = 0
@@ -114,6 +138,8 @@ class CycleStats:
     send_errors: int = 0
     max_lateness_s: float = 0.0
     max_exec_s: float = 0.0
+    longest_late_streak: int = 0
+    bus_reopens: int = 0
 
 
 @dataclass(frozen=True)
@@ -155,7 +181,19 @@ class ServiceCore:
         self.scenario = scenario if scenario is not None else load_scenario(config.scenario)
         self.reference = Reference.from_spec(self.scenario.reference)
         # cast: PlantParams is frozen, MachineParams declares plain (settable) attributes
-        self.nominal = NominalModel.from_params(cast(MachineParams, PlantParams()))
+        plant = PlantParams()
+        self.nominal = NominalModel.from_params(cast(MachineParams, plant))
+        c = config
+        self.e2e = E2EMonitor(c.e2e_error_count, c.e2e_window_s)
+        self.tracking = TrackingMonitor(plant.track_per_motor, c.cross_track_limit_m,
+                                        c.heading_error_limit_rad)
+        self.plausibility = PlausibilityMonitor(
+            plant, spool_min=c.plausibility_spool_min, speed_ratio=c.plausibility_speed_ratio,
+            time_s=c.plausibility_time_s, frozen_time_s=c.frozen_time_s)
+        self.late_cycles = StreakCounter(c.late_cycles_fault)
+        self.failed_sends = StreakCounter(c.send_fail_cycles_fault)
+        self._protected = frozenset(n for n in self.codec.names
+                                    if self.codec.data_id(n) is not None)
         self.controller = self._build_controller(config.controller)
         self.command_stats = CommandStats()
         self.cycle_stats = CycleStats()
@@ -223,11 +261,50 @@ class ServiceCore:
         """Set or clear the BUS_ERROR bit (informational: it does not change the state)."""
         self._bus_error = active
 
+    def report_send_cycle(self, ok: bool, t: float) -> None:
+        """The runtime's send result of the cycle at ``t`` s (True: every frame went out).
+
+        Sets the informational BUS_ERROR bit while sends fail; ``send_fail_cycles_fault``
+        failed cycles in a row latch BUS_ERROR and enter FAULT (in READY/RUNNING).
+        """
+        self._bus_error = not ok
+        if self.failed_sends.update(not ok) and self._supervising():
+            self._fault(Fault.BUS_ERROR, t,
+                        f"bus: {self.failed_sends.streak} cycles in a row with a failed send")
+
+    def report_cycle_timing(self, late: bool, t: float) -> None:
+        """Whether the cycle at ``t`` s started late (runtime); call before :meth:`cycle`.
+
+        ``late_cycles_fault`` late cycles in a row → CYCLE_OVERRUN, FAULT (in
+        READY/RUNNING); isolated late cycles are only counted (``cycle_stats``).
+        """
+        tripped = self.late_cycles.update(late)
+        self.cycle_stats.longest_late_streak = self.late_cycles.longest
+        if tripped and self._supervising():
+            self._fault(Fault.CYCLE_OVERRUN, t,
+                        f"clock: {self.late_cycles.streak} late cycles in a row")
+
+    def _supervising(self) -> bool:
+        return self._state in (ServiceState.READY, ServiceState.RUNNING)
+
+    def _fault(self, bits: Fault, t: float, cause: str) -> None:
+        """Latch ``bits`` and enter FAULT (ESTOP stays ESTOP); valves neutral at once."""
+        log.warning("fault: %s", cause)
+        self._latch(bits, t, cause)
+        if self._state is not ServiceState.ESTOP:
+            self._enter(ServiceState.FAULT, t, cause)
+
     def _accept(self, result: Any, t: float) -> None:
-        if isinstance(result, Rejection):
+        rejected = isinstance(result, Rejection)
+        name = result.name
+        if name in self._protected and self.e2e.frame(
+                name, t, result.reason if rejected else None) and self._supervising():
+            self._fault(Fault.E2E_ERROR, t, f"E2E: {self.e2e.recent(name, t)} {name} "
+                        f"frames rejected within {self.config.e2e_window_s} s")
+        if rejected:
             log.debug("dropped frame: %s %s", result.reason.value, result.detail)
             return
-        name, signals = result.name, result.signals
+        signals = result.signals
         if name in SENSOR_MESSAGES:
             self._latest[name] = (t, signals)
         elif name == "EStop":
@@ -347,7 +424,24 @@ class ServiceCore:
         for name, bit in TIMEOUT_FAULTS.items():
             if self._faults & bit and self.age(name, t) > self._timeout(name) + _SLACK_S:
                 return f"{name} not fresh"
+        if self._faults & self._limits():
+            return f"{fault_names(self._faults & self._limits())} still beyond its limit"
+        if self._faults & Fault.E2E_ERROR and not self.e2e.quiet(t):
+            return "E2E errors still above their threshold"
+        if self._faults & Fault.CYCLE_OVERRUN and self.late_cycles.streak:
+            return "control cycles still late"
+        if self._faults & Fault.BUS_ERROR and self.failed_sends.streak:
+            return "CAN sends still failing"
         return ""
+
+    def _limits(self) -> Fault:
+        """Limit bits that the latest valid sensor frames violate."""
+        c, over = self.config, Fault.NONE
+        for name, (_, signals) in self._latest.items():
+            over |= limit_faults(name, signals, speed_limit_radps=c.speed_limit_radps,
+                                 pressure_limit_mpa=c.pressure_limit_mpa,
+                                 tilt_limit_rad=c.tilt_limit_rad)
+        return over
 
     # -- the control cycle -------------------------------------------------------------
 
@@ -369,6 +463,9 @@ class ServiceCore:
                         self.validator.resync(name)
                 log.warning("watchdog: %s", lost.name or int(lost))
                 self._enter(ServiceState.FAULT, t, cause)
+            over = self._limits() if self._supervising() else Fault.NONE
+            if over & ~self._faults:
+                self._fault(over, t, f"limit: {fault_names(over)}")
         if (self._state is ServiceState.INIT and self._fresh("MotorSpeeds", t)
                 and self._fresh("Attitude", t)):
             self._enter(ServiceState.READY, t, "sensors fresh")
@@ -426,8 +523,21 @@ class ServiceCore:
         step = self.config.spool_rate_per_s * self.config.cycle_period_s
         u_max = self.nominal.u_max
         prev = self._output
-        return ValveOutput(ValveMode.ACTIVE, _limit(u_left / u_max, prev.left, step),
-                           _limit(u_right / u_max, prev.right, step))
+        out = ValveOutput(ValveMode.ACTIVE, _limit(u_left / u_max, prev.left, step),
+                          _limit(u_right / u_max, prev.right, step))
+        ref, spools = self._ref, (out.left, out.right)
+        if self.tracking.update(m.omega_left, m.omega_right, m.heading, dt,
+                                ref.x_m, ref.y_m, ref.heading_rad):
+            e = self.tracking.last
+            self._fault(Fault.TRACKING_LIMIT, t, f"tracking: cross-track {e.cross_track_m:+.3f}"
+                        f" m, heading {e.heading_rad:+.3f} rad")
+            return NEUTRAL
+        if self.plausibility.update(t, spools, (m.omega_left, m.omega_right),
+                                    (m.pressure_left, m.pressure_right)):
+            self._fault(Fault.SENSOR_PLAUSIBILITY, t,
+                        f"plausibility: {self.plausibility.reason}")
+            return NEUTRAL
+        return out
 
     def _enter(self, state: ServiceState, t: float, cause: str = "") -> None:
         old = self._state
@@ -439,6 +549,9 @@ class ServiceCore:
         if state is ServiceState.RUNNING:
             self._autostarted = True
             self._run_start = t
+            start = self.reference.sample(0.0)
+            self.tracking.start(start.x_m, start.y_m)
+            self.plausibility.reset()
         if old is ServiceState.RUNNING or state is ServiceState.RUNNING:
             self.controller.reset()
         if state is not ServiceState.RUNNING:

@@ -15,8 +15,13 @@
   and logged, and the cycle goes on (the watchdogs catch a bus that stays silent);
   A cycle starting more than ``late_threshold_s`` after its slot is *late*; one ending after
   the next slot began is an *overrun*, after which missed slots are skipped (never run in a
-  burst). A ``can.CanError`` on send is counted and sets BUS_ERROR; the frame is retried
-  next cycle (a ValveCommand by a fresh one with the same E2E counter);
+  burst). Each cycle's lateness goes to ``core.report_cycle_timing`` (a run of
+  ``late_cycles_fault`` late cycles is CYCLE_OVERRUN). A ``can.CanError`` on send is
+  counted and sets BUS_ERROR; the frame is retried next cycle (a ValveCommand by a fresh
+  one with the same E2E counter); ``send_fail_cycles_fault`` failed cycles in a row latch
+  BUS_ERROR (FAULT, in the core). From then on, if a ``reopen`` factory was given, the bus
+  is shut down and reopened with exponential back-off (``bus_reopen_first_s`` doubling to
+  ``bus_reopen_max_s``) until a cycle's frames go out again;
 - operator commands from outside the bus (:meth:`ServiceRuntime.submit_command`, e.g.
   zenoh queryables) wait in a thread-safe queue that the control thread drains at the start
   of each cycle, after the received frames and before ``core.cycle`` (so an E-stop acts in
@@ -46,6 +51,7 @@ import can
 
 from wecs_service.daemon.clock import Clock, MonotonicClock
 from wecs_service.daemon.core import ServiceCore
+from wecs_service.daemon.monitors import Backoff
 
 log = logging.getLogger(__name__)
 
@@ -152,6 +158,7 @@ class ServiceRuntime:
         telemetry: Callable[[dict[str, Any]], None] | None = None,
         telemetry_every: int = 10,
         cycle_hook: Callable[[ServiceCore, float, float], None] | None = None,
+        reopen: Callable[[], can.BusABC] | None = None,
     ) -> None:
         """Prepare (nothing starts before :meth:`start`).
 
@@ -162,7 +169,8 @@ class ServiceRuntime:
         ``telemetry``, if given, is called from the control thread with ``core.snapshot()``
         every ``telemetry_every`` cycles and must not block (e.g. ``queue.put_nowait``); if
         it raises, it is logged and disabled. ``cycle_hook`` (see the module docstring) is
-        disabled the same way.
+        disabled the same way. ``reopen``, if given, builds a new bus to replace a failing
+        one (see the module docstring); a bus it built is shut down by :meth:`stop`.
         """
         self.bus = bus
         self.core = core
@@ -172,6 +180,12 @@ class ServiceRuntime:
         self.telemetry = telemetry
         self.telemetry_every = max(1, telemetry_every)
         self.cycle_hook = cycle_hook
+        self.reopen = reopen
+        self.reopen_errors = 0
+        """Reopen attempts that raised (each logged)."""
+        config = core.config
+        self._backoff = Backoff(config.bus_reopen_first_s, config.bus_reopen_max_s)
+        self._own_bus = False
         self._commands: queue.SimpleQueue[tuple[str, str | None, Future[str]]] = \
             queue.SimpleQueue()
         writers = list(log_writers)
@@ -271,6 +285,8 @@ class ServiceRuntime:
                 time.sleep(period)
         if self.recorder is not None:
             self.recorder.stop()
+        if self._own_bus:
+            self._shutdown_bus()
         stats = self.core.cycle_stats
         log.info("service stopped: %d cycles, %d late, %d overruns, %d send errors",
                  stats.count, stats.late, stats.overruns, stats.send_errors)
@@ -323,14 +339,21 @@ class ServiceRuntime:
             start = clock.now()
             lateness = start - slot
             stats.max_lateness_s = max(stats.max_lateness_s, lateness)
-            if lateness > late_after:
+            late = lateness > late_after
+            if late:
                 stats.late += 1
             t = start - self._t0
+            core.report_cycle_timing(late, t)
             self._read_bus(t)
             self._drain_commands(t)
             retry, self._retry = self._retry, []
             ok = all([self._send_one(m) for m in retry + core.cycle(t)])
-            core.report_bus_error(not ok)
+            core.report_send_cycle(ok, t)
+            if ok:
+                self._backoff.reset()
+            elif (self.reopen is not None and self._backoff.due(t)
+                  and core.failed_sends.streak >= core.config.send_fail_cycles_fault):
+                self._reopen_bus(t)
             if self.telemetry is not None and stats.count % self.telemetry_every == 0:
                 try:
                     self.telemetry(core.snapshot(t))
@@ -352,6 +375,28 @@ class ServiceRuntime:
                 k_next = int((end - self._t0) / period) + 1
                 stats.skipped += k_next - k
                 k = k_next
+
+    def _shutdown_bus(self) -> None:
+        try:
+            self.bus.shutdown()
+        except Exception as exc:  # noqa: BLE001 - a broken bus may fail to close too
+            log.warning("closing the CAN bus failed: %s", exc)
+
+    def _reopen_bus(self, t: float) -> None:
+        """Control thread: replace the failing bus by a new one from ``reopen``."""
+        assert self.reopen is not None
+        self._backoff.attempted(t)
+        self.core.cycle_stats.bus_reopens += 1
+        self._shutdown_bus()
+        try:
+            self.bus = self.reopen()
+        except Exception as exc:  # noqa: BLE001 - any backend failure: try again later
+            self.reopen_errors += 1
+            log.warning("reopening the CAN bus failed (next try in %.1f s): %s",
+                        self._backoff.delay_s, exc)
+            return
+        self._own_bus = True
+        log.warning("CAN bus reopened at t=%.3f s", t)
 
     def _send_one(self, msg: can.Message) -> bool:
         """Send ``msg``; on failure count it and arrange the retry. True if sent."""

@@ -89,6 +89,9 @@ class Fault(enum.IntFlag):
     """Emergency stop active from an operator input (mushroom button, remote)."""
     BUS_ERROR = 1 << 14
     """CAN controller error passive / bus-off, or a send failed."""
+    SENSOR_PLAUSIBILITY = 1 << 15
+    """A motor speed reading frozen, or disagreeing with the flow the spool command implies
+    (stuck valve, dead or swapped sensor)."""
 
 
 ESTOP_FAULT: dict[EStopSource, Fault] = {
