@@ -79,6 +79,15 @@ def add_web_args(parser: argparse.ArgumentParser) -> None:
                      help="points per plot at most (default 600)")
 
 
+def warn_if_exposed_host(host: str, what: str = "the web page is served on") -> bool:
+    """Log a WARNING naming ``host`` if it is not loopback (other machines reach the page,
+    which can command the robot with the token); True if so."""
+    if is_loopback(host):
+        return False
+    log.warning("%s %s: not loopback, reachable from other machines", what, host)
+    return True
+
+
 def install_stop_signals(stop: threading.Event) -> dict[int, object]:
     """SIGINT/SIGTERM set ``stop``; returns the previous handlers."""
 
@@ -169,9 +178,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ZenohConfigError as exc:
         sys.stderr.write(f"{PROG}: error: {exc}\n")
         return 2
-    if not is_loopback(args.host):
-        print(f"{PROG}: WARNING: serving on {args.host}, reachable from other machines",
-              file=sys.stderr)
+    warn_if_exposed_host(args.host)
     warnings.filterwarnings("ignore", message="Queued a GuiUpdateMessage on a closed")
     stop = threading.Event()
     previous = install_stop_signals(stop)

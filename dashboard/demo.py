@@ -23,6 +23,12 @@ the next scenario at the origin) and the next scenario selected and started. A r
 ends otherwise (operator STOP, E-stop, fault) is left to the operator. Ctrl-C (or
 ``--duration``) stops everything cleanly, exit status 0; the service's measured loop rate
 is printed every ``--report-every`` seconds and at the end.
+
+``--record DIR`` records the service's CAN traffic and telemetry as ``wecs-service
+--record`` does (``docs/recording.md``). The page binds to ``127.0.0.1`` and the router to
+``tcp/127.0.0.1:7447`` unless ``--host``/``--zenoh-listen`` say otherwise; another address
+is logged as a WARNING. :class:`DemoSystem` (everything but the page) is also what
+``wecs-soak`` runs.
 """
 
 from __future__ import annotations
@@ -38,19 +44,20 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import NoReturn
 
 import can
 import zenoh
 
-from dashboard.cli import add_web_args, install_stop_signals
+from dashboard.cli import add_web_args, install_stop_signals, warn_if_exposed_host
 from vehicle_sim.node import VehicleNode
 from vehicle_sim.node_runtime import NodeRuntime
 from vehicle_sim.truth_publisher import TruthPublisher
 from vehicle_sim.vehicle import Vehicle
-from wecs_service.daemon.config import ServiceConfig
+from wecs_service.daemon.config import FIELD_NAMES, ServiceConfig
 from wecs_service.daemon.core import ServiceCore
+from wecs_service.daemon.record import RecordError, Recording
 from wecs_service.daemon.runtime import ServiceRuntime
 from wecs_service.protocol import ServiceState
 from wecs_service.scenario import builtin_scenarios, load_scenario
@@ -59,12 +66,14 @@ from wecs_service.telemetry.zconfig import ZenohConfigError, check_endpoint, mak
 
 PROG = "wecs-demo"
 FIRST_SCENARIO = "curve"
-DEMO_WATCHDOGS = {"speed_timeout_s": 0.1, "attitude_timeout_s": 0.15,
-                  "pressure_timeout_s": 0.3}
+DEMO_WATCHDOGS: dict[str, float | int] = {
+    "speed_timeout_s": 0.1, "attitude_timeout_s": 0.15, "pressure_timeout_s": 0.3,
+    "late_cycles_fault": 100}
 """The demo's sensor watchdogs, s, against the service's 20/50/100 ms on a dedicated
-controller: here the service shares one Python interpreter (GIL) with the simulator and
+controller, and its late-cycle streak (100 late cycles in a row, ≈ the speed watchdog,
+against 10): here the service shares one Python interpreter (GIL) with the simulator and
 the publishers, on whatever else the machine runs. ``--strict-watchdogs`` keeps the
-service's values."""
+service's values. (Settings this version of the service does not have are left out.)"""
 DASHBOARD_NICENESS = 5
 """The dashboard child runs this much nicer than the demo (set before it starts threads)."""
 log = logging.getLogger("wecs-demo")
@@ -97,6 +106,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--strict-watchdogs", action="store_true",
                    help="keep the service's sensor watchdogs (20/50/100 ms) instead of the "
                    "demo's 100/150/300 ms")
+    p.add_argument("--record", metavar="DIR",
+                   help="record the service's CAN traffic (DIR/can.log) and telemetry "
+                   "(DIR/telemetry.jsonl), readable after a crash")
     p.add_argument("--log-level", default="WARNING",
                    choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="default: WARNING")
     return p
@@ -135,9 +147,12 @@ class LoopMeter:
 class Sequencer:
     """Runs the scenarios one after the other (see module docstring)."""
 
-    def __init__(self, runtime: ServiceRuntime, node: VehicleNode, first: str) -> None:
-        """Drive ``runtime`` and ``node``, starting with scenario ``first`` (already set)."""
+    def __init__(self, runtime: ServiceRuntime, node: VehicleNode, first: str,
+                 say: Callable[[str], None] | None = None) -> None:
+        """Drive ``runtime`` and ``node``, starting with scenario ``first`` (already set).
+        ``say`` gets the lines for the operator (default: stdout)."""
         self.runtime, self.node = runtime, node
+        self.say = _say if say is None else say
         self._names = scenario_cycle(first)
         self.current = next(self._names)
         self.duration_s = load_scenario(self.current).duration_s
@@ -152,7 +167,7 @@ class Sequencer:
         now = time.monotonic()
         if state is not self._last_state and state in (ServiceState.FAULT, ServiceState.ESTOP):
             faults = "|".join(f.name or "" for f in type(core.faults) if f and f in core.faults)
-            _say(f"{PROG}: service {state.name} ({faults or 'no fault bits'}): Reset, then "
+            self.say(f"{PROG}: service {state.name} ({faults or 'no fault bits'}): Reset, then "
                  "Start, on the page (token required)"
                  + ("; a watchdog fault here means this machine did not keep real time"
                     if "TIMEOUT" in faults else ""))
@@ -185,7 +200,7 @@ class Sequencer:
         if why:
             log.warning("scenario %s not started: %s", name, why)
         else:
-            _say(f"{PROG}: scenario {name} ({scenario.duration_s:g} s)")
+            self.say(f"{PROG}: scenario {name} ({scenario.duration_s:g} s)")
 
 
 class DashboardProcess:
@@ -246,61 +261,131 @@ class DashboardProcess:
             self.proc.wait()
 
 
+class DemoSystem:
+    """Everything of the demo but the page, in this process (see the module docstring).
+
+    The zenoh router, the service (runtime, telemetry publisher, command server), the
+    vehicle (node, runtime, truth publisher) on one virtual bus, and the recording if
+    ``record_dir`` is given. Building it opens nothing but the buses and the record files;
+    :meth:`start` opens the router and starts the threads, :meth:`stop` ends them all.
+    """
+
+    def __init__(self, *, token: str, zenoh_listen: str = "tcp/127.0.0.1:7447",
+                 robot_id: str = "wecs-1", controller: str = "smc-so",
+                 strict_watchdogs: bool = False, record_dir: str | None = None) -> None:
+        """Build the parts. Raises ``ValueError`` (``ZenohConfigError``, ``RecordError``,
+        a bad robot id or controller) with one line naming the problem."""
+        check_endpoint(zenoh_listen)
+        self.zenoh_listen = zenoh_listen
+        self.router_conf = make_config([], [zenoh_listen])
+        self.client_conf = make_config([zenoh_listen], [])
+        channel = f"wecs-demo-{uuid.uuid4().hex[:8]}"
+        config = ServiceConfig(interface="virtual", channel=channel, controller=controller,
+                               scenario=FIRST_SCENARIO, autostart=True, robot_id=robot_id)
+        if not strict_watchdogs:
+            config = config.replace(**{k: v for k, v in DEMO_WATCHDOGS.items()
+                                       if k in FIELD_NAMES})
+        core = ServiceCore(config)
+        self.recording = None if record_dir is None else \
+            Recording.create(record_dir, robot_id, channel)
+        self.router: zenoh.Session | None = None
+        self.service_bus = can.Bus(interface="virtual", channel=channel)
+        self.vehicle_bus = can.Bus(interface="virtual", channel=channel)
+        writers = [] if self.recording is None else [self.recording.can_writer]
+        self.runtime = ServiceRuntime(self.service_bus, core, log_writers=writers)
+        self.publisher, self.server = wire_service(self.runtime, self.client_conf,
+                                                   RemotePolicy(True, token))
+        if self.recording is not None:
+            self.recording.attach(self.runtime, self.server)
+        self.node = VehicleNode(load_scenario(FIRST_SCENARIO))
+        self.truth = TruthPublisher(robot_id, self.client_conf)
+        self.node_rt = NodeRuntime(self.node, self.vehicle_bus, on_step=self.truth.on_step)
+        self._started = False
+
+    def start(self) -> None:
+        """Open the router, start the publishers, the vehicle and the service.
+
+        Raises ``RuntimeError`` if the router cannot listen (nothing is left running).
+        """
+        try:
+            self.router = zenoh.open(self.router_conf)
+        except Exception as exc:  # noqa: BLE001 - zenoh raises ZError
+            raise RuntimeError(f"cannot listen on {self.zenoh_listen}: {exc}") from None
+        self._started = True
+        self.publisher.start()
+        self.truth.start()
+        if self.recording is not None:
+            self.recording.start()
+        self.publisher.connected.wait(5.0)
+        self.truth.connected.wait(5.0)
+        self.node_rt.start()
+        self.runtime.start()
+
+    @property
+    def error(self) -> BaseException | None:
+        """The exception that ended the service's or the vehicle's thread, if any."""
+        return self.runtime.error or self.node_rt.error
+
+    def stop(self) -> None:
+        """Stop the service (NEUTRAL), the vehicle, the publishers, the router; close the
+        record files and the buses. Also when never started (files discarded then)."""
+        if self._started:
+            self.runtime.stop()
+            self.node_rt.join(2.0)
+            self.publisher.stop()
+            self.truth.stop()
+            if self.recording is not None:
+                self.recording.stop()
+            if self.router is not None:
+                self.router.close()
+        elif self.recording is not None:
+            self.recording.discard()
+        self.service_bus.shutdown()
+        self.vehicle_bus.shutdown()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the demo; return the exit status."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    try:
-        check_endpoint(args.zenoh_listen)
-        router_conf = make_config([], [args.zenoh_listen])
-        client_conf = make_config([args.zenoh_listen], [])
-    except ZenohConfigError as exc:
-        sys.stderr.write(f"{PROG}: error: {exc}\n")
-        return 2
     token = args.token or secrets.token_urlsafe(12)
     try:
-        router = zenoh.open(router_conf)
-    except Exception as exc:  # noqa: BLE001 - zenoh raises ZError
-        sys.stderr.write(f"{PROG}: error: cannot listen on {args.zenoh_listen}: {exc}\n")
+        system = DemoSystem(token=token, zenoh_listen=args.zenoh_listen,
+                            robot_id=args.robot_id, controller=args.controller,
+                            strict_watchdogs=args.strict_watchdogs, record_dir=args.record)
+    except (ZenohConfigError, RecordError, ValueError) as exc:
+        sys.stderr.write(f"{PROG}: error: {' '.join(str(exc).split())}\n")
+        return 2
+    warn_if_exposed_host(args.host)
+    try:
+        system.start()
+    except RuntimeError as exc:
+        system.stop()
+        sys.stderr.write(f"{PROG}: error: {exc}\n")
         return 1
     stop = threading.Event()
     previous = install_stop_signals(stop)
-    channel = f"wecs-demo-{uuid.uuid4().hex[:8]}"
-    service_bus = can.Bus(interface="virtual", channel=channel)
-    vehicle_bus = can.Bus(interface="virtual", channel=channel)
-    config = ServiceConfig(interface="virtual", channel=channel, controller=args.controller,
-                           scenario=FIRST_SCENARIO, autostart=True, robot_id=args.robot_id)
-    if not args.strict_watchdogs:
-        config = config.replace(**DEMO_WATCHDOGS)
-    runtime = ServiceRuntime(service_bus, ServiceCore(config))
-    publisher, _server = wire_service(runtime, client_conf, RemotePolicy(True, token))
-    node = VehicleNode(load_scenario(FIRST_SCENARIO))
-    truth = TruthPublisher(args.robot_id, client_conf)
-    node_rt = NodeRuntime(node, vehicle_bus, on_step=truth.on_step)
+    runtime = system.runtime
     dashboard = DashboardProcess(args, args.zenoh_listen)
     status = 0
     try:
-        publisher.start()
-        truth.start()
-        publisher.connected.wait(5.0)
-        truth.connected.wait(5.0)
-        node_rt.start()
-        runtime.start()
         url = dashboard.start()
         _say(f"{PROG}: dashboard {url}")
         _say(f"{PROG}: zenoh router {args.zenoh_listen} (robot {args.robot_id})")
         _say(f"{PROG}: remote-control token: {token}")
+        if args.record is not None:
+            _say(f"{PROG}: recording to {args.record}")
         _say(f"{PROG}: scenario {FIRST_SCENARIO}; Ctrl-C to stop")
-        sequencer = Sequencer(runtime, node, FIRST_SCENARIO)
+        sequencer = Sequencer(runtime, system.node, FIRST_SCENARIO)
         meter = LoopMeter(runtime)
         deadline = None if args.duration is None else time.monotonic() + args.duration
         next_report = time.monotonic() + args.report_every
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
             if stop.wait(0.1):
                 break  # Ctrl-C (the dashboard child gets it too and exits)
-            if runtime.error is not None or node_rt.error is not None:
-                sys.stderr.write(f"{PROG}: error: {runtime.error or node_rt.error!r}\n")
+            if system.error is not None:
+                sys.stderr.write(f"{PROG}: error: {system.error!r}\n")
                 status = 1
                 break
             if not dashboard.alive():
@@ -318,13 +403,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         status = 1
     finally:
         dashboard.stop()
-        runtime.stop()
-        node_rt.join(2.0)
-        publisher.stop()
-        truth.stop()
-        router.close()
-        service_bus.shutdown()
-        vehicle_bus.shutdown()
+        system.stop()
         for signum, handler in previous.items():
             signal.signal(signum, handler)  # type: ignore[arg-type]
     return status

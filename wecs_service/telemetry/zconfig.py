@@ -21,6 +21,9 @@ Network rules, enforced whatever the source (a ``--zenoh-config`` JSON5 file inc
 - ``listen/endpoints`` and ``connect/endpoints`` are always set explicitly (a config file's
   endpoints are kept unless a flag gives others); a wildcard address (``0.0.0.0``, ``[::]``)
   is refused — zenoh's own default for a peer would listen on all interfaces;
+- nothing listens unless ``--zenoh-listen`` (or a config file) says so; a listen endpoint
+  that is not on loopback (``127.0.0.0/8``, ``::1``, ``localhost``; or a unix socket) is
+  logged as a WARNING naming the address, since other machines can reach it;
 - a ``mode`` set in the file is kept (``client``/``router``; ``peer`` only with a listen
   endpoint), otherwise the role follows the rule above.
 
@@ -32,6 +35,7 @@ client reconnects by itself when its router comes back.
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import json
 import logging
 from collections.abc import Iterable, Sequence
@@ -69,6 +73,41 @@ def check_endpoint(endpoint: str) -> None:
     if host in _WILDCARDS or host.strip("[]") in ("", "::"):
         raise ZenohConfigError(f"endpoint {endpoint!r}: wildcard addresses are not allowed; "
                                "give an explicit interface address (e.g. 127.0.0.1)")
+
+
+def endpoint_host(endpoint: str) -> str | None:
+    """The host part of ``endpoint`` (``tcp/[::1]:7447`` → ``::1``); None for a unix socket.
+
+    Zenoh's ``#metadata`` and ``?config`` suffixes are left out.
+    """
+    proto, _, address = endpoint.partition("/")
+    if proto in ("unixsock-stream", "unix"):
+        return None
+    address = address.split("#", 1)[0].split("?", 1)[0]
+    host = address.rsplit(":", 1)[0] if ":" in address else address
+    return host.strip("[]")
+
+
+def is_loopback_host(host: str) -> bool:
+    """True if ``host`` names the loopback interface only (``127.0.0.0/8``, ``::1``)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def warn_if_exposed(endpoints: Iterable[str], what: str = "zenoh listens on") -> list[str]:
+    """Log a WARNING for each listen endpoint reachable from other machines; return them."""
+    exposed = []
+    for endpoint in endpoints:
+        host = endpoint_host(endpoint)
+        if host is not None and not is_loopback_host(host):
+            log.warning("%s %s (address %s): not loopback, reachable from other machines",
+                        what, endpoint, host)
+            exposed.append(endpoint)
+    return exposed
 
 
 def _file_endpoints(conf: zenoh.Config, which: str) -> list[str] | None:
@@ -110,6 +149,7 @@ def make_config(connect: Sequence[str] = (), listen: Sequence[str] = (),
                                "(--zenoh-listen tcp/127.0.0.1:PORT)")
     for endpoint in listen_eps + connect_eps:
         check_endpoint(endpoint)
+    warn_if_exposed(listen_eps)
     for name, value in (("mode", mode), ("listen/endpoints", listen_eps),
                         ("connect/endpoints", connect_eps),
                         ("scouting/multicast/enabled", False),
