@@ -40,7 +40,8 @@ def test_tiny_run_prints_one_json_object_with_every_key(capsys: pytest.CaptureFi
         assert _is_number_or_none(result[key]), (key, result[key])
     # every figure this run can produce on any machine was produced
     for key in ("control_cycle_us_p50", "control_cycle_us_p99", "lockstep_rtf_direct",
-                "lockstep_rtf_can", "solve_ivp_speedup", "bus_load_pct_1mbit"):
+                "lockstep_rtf_can", "batch_robot_seconds_per_s", "solve_ivp_speedup",
+                "bus_load_pct_1mbit"):
         assert result[key] is not None and result[key] > 0, key
     assert result["bus_load_pct_1mbit"] == pytest.approx(26.9, abs=0.05)  # docs/protocol.md
     assert set(result["targets"]) == set(bench.KEYS)
@@ -56,8 +57,11 @@ def test_tiny_run_prints_one_json_object_with_every_key(capsys: pytest.CaptureFi
     assert result["config"]["reps"] == 1 and result["config"]["cycles"] == 40
     assert {"control_cycle", "realtime", "solve_ivp", "bus_load"} <= result["details"].keys()
     assert result["details"]["solve_ivp"]["rk45_rtol"] > 0
-    if result["batch_robot_seconds_per_s"] is None:  # the batch simulator may be missing
-        assert any("batch" in note for note in result["notes"])
+    assert result["targets"]["batch_robot_seconds_per_s"]["target"] == ">= 2000"
+    batch = result["details"]["batch"]
+    assert batch["robots"] == 2 and batch["simulated_s"] == 1.0  # --batch-s 0.05 raised
+    assert 0.0 < batch["setup_s"] and batch["loop_robot_seconds_per_s"] > 0.0
+    assert any("--batch-s raised to 1 s" in note for note in result["notes"])
     assert json.loads(out_file.read_text()) == result
 
 
@@ -88,5 +92,6 @@ def test_parser_defaults_match_the_documented_configuration() -> None:
     config = bench.config_from_args(args)
     assert config.latency_s >= 30.0  # the loop-latency run lasts at least 30 s
     assert config.reps >= 3
+    assert config.batch_robots >= 1000  # issue 6: the batch figure is for N >= 1,000
     quick = bench.config_from_args(bench.build_parser().parse_args(["--quick", "--reps", "2"]))
     assert quick.latency_s < config.latency_s and quick.reps == 2

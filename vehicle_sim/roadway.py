@@ -33,17 +33,35 @@ SLOPE_RMS = 0.02
 
 def _band_limited_profile(rng: np.random.Generator, n: int, step: float) -> np.ndarray:
     """A zero-mean random height profile with unit-RMS slope in the roadway band."""
-    white = rng.standard_normal(n)
-    spectrum = np.fft.rfft(white)
-    k = np.fft.rfftfreq(n, d=step)  # cycles per metre
-    band = (k >= 1.0 / WAVELENGTH_MAX_M) & (k <= 1.0 / WAVELENGTH_MIN_M)
-    spectrum[~band] = 0.0
+    return band_limited_profiles(rng.standard_normal(n), step)
+
+
+def band_limited_profiles(white: np.ndarray, step: float) -> np.ndarray:
+    """Height profiles (zero mean, unit-RMS slope in the roadway band) from white noise.
+
+    ``white`` (..., n): one profile per row of standard normal draws; the transform runs
+    along the last axis, row by row the same arithmetic as for a single profile (so a
+    batch of rows gives each row's profile exactly).
+    """
+    n = white.shape[-1]
+    spectrum = np.fft.rfft(white, axis=-1)
+    k, lo, hi = _band(n, step)
+    spectrum[..., :lo] = 0.0
+    spectrum[..., hi:] = 0.0
     # shape the spectrum so that slopes (not heights) are flat in the band
-    with np.errstate(divide="ignore"):
-        spectrum[band] /= 2.0 * math.pi * k[band]
-    height = np.fft.irfft(spectrum, n)
-    slope = np.gradient(height, step)
-    return np.asarray(height / float(np.sqrt(np.mean(slope**2))), dtype=float)
+    spectrum[..., lo:hi] /= 2.0 * math.pi * k[lo:hi]
+    height = np.fft.irfft(spectrum, n, axis=-1)
+    slope = np.gradient(height, step, axis=-1)
+    rms = np.sqrt(np.mean(slope**2, axis=-1, keepdims=True))
+    return np.asarray(height / rms, dtype=float)
+
+
+def _band(n: int, step: float) -> tuple[np.ndarray, int, int]:
+    """Spatial frequencies of an n-sample rfft (cycles/m) and the roadway band as the
+    index range [lo, hi) (the frequencies increase, so the band is one run)."""
+    k = np.fft.rfftfreq(n, d=step)  # cycles per metre
+    inside = np.flatnonzero((k >= 1.0 / WAVELENGTH_MAX_M) & (k <= 1.0 / WAVELENGTH_MIN_M))
+    return k, int(inside[0]), int(inside[-1]) + 1
 
 
 @dataclass

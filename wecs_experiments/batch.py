@@ -64,6 +64,8 @@ class BatchResult:
     metrics: dict[str, dict[str, Array]]
     traces: dict[tuple[str, int], Trace] = field(default_factory=dict)
     wall_time_s: float = 0.0
+    #: of ``wall_time_s``: building the run (roadway profiles, noise streams), s
+    setup_s: float = 0.0
 
     @property
     def n(self) -> int:
@@ -114,9 +116,10 @@ def simulate(scenario: Scenario, controllers: Sequence[str], n: int, *,
     start = time.perf_counter()
     with np.errstate(all="ignore"):
         loop = _Loop(scenario, tuple(controllers), scales, seeds, tuned, record)
+        setup = time.perf_counter() - start
         metrics, traces = loop.run()
     return BatchResult(scenario, tuple(controllers), scales, seeds, metrics, traces,
-                       time.perf_counter() - start)
+                       time.perf_counter() - start, setup)
 
 
 class _Loop:

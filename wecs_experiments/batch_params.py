@@ -30,6 +30,9 @@ Array = NDArray[np.float64]
 TRACK_SPEED_BOUND_MPS = 0.6
 #: Extra distance stored beyond that bound, forward and backward, m.
 WINDOW_MARGIN_M = 1.0
+#: Robots whose roadway profiles are shaped in one batch of FFTs (2 rows each; 32 robots
+#: ≈ 20 MB of temporaries).
+PROFILE_CHUNK = 32
 
 
 @dataclass(frozen=True)
@@ -100,10 +103,11 @@ class BatchRoadway:
         self.table = np.zeros((len(self.seeds), 2, width))
         self._full: dict[int, Array] = {}
         if roughness != 0.0:
-            for r, seed in enumerate(self.seeds):
-                full = self.full_slopes(seed)
-                self.table[r, :, : self.n_fwd + 1] = full[:, : self.n_fwd + 1]
-                self.table[r, :, self.n_fwd + 1:] = full[:, self.n - self.n_back:]
+            for r in range(0, len(self.seeds), PROFILE_CHUNK):
+                full = self._slopes(self.seeds[r:r + PROFILE_CHUNK])
+                rows = slice(r, r + full.shape[0])
+                self.table[rows, :, : self.n_fwd + 1] = full[:, :, : self.n_fwd + 1]
+                self.table[rows, :, self.n_fwd + 1:] = full[:, :, self.n - self.n_back:]
         self._flat = self.table.reshape(-1)
         self._width = width
         self._base = (np.arange(len(self.seeds)) * 2 * width)[None, :] + (
@@ -111,13 +115,21 @@ class BatchRoadway:
 
     def full_slopes(self, seed: int) -> Array:
         """Both slope profiles of one seed, (2, n), as ``Roadway`` computes them."""
-        rng = np.random.default_rng(seed)
+        return self._slopes([seed])[0]
+
+    def _slopes(self, seeds: Sequence[int]) -> Array:
+        """Both slope profiles of each seed, (len(seeds), 2, n), as ``Roadway`` computes
+        them: each seed's generator draws the left then the right lane's white noise, and
+        the band shaping runs on all rows at once (row by row the same arithmetic)."""
+        white = np.empty((2 * len(seeds), self.n))
+        for j, seed in enumerate(seeds):
+            rng = np.random.default_rng(seed)
+            rng.standard_normal(out=white[2 * j])
+            rng.standard_normal(out=white[2 * j + 1])
         scale = rw.SLOPE_RMS * self.roughness
-        out = np.empty((2, self.n))
-        for side in range(2):
-            height = scale * rw._band_limited_profile(rng, self.n, rw.PROFILE_STEP_M)
-            out[side] = np.gradient(height, rw.PROFILE_STEP_M)
-        return out
+        height = scale * rw.band_limited_profiles(white, rw.PROFILE_STEP_M)
+        slopes: Array = np.gradient(height, rw.PROFILE_STEP_M, axis=-1)
+        return slopes.reshape(len(seeds), 2, self.n)
 
     def slope(self, s: Array, robots: NDArray[np.int64] | None = None) -> Array:
         """Slope under the left (row 0) and right (row 1) track at distances s (2, N), m."""

@@ -42,7 +42,8 @@ TARGETS: dict[str, tuple[str, float | None, str, str]] = {
     "deadline_miss_ratio": ("<", 0.001, "", "service cycles starting > 0.5 ms late"),
     "lockstep_rtf_direct": (">=", 20.0, "sim s / wall s", "run_direct, step, SMC-SO"),
     "lockstep_rtf_can": (">=", 10.0, "sim s / wall s", "run_via_can, step, SMC-SO"),
-    "batch_robot_seconds_per_s": ("", None, "robot s / wall s", "wecs_experiments.batch"),
+    "batch_robot_seconds_per_s": (">=", 2000.0, "robot s / wall s",
+                                  "wecs_experiments.batch, step, SMC-SO, setup included"),
     "solve_ivp_speedup": (">=", 10.0, "×", "RK45 wall / our RK4 wall, equal accuracy"),
     "bus_load_pct_1mbit": ("<=", 35.0, "%", "worst case, wecs.dbc, 1 Mbit/s"),
 }
@@ -58,7 +59,7 @@ class BenchConfig:
     latency_s: float = 30.0
     lockstep_s: float | None = None  # None: the scenario's full duration (20 s)
     ivp_s: float = 1.0
-    batch_robots: int = 32
+    batch_robots: int = 1000
     batch_s: float = 2.0
     phase_us: float = 100.0
     switch_interval_s: float | None = None
@@ -66,7 +67,7 @@ class BenchConfig:
 
 
 QUICK = BenchConfig(reps=3, cycles=1000, latency_s=5.0, lockstep_s=2.0, ivp_s=0.2,
-                    batch_robots=8, batch_s=0.5)
+                    batch_robots=100, batch_s=1.0)
 
 
 def _positive(kind: type[int] | type[float]) -> Callable[[str], Any]:
@@ -94,8 +95,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lockstep-s", type=_positive(float),
                    help="simulated s per lockstep run (default: the scenario, 20 s)")
     p.add_argument("--ivp-s", type=_positive(float), help="simulated s of the RK4/RK45 run")
-    p.add_argument("--batch-robots", type=_positive(int), help="robots in the batch run")
-    p.add_argument("--batch-s", type=_positive(float), help="simulated s of the batch run")
+    p.add_argument("--batch-robots", type=_positive(int),
+                   help="robots in the batch run (default 1000)")
+    p.add_argument("--batch-s", type=_positive(float),
+                   help="simulated s of the batch run (default 2, at least 1)")
     p.add_argument("--phase-us", type=float,
                    help="service slots start this long after a node tick, µs (default 100)")
     p.add_argument("--spin-us", type=float,
@@ -159,11 +162,12 @@ def run(config: BenchConfig, only: Sequence[str] = KEYS,
             fig = cases.lockstep_rtf(via_can, config.reps, config.lockstep_s)
             values[key], details[key] = fig.value, fig.details
     if "batch_robot_seconds_per_s" in want:
-        say("batch")
-        fig = cases.batch_rate(config.reps, config.batch_robots, config.batch_s)
+        reps = min(config.reps, 3)
+        say(f"batch: {reps} × {config.batch_robots} robots × {config.batch_s:g} s")
+        fig = cases.batch_rate(reps, config.batch_robots, config.batch_s)
         values["batch_robot_seconds_per_s"], details["batch"] = fig.value, fig.details
-        if fig.value is None:
-            notes.append(f"batch_robot_seconds_per_s: {fig.details.get('note')}")
+        if "note" in fig.details:
+            notes.append(f"batch_robot_seconds_per_s: {fig.details['note']}")
     if "solve_ivp_speedup" in want:
         say(f"RK4 vs solve_ivp: {config.ivp_s:g} s simulated")
         fig = cases.solve_ivp_comparison(min(config.reps, 3), config.ivp_s)

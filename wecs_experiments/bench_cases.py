@@ -24,8 +24,6 @@ the wall figures but hardly the CPU ones).
 from __future__ import annotations
 
 import gc
-import importlib
-import inspect
 import math
 import os
 import platform
@@ -56,11 +54,13 @@ from wecs_service.daemon.core import ServiceCore
 from wecs_service.daemon.runtime import ServiceRuntime
 from wecs_service.protocol import DecodedFrame, FrameValidator, TxCounter, bus_load, default_codec
 from wecs_service.reference import Reference
-from wecs_service.scenario import Scenario, load_scenario
+from wecs_service.scenario import PlantScales, Scenario, load_scenario
 
 #: Scenario and controller of every closed-loop measurement.
 SCENARIO = "step"
 CONTROLLER = "smc-so"
+#: Shortest batch run, s (the step scenario's metrics need samples after its 0.5 s step).
+BATCH_MIN_S = 1.0
 
 
 @dataclass
@@ -385,36 +385,38 @@ def lockstep_rtf(via_can: bool, reps: int, duration_s: float | None) -> Figure:
 # -- batch ------------------------------------------------------------------------------------
 
 def batch_rate(reps: int, robots: int, duration_s: float) -> Figure:
-    """Robot-seconds simulated per wall second by ``wecs_experiments.batch.run_batch``.
+    """Robot-seconds simulated per wall second by :func:`wecs_experiments.batch.run_batch`.
 
-    The batch simulator is written in parallel to this benchmark: it is imported here,
-    and a missing module or an unknown signature gives ``None`` with a note.
+    :data:`CONTROLLER` on ``robots`` robots of :data:`SCENARIO`, each with its own seed
+    (roadway and sensor noise) and plant scales (seeded, ±20 %), 1 kHz control. The value
+    counts the whole call (building the roadway profiles included); the details also give
+    the setup time and the rate of the stepping loop alone. The run lasts at least
+    :data:`BATCH_MIN_S` (the scenario's metrics start at its step time).
     """
-    try:
-        batch = importlib.import_module("wecs_experiments.batch")
-        run_batch = batch.run_batch
-    except (ImportError, AttributeError) as exc:
-        return Figure(None, {"note": f"wecs_experiments.batch.run_batch not available: {exc}"})
+    from wecs_experiments.batch import run_batch
+
     scenario = load_scenario(SCENARIO)
-    try:
-        params = inspect.signature(run_batch).parameters
-        kwargs: dict[str, Any] = {}
-        for name, value in (("controller", CONTROLLER), ("controllers", [CONTROLLER]),
-                            ("duration_s", duration_s), ("n_robots", robots),
-                            ("robots", robots), ("n", robots), ("scenario", scenario),
-                            ("scenarios", [scenario] * robots), ("progress", None)):
-            if name in params:
-                kwargs[name] = value
-        rates = []
-        for _ in range(reps):
-            w0 = time.perf_counter()
-            run_batch(**kwargs)
-            rates.append(robots * duration_s / (time.perf_counter() - w0))
-    except Exception as exc:  # noqa: BLE001 - a parallel module's API may still change
-        return Figure(None, {"note": f"run_batch failed: {type(exc).__name__}: {exc}",
-                             "signature": str(inspect.signature(run_batch))})
-    return Figure(median(rates), {"reps": rates, "robots": robots, "simulated_s": duration_s,
-                                  "call": sorted(kwargs)})
+    duration = max(duration_s, BATCH_MIN_S)
+    rng = np.random.default_rng(2026)
+    scales = [PlantScales(*(float(v) for v in rng.uniform(0.8, 1.2, 5))) for _ in range(robots)]
+    rates, loop_rates, setups, cpu = [], [], [], []
+    for _ in range(reps):
+        gc.collect()
+        c0 = time.process_time()
+        res = run_batch(scenario, CONTROLLER, robots, scales=scales, duration_s=duration)
+        cpu.append(time.process_time() - c0)
+        rates.append(res.robot_seconds_per_s)
+        setups.append(res.setup_s)
+        loop_rates.append(robots * duration / (res.wall_time_s - res.setup_s))
+    details: dict[str, Any] = {
+        "reps": rates, "robots": robots, "simulated_s": duration, "scenario": SCENARIO,
+        "controller": CONTROLLER, "setup_s": median(setups),
+        "loop_robot_seconds_per_s": median(loop_rates), "reps_loop": loop_rates,
+        "cpu_s": median(cpu),
+    }
+    if duration != duration_s:
+        details["note"] = f"--batch-s raised to {BATCH_MIN_S:g} s (metrics start at the step)"
+    return Figure(median(rates), details)
 
 
 # -- RK4 against solve_ivp ----------------------------------------------------------------------
