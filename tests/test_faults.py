@@ -69,8 +69,14 @@ class Loop:
     def t(self) -> float:
         return self.ms * 1e-3
 
-    def frame(self, name: str, counter: int | None = None, **signals: float) -> tuple[int, bytes]:
+    def frame(self, name: str, *, counter: int | None = None,
+              **signals: float) -> tuple[int, bytes]:
         """A valid frame of ``name`` with the next counter (or ``counter``)."""
+        return self.encode(name, signals, counter)
+
+    def encode(self, name: str, signals: dict[str, float],
+               counter: int | None = None) -> tuple[int, bytes]:
+        """A valid frame of ``name`` carrying ``signals``, next counter (or ``counter``)."""
         if counter is None:
             counter = self.counters.get(name, 0)
             self.counters[name] = (counter + 1) % 16
@@ -85,7 +91,7 @@ class Loop:
         self.deliver(self.frame("MotorSpeeds", LeftSpeed=self.speeds[0],
                                 RightSpeed=self.speeds[1]))
         if self.ms % 5 == 0:
-            self.deliver(self.frame("Attitude", **self.attitude))
+            self.deliver(self.encode("Attitude", self.attitude))
         if self.ms % 10 == 0:
             self.deliver(self.frame("LoadPressures", LeftPressure=self.pressures[0],
                                     RightPressure=self.pressures[1]))
@@ -198,7 +204,7 @@ def _bad_frames(loop: Loop, kind: str) -> list[tuple[int, bytes]]:
         return [frame]
     last = (loop.counters["MotorSpeeds"] - 1) % 16
     if kind == "repeated":
-        return [loop.frame("MotorSpeeds", last, LeftSpeed=5.0, RightSpeed=5.0)]
+        return [loop.frame("MotorSpeeds", counter=last, LeftSpeed=5.0, RightSpeed=5.0)]
     if kind == "dlc":
         fid, data = loop.frame("MotorSpeeds", LeftSpeed=5.0, RightSpeed=5.0)
         return [(fid, data + b"\x00")]
@@ -237,7 +243,7 @@ def test_jumping_counter_stream_is_e2e_error() -> None:
         loop.counters["MotorSpeeds"] = (loop.counters["MotorSpeeds"] + 1) % 16  # skip one
         loop.deliver(loop.frame("MotorSpeeds", LeftSpeed=5.0, RightSpeed=5.0))
         if loop.ms % 5 == 0:
-            loop.deliver(loop.frame("Attitude", **loop.attitude))
+            loop.deliver(loop.encode("Attitude", loop.attitude))
         loop.finish()
         if fault_at is None and loop.core.state is S.FAULT:
             fault_at = k
@@ -283,7 +289,7 @@ def test_out_of_range_stream_is_dropped_and_caught_by_the_watchdog() -> None:
             {"LeftSpeed": 31.0, "RightSpeed": 0.0, "Counter": counter, "Crc": 0}, strict=False)
         loop.deliver((fid, _with_crc("MotorSpeeds", raw)))
         if loop.ms % 5 == 0:
-            loop.deliver(loop.frame("Attitude", **loop.attitude))
+            loop.deliver(loop.encode("Attitude", loop.attitude))
         if loop.ms % 10 == 0:
             loop.deliver(loop.frame("LoadPressures", LeftPressure=3.0, RightPressure=3.0))
         loop.finish()

@@ -162,7 +162,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             writer.stop()
         return fail(f"cannot open CAN bus {config.bus_kwargs()}: {exc}", 1)
     with bus:
-        runtime = ServiceRuntime(bus, core, log_writers=writers, rt_priority=config.rt_priority)
+        runtime = ServiceRuntime(bus, core, log_writers=writers, rt_priority=config.rt_priority,
+                                 reopen=lambda: can.Bus(**config.bus_kwargs()))
         publisher = None
         servers: list[Any] = []
         if telemetry is not None:

@@ -328,7 +328,7 @@ class Backoff:
         """True if an attempt is due at ``t`` s."""
         if self.next_t is None:
             self.next_t = t + self.delay_s
-        return t >= self.next_t
+        return t >= self.next_t - _SLACK_S
 
     def attempted(self, t: float) -> None:
         """An attempt was made at ``t`` s: the next one waits twice as long (capped)."""

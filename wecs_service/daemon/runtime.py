@@ -351,8 +351,9 @@ class ServiceRuntime:
             core.report_send_cycle(ok, t)
             if ok:
                 self._backoff.reset()
-            elif (self.reopen is not None and self._backoff.due(t)
-                  and core.failed_sends.streak >= core.config.send_fail_cycles_fault):
+            elif (self.reopen is not None
+                  and core.failed_sends.streak >= core.config.send_fail_cycles_fault
+                  and self._backoff.due(t)):
                 self._reopen_bus(t)
             if self.telemetry is not None and stats.count % self.telemetry_every == 0:
                 try:
