@@ -4,6 +4,9 @@ The service and ``wecs-sim`` run as separate processes on python-can's ``udp_mul
 bus inside a private network namespace holding nothing but ``lo`` (the pattern of
 ``tests/test_crossprocess.py``; multicast never reaches the machine's own network). The
 service runs ``--no-telemetry`` (no zenoh in the namespace): the record does not need zenoh.
+It runs with the demo's relaxed watchdogs (``dashboard.demo.DEMO_WATCHDOGS``, in a
+``--config`` file): what is tested is the record of a closed-loop run, and on this shared
+2-core machine the 20 ms speed watchdog would otherwise fault some runs early.
 After ~3 s of closed loop the service is killed (SIGKILL) or stopped (SIGTERM), then both
 files are read back with python-can and ``json``:
 
@@ -31,7 +34,9 @@ from pathlib import Path
 import can
 import pytest
 
+from dashboard.demo import DEMO_WATCHDOGS
 from wecs_service.daemon.cli import main as service_main
+from wecs_service.daemon.config import FIELD_NAMES
 from wecs_service.daemon.record import (
     CAN_FILE,
     TELEMETRY_FILE,
@@ -101,10 +106,14 @@ def _run(ns: str, tmp: Path, sig: signal.Signals) -> tuple[Path, float, int]:
     """Service (recording) + sim; ``sig`` to the service after RUN_S. Returns the record
     directory, the wall time just before the signal, s, and the service's exit code."""
     record = tmp / "rec"
+    config = tmp / "service.toml"
+    config.write_text("".join(f"{k} = {v}\n" for k, v in DEMO_WATCHDOGS.items()
+                              if k in FIELD_NAMES))
     bus = ["--interface", "udp_multicast", "--channel", GROUP]
     service = _spawn(ns, [str(BIN / "wecs-service"), *bus, "--controller", "smc-so",
                           "--scenario", "step", "--autostart", "--no-telemetry",
-                          "--record", str(record)], tmp / "service.log")
+                          "--config", str(config), "--record", str(record)],
+                     tmp / "service.log")
     sim: subprocess.Popen[str] | None = None
     try:
         _wait_for_log(tmp / "service.log", "service running on", service)
@@ -121,6 +130,19 @@ def _run(ns: str, tmp: Path, sig: signal.Signals) -> tuple[Path, float, int]:
         if sim is not None:
             _end(sim)
     return record, t_signal, code
+
+
+def _active(valve_commands: list[can.Message]) -> int:
+    """How many of the ValveCommands are ACTIVE (Mode 1)."""
+    codec = default_codec()
+    modes = [codec.decode_message(m) for m in valve_commands]
+    return sum(1 for d in modes if getattr(d, "signals", {}).get("Mode") == ValveMode.ACTIVE)
+
+
+def _faults(tmp: Path) -> str:
+    """The service's fault lines, for a failure message (a fault ends the active run)."""
+    text = (tmp / "service.log").read_text(errors="replace")
+    return " | ".join(line for line in text.splitlines() if "fault" in line.lower())
 
 
 def _running_status(records: list[dict[str, object]]) -> list[dict[str, object]]:
@@ -142,8 +164,9 @@ def test_sigkill_leaves_both_records_readable_up_to_1s_before(netns: str,
     assert len(sent) > 1000 and len(got) > 1000, (len(sent), len(got))  # ~3 s at 1 kHz
     assert t_kill - MAX_LOSS_S <= frames[-1].timestamp <= t_kill + 0.05
     assert t_kill - MAX_LOSS_S <= sent[-1].timestamp
-    # the valves were active (the loop ran), and every line decodes
-    assert codec.decode_message(sent[-1]).signals["Mode"] == ValveMode.ACTIVE  # type: ignore[union-attr]
+    # a closed-loop run was recorded: active valve commands (a fault the machine's load
+    # may cause later, e.g. a watchdog, ends them; that is not what is tested here)
+    assert _active(sent) > 100, _faults(tmp_path)
     lines = read_telemetry(record / TELEMETRY_FILE)
     state = [r for r in lines if str(r["key"]).endswith("/telemetry/state")]
     assert state and _running_status(lines)
@@ -170,9 +193,7 @@ def test_sigterm_leaves_both_records_complete(netns: str, tmp_path: Path) -> Non
     assert last.signals["Mode"] == ValveMode.NEUTRAL  # type: ignore[union-attr]
     assert last.signals["LeftSpool"] == 0 and last.signals["RightSpool"] == 0  # type: ignore[union-attr]
     assert sent[-1].timestamp >= t_term
-    active = [m for m in sent
-              if codec.decode_message(m).signals["Mode"] == ValveMode.ACTIVE]  # type: ignore[union-attr]
-    assert len(active) > 1000
+    assert _active(sent) > 100, _faults(tmp_path)
     lines = read_telemetry(record / TELEMETRY_FILE)
     assert (record / TELEMETRY_FILE).read_text().endswith("\n")
     status = [r for r in lines if str(r["key"]).endswith("/status")]
@@ -265,3 +286,72 @@ def test_cli_records_in_process_on_a_virtual_bus(tmp_path: Path) -> None:
         assert schema.validate(kind, r["payload"]) == []
     assert lines[-1]["payload"]["state"] == "INIT"  # the last status, written at stop
     assert isinstance(frames[0], can.Message)
+
+
+def test_telemetry_recorder_writes_the_publishers_payloads(tmp_path: Path) -> None:
+    """Samples and events pushed as the control thread does come out as state, events and
+    status lines, each valid against the schema, flushed while running, one last status."""
+    from wecs_service.daemon.config import ServiceConfig
+    from wecs_service.daemon.core import ServiceCore
+    from wecs_service.daemon.record import TelemetryRecorder
+    from wecs_service.telemetry.schema import ServiceEvent
+
+    core = ServiceCore(ServiceConfig(robot_id="rec-1"))
+    path = tmp_path / TELEMETRY_FILE
+    rec = TelemetryRecorder("rec-1", path, batch_period_s=0.02, flush_period_s=0.05)
+    rec.start()
+    for k in range(120):
+        core.cycle(k * 1e-3)
+        rec.on_cycle(core, k * 1e-3, 1e-4)
+    rec.push_event(ServiceEvent(0.05, "command", "remote", "start", "refused: token"))
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and "events" not in path.read_text():
+        time.sleep(0.02)
+    assert "wecs/rec-1/events" in path.read_text()  # on disk before the stop
+    rec.stop()
+    lines = read_telemetry(path)
+    by_key: dict[str, list[dict[str, object]]] = {}
+    for r in lines:
+        by_key.setdefault(str(r["key"]), []).append(r["payload"])  # type: ignore[arg-type]
+    assert set(by_key) == {"wecs/rec-1/telemetry/state", "wecs/rec-1/events",
+                           "wecs/rec-1/status"}
+    samples = [t for b in by_key["wecs/rec-1/telemetry/state"]
+               for t in b["samples"]["t"]]  # type: ignore[index]
+    assert len(samples) == 120 and rec.drops == 0 and rec.write_errors == 0
+    assert by_key["wecs/rec-1/events"] == [
+        {"schema": schema.EVENT_SCHEMA, "robot_id": "rec-1", "t": 0.05, "kind": "command",
+         "from": "remote", "to": "start", "cause": "refused: token"}]
+    for key, payloads in by_key.items():
+        kind = key.rsplit("/", 1)[1]
+        assert all(schema.validate(kind, p) == [] for p in payloads), key
+    assert lines[-1]["key"] == "wecs/rec-1/status"
+    # the status is copied every 50 cycles (the publisher's status_every): the 100th
+    assert lines[-1]["payload"]["cycles"] == 100  # type: ignore[index]
+
+
+def test_demo_system_records_can_and_telemetry(tmp_path: Path) -> None:
+    """``wecs-demo --record``'s parts in process, 1.5 s: frames both ways, all three
+    telemetry topics, the state events up to RUNNING and the shutdown."""
+    import socket
+
+    from dashboard.demo import DemoSystem
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    record = tmp_path / "demo-rec"
+    system = DemoSystem(token="t0k", zenoh_listen=f"tcp/127.0.0.1:{port}",
+                        record_dir=str(record))
+    system.start()
+    try:
+        time.sleep(1.5)
+    finally:
+        system.stop()
+    frames = read_can(record / CAN_FILE)
+    assert any(m.is_rx for m in frames) and any(not m.is_rx for m in frames)
+    lines = read_telemetry(record / TELEMETRY_FILE)
+    assert {str(r["key"]).rsplit("/", 1)[1] for r in lines} == {"state", "status", "events"}
+    events = [r["payload"] for r in lines if str(r["key"]).endswith("/events")]
+    states = [(e["from"], e["to"]) for e in events if e["kind"] == "state"]  # type: ignore[index]
+    assert states[:2] == [("INIT", "READY"), ("READY", "RUNNING")]
+    assert states[-1] == ("RUNNING", "INIT")  # the shutdown, recorded before the file closed

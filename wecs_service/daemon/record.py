@@ -153,6 +153,7 @@ class TelemetryRecorder(TelemetryPublisher):
         self._file = LineFile(path)
         self._sink = cast(zenoh.Session, object())  # work() needs a "session"; put ignores it
         self._halt = threading.Event()
+        self._done = False
         self._rec_thread = threading.Thread(target=self._record_loop,
                                             name=f"wecs-record-{robot_id}", daemon=True)
 
@@ -166,7 +167,8 @@ class TelemetryRecorder(TelemetryPublisher):
         if self._rec_thread.is_alive():
             self._rec_thread.join(timeout)
         if not self._file.closed:
-            self._last_work()
+            if not self._done and not self._rec_thread.is_alive():  # never started
+                self._last_work()
             self._file.close()
 
     def _record_loop(self) -> None:
@@ -185,6 +187,7 @@ class TelemetryRecorder(TelemetryPublisher):
                 due = now
             self._halt.wait(max(0.0, due - now))
         self._last_work()
+        self._done = True
 
     def _last_work(self) -> None:
         self._next_status = 0.0  # a last status, whatever its period
