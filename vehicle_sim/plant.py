@@ -276,9 +276,13 @@ class Plant:
 
     # ------------------------------------------------------------------ stepping
     def hold_inputs(self, u_left: float, u_right: float) -> None:
-        """Hold the valve commands (V) and the period's external loads and slip at ``t``."""
+        """Hold the valve commands (V) and the period's external loads and slip at ``t``.
+
+        The commands are taken as Python floats: a numpy scalar would make every
+        operation of the period ~3× slower (the values are the same).
+        """
         fs = self.p.command_full_scale_v
-        self._cmd = (_clip(u_left / fs, 1.0), _clip(u_right / fs, 1.0))
+        self._cmd = (_clip(float(u_left) / fs, 1.0), _clip(float(u_right) / fs, 1.0))
         step_l, step_r = step_load_torque(self.disturbance, self.t)
         half_w = self._half_w
         grade_l = half_w * self.roadway.slope(0, self._k * self.state[TL]) * self._load_per_force
