@@ -410,15 +410,15 @@ def test_frozen_speed_reading_under_command() -> None:
 # -- clock and bus (the runtime's side: tests/test_faults_bus.py) ------------------------
 
 
-def test_late_cycles_counted_and_a_run_of_ten_is_cycle_overrun() -> None:
+def test_late_cycles_counted_and_a_run_of_twenty_is_cycle_overrun() -> None:
     loop = Loop(**NO_PLAUSIBILITY).start()
-    for _ in range(5):  # runs of 9 late cycles, then one on time: counted only
-        for late in [True] * 9 + [False]:
+    for _ in range(5):  # runs of 19 late cycles, then one on time: counted only
+        for late in [True] * 19 + [False]:
             loop.core.report_cycle_timing(late, loop.t)
             loop.step()
     assert loop.core.state is S.RUNNING
-    assert loop.core.cycle_stats.longest_late_streak == 9
-    for _ in range(10):
+    assert loop.core.cycle_stats.longest_late_streak == 19
+    for _ in range(20):
         loop.core.report_cycle_timing(True, loop.t)
         loop.step()
     assert_faulted(loop, Fault.CYCLE_OVERRUN)

@@ -170,9 +170,10 @@ def test_without_reopen_the_runtime_retries_on_the_same_bus() -> None:
     assert runtime.bus is bus
 
 
-@pytest.mark.parametrize(("run", "faulted"), [(9, False), (10, True)])
+@pytest.mark.parametrize(("run", "faulted"), [(19, False), (20, True)])
 def test_a_run_of_late_cycles_is_cycle_overrun(run: int, faulted: bool) -> None:
-    """Cycles 200.. start 1 ms late (LateClock): 9 in a row are counted, 10 are FAULT."""
+    """Cycles 200.. start 1 ms late (LateClock): 19 in a row are counted, 20 (the default
+    ``late_cycles_fault``) are CYCLE_OVERRUN."""
     clock = LateClock()
     runtime, _, vehicle, _ = build(clock)
     seen: dict[str, Any] = {}

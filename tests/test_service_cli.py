@@ -44,7 +44,7 @@ class FakeRuntime:
     cores: list[Any] = []
 
     def __init__(self, bus: can.BusABC, core: Any, log_writers: Any = (),
-                 rt_priority: int | None = None) -> None:
+                 rt_priority: int | None = None, reopen: Any = None) -> None:
         FakeRuntime.cores.append(core)
         self.error = None
         for writer in log_writers:

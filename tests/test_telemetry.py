@@ -43,7 +43,10 @@ from wecs_service.telemetry.zconfig import (
 
 CODEC = default_codec()
 RELAXED: dict[str, Any] = {
-    "speed_timeout_s": 5.0, "attitude_timeout_s": 5.0, "pressure_timeout_s": 5.0}
+    "speed_timeout_s": 5.0, "attitude_timeout_s": 5.0, "pressure_timeout_s": 5.0,
+    # the fake vehicle's readings never change (implausible, tests/test_faults.py), and
+    # its thread shares the GIL with the control loop: those detectors are held off too
+    "frozen_time_s": 1e3, "plausibility_time_s": 1e3, "late_cycles_fault": 10**6}
 KINDS = {"telemetry/state": "state", "status": "status", "events": "events",
          "sim/truth": "truth"}
 

@@ -288,8 +288,9 @@ class ServiceRuntime:
         if self._own_bus:
             self._shutdown_bus()
         stats = self.core.cycle_stats
-        log.info("service stopped: %d cycles, %d late, %d overruns, %d send errors",
-                 stats.count, stats.late, stats.overruns, stats.send_errors)
+        log.info("service stopped: %d cycles, %d late (at most %d in a row), %d overruns, "
+                 "%d send errors", stats.count, stats.late, stats.longest_late_streak,
+                 stats.overruns, stats.send_errors)
 
     def __enter__(self) -> ServiceRuntime:
         self.start()
