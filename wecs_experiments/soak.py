@@ -20,8 +20,9 @@ state and the scenario runs.
 Memory growth = RSS at the end − RSS after the warm-up; the warm-up is ``--warmup`` s,
 default max(10 % of the run, 30 s) but at most half of it (600 s → 60 s, 60 s → 30 s).
 A *fault event* is a change of the service state to FAULT or ESTOP, or a fault-bit change
-(telemetry ``events``); the demo does not reset a fault by itself, so after one the run
-goes on in FAULT and the report says so.
+(telemetry ``events``) during the measured time (not during the stop that follows it); the
+demo does not reset a fault by itself, so after one the run goes on in FAULT and the report
+says so.
 
 Prints one JSON object on stdout (``summary`` and ``samples``); ``--markdown`` adds a
 Markdown table after it (a blank line between). Progress goes to stderr. Exit status 0
@@ -161,7 +162,7 @@ class Sample:
     t_s: float
     rss_mb: float
     cycles: int
-    loop_hz: float
+    loop_hz: float | None
     cycle_us_p99: float | None
     cycle_us_max: float | None
     late: int
@@ -208,7 +209,8 @@ class SoakResult:
             "memory_ok": growth is not None and growth < MEMORY_TARGET_MB,
             "cycles": end.cycles if end else 0,
             "loop_hz_mean": (end.cycles / end.t_s) if end and end.t_s > 0 else None,
-            "loop_hz_min_window": min((x.loop_hz for x in s), default=None),
+            "loop_hz_min_window": min((x.loop_hz for x in s if x.loop_hz is not None),
+                                      default=None),
             "cycle_us_p99_median": percentile(p99s, 0.5),
             "cycle_us_p99_max": max(p99s, default=None),
             "cycle_us_p99_max_after_warmup": max(p99_after, default=None),
@@ -239,7 +241,7 @@ def markdown(result: SoakResult) -> str:
         return "–" if v is None else format(v, fmt)
 
     for x in result.samples:
-        rows.append(f"| {x.t_s:.0f} | {x.rss_mb:.1f} | {x.loop_hz:.1f} | "
+        rows.append(f"| {x.t_s:.0f} | {x.rss_mb:.1f} | {num(x.loop_hz, '.1f')} | "
                     f"{num(x.cycle_us_p99)} | {num(x.cycle_us_max)} | {x.late} | "
                     f"{x.overruns} | {x.telemetry_drops} | {x.fault_events} | {x.state} | "
                     f"{x.scenario} |")
@@ -289,7 +291,6 @@ def run(args: argparse.Namespace) -> SoakResult:
         if dashboard is not None:
             dashboard.stop()
         system.stop()
-    result.fault_events = list(probe.fault_events)
     return result
 
 
@@ -301,7 +302,7 @@ def _loop(args: argparse.Namespace, system: Any, sequencer: Any, probe: CyclePro
     next_sample = t0 + min(args.sample_every, args.duration)
     last_t, last_cycles = t0, stats.count
     probe.exec_s.drain()
-    result.samples.append(_sample(0.0, system, sequencer, probe, [], 0.0))
+    result.samples.append(_sample(0.0, system, sequencer, probe, [], None))
     while True:
         now = time.monotonic()
         if system.error is not None:
@@ -314,6 +315,7 @@ def _loop(args: argparse.Namespace, system: Any, sequencer: Any, probe: CyclePro
             last_t, last_cycles = now, cycles
             sample = _sample(now - t0, system, sequencer, probe, window, hz)
             result.samples.append(sample)
+            result.fault_events = list(probe.fault_events)  # those of the measured time
             log.warning("%5.0f s: RSS %.1f MB, loop %.1f Hz, p99 %s µs, overruns %d, "
                         "drops %d, faults %d, %s", sample.t_s, sample.rss_mb, hz,
                         "–" if sample.cycle_us_p99 is None else f"{sample.cycle_us_p99:.0f}",
@@ -326,7 +328,7 @@ def _loop(args: argparse.Namespace, system: Any, sequencer: Any, probe: CyclePro
 
 
 def _sample(t_s: float, system: Any, sequencer: Any, probe: CycleProbe,
-            window: list[float], hz: float) -> Sample:
+            window: list[float], hz: float | None) -> Sample:
     core = system.runtime.core
     stats = core.cycle_stats
     p99 = percentile(window, 0.99)
