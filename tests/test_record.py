@@ -265,13 +265,22 @@ def test_cli_bad_record_dir_is_one_line_and_exit_2(tmp_path: Path,
     assert err[0].startswith("wecs-service: error: --record ") and "file/d" in err[0]
 
 
-def test_cli_records_in_process_on_a_virtual_bus(tmp_path: Path) -> None:
+@pytest.mark.parametrize("zenoh", ["off", "unreachable"])
+def test_cli_records_in_process_on_a_virtual_bus(tmp_path: Path, zenoh: str) -> None:
     """A short run without sensors: the files hold the service's frames and status lines,
-    payloads valid against the schema, the frames' channel the bus channel."""
+    payloads valid against the schema, the frames' channel the bus channel; the same with
+    zenoh off and with zenoh on but its router absent (the record shares the hooks)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # closed again: nobody listens there
+    flags = ["--no-telemetry"] if zenoh == "off" else \
+        ["--zenoh-connect", f"tcp/127.0.0.1:{port}"]
     record = tmp_path / "r"
-    code = service_main(["--interface", "virtual", "--channel", "rec-v", "--no-telemetry",
+    code = service_main(["--interface", "virtual", "--channel", "rec-v", *flags,
                          "--record", str(record), "--duration", "0.5",
-                         "--log-level", "WARNING"])
+                         "--log-level", "ERROR"])
     assert code == 0
     frames = read_can(record / CAN_FILE)
     codec = default_codec()
