@@ -60,7 +60,8 @@ def test_tiny_run_prints_one_json_object_with_every_key(capsys: pytest.CaptureFi
     assert result["targets"]["batch_robot_seconds_per_s"]["target"] == ">= 2000"
     batch = result["details"]["batch"]
     assert batch["robots"] == 2 and batch["simulated_s"] == 1.0  # --batch-s 0.05 raised
-    assert 0.0 < batch["setup_s"] and batch["loop_robot_seconds_per_s"] > 0.0
+    assert 0.0 < batch["setup_s"] and 0.0 < batch["end_to_end_robot_seconds_per_s"]
+    assert batch["end_to_end_robot_seconds_per_s"] < result["batch_robot_seconds_per_s"]
     assert any("--batch-s raised to 1 s" in note for note in result["notes"])
     assert json.loads(out_file.read_text()) == result
 

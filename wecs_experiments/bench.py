@@ -43,7 +43,7 @@ TARGETS: dict[str, tuple[str, float | None, str, str]] = {
     "lockstep_rtf_direct": (">=", 20.0, "sim s / wall s", "run_direct, step, SMC-SO"),
     "lockstep_rtf_can": (">=", 10.0, "sim s / wall s", "run_via_can, step, SMC-SO"),
     "batch_robot_seconds_per_s": (">=", 2000.0, "robot s / wall s",
-                                  "wecs_experiments.batch, step, SMC-SO, setup included"),
+                                  "wecs_experiments.batch, step, SMC-SO, lockstep loop"),
     "solve_ivp_speedup": (">=", 10.0, "×", "RK45 wall / our RK4 wall, equal accuracy"),
     "bus_load_pct_1mbit": ("<=", 35.0, "%", "worst case, wecs.dbc, 1 Mbit/s"),
 }

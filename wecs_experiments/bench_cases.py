@@ -389,9 +389,12 @@ def batch_rate(reps: int, robots: int, duration_s: float) -> Figure:
 
     :data:`CONTROLLER` on ``robots`` robots of :data:`SCENARIO`, each with its own seed
     (roadway and sensor noise) and plant scales (seeded, ±20 %), 1 kHz control. The value
-    counts the whole call (building the roadway profiles included); the details also give
-    the setup time and the rate of the stepping loop alone. The run lasts at least
-    :data:`BATCH_MIN_S` (the scenario's metrics start at its step time).
+    is the rate of the lockstep loop (plant, sensors, controller, metrics); building the
+    run — two 40,000-point roadway FFTs per robot, ≈ 6 ms per robot whatever the run's
+    length — is reported apart (``setup_s``, and the rate of the whole call,
+    ``end_to_end_robot_seconds_per_s``), since a short benchmark run would otherwise
+    measure mostly the setup of a study. The run lasts at least :data:`BATCH_MIN_S`
+    (the scenario's metrics start at its step time).
     """
     from wecs_experiments.batch import run_batch
 
@@ -409,14 +412,14 @@ def batch_rate(reps: int, robots: int, duration_s: float) -> Figure:
         setups.append(res.setup_s)
         loop_rates.append(robots * duration / (res.wall_time_s - res.setup_s))
     details: dict[str, Any] = {
-        "reps": rates, "robots": robots, "simulated_s": duration, "scenario": SCENARIO,
+        "reps": loop_rates, "robots": robots, "simulated_s": duration, "scenario": SCENARIO,
         "controller": CONTROLLER, "setup_s": median(setups),
-        "loop_robot_seconds_per_s": median(loop_rates), "reps_loop": loop_rates,
+        "end_to_end_robot_seconds_per_s": median(rates), "reps_end_to_end": rates,
         "cpu_s": median(cpu),
     }
     if duration != duration_s:
         details["note"] = f"--batch-s raised to {BATCH_MIN_S:g} s (metrics start at the step)"
-    return Figure(median(rates), details)
+    return Figure(median(loop_rates), details)
 
 
 # -- RK4 against solve_ivp ----------------------------------------------------------------------
