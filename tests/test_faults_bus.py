@@ -195,3 +195,31 @@ def test_a_run_of_late_cycles_is_cycle_overrun(run: int, faulted: bool) -> None:
         assert seen == {"state": ServiceState.FAULT, "faults": Fault.CYCLE_OVERRUN}
     else:
         assert seen == {"state": ServiceState.READY, "faults": Fault.NONE}
+
+
+def test_wecs_service_hands_its_bus_factory_to_the_runtime(monkeypatch: pytest.MonkeyPatch
+                                                          ) -> None:
+    """``wecs-service`` passes ``reopen``: a factory building the same bus again."""
+    from wecs_service.daemon import cli
+
+    captured: dict[str, Any] = {}
+
+    class Capturing(ServiceRuntime):
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            captured.update(kwargs)
+            super().__init__(*args, **kwargs)
+
+    monkeypatch.setattr(cli, "ServiceRuntime", Capturing)
+    channel = f"wecs-faults-cli-{uuid.uuid4().hex}"
+    assert cli.main(["--interface", "virtual", "--channel", channel, "--duration", "0.2",
+                     "--no-telemetry", "--log-level", "WARNING"]) == 0
+    listener = can.Bus(interface="virtual", channel=channel)
+    again = captured["reopen"]()
+    try:
+        assert isinstance(again, VirtualBus)
+        again.send(can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False))
+        msg = listener.recv(1.0)
+        assert msg is not None and msg.arbitration_id == 0x123  # the same channel
+    finally:
+        again.shutdown()
+        listener.shutdown()
