@@ -279,7 +279,7 @@ class Plant:
         """Hold the valve commands (V) and the period's external loads and slip at ``t``.
 
         The commands are taken as Python floats: a numpy scalar would make every
-        operation of the period ~3× slower (the values are the same).
+        operation of the period ≈ 2.5× slower (the values are the same).
         """
         fs = self.p.command_full_scale_v
         self._cmd = (_clip(float(u_left) / fs, 1.0), _clip(float(u_right) / fs, 1.0))

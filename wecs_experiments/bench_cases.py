@@ -444,7 +444,7 @@ def command_sequence(duration_s: float, seed: int = 11) -> list[tuple[float, flo
         base = 4.0 + 2.0 * math.sin(2.0 * math.pi * 0.7 * t)
         ul = base + steps[k // 250, 0]
         ur = base + 0.8 * math.sin(2.0 * math.pi * 1.3 * t) + steps[k // 250, 1]
-        # Python floats, as the controller gives them (numpy scalars are ~3× slower)
+        # Python floats, as the controller gives them (numpy scalars: ≈ 2.5× slower)
         out.append((float(min(8.0, max(-8.0, ul))), float(min(8.0, max(-8.0, ur)))))
     return out
 
