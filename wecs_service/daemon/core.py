@@ -27,7 +27,7 @@ every state and fault change) and ``operator_command(name, value, t)``.
 State machine (see ``docs/service.md``)::
 
     INIT --MotorSpeeds and Attitude fresh--> READY --START / autostart--> RUNNING
-    RUNNING --STOP--> READY;  READY/RUNNING --watchdog or non-finite output--> FAULT
+    RUNNING --STOP--> READY;  READY/RUNNING --watchdog, detector, non-finite output--> FAULT
     any --EStop Active=1--> ESTOP;  FAULT/ESTOP --RESET, cause gone--> INIT (--> READY ...)
 
 - Received frames go through :class:`~wecs_service.protocol.FrameValidator` (CRC, counter,
@@ -113,8 +113,6 @@ TIMEOUT_FAULTS: Final = {"MotorSpeeds": Fault.SPEED_TIMEOUT, "Attitude": Fault.A
                          "LoadPressures": Fault.PRESSURE_TIMEOUT}
 _TIMEOUT_FIELDS: Final = {"MotorSpeeds": "speed_timeout_s", "Attitude": "attitude_timeout_s",
                           "LoadPressures": "pressure_timeout_s"}
-LIMIT_FAULTS: Final = {"MotorSpeeds": Fault.SPEED_LIMIT, "Attitude": Fault.TILT_LIMIT,
-                       "LoadPressures": Fault.PRESSURE_LIMIT}
 _SLACK_S: Final = 1e-9
 """Slack on time comparisons, s (against the rounding of ``k * 1e-3``)."""
 
