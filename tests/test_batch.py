@@ -18,11 +18,11 @@ import pytest
 
 from vehicle_sim.params import PlantParams
 from vehicle_sim.plant import Plant
-from vehicle_sim.roadway import Roadway
+from vehicle_sim.roadway import Roadway, band_limited_profiles
 from vehicle_sim.sensors import EncoderMT
 from wecs_experiments.batch import run_batch, simulate
 from wecs_experiments.batch_control import BatchPID, BatchSMC, py_clamp, wrap
-from wecs_experiments.batch_params import BatchRoadway, robot_params
+from wecs_experiments.batch_params import PROFILE_CHUNK, BatchRoadway, robot_params
 from wecs_experiments.batch_plant import PHI, TL, WL, XL, BatchPlant
 from wecs_experiments.batch_sensors import BatchEncoder, GaussStreams
 from wecs_experiments.metrics import compute_metrics
@@ -118,6 +118,24 @@ def test_roadway_window_and_fallback() -> None:
         for side in range(2):
             want = scalar[col % 2].slope(side, float(s[side, col]))
             assert got[side, 0] == pytest.approx(want, rel=1e-15, abs=1e-18)
+
+
+def test_roadway_profiles_batched_equal_the_scalar_roadway_bit_for_bit() -> None:
+    """Profiles are shaped PROFILE_CHUNK robots at a time; every robot, in the first and a
+    later chunk, gets exactly Roadway's slope table (issue 6: batching changed no bit)."""
+    seeds = list(range(50, 50 + PROFILE_CHUNK + 3))
+    road = BatchRoadway(0.8, seeds, forward_m=1.0)
+    for r in (0, 1, PROFILE_CHUNK - 1, PROFILE_CHUNK, PROFILE_CHUNK + 2):
+        slope = np.array(Roadway(0.8, seeds[r])._slope)  # (2, n) as the scalar code has it
+        assert np.array_equal(road.table[r, :, : road.n_fwd + 1], slope[:, : road.n_fwd + 1])
+        assert np.array_equal(road.table[r, :, road.n_fwd + 1:], slope[:, road.n - road.n_back:])
+    assert np.array_equal(road.full_slopes(seeds[3]), np.array(Roadway(0.8, seeds[3])._slope))
+    rows = np.random.default_rng(1).standard_normal((3, 4000))
+    together = band_limited_profiles(rows, 0.01)
+    for i in range(3):
+        assert np.array_equal(together[i], band_limited_profiles(rows[i], 0.01))
+    assert np.sqrt(np.mean(np.gradient(together, 0.01, axis=-1) ** 2, axis=-1)) == \
+        pytest.approx([1.0, 1.0, 1.0], rel=1e-12)  # unit-RMS slope, by construction
 
 
 def test_gauss_streams_are_random_gauss() -> None:

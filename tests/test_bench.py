@@ -11,9 +11,10 @@ import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
-from wecs_experiments import bench
+from wecs_experiments import bench, bench_cases
 
 TINY = ["--quick", "--reps", "1", "--cycles", "40", "--latency-s", "0.6", "--lockstep-s",
         "0.05", "--ivp-s", "0.02", "--batch-robots", "2", "--batch-s", "0.05", "--quiet"]
@@ -78,6 +79,28 @@ def test_markdown_table_follows_the_json(capsys: pytest.CaptureFixture[str]) -> 
     # --only: the rest is null and said so
     assert result["control_cycle_us_p99"] is None
     assert any("--only" in note for note in result["notes"])
+
+
+def test_rk4_comparison_runs_the_plant_on_python_floats() -> None:
+    """The RK4-vs-RK45 commands are Python floats, and so is the plant's state even when
+    a caller passes numpy scalars (they made the plant ~2.5x slower), with equal values."""
+    commands = bench_cases.command_sequence(0.3)
+    assert len(commands) == 300
+    assert all(type(u) is float and -8.0 <= u <= 8.0 for pair in commands for u in pair)
+    assert commands[0] == pytest.approx((4.0 + 0.0 + _first_step(0), 4.0 + _first_step(1)))
+    runs = []
+    for convert in (float, np.float64):
+        plant = bench_cases._plant()
+        for ul, ur in commands[:50]:
+            plant.step(convert(ul), convert(ur), 1e-3)
+        assert all(type(v) is float for v in plant.state)
+        runs.append(plant.state)
+    assert runs[0] == runs[1]
+
+
+def _first_step(side: int) -> float:
+    """The seeded step of the first 0.25 s of ``command_sequence`` (seed 11)."""
+    return float(np.random.default_rng(11).uniform(-2.0, 2.0, size=(2, 2))[0, side])
 
 
 def test_bad_arguments_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
