@@ -507,6 +507,25 @@ def test_plausibility_monitor_ignores_small_commands_and_resets() -> None:
     assert not m.update(1.302, (0.5, 0.0), (-1.0, 0.0), (1.0, 0.0))
 
 
+def test_stalled_motor_building_pressure_is_plausible() -> None:
+    """Spool +0.15, speed ≈ 0: while the load pressure in the spool's direction keeps
+    rising (oil compressed against a stalled motor, 2 MPa per 0.1 s) nothing trips, however
+    long; once the pressure stops rising, the no-response window runs out after 0.3 s. A
+    pressure rising the other way (reversed valve) never restarts the window."""
+    m = PlausibilityMonitor(PlantParams(), spool_min=0.1, speed_ratio=0.25, time_s=0.3,
+                            frozen_time_s=10.0)
+    noise = (0.0, 0.003)
+    for k in range(500):  # 0 → 10 MPa in 0.5 s
+        assert not m.update(k * 1e-3, (0.15, 0.0), (noise[k % 2], 0.0), (0.02 * k, 0.0))
+    tripped = next(k for k in range(500, 2000)
+                   if m.update(k * 1e-3, (0.15, 0.0), (noise[k % 2], 0.0), (10.0, 0.0)))
+    assert 0.75 < tripped * 1e-3 <= 0.801  # the last restart was at 9 MPa or above (≥ 0.45 s)
+    m.reset()
+    tripped = next(k for k in range(2000)
+                   if m.update(k * 1e-3, (0.15, 0.0), (noise[k % 2], 0.0), (-0.02 * k, 0.0)))
+    assert 0.3 < tripped * 1e-3 <= 0.302
+
+
 def test_streak_counter_and_backoff() -> None:
     c = StreakCounter(3)
     assert [c.update(e) for e in (True, True, False, True, True, True, True)] == \

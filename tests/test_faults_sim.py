@@ -155,3 +155,38 @@ def test_crc_corruption_rate(every: int, tripped: bool) -> None:
     else:
         assert t is None and loop.core.state is ServiceState.RUNNING
         assert loop.core.stats["MotorSpeeds"].rejected_total >= 25
+
+
+def test_restart_mid_path_carries_on_from_where_the_machine_stands() -> None:
+    """STOP mid-arc, START again: the first run walks the path as written (from the
+    origin); the restart walks it anchored at the dead-reckoned position and the measured
+    heading, so the machine carries on from where it stands — no tracking fault, and it
+    follows the anchored path as closely as the first run followed the original."""
+    scenario = replace(load_scenario("curve"), faults=FaultSpec())
+    loop = Closed(scenario)
+    assert loop.run(9.0) is None and loop.core.state is ServiceState.RUNNING
+    assert loop.core.run_reference.start_pose == (0.0, 0.0, 0.0)
+    assert loop.core.operator_command("stop", None, loop.k * DT) == ""
+    assert loop.run(2.0) is None and loop.core.state is ServiceState.READY
+    before = loop.node.pose()
+    assert before.heading_rad > 0.1  # well into the arc, standing
+    t_start = loop.k * DT
+    assert loop.core.operator_command("start", None, t_start) == ""
+    assert loop.run(0.002) is None and loop.core.state is ServiceState.RUNNING
+    x0, y0, h0 = loop.core.run_reference.start_pose
+    # dead reckoning over 11 s of walking: within a few cm of the truth; heading measured
+    assert abs(x0 - before.x_m) < 0.05 and abs(y0 - before.y_m) < 0.05
+    assert abs(h0 - before.heading_rad) < 0.005
+    loop.worst_cross_track_m = 0.0
+    assert loop.run(6.0) is None and loop.core.state is ServiceState.RUNNING
+    assert loop.worst_cross_track_m < 0.05
+    now = loop.node.pose()
+    ref = loop.core.run_reference.sample(loop.k * DT - t_start)
+    assert abs(now.x_m - ref.x_m) < 0.05 and abs(now.y_m - ref.y_m) < 0.05
+    assert now.x_m - before.x_m > 0.8  # it walked on (0.2 m/s for 5.5 s)
+    # selecting a scenario again means the machine stands at the path's start
+    assert loop.core.operator_command("stop", None, loop.k * DT) == ""
+    assert loop.core.operator_command("scenario", "curve", loop.k * DT) == ""
+    assert loop.core.operator_command("start", None, loop.k * DT) == ""
+    assert loop.run(0.002) is None
+    assert loop.core.run_reference.start_pose == (0.0, 0.0, 0.0)

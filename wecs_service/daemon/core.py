@@ -52,12 +52,20 @@ State machine (see ``docs/service.md``)::
   latched limit's latest value is within its limit again, the E2E error count of every
   message is back within its threshold, the last cycle was on time (CYCLE_OVERRUN) and
   its frames were sent (BUS_ERROR). TRACKING_LIMIT and SENSOR_PLAUSIBILITY cannot be
-  re-checked without moving: RESET clears them (the reference starts over at the next
-  START). Otherwise RESET is rejected (counted, logged) and the state stays latched.
+  re-checked without moving: RESET clears them (the next START walks the path anchored
+  where the machine stands, see below). Otherwise RESET is rejected (counted, logged) and
+  the state stays latched.
 - START only from READY; STOP only from RUNNING (a no-op in READY); SELECT_CONTROLLER only
   when not RUNNING. Rejected commands are counted in ``command_stats``.
 - autostart issues one START the first time READY is reached, never again after a STOP or
   a RESET: restarting a 15 t machine after a fault stays an operator decision.
+- Where a run's path begins: the first START after power-on or after a scenario is
+  selected walks the scenario's path as written (the machine is taken to stand at its
+  start, e.g. the origin with heading 0). Every later START (after a STOP, a fault or an
+  E-stop mid-path) walks the same path anchored (:meth:`Reference.anchored`) at the pose
+  the machine has then: the dead-reckoned position (:class:`TrackingMonitor`) and the
+  measured heading — so it carries on from where it stands instead of steering back to
+  the path's origin. ``run_reference`` is the reference of the current run.
 - Outside RUNNING the ValveCommand is NEUTRAL with both spools 0, every cycle. In RUNNING
   the controller output (V) is scaled to spool fractions (u / u_max), clamped to ±1 and
   rate-limited to ``spool_rate_per_s · cycle_period_s`` per cycle; leaving RUNNING goes to
@@ -178,6 +186,11 @@ class ServiceCore:
         self.validator = FrameValidator(self.codec)
         self.scenario = scenario if scenario is not None else load_scenario(config.scenario)
         self.reference = Reference.from_spec(self.scenario.reference)
+        """The scenario's reference, as written (the path from the scenario's start pose)."""
+        self.run_reference = self.reference
+        """The reference of the current (or last) run: :attr:`reference`, anchored at the
+        machine's pose for a START that is not the first on this scenario."""
+        self._at_path_start = True
         # cast: PlantParams is frozen, MachineParams declares plain (settable) attributes
         plant = PlantParams()
         self.nominal = NominalModel.from_params(cast(MachineParams, plant))
@@ -392,6 +405,7 @@ class ServiceCore:
             except Exception as exc:  # noqa: BLE001 - ScenarioError and bad specs
                 return f"scenario {value!r}: {exc}"
             self.scenario, self.reference = scenario, reference
+            self._at_path_start = True
             log.info("scenario %s selected", scenario.name)
             return ""
         return f"unknown command {name!r}"
@@ -507,7 +521,7 @@ class ServiceCore:
             pressure_left=float(pressures.get("LeftPressure", 0.0)),
             pressure_right=float(pressures.get("RightPressure", 0.0)),
         )
-        self._ref = self.reference.sample(t - self._run_start)
+        self._ref = self.run_reference.sample(t - self._run_start)
         try:
             u_left, u_right = self.controller.step(m, self._ref, dt)
         except Exception:  # a controller bug must stop the machine, not the service
@@ -547,8 +561,9 @@ class ServiceCore:
         if state is ServiceState.RUNNING:
             self._autostarted = True
             self._run_start = t
-            start = self.reference.sample(0.0)
-            self.tracking.start(start.x_m, start.y_m)
+            self.run_reference = self._anchor_reference()
+            x0, y0, _ = self.run_reference.start_pose
+            self.tracking.start(x0, y0)
             self.plausibility.reset()
         if old is ServiceState.RUNNING or state is ServiceState.RUNNING:
             self.controller.reset()
@@ -558,6 +573,16 @@ class ServiceCore:
         self._emit(ServiceEvent(t, "state", old.name, state.name, cause))
 
     # -- output ------------------------------------------------------------------------
+
+    def _anchor_reference(self) -> Reference:
+        """The reference of a run about to start (see the module docstring)."""
+        if self._at_path_start:
+            self._at_path_start = False
+            return self.reference
+        attitude = self._latest.get("Attitude")
+        heading = float(attitude[1]["Heading"]) if attitude is not None \
+            else self.run_reference.start_pose[2]
+        return self.reference.anchored((self.tracking.x_m, self.tracking.y_m, heading))
 
     def _valve_message(self, out: ValveOutput, t: float) -> can.Message:
         signals = {"Mode": int(out.mode), "LeftSpool": out.left, "RightSpool": out.right}

@@ -45,6 +45,11 @@ MOVING_RADPS: Final = 1.0
 """With the spool closed and no load pressure, a speed above this is implausible, rad/s."""
 _SLACK_S: Final = 1e-9
 """Slack on window edges, s (against the rounding of ``k * 1e-3``)."""
+PRESSURE_RISE_MPA: Final = 1.0
+"""A load pressure rising by more than this in the spool's direction (and above 0) during a
+no-response window restarts the window, MPa: the oil the valve passes is building pressure against a
+stalled motor (breakaway, a pivot turn against the steering resistance), not lost. A valve
+stuck closed passes no oil and a reversed one builds pressure the other way: neither rises."""
 IDLE_PRESSURE_MPA: Final = 0.5
 """Load pressure below which the motor is taken as unloaded, MPa (walking needs ≈ 1.7)."""
 
@@ -207,6 +212,8 @@ class _Side:
     last_speed: float = math.nan
     frozen_since: float | None = None
     no_response_since: float | None = None
+    no_response_pressure: float = 0.0
+    """Load pressure in the spool's direction when the no-response window (re)started, MPa."""
     moving_since: float | None = None
 
 
@@ -222,7 +229,9 @@ class PlausibilityMonitor:
     - *no response*: |spool| > ``spool_min``, the flow it implies at the measured load
       pressure is at least :data:`MIN_EXPECTED_RADPS`, and the speed in the spool's
       direction is below ``speed_ratio`` × that speed (zero or the wrong sign) — for longer
-      than ``time_s`` (stuck-closed or reversed valve, dead or swapped sensor);
+      than ``time_s`` without the load pressure in the spool's direction rising by more than
+      :data:`PRESSURE_RISE_MPA` (a stalled motor turns the oil into pressure: compressibility,
+      ``ṗ = β·q/V``) — a stuck-closed or reversed valve, a dead or swapped sensor;
     - *moving without command*: |spool| < ``spool_min``/2, |pressure| <
       :data:`IDLE_PRESSURE_MPA` and |speed| > :data:`MOVING_RADPS` for longer than ``time_s``
       (a closed valve locks the motor hydraulically: turning it raises the pressure).
@@ -267,7 +276,13 @@ class PlausibilityMonitor:
         along = w if x >= 0.0 else -w
         no_response = (active and expected >= MIN_EXPECTED_RADPS
                        and along < self.speed_ratio * expected)
-        s.no_response_since = _since(s.no_response_since, no_response, t)
+        p_along = p if x >= 0.0 else -p
+        if not no_response:
+            s.no_response_since = None
+        elif s.no_response_since is None:
+            s.no_response_since, s.no_response_pressure = t, p_along
+        elif p_along > max(s.no_response_pressure, 0.0) + PRESSURE_RISE_MPA:
+            s.no_response_since, s.no_response_pressure = t, p_along  # stalled, building
         moving = (abs(x) < 0.5 * self.spool_min and abs(p) < IDLE_PRESSURE_MPA
                   and abs(w) > MOVING_RADPS)
         s.moving_since = _since(s.moving_since, moving, t)
