@@ -159,6 +159,8 @@ class Sequencer:
         self._running_since: float | None = None
         self._last_state: ServiceState | None = None
         self.runs = 0
+        self.recoveries = 0
+        """Restarts after a fault by :meth:`recover`."""
 
     def poll(self) -> None:
         """Check the run; at the end of its duration move to the next scenario."""
@@ -184,11 +186,25 @@ class Sequencer:
 
     def _next(self) -> None:
         name = next(self._names)
-        scenario = load_scenario(name)
         stop = self.runtime.submit_command("stop").result(timeout=2.0)
         if stop:
             log.warning("stop refused: %s", stop)
             return
+        self._switch(name)
+
+    def recover(self) -> str:
+        """After a FAULT or E-stop: RESET, then a fresh vehicle and the next scenario, and
+        START — what the operator does from the page (the demo never does it by itself;
+        ``wecs-soak --reset-after-fault`` does). Returns "" if restarted, else why not."""
+        why = self.runtime.submit_command("reset").result(timeout=2.0)
+        if why:
+            return f"reset refused: {why}"
+        self.recoveries += 1
+        return self._switch(next(self._names))
+
+    def _switch(self, name: str) -> str:
+        """A fresh vehicle, scenario ``name`` selected and started (from READY)."""
+        scenario = load_scenario(name)
         # Reset the vehicle: a fresh one of the next scenario, at rest at the origin. The
         # node's tick thread reads node.vehicle afresh every step; the swap happens while
         # the valves are neutral (READY). Built-in scenarios inject no faults.
@@ -201,6 +217,7 @@ class Sequencer:
             log.warning("scenario %s not started: %s", name, why)
         else:
             self.say(f"{PROG}: scenario {name} ({scenario.duration_s:g} s)")
+        return why
 
 
 class DashboardProcess:

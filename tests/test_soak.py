@@ -82,6 +82,7 @@ def test_summary_growth_is_end_minus_first_sample_after_warmup() -> None:
     assert table[0].startswith("| t (s) | RSS (MB)") and len(table) == 2 + 4 + 2
     assert table[2].startswith("| 0 | 100.0 | 1000.0 | – |")
     assert "Memory growth after the 30 s warm-up: 2.50 MB" in table[-1]
+    assert "restarts after a fault 0." in table[-1] and s["recoveries"] == 0
 
 
 def test_probe_keeps_fault_events_only() -> None:
@@ -107,6 +108,7 @@ def test_parser_defaults_and_bad_values() -> None:
     assert (args.duration, args.sample_every, args.warmup) == (600.0, 5.0, None)
     assert args.zenoh_listen == "tcp/127.0.0.1:7447" and args.host == "127.0.0.1"
     assert args.dashboard is False and args.markdown is False
+    assert args.reset_after_fault is None  # a fault is left standing, as in the demo
     for bad in (["--duration", "0"], ["--sample-every", "-1"], ["--duration", "x"]):
         with pytest.raises(SystemExit) as exc:
             build_parser().parse_args(bad)
@@ -132,3 +134,34 @@ def test_soak_60s_no_fault_and_bounded_memory() -> None:
     assert s["scenario_runs"] >= 2  # curve (25 s), then step: the loop moved on
     assert s["memory_growth_mb"] < 10.0, s
     assert s["cycles"] > 0 and s["rss_end_mb"] > 0
+
+
+def test_sequencer_recover_restarts_after_an_estop() -> None:
+    """What ``--reset-after-fault`` does: after an E-stop, RESET + the next scenario +
+    START puts the demo's service back in RUNNING on a fresh vehicle (``step``, second in
+    the loop)."""
+    import time
+
+    from dashboard.demo import FIRST_SCENARIO, DemoSystem, Sequencer
+    from wecs_service.protocol import ServiceState
+
+    system = DemoSystem(token="t0k", zenoh_listen=f"tcp/127.0.0.1:{_free_port()}")
+    system.start()
+    try:
+        core = system.runtime.core
+        sequencer = Sequencer(system.runtime, system.node, FIRST_SCENARIO, say=lambda _: None)
+        deadline = time.monotonic() + 10
+        while core.state is not ServiceState.RUNNING and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert core.state is ServiceState.RUNNING
+        assert system.runtime.submit_command("estop").result(timeout=2) == ""
+        while core.state is not ServiceState.ESTOP and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert core.state is ServiceState.ESTOP
+        assert sequencer.recover().startswith("reset refused: EStop still active")
+        time.sleep(core.config.estop_release_s + 0.05)  # an operator E-stop then releases
+        assert sequencer.recover() == ""
+        assert (sequencer.recoveries, sequencer.current) == (1, "step")
+        assert core.state is ServiceState.RUNNING and core.scenario.name == "step"
+    finally:
+        system.stop()

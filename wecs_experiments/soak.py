@@ -4,7 +4,7 @@ Usage::
 
     wecs-soak [--duration S] [--sample-every S] [--warmup S] [--markdown]
               [--zenoh-listen ENDPOINT] [--dashboard [--host H] [--port P]]
-              [--strict-watchdogs] [--record DIR]
+              [--strict-watchdogs] [--reset-after-fault S] [--record DIR]
 
 Runs what ``wecs-demo`` runs (:class:`dashboard.demo.DemoSystem`: zenoh router, service at
 1 kHz with its telemetry publisher and command server, simulated vehicle with its truth
@@ -22,7 +22,9 @@ default max(10 % of the run, 30 s) but at most half of it (600 s → 60 s, 60 s 
 A *fault event* is a change of the service state to FAULT or ESTOP, or a fault-bit change
 (telemetry ``events``) during the measured time (not during the stop that follows it); the
 demo does not reset a fault by itself, so after one the run goes on in FAULT and the report
-says so.
+says so; with ``--reset-after-fault S`` the soak does what an operator would, S s after the
+fault: RESET, a fresh vehicle, the next scenario, START (counted in ``recoveries``), so the
+rest of the run still exercises the closed loop.
 
 Prints one JSON object on stdout (``summary`` and ``samples``); ``--markdown`` adds a
 Markdown table after it (a blank line between). Progress goes to stderr. Exit status 0
@@ -98,6 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --dashboard: HTTP port (default 8080)")
     p.add_argument("--strict-watchdogs", action="store_true",
                    help="the service's own sensor watchdogs instead of the demo's")
+    p.add_argument("--reset-after-fault", type=_positive, metavar="S",
+                   help="S s after a FAULT/ESTOP, reset and start the next scenario (as an "
+                   "operator would; default: stay in FAULT)")
     p.add_argument("--record", metavar="DIR",
                    help="also record CAN and telemetry into DIR (docs/recording.md)")
     p.add_argument("--markdown", action="store_true", help="a Markdown table after the JSON")
@@ -173,6 +178,7 @@ class Sample:
     state: str
     scenario: str
     runs: int
+    recoveries: int = 0
 
 
 @dataclass
@@ -223,6 +229,7 @@ class SoakResult:
             "faults": self.fault_events[:20],
             "states_seen": states,
             "scenario_runs": end.runs if end else 0,
+            "recoveries": end.recoveries if end else 0,
             "error": self.error,
         }
 
@@ -253,7 +260,8 @@ def markdown(result: SoakResult) -> str:
                 f"MB). Cycle p99: median {num(s['cycle_us_p99_median'])} µs, worst window "
                 f"{num(s['cycle_us_p99_max'])} µs. Late {s['late']}, overruns "
                 f"{s['overruns']}, telemetry drops {s['telemetry_drops']}, fault events "
-                f"{s['fault_events']}, scenario runs {s['scenario_runs']}.")
+                f"{s['fault_events']}, scenario runs {s['scenario_runs']}, restarts after a "
+                f"fault {s['recoveries']}.")
     return "\n".join(rows)
 
 
@@ -303,11 +311,21 @@ def _loop(args: argparse.Namespace, system: Any, sequencer: Any, probe: CyclePro
     last_t, last_cycles = t0, stats.count
     probe.exec_s.drain()
     result.samples.append(_sample(0.0, system, sequencer, probe, [], None))
+    fault_since: float | None = None
     while True:
         now = time.monotonic()
         if system.error is not None:
             raise RuntimeError(f"system thread failed: {system.error!r}")
         sequencer.poll()
+        if args.reset_after_fault is None or \
+                system.runtime.core.state.name not in ("FAULT", "ESTOP"):
+            fault_since = None
+        elif fault_since is None:
+            fault_since = now
+        elif now - fault_since >= args.reset_after_fault:
+            why = sequencer.recover()
+            log.warning("restart after the fault: %s", why or f"scenario {sequencer.current}")
+            fault_since = now if why else None  # refused: try again S s later
         if now >= next_sample:
             window = probe.exec_s.drain()
             cycles = stats.count
@@ -338,7 +356,8 @@ def _sample(t_s: float, system: Any, sequencer: Any, probe: CycleProbe,
         cycle_us_max=max(window) * 1e6 if window else None,
         late=stats.late, overruns=stats.overruns, skipped=stats.skipped,
         telemetry_drops=system.publisher.drops, fault_events=len(probe.fault_events),
-        state=core.state.name, scenario=sequencer.current, runs=sequencer.runs)
+        state=core.state.name, scenario=sequencer.current, runs=sequencer.runs,
+        recoveries=sequencer.recoveries)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
