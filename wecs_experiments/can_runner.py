@@ -50,7 +50,7 @@ import can
 
 from vehicle_sim.node import SPOOL_VOLTS, VehicleNode
 from wecs_experiments.runner import CONTROL_PERIOD_S, ProgressFn
-from wecs_experiments.trace import Trace
+from wecs_experiments.trace import Trace, trace_row
 from wecs_service.control.laws import PIDGains
 from wecs_service.control.walking import WalkingController
 from wecs_service.daemon.config import ServiceConfig
@@ -117,17 +117,9 @@ def run_via_can(
                 service_bus.send(msg)
             for msg in _drain(vehicle_bus):
                 node.on_frame(msg.arbitration_id, msg.data, t)
-            r = ref.sample(t)
-            pose = node.pose()
-            d = core.controller.diag
             spool_l, spool_r = node.spools(t)
-            record((
-                t, pose.x_m, pose.y_m, pose.heading_rad, r.x_m, r.y_m, r.heading_rad,
-                pose.speed_mps, r.speed_mps, pose.omega_left, pose.omega_right,
-                d.omega_ref_left, d.omega_ref_right, spool_l * SPOOL_VOLTS, spool_r * SPOOL_VOLTS,
-                d.f_hat_left, d.f_hat_right, d.f_hat_heading,
-                d.neurons_left, d.neurons_right, d.neurons_heading,
-            ))
+            record(trace_row(t, node.pose(), ref.sample(t), core.controller.diag,
+                             spool_l * SPOOL_VOLTS, spool_r * SPOOL_VOLTS))
             outgoing = node.step(t)
             if progress is not None and (k + 1) % progress_every == 0:
                 progress(progress_every)

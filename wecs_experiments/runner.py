@@ -13,7 +13,7 @@ from dataclasses import replace
 
 from vehicle_sim.params import PlantParams
 from vehicle_sim.vehicle import Vehicle
-from wecs_experiments.trace import Trace
+from wecs_experiments.trace import Trace, trace_row
 from wecs_service.control.laws import PIDGains
 from wecs_service.control.nominal import NominalModel
 from wecs_service.control.walking import Measurement, WalkingController
@@ -58,15 +58,7 @@ def run_direct(
         t = k * dt
         r = ref.sample(t)
         u_l, u_r = ctrl.step(meas, r, dt)
-        pose = vehicle.pose()
-        d = ctrl.diag
-        record((
-            t, pose.x_m, pose.y_m, pose.heading_rad, r.x_m, r.y_m, r.heading_rad,
-            pose.speed_mps, r.speed_mps, pose.omega_left, pose.omega_right,
-            d.omega_ref_left, d.omega_ref_right, u_l, u_r,
-            d.f_hat_left, d.f_hat_right, d.f_hat_heading,
-            d.neurons_left, d.neurons_right, d.neurons_heading,
-        ))
+        record(trace_row(t, vehicle.pose(), r, ctrl.diag, u_l, u_r))
         sample = vehicle.step(u_l, u_r, dt)
         if sample.attitude is not None:
             heading, yaw_rate = sample.attitude.heading, sample.attitude.yaw_rate

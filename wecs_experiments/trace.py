@@ -11,6 +11,10 @@ from dataclasses import dataclass, fields
 import numpy as np
 from numpy.typing import NDArray
 
+from vehicle_sim.plant import Pose
+from wecs_service.control.walking import Diagnostics
+from wecs_service.reference import ReferenceSample
+
 Array = NDArray[np.float64]
 
 
@@ -70,3 +74,17 @@ class Trace:
         names = cls.field_names()
         table = np.asarray(rows, dtype=float).reshape(len(rows), len(names))
         return cls(**{name: np.ascontiguousarray(table[:, i]) for i, name in enumerate(names)})
+
+
+def trace_row(t: float, pose: Pose, ref: ReferenceSample, diag: Diagnostics,
+              u_left: float, u_right: float) -> tuple[float, ...]:
+    """One :class:`Trace` sample (:meth:`Trace.field_names` order) at time ``t`` (s): the
+    true ``pose``, the reference, the controller's diagnostics and the valve commands (V).
+    Both runners (direct and through CAN) record with this."""
+    return (
+        t, pose.x_m, pose.y_m, pose.heading_rad, ref.x_m, ref.y_m, ref.heading_rad,
+        pose.speed_mps, ref.speed_mps, pose.omega_left, pose.omega_right,
+        diag.omega_ref_left, diag.omega_ref_right, u_left, u_right,
+        diag.f_hat_left, diag.f_hat_right, diag.f_hat_heading,
+        diag.neurons_left, diag.neurons_right, diag.neurons_heading,
+    )
