@@ -25,6 +25,7 @@ from wecs_experiments.soak import (
     build_parser,
     markdown,
     percentile,
+    slope_per_min,
     warmup_s,
 )
 from wecs_service.telemetry.schema import ServiceEvent
@@ -54,6 +55,13 @@ def test_warmup_is_the_longer_of_10_percent_and_30s_at_most_half() -> None:
     assert warmup_s(600.0, 12.0) == 12.0
 
 
+def test_slope_per_min() -> None:
+    """1 MB every 30 s is 2 MB/min; flat is 0; one time only: None."""
+    assert slope_per_min([(0, 10.0), (30, 11.0), (60, 12.0)]) == pytest.approx(2.0)
+    assert slope_per_min([(0, 5.0), (10, 5.0)]) == 0.0
+    assert slope_per_min([(3, 1.0), (3, 2.0)]) is None
+
+
 def test_percentile_nearest_rank() -> None:
     """p99 of 1..100 is 99, p50 is 50, of nothing None."""
     values = [float(v) for v in range(100, 0, -1)]
@@ -70,6 +78,8 @@ def test_summary_growth_is_end_minus_first_sample_after_warmup() -> None:
     s = result.summary()
     assert s["rss_after_warmup_mb"] == 121.0 and s["rss_end_mb"] == 123.5
     assert s["memory_growth_mb"] == pytest.approx(2.5) and s["memory_ok"] is True
+    assert s["memory_growth_second_half_mb"] == pytest.approx(2.5)  # 121 (30 s) → 123.5
+    assert s["rss_slope_mb_per_min_after_warmup"] == pytest.approx(5.0)  # 2.5 MB in 30 s
     assert s["rss_max_mb"] == 123.5 and s["rss_start_mb"] == 100.0
     assert s["cycle_us_p99_max"] == 80.0 and s["cycle_us_p99_max_after_warmup"] == 60.0
     assert s["cycle_us_p99_median"] == 60.0

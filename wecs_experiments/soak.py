@@ -19,6 +19,8 @@ state and the scenario runs.
 
 Memory growth = RSS at the end − RSS after the warm-up; the warm-up is ``--warmup`` s,
 default max(10 % of the run, 30 s) but at most half of it (600 s → 60 s, 60 s → 30 s).
+Also reported, to tell a leak from a one-off step: the growth over the second half of the
+run and the least-squares slope of RSS after the warm-up, MB/min.
 A *fault event* is a change of the service state to FAULT or ESTOP, or a fault-bit change
 (telemetry ``events``) during the measured time (not during the stop that follows it); the
 demo does not reset a fault by itself, so after one the run goes on in FAULT and the report
@@ -134,6 +136,18 @@ def percentile(values: Sequence[float], q: float) -> float | None:
     return ordered[min(len(ordered) - 1, max(0, math.ceil(q * len(ordered)) - 1))]
 
 
+def slope_per_min(points: Sequence[tuple[float, float]]) -> float | None:
+    """Least-squares slope of ``(t_s, value)`` points, per minute; None if < 2 times."""
+    if len({t for t, _ in points}) < 2:
+        return None
+    n = len(points)
+    mt = sum(t for t, _ in points) / n
+    mv = sum(v for _, v in points) / n
+    num = sum((t - mt) * (v - mv) for t, v in points)
+    den = sum((t - mt) ** 2 for t, _ in points)
+    return 60.0 * num / den
+
+
 class CycleProbe:
     """The control thread's side: execution times (bounded queue) and fault events.
 
@@ -200,6 +214,7 @@ class SoakResult:
         p99s = [x.cycle_us_p99 for x in s if x.cycle_us_p99 is not None]
         p99_after = [x.cycle_us_p99 for x in after if x.cycle_us_p99 is not None]
         growth = None if ref is None or end is None else end.rss_mb - ref.rss_mb
+        half = [x for x in s if x.t_s >= self.duration_s / 2]
         states = sorted({x.state for x in s})
         return {
             "duration_s": self.duration_s,
@@ -213,6 +228,10 @@ class SoakResult:
             "memory_growth_mb": growth,
             "memory_target_mb": MEMORY_TARGET_MB,
             "memory_ok": growth is not None and growth < MEMORY_TARGET_MB,
+            "memory_growth_second_half_mb": (end.rss_mb - half[0].rss_mb)
+            if end and half else None,
+            "rss_slope_mb_per_min_after_warmup": slope_per_min(
+                [(x.t_s, x.rss_mb) for x in after]),
             "cycles": end.cycles if end else 0,
             "loop_hz_mean": (end.cycles / end.t_s) if end and end.t_s > 0 else None,
             "loop_hz_min_window": min((x.loop_hz for x in s if x.loop_hz is not None),
@@ -257,7 +276,9 @@ def markdown(result: SoakResult) -> str:
     rows.append(f"Memory growth after the {s['warmup_s']:g} s warm-up: "
                 f"{num(s['memory_growth_mb'], '.2f')} MB (target < {MEMORY_TARGET_MB:g} MB; "
                 f"RSS {num(s['rss_after_warmup_mb'], '.1f')} → {num(s['rss_end_mb'], '.1f')} "
-                f"MB). Cycle p99: median {num(s['cycle_us_p99_median'])} µs, worst window "
+                f"MB; second half {num(s['memory_growth_second_half_mb'], '.2f')} MB, slope "
+                f"{num(s['rss_slope_mb_per_min_after_warmup'], '.3f')} MB/min). "
+                f"Cycle p99: median {num(s['cycle_us_p99_median'])} µs, worst window "
                 f"{num(s['cycle_us_p99_max'])} µs. Late {s['late']}, overruns "
                 f"{s['overruns']}, telemetry drops {s['telemetry_drops']}, fault events "
                 f"{s['fault_events']}, scenario runs {s['scenario_runs']}, restarts after a "
