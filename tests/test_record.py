@@ -364,3 +364,14 @@ def test_demo_system_records_can_and_telemetry(tmp_path: Path) -> None:
     states = [(e["from"], e["to"]) for e in events if e["kind"] == "state"]  # type: ignore[index]
     assert states[:2] == [("INIT", "READY"), ("READY", "RUNNING")]
     assert states[-1] == ("RUNNING", "INIT")  # the shutdown, recorded before the file closed
+
+
+def test_cli_bus_failure_leaves_no_record_files(tmp_path: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    """The bus cannot be opened (unknown interface): exit 1, the new files deleted."""
+    record = tmp_path / "r"
+    code = service_main(["--interface", "no-such-interface", "--channel", "x",
+                         "--no-telemetry", "--record", str(record)])
+    assert code == 1
+    assert "cannot open CAN bus" in capsys.readouterr().err
+    assert list(record.iterdir()) == []
