@@ -368,9 +368,10 @@ def test_demo_system_records_can_and_telemetry(tmp_path: Path) -> None:
 
 def test_cli_bus_failure_leaves_no_record_files(tmp_path: Path,
                                                 capsys: pytest.CaptureFixture[str]) -> None:
-    """The bus cannot be opened (unknown interface): exit 1, the new files deleted."""
+    """The bus cannot be opened (socketcan on a device that does not exist, or no
+    socketcan at all here): exit 1, the new files deleted."""
     record = tmp_path / "r"
-    code = service_main(["--interface", "no-such-interface", "--channel", "x",
+    code = service_main(["--interface", "socketcan", "--channel", "wecsnone0",
                          "--no-telemetry", "--record", str(record)])
     assert code == 1
     assert "cannot open CAN bus" in capsys.readouterr().err
