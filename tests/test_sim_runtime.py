@@ -18,7 +18,7 @@ import pytest
 from vehicle_sim.node import VehicleNode
 from vehicle_sim.node_cli import build_parser, bus_kwargs, main
 from vehicle_sim.node_runtime import NodeRuntime
-from wecs_service.protocol import TxCounter, default_codec
+from wecs_service.protocol import FrameValidator, TxCounter, default_codec
 from wecs_service.scenario import FaultSpec, load_scenario
 
 CODEC = default_codec()
@@ -58,7 +58,8 @@ def test_runtime_runs_through_a_stall(stall_s: float, duration_s: float,
     the missed ticks still run, unsent, so node time keeps up with wall time; only what lies
     beyond MAX_CATCH_UP_S (1 s) is skipped (resyncs). Unsent: at least the ticks more
     than MAX_LAG_S (50 ms) behind; how many more depends on how fast this machine runs
-    them back to back (at most every tick after the stall)."""
+    them back to back (at most every tick after the stall). The frames that are sent pass
+    the E2E checks in order (no counter jump)."""
     offset = [0.0]
 
     def clock() -> float:
@@ -76,9 +77,13 @@ def test_runtime_runs_through_a_stall(stall_s: float, duration_s: float,
                               on_step=stall)
         runtime.run()
         sent = 0
-        while peer.recv(timeout=0.0) is not None:
+        validator = FrameValidator(CODEC)
+        while (msg := peer.recv(timeout=0.0)) is not None:
             sent += 1
+            validator.validate(msg.arbitration_id, bytes(msg.data))
     stats = runtime.stats
+    # the unsent ticks built no frames: every frame sent continues its counter sequence
+    assert sum(s.rejected_total for s in validator.stats.values()) == 0
     assert stats.ticks == round(duration_s * 1000) and runtime.on_step is not None
     assert unsent[0] <= stats.unsent_ticks <= unsent[1], stats
     assert resyncs[0] <= stats.resyncs <= resyncs[1], stats

@@ -228,11 +228,14 @@ class VehicleNode:
         frames = (self._frame(name, values, t) for name, values in _sample_values(sample).items())
         return [msg for msg in frames if msg is not None]
 
-    def step(self, t: float) -> list[can.Message]:
+    def step(self, t: float, emit: bool = True) -> list[can.Message]:
         """Advance the vehicle over ``[t, t + period_s]``; return the frames to send now.
 
         The returned frames are the sensor frames due at ``t + period_s`` (minus stopped
-        ones), followed by delayed frames whose release time has come.
+        ones), followed by delayed frames whose release time has come. With ``emit=False``
+        (a real-time runtime catching up on ticks it could not send in time) the vehicle and
+        its sensors advance but no frame is built: none is returned and the E2E counters do
+        not move, so the frames sent afterwards continue the counter sequence.
         """
         if self.valve_timed_out(t) and not self._timed_out:
             self._timed_out = True
@@ -245,6 +248,8 @@ class VehicleNode:
         left, right = self.spools(t)
         sample = self.vehicle.step(left * SPOOL_VOLTS, right * SPOOL_VOLTS, self.period_s)
         out: list[can.Message] = []
+        if not emit:
+            return out
         for name, values in _sample_values(sample).items():
             msg = self._frame(name, values, t_end)
             if msg is None:

@@ -18,9 +18,10 @@ Each tick k at node time ``t = k·dt``, in the same order as the lockstep runner
 If a tick comes late, the following ones run back to back until the schedule is met again.
 More than :data:`MAX_LAG_S` behind (the process was not scheduled, e.g. on a loaded
 machine), the ticks it missed are still run back to back — the vehicle keeps moving under
-the valve commands it holds, as a real one would — but their sensor frames are not sent
-(:attr:`RuntimeStats.unsent_ticks`; to the service this looks like a short bus outage), so
-no burst of stale frames reaches the bus. Node time thus stays equal to wall time, and a
+the valve commands it holds, as a real one would — but their sensor frames are neither
+built nor sent (:attr:`RuntimeStats.unsent_ticks`; ``node.step(t, emit=False)``: the E2E
+counters do not move, so to the service this is a short gap in the stream, not a counter
+jump), and no burst of stale frames reaches the bus. Node time thus stays equal to wall time, and a
 controller's reference, which runs on wall time, is not left ahead of the vehicle by every
 stall. Only beyond :data:`MAX_CATCH_UP_S` behind is the schedule re-based instead (wall time
 skipped, counted in :attr:`RuntimeStats.resyncs`).
@@ -173,13 +174,12 @@ class NodeRuntime:
                 t0 += skipped * dt
                 stats.resyncs += skipped
             t = k * dt
+            for msg in pending:  # built by the previous tick (none after an unsent one)
+                self._send(msg)
+            self._read_bus(t)
             if silent:
                 stats.unsent_ticks += 1
-            else:
-                for msg in pending:
-                    self._send(msg)
-            self._read_bus(t)
-            pending = node.step(t)
+            pending = node.step(t, emit=not silent)
             if self.on_step is not None:
                 try:
                     self.on_step(node, t + dt)
