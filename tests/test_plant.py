@@ -417,3 +417,15 @@ def test_doubling_the_mass_slows_the_start() -> None:
     ratio = t63[30_000.0] / t63[15_000.0]
     assert 1.3 < ratio < 2.0
 
+
+
+def test_roadway_lookup_just_behind_the_start_wraps_to_the_first_sample() -> None:
+    """A track distance a hair below 0 (a machine rolling back a little at the start):
+    (s/step) % n rounds to exactly n; the lookup wraps to sample 0 instead of indexing past
+    the table (an IndexError before)."""
+    road = Roadway(1.0, 7)
+    n = road._n
+    assert (-1e-20 / 0.01) % n == n  # the float rounding in question
+    for side in (0, 1):
+        assert road.height(side, -1e-20) == road.height(side, 0.0)
+        assert road.slope(side, -1e-20) == road.slope(side, 0.0)

@@ -14,6 +14,7 @@ change of the track slip at a given time (``DisturbanceSpec``).
 from __future__ import annotations
 
 import math
+from array import array
 from dataclasses import dataclass
 
 import numpy as np
@@ -78,17 +79,19 @@ class Roadway:
         rng = np.random.default_rng(self.seed)
         n = int(PROFILE_LENGTH_M / PROFILE_STEP_M)
         scale = SLOPE_RMS * self.roughness
-        self._height = [
-            (scale * _band_limited_profile(rng, n, PROFILE_STEP_M)).tolist() for _ in range(2)
-        ]
-        self._slope = [
-            np.gradient(np.asarray(h), PROFILE_STEP_M).tolist() for h in self._height
-        ]
+        # array('d'): scalar lookups as fast as from a list, a quarter of its memory, and
+        # one buffer that goes back to the system with the vehicle (a list of floats
+        # leaves its float objects' memory pages behind: the soak saw +16 MB steps)
+        heights = [scale * _band_limited_profile(rng, n, PROFILE_STEP_M) for _ in range(2)]
+        self._height = [array("d", h.tobytes()) for h in heights]
+        self._slope = [array("d", np.gradient(h, PROFILE_STEP_M).tobytes()) for h in heights]
         self._n = n
 
-    def _lookup(self, table: list[float], s: float) -> float:
+    def _lookup(self, table: array[float], s: float) -> float:
         pos = (s / PROFILE_STEP_M) % self._n
         i = int(pos)
+        if i >= self._n:  # s a hair below 0: the modulo rounds up to exactly n
+            i, pos = 0, 0.0
         frac = pos - i
         j = i + 1 if i + 1 < self._n else 0
         return table[i] + frac * (table[j] - table[i])
