@@ -71,7 +71,7 @@ DEMO_WATCHDOGS: dict[str, float | int] = {
     "late_cycles_fault": 100}
 """The demo's sensor watchdogs, s, against the service's 20/50/100 ms on a dedicated
 controller, and its late-cycle streak (100 late cycles in a row, ≈ the speed watchdog,
-against 10): here the service shares one Python interpreter (GIL) with the simulator and
+against 20): here the service shares one Python interpreter (GIL) with the simulator and
 the publishers, on whatever else the machine runs. ``--strict-watchdogs`` keeps the
 service's values. (Settings this version of the service does not have are left out.)"""
 DASHBOARD_NICENESS = 5
