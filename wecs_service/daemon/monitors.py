@@ -136,7 +136,9 @@ class TrackingError:
 class TrackingMonitor:
     """Dead reckoning from the measured track speeds and heading, compared with the reference.
 
-    The pose starts at the reference's pose when RUNNING is entered (:meth:`start`); each
+    The pose starts at the start pose of the run's reference when RUNNING is entered
+    (:meth:`start`; on a restart mid-path the core anchors that reference where this
+    estimate stands, so it carries on); each
     cycle moves it by the mean track speed ``k·(ω_L + ω_R)/2`` (``k`` = track speed per
     motor speed, m/rad; the ICR model of the plant gives exactly this forward speed, slip
     ignored) along the measured heading. The error is taken like ``wecs_experiments.metrics``:
