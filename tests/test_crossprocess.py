@@ -12,10 +12,14 @@ Both run with ``--no-telemetry``: this test is about the bus, and in the namespa
 router can be reached (telemetry's own tests cover an unreachable router). Timing
 tolerance: these machines are noisy (2 cores shared by three busy processes), so the
 neutral command may come up to :data:`JITTER_S` (25 ms) later than the nominal 21 ms; rates
-are checked to ±30 %. When other work on the machine stalls a process of the loop for longer
-than the 20 ms watchdog before the kill (the service then faults, correctly), the run is
-repeated once (:data:`ATTEMPTS`); the last run is always checked. About 7 s per run. The
-test skips only if ``ip netns add`` fails (not root / no permission).
+are checked to ±30 %. When the machine stalls a process of the loop for longer than the
+20 ms watchdog before the kill (the service then faults, correctly), the run says nothing
+about the code and is repeated, up to :data:`ATTEMPTS` runs; the last run is always
+checked. Such stalls come from the virtual machine, not only from load: on an idle 2-core VM
+here, ``time.sleep(0.8 ms)`` overslept by 21–22 ms about once in 1,000–3,000 calls, under
+``SCHED_FIFO`` too — so the closed loop runs only :data:`RUN_S` (2 s) before the kill, and
+is tried up to four times. About 5 s per run. The test skips only if ``ip netns add``
+fails (not root / no permission).
 """
 
 from __future__ import annotations
@@ -41,11 +45,11 @@ from wecs_service.protocol import Fault, ServiceState, ValveMode
 GROUP = "239.74.163.2"
 BIN = Path(sys.executable).parent
 SNIFFER = Path(__file__).with_name("crossprocess_sniffer.py")
-RUN_S = 3.5
+RUN_S = 2.0
 """How long the closed loop runs before the vehicle is killed, s."""
 JITTER_S = 0.025
 """Scheduling-jitter allowance on the neutral command after the kill, s."""
-ATTEMPTS = 2
+ATTEMPTS = 4
 """Runs tried when the machine stalled the processes before the kill (see the test)."""
 RATE_TOL = 0.30
 SPEED_REF = 0.2 / PlantParams().track_per_motor  # motor speed of 0.2 m/s, rad/s (≈ 3.57)
@@ -169,7 +173,8 @@ def test_service_and_sim_processes_on_udp_multicast(netns: str, tmp_path: Path) 
     """The closed loop across processes, then the kill (see the module docstring).
 
     A run in which the machine (not the code) stalled a process for longer than the speed
-    watchdog before the kill is repeated once; the last run is checked whatever happened.
+    watchdog before the kill is repeated (up to ATTEMPTS runs); the last run is checked
+    whatever happened.
     """
     for attempt in range(ATTEMPTS):
         records = _run_once(netns, tmp_path / f"run{attempt}")
