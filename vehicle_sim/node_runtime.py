@@ -66,7 +66,8 @@ class RuntimeStats:
     max_lateness_s: float = 0.0
     """Largest start delay of a tick against its due time, s."""
     unsent_ticks: int = 0
-    """Ticks run more than :data:`MAX_LAG_S` behind schedule, their frames not sent."""
+    """Ticks run more than :data:`MAX_LAG_S` behind schedule, their frames neither built nor
+    sent."""
     resyncs: int = 0
     """Ticks of wall time skipped because the loop fell more than :data:`MAX_CATCH_UP_S`
     behind."""

@@ -3,7 +3,8 @@
 - :class:`ServiceCore` (``core.py``): state machine, watchdogs, limits, controller; driven by
   ``on_frame(arbitration_id, data, t)`` and ``cycle(t) -> list[can.Message]``.
 - :class:`MonotonicClock`, :class:`ManualClock` (``clock.py``).
-- :class:`ServiceRuntime` (``runtime.py``): python-can Notifier + 1 kHz control thread.
+- :class:`ServiceRuntime` (``runtime.py``): the 1 kHz control thread (reads the bus, runs
+  the core, writes).
 - :class:`ServiceConfig`, :func:`load_config` (``config.py``); ``wecs-service`` (``cli.py``).
 
 See ``docs/service.md``.
