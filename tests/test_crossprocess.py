@@ -5,21 +5,25 @@ DESIGN §3: udp_multicast only inside a network namespace created here, holding 
 Three processes run in it, each through ``ip netns exec``: the service, the simulated vehicle
 and ``crossprocess_sniffer.py``, which timestamps (socket receive time), decodes (cantools +
 DBC) and CRC-checks (its own CRC-8) every frame. Then the vehicle is SIGKILLed and the
-service must drive the valves to neutral within its 20 ms speed watchdog plus one cycle of
-the last sensor frame, as seen by the sniffer.
+service must drive the valves to neutral within its speed watchdog plus one cycle of the
+last sensor frame, as seen by the sniffer.
 
-Both run with ``--no-telemetry``: this test is about the bus, and in the namespace no zenoh
-router can be reached (telemetry's own tests cover an unreachable router). Timing
-tolerance: these machines are noisy (2 cores shared by three busy processes), so the
-neutral command may come up to :data:`JITTER_S` (25 ms) later than the nominal 21 ms; rates
-are checked to ±30 %. When the machine stalls a process of the loop for longer than the
-20 ms watchdog before the kill (the service then faults, correctly), the run says nothing
-about the code and is repeated, up to :data:`ATTEMPTS` runs; the last run is always
-checked. Such stalls come from the virtual machine, not only from load: on an idle 2-core VM
-here, ``time.sleep(0.8 ms)`` overslept by 21–22 ms about once in 1,000–3,000 calls, under
-``SCHED_FIFO`` too — so the closed loop runs only :data:`RUN_S` (2 s) before the kill, and
-is tried up to four times. About 5 s per run. The test skips only if ``ip netns add``
-fails (not root / no permission).
+The speed watchdog is set to :data:`SPEED_TIMEOUT_S` (50 ms, through ``--config``; the
+attitude watchdog to 80 ms to stay above it) instead of the service's default 20 ms: the
+virtual machines this runs on stall a process for 21–25 ms every few seconds even when idle
+(``time.sleep(0.8 ms)`` overslept by 21–22 ms about once in 1,000–3,000 calls, under
+``SCHED_FIFO`` too), so with 20 ms the closed loop faulted — correctly — before the kill in
+most runs. The mechanism under test (no valid MotorSpeeds for the watchdog time → NEUTRAL,
+FAULT/SPEED_TIMEOUT) is the same; the default 20 ms is checked to the exact cycle in
+tests/test_service_core.py. Both processes run with ``--no-telemetry``: this test is about
+the bus, and in the namespace no zenoh router can be reached (telemetry's own tests cover an
+unreachable router).
+
+Timing tolerance: the neutral command may come up to :data:`JITTER_S` (25 ms) later than
+the nominal watchdog + 1 cycle; rates are checked to ±30 %. A run in which a process was
+stalled for longer than the watchdog before the kill says nothing about the code and is
+repeated, up to :data:`ATTEMPTS` runs; the last run is always checked. About 5 s per run.
+The test skips only if ``ip netns add`` fails (not root / no permission).
 """
 
 from __future__ import annotations
@@ -47,6 +51,15 @@ BIN = Path(sys.executable).parent
 SNIFFER = Path(__file__).with_name("crossprocess_sniffer.py")
 RUN_S = 2.0
 """How long the closed loop runs before the vehicle is killed, s."""
+SPEED_TIMEOUT_S = 0.05
+"""The service's speed watchdog in this test, s (see the module docstring)."""
+ATTITUDE_TIMEOUT_S = 0.08
+"""The attitude watchdog in this test, s: above the speed watchdog by more than the 5 ms
+Attitude period, so that after the kill the speed watchdog fires first, as with the
+defaults (20 / 50 ms)."""
+CONFIG = ServiceConfig().replace(speed_timeout_s=SPEED_TIMEOUT_S,
+                                 attitude_timeout_s=ATTITUDE_TIMEOUT_S)
+"""The service's configuration in this test (the defaults but these two watchdogs)."""
 JITTER_S = 0.025
 """Scheduling-jitter allowance on the neutral command after the kill, s."""
 ATTEMPTS = 4
@@ -116,9 +129,12 @@ def _run_once(netns: str, tmp_path: Path) -> list[dict[str, Any]]:
         procs.append(sniffer)
         assert sniffer.stdout is not None and sniffer.stdout.readline().strip() == "ready"
         bus = ["--interface", "udp_multicast", "--channel", GROUP]
+        config = tmp_path / "service.toml"
+        config.write_text(f"speed_timeout_s = {SPEED_TIMEOUT_S}\n"
+                          f"attitude_timeout_s = {ATTITUDE_TIMEOUT_S}\n")
         service = _spawn(netns, [str(BIN / "wecs-service"), *bus, "--controller", "smc-so",
-                                 "--scenario", "step", "--autostart", "--no-telemetry"],
-                         tmp_path / "service.log")
+                                 "--scenario", "step", "--autostart", "--no-telemetry",
+                                 "--config", str(config)], tmp_path / "service.log")
         procs.append(service)
         # let the service come up first (it idles in INIT without sensors); wait for its
         # log line, however long the imports take on a loaded machine
@@ -157,7 +173,7 @@ def stall_before_kill(records: list[dict[str, Any]]) -> str | None:
     """Why the run says nothing about the code: a process of the closed loop was not
     scheduled for longer than the service's speed watchdog before the kill (a machine
     overloaded by other work), or None."""
-    limit = ServiceConfig().speed_timeout_s
+    limit = CONFIG.speed_timeout_s
     sensors = [r["t"] for r in records if r.get("name") == "MotorSpeeds"]
     if len(sensors) < 2:
         return None
@@ -242,7 +258,7 @@ def check_recording(records: list[dict[str, Any]]) -> None:
         assert abs(mean - SPEED_REF) < 0.15 * SPEED_REF, (side, mean, SPEED_REF)
 
     # the vehicle died at t_last: neutral within the watchdog + one cycle (+ jitter)
-    config = ServiceConfig()
+    config = CONFIG
     nominal = config.speed_timeout_s + config.cycle_period_s
     after = [v for v in by["ValveCommand"] if v["t"] > t_last]
     neutral = next(v for v in after if v["signals"]["LeftSpool"] == 0.0
@@ -296,8 +312,10 @@ def _synthetic(neutral_after_s: float, crc_ok: bool = True) -> list[dict[str, An
 def test_recording_checks_pass_and_can_fail() -> None:
     """The assertions of the cross-process test accept a good recording and reject bad ones
     (so the real test can fail): a late neutral command, a bad CRC."""
-    check_recording(_synthetic(0.021))
+    check_recording(_synthetic(0.051))
     with pytest.raises(AssertionError, match="ms"):
-        check_recording(_synthetic(0.060))
+        check_recording(_synthetic(0.090))
+    with pytest.raises(AssertionError, match="ms"):
+        check_recording(_synthetic(0.030))  # sooner than the watchdog: not the watchdog
     with pytest.raises(AssertionError):
-        check_recording(_synthetic(0.021, crc_ok=False))
+        check_recording(_synthetic(0.051, crc_ok=False))
