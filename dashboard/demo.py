@@ -47,7 +47,6 @@ import uuid
 from collections.abc import Callable, Iterator, Sequence
 from typing import NoReturn
 
-import can
 import zenoh
 
 from dashboard.cli import add_web_args, install_stop_signals, warn_if_exposed_host
@@ -59,6 +58,7 @@ from wecs_service.daemon.config import FIELD_NAMES, ServiceConfig
 from wecs_service.daemon.core import ServiceCore
 from wecs_service.daemon.record import RecordError, Recording
 from wecs_service.daemon.runtime import ServiceRuntime
+from wecs_service.daemon.virtual_bus import LightVirtualBus
 from wecs_service.protocol import ServiceState
 from wecs_service.scenario import builtin_scenarios, load_scenario
 from wecs_service.telemetry.commands import RemotePolicy, wire_service
@@ -306,8 +306,8 @@ class DemoSystem:
         self.recording = None if record_dir is None else \
             Recording.create(record_dir, robot_id, channel)
         self.router: zenoh.Session | None = None
-        self.service_bus = can.Bus(interface="virtual", channel=channel)
-        self.vehicle_bus = can.Bus(interface="virtual", channel=channel)
+        self.service_bus = LightVirtualBus(channel=channel)
+        self.vehicle_bus = LightVirtualBus(channel=channel)
         writers = [] if self.recording is None else [self.recording.can_writer]
         self.runtime = ServiceRuntime(self.service_bus, core, log_writers=writers)
         self.publisher, self.server = wire_service(self.runtime, self.client_conf,

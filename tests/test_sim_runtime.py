@@ -92,6 +92,43 @@ def test_runtime_runs_through_a_stall(stall_s: float, duration_s: float,
     assert 1.2 * sending <= sent <= 1.35 * sending + 3
 
 
+def test_step_offset_moves_the_step_not_the_frames() -> None:
+    """With ``step_offset_s`` every step of a sending tick begins at least that long after
+    the tick's due time (the frames go out at the due time, as without offset), and the run
+    is otherwise the same: every tick steps, the frames keep their E2E sequence."""
+    offset_s = 4e-4
+    origin: list[float] = []
+
+    def clock() -> float:
+        t = time.perf_counter()
+        if not origin:
+            origin.append(t)
+        return t
+
+    phases: list[float] = []
+
+    def on_step(node: VehicleNode, t_end: float) -> None:
+        due = origin[0] + (t_end - node.period_s)
+        phases.append(time.perf_counter() - due)
+
+    channel = f"wecs-test-{uuid.uuid4().hex}"
+    node = VehicleNode(SCENARIO)
+    with can.Bus(interface="virtual", channel=channel) as node_bus, \
+            can.Bus(interface="virtual", channel=channel) as peer:
+        runtime = NodeRuntime(node, node_bus, duration_s=0.3, clock=clock, on_step=on_step,
+                              step_offset_s=offset_s)
+        runtime.run()
+        validator = FrameValidator(CODEC)
+        while (msg := peer.recv(timeout=0.0)) is not None:
+            validator.validate(msg.arbitration_id, bytes(msg.data))
+    assert runtime.stats.ticks == 300 == len(phases)
+    assert runtime.stats.unsent_ticks == 0 or runtime.stats.max_lateness_s > 0.05
+    assert min(phases) >= offset_s  # the step never starts before its offset (on_step follows it)
+    assert sum(s.rejected_total for s in validator.stats.values()) == 0
+    with pytest.raises(ValueError, match="step_offset_s"):
+        NodeRuntime(node, node_bus, step_offset_s=node.period_s)
+
+
 def test_cli_parser_and_bus_kwargs() -> None:
     args = build_parser().parse_args(["--channel", "vcan0", "--fault", "stop:Attitude@1",
                                       "--fault", "stick:left@2=0.1"])

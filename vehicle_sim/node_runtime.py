@@ -11,9 +11,19 @@ Each tick k at node time ``t = k·dt``, in the same order as the lockstep runner
 1. send the sensor frames the previous step produced (they are the samples of ``t``; at
    tick 0 the node's :meth:`~vehicle_sim.node.VehicleNode.power_on` frames);
 2. read the waiting frames into ``node.on_message(msg, t)``;
-3. ``node.step(t)`` — advance the vehicle over ``[t, t + dt]``, keep its frames for tick k+1;
+3. wait until ``step_offset_s`` into the period, then ``node.step(t)`` — advance the vehicle
+   over ``[t, t + dt]``, keep its frames for tick k+1;
 4. ``on_step(node, t + dt)`` if given (e.g. the truth publisher's queue append: it must not
    block; an exception disables it).
+
+``step_offset_s`` changes no result — what the step uses was read at ``t``, frames that
+arrive later wait for tick k+1 — only *when* in the period the CPU does the work. A real
+vehicle computes nothing on the controller's CPU; a simulated one that shares the
+controller's interpreter (the GIL: ``wecs-demo``, ``wecs-bench``) would otherwise step its
+plant just when the controller wants to answer the frames it has sent, and delay that
+answer by the length of the step. With an offset past the controller's cycle, the two
+take turns. ``rt_priority`` runs the tick thread under ``SCHED_FIFO`` (as
+``wecs-service --rt-priority``).
 
 If a tick comes late, the following ones run back to back until the schedule is met again.
 More than :data:`MAX_LAG_S` behind (the process was not scheduled, e.g. on a loaded
@@ -39,6 +49,7 @@ from typing import Final
 import can
 
 from vehicle_sim.node import VehicleNode
+from wecs_service.daemon.realtime import set_realtime
 
 log = logging.getLogger(__name__)
 
@@ -91,11 +102,19 @@ class NodeRuntime:
         clock: Callable[[], float] = time.perf_counter,
         spin_s: float = SPIN_S,
         on_step: Callable[[VehicleNode, float], None] | None = None,
+        step_offset_s: float = 0.0,
+        rt_priority: int | None = None,
     ) -> None:
         """Run ``node`` on ``bus`` (not owned: the caller shuts it down) for ``duration_s``
         node seconds (None: until :meth:`stop`); ``clock`` returns seconds; ``on_step``
-        is called after each step with the node time at its end, s."""
+        is called after each step with the node time at its end, s. ``step_offset_s``
+        (0 ≤ offset < period) and ``rt_priority`` (1..99): see the module docstring."""
+        if not 0.0 <= step_offset_s < node.period_s:
+            raise ValueError(f"step_offset_s must be in [0, {node.period_s}), "
+                             f"got {step_offset_s!r}")
         self.on_step = on_step
+        self.step_offset_s = step_offset_s
+        self.rt_priority = rt_priority
         self.node = node
         self.bus = bus
         self.duration_s = duration_s
@@ -134,6 +153,8 @@ class NodeRuntime:
             self._thread.join(timeout)
 
     def _thread_main(self) -> None:
+        if self.rt_priority is not None:
+            set_realtime(self.rt_priority, "tick thread")
         try:
             self.run()
         except BaseException as exc:  # noqa: BLE001 -- reported through .error
@@ -160,6 +181,7 @@ class NodeRuntime:
         pending = node.power_on(0.0)  # the sensors report as soon as the node is up
         n_max = None if self.duration_s is None else round(self.duration_s / dt)
         max_catch_up = round(MAX_CATCH_UP_S / dt)
+        offset = self.step_offset_s
         t0 = self.clock()
         k = 0
         while not self._stop.is_set() and (n_max is None or k < n_max):
@@ -180,6 +202,8 @@ class NodeRuntime:
             self._read_bus(t)
             if silent:
                 stats.unsent_ticks += 1
+            elif offset:
+                self._wait_until(due + offset)
             pending = node.step(t, emit=not silent)
             if self.on_step is not None:
                 try:

@@ -37,7 +37,6 @@ from typing import Any
 
 import can
 import numpy as np
-from can.interfaces.virtual import VirtualBus
 
 from vehicle_sim.node import VehicleNode
 from vehicle_sim.node_runtime import NodeRuntime
@@ -52,6 +51,7 @@ from wecs_service.daemon.clock import MonotonicClock
 from wecs_service.daemon.config import ServiceConfig
 from wecs_service.daemon.core import ServiceCore
 from wecs_service.daemon.runtime import ServiceRuntime
+from wecs_service.daemon.virtual_bus import LightVirtualBus
 from wecs_service.protocol import DecodedFrame, FrameValidator, TxCounter, bus_load, default_codec
 from wecs_service.reference import Reference
 from wecs_service.scenario import PlantScales, Scenario, load_scenario
@@ -210,7 +210,7 @@ def control_cycle(reps: int, cycles: int) -> tuple[Figure, Figure]:
 
 # -- real time on a virtual bus ----------------------------------------------------------
 
-class _StampingBus(VirtualBus):
+class _StampingBus(LightVirtualBus):
     """A ``virtual`` bus handle that notes ``perf_counter()`` after every send of ``watch``.
 
     The stamp is taken when ``send`` returns: on a virtual channel the frame is then in
@@ -255,7 +255,8 @@ class RealtimeResult:
 
 def realtime_loop(duration_s: float, windows: int, phase_us: float = 100.0,
                   switch_interval_s: float | None = None,
-                  spin_us: float = 0.0) -> RealtimeResult:
+                  spin_us: float = 0.0, step_offset_us: float = 0.0,
+                  rt_priority: int | None = None) -> RealtimeResult:
     """Service and vehicle node in real time on a ``virtual`` bus for ``duration_s``.
 
     Loop latency of a control cycle: from the node's ``send`` of the MotorSpeeds frame the
@@ -273,13 +274,15 @@ def realtime_loop(duration_s: float, windows: int, phase_us: float = 100.0,
     if switch_interval_s is not None:
         sys.setswitchinterval(switch_interval_s)
     try:
-        return _realtime_loop(duration_s, windows, phase_us, spin_us * 1e-6)
+        return _realtime_loop(duration_s, windows, phase_us, spin_us * 1e-6,
+                              step_offset_us * 1e-6, rt_priority)
     finally:
         sys.setswitchinterval(old_switch)
 
 
 def _realtime_loop(duration_s: float, windows: int, phase_us: float,
-                   spin_s: float) -> RealtimeResult:
+                   spin_s: float, step_offset_s: float,
+                   rt_priority: int | None) -> RealtimeResult:
     codec = default_codec()
     scenario = load_scenario(SCENARIO)
     channel = f"wecs-bench-{uuid.uuid4().hex}"
@@ -293,8 +296,10 @@ def _realtime_loop(duration_s: float, windows: int, phase_us: float,
     vehicle_bus = _StampingBus(channel, codec.frame_id("MotorSpeeds"))
     node_clock = _FirstReadingClock()
     node_rt = NodeRuntime(VehicleNode(scenario, period_s=period), vehicle_bus,
-                          clock=node_clock, spin_s=spin_s)
-    service_rt = ServiceRuntime(service_bus, core, MonotonicClock(spin_s=spin_s))
+                          clock=node_clock, spin_s=spin_s, step_offset_s=step_offset_s,
+                          rt_priority=rt_priority)
+    service_rt = ServiceRuntime(service_bus, core, MonotonicClock(spin_s=spin_s),
+                                rt_priority=rt_priority)
     stats = core.cycle_stats
     cpu0 = time.process_time()
     try:
@@ -345,7 +350,8 @@ def _realtime_loop(duration_s: float, windows: int, phase_us: float,
     rx = core.validator.stats["MotorSpeeds"]
     details = {
         "duration_s": duration_s, "windows": windows, "phase_us": phase_us,
-        "spin_us": spin_s * 1e6,
+        "spin_us": spin_s * 1e6, "step_offset_us": step_offset_s * 1e6,
+        "rt_priority": rt_priority,
         "switch_interval_s": sys.getswitchinterval(),
         "pooled_p50_us": percentile(all_lat, 50), "pooled_p99_us": percentile(all_lat, 99),
         "pooled_max_us": max(all_lat, default=math.nan),

@@ -4,7 +4,8 @@
 the service's :class:`~wecs_service.daemon.core.ServiceCore` (state machine, watchdogs, rate
 limit, E2E) and the :class:`~vehicle_sim.node.VehicleNode` exchange encoded frames over one
 python-can ``virtual`` channel (unique per run: two handles, one per node, nothing leaves the
-process), ticked alternately in simulated time, as fast as the CPU allows.
+process; :class:`~wecs_service.daemon.virtual_bus.LightVirtualBus`, which copies frames without
+``deepcopy``), ticked alternately in simulated time, as fast as the CPU allows.
 
 Each control period k at ``t = k·dt`` (the order of ``run_direct``):
 
@@ -55,6 +56,7 @@ from wecs_service.control.laws import PIDGains
 from wecs_service.control.walking import WalkingController
 from wecs_service.daemon.config import ServiceConfig
 from wecs_service.daemon.core import ServiceCore
+from wecs_service.daemon.virtual_bus import LightVirtualBus
 from wecs_service.reference import Reference
 from wecs_service.scenario import Scenario
 
@@ -104,8 +106,8 @@ def run_via_can(
     rows: list[tuple[float, ...]] = []  # one per period, in Trace.field_names() order
     record = rows.append
     channel = f"wecs-via-can-{uuid.uuid4().hex}"
-    with can.Bus(interface="virtual", channel=channel) as service_bus, \
-            can.Bus(interface="virtual", channel=channel) as vehicle_bus:
+    with LightVirtualBus(channel=channel) as service_bus, \
+            LightVirtualBus(channel=channel) as vehicle_bus:
         outgoing = node.power_on(0.0)
         for k in range(n):
             t = k * dt

@@ -39,7 +39,6 @@
 from __future__ import annotations
 
 import logging
-import os
 import queue
 import threading
 import time
@@ -52,6 +51,7 @@ import can
 from wecs_service.daemon.clock import Clock, MonotonicClock
 from wecs_service.daemon.core import ServiceCore
 from wecs_service.daemon.monitors import Backoff
+from wecs_service.daemon.realtime import set_realtime
 
 log = logging.getLogger(__name__)
 
@@ -320,7 +320,7 @@ class ServiceRuntime:
 
     def _control_loop(self) -> None:
         if self.rt_priority is not None:
-            _set_realtime(self.rt_priority)
+            set_realtime(self.rt_priority)
         try:
             self._loop()
         except BaseException as exc:  # noqa: BLE001 - reported, then the runtime stops
@@ -422,13 +422,3 @@ class ServiceRuntime:
             )
             self.recorder.record(sent)
         return True
-
-
-def _set_realtime(priority: int) -> None:
-    """Put the calling thread under SCHED_FIFO at ``priority``; log if refused."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (AttributeError, OSError, ValueError) as exc:
-        log.warning("cannot set SCHED_FIFO priority %d: %s", priority, exc)
-    else:
-        log.info("control thread runs under SCHED_FIFO, priority %d", priority)
