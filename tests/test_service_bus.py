@@ -138,8 +138,9 @@ def run_service(log_writers: list[can.Listener] | None = None,
     return vehicle, runtime
 
 
-def test_sensor_frames_in_valve_commands_out() -> None:
-    vehicle, runtime = run_service(controller="smc-so", scenario="curve")
+@pytest.mark.parametrize("trigger", ["clock", "frame"])
+def test_sensor_frames_in_valve_commands_out(trigger: str) -> None:
+    vehicle, runtime = run_service(controller="smc-so", scenario="curve", cycle_trigger=trigger)
     core = runtime.core
     assert core.stats["MotorSpeeds"].accepted == sum(m.arbitration_id == SPEEDS
                                                      for m in vehicle.sent)
@@ -154,6 +155,68 @@ def test_sensor_frames_in_valve_commands_out() -> None:
     states = [s["State"] for s in decode(vehicle.received, STATUS)]
     assert ServiceState.RUNNING in states
     assert core.cycle_stats.count >= len(valves) - 3  # +3 neutral frames on stop
+
+
+def _frame_triggered(send: Any, duration_s: float) -> tuple[list[float], ServiceRuntime]:
+    """Run a frame-triggered service for ``duration_s`` while ``send(bus, fake)`` feeds it
+    from a thread; return the cycle start times (runtime clock, s) and the runtime."""
+    ch = channel()
+    service_bus, vehicle_bus = (can.Bus(interface="virtual", channel=ch) for _ in range(2))
+    starts: list[float] = []
+    core = ServiceCore(ServiceConfig(cycle_trigger="frame", **RELAXED))
+    runtime = ServiceRuntime(service_bus, core, MonotonicClock(),
+                             cycle_hook=lambda _core, t, _exec: starts.append(t))
+    feeder = threading.Thread(target=send, args=(vehicle_bus, FakeVehicle()), daemon=True)
+    runtime.start()
+    feeder.start()
+    time.sleep(duration_s)
+    runtime.stop()
+    feeder.join()
+    service_bus.shutdown()
+    vehicle_bus.shutdown()
+    return starts, runtime
+
+
+def test_frame_trigger_without_frames_keeps_a_fallback_pace() -> None:
+    """No sensor at all: cycles still run (the watchdogs need them), one per period plus
+    ``late_threshold_s`` (1.5 ms), never faster."""
+    starts, runtime = _frame_triggered(lambda bus, fake: None, 0.6)
+    gaps = [b - a for a, b in zip(starts, starts[1:], strict=False)]
+    assert len(starts) >= 100 and min(gaps) >= 1.5e-3 - 1e-6
+    assert runtime.core.stats["MotorSpeeds"].received == 0
+
+
+def test_frame_trigger_follows_the_frames_but_no_faster_than_2_khz() -> None:
+    """A flood of MotorSpeeds (far above 1 kHz) starts cycles at most every half period;
+    frames sent every ~3 ms each start a cycle as they arrive (fallback cycles in between):
+    the median delay from a frame's send to the next cycle start is a thread wake-up
+    (tens of µs), where a 1 ms clock grid would give half a period."""
+
+    def flood(bus: can.BusABC, fake: FakeVehicle) -> None:
+        end = time.monotonic() + 0.3
+        while time.monotonic() < end:
+            frame = fake.speeds()
+            bus.send(can.Message(arbitration_id=frame[0], data=frame[1], is_extended_id=False))
+
+    starts, runtime = _frame_triggered(flood, 0.4)
+    gaps = [b - a for a, b in zip(starts, starts[1:], strict=False)]
+    assert min(gaps) >= 0.5e-3 - 1e-6
+    assert runtime.core.stats["MotorSpeeds"].received > 2 * len(starts)  # frames >> cycles
+
+    sent: list[float] = []
+
+    def slow(bus: can.BusABC, fake: FakeVehicle) -> None:
+        for _ in range(60):
+            frame = fake.speeds()
+            bus.send(can.Message(arbitration_id=frame[0], data=frame[1], is_extended_id=False))
+            sent.append(time.perf_counter())
+            time.sleep(3e-3)
+
+    starts, runtime = _frame_triggered(slow, 0.4)
+    assert runtime.core.stats["MotorSpeeds"].received == len(sent) == 60
+    cycle_times = [runtime.clock.now() - runtime.now() + t for t in starts]
+    delays = sorted(min(c - a for c in cycle_times if c >= a) for a in sent)
+    assert delays[len(delays) // 2] < 0.3e-3, delays
 
 
 def test_stop_sends_neutral_commands_last() -> None:

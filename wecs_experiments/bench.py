@@ -30,6 +30,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from wecs_experiments import bench_cases as cases
+from wecs_service.daemon.config import CYCLE_TRIGGERS
 
 PROG = "wecs-bench"
 
@@ -64,6 +65,9 @@ class BenchConfig:
     phase_us: float = 100.0
     switch_interval_s: float | None = None
     spin_us: float = 0.0
+    step_offset_us: float = 0.0
+    rt_priority: int | None = None
+    cycle_trigger: str = "clock"
 
 
 QUICK = BenchConfig(reps=3, cycles=1000, latency_s=5.0, lockstep_s=2.0, ivp_s=0.2,
@@ -104,6 +108,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--spin-us", type=float,
                    help="busy-wait tail of the service's and the node's sleeps, µs (default 0: "
                         "two spinning threads in one process fight over the GIL)")
+    p.add_argument("--step-offset-us", type=float,
+                   help="the vehicle node steps its plant this long into each period, µs "
+                        "(default 0; see NodeRuntime)")
+    p.add_argument("--rt-priority", type=int, metavar="1..99",
+                   help="SCHED_FIFO priority of the service's and the node's threads "
+                        "(default: normal scheduling)")
+    p.add_argument("--cycle-trigger", choices=CYCLE_TRIGGERS,
+                   help="the service's cycle trigger (default clock; see wecs-service)")
     p.add_argument("--switch-interval-s", type=_positive(float),
                    help="sys.setswitchinterval during the real-time run (default: Python's)")
     p.add_argument("--only", help=f"comma-separated keys to measure (of: {', '.join(KEYS)})")
@@ -118,7 +130,8 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
     base = QUICK if args.quick else BenchConfig()
     over = {name: getattr(args, name) for name in
             ("reps", "cycles", "latency_s", "lockstep_s", "ivp_s", "batch_robots", "batch_s",
-             "phase_us", "switch_interval_s", "spin_us") if getattr(args, name) is not None}
+             "phase_us", "switch_interval_s", "spin_us", "step_offset_us", "rt_priority",
+             "cycle_trigger") if getattr(args, name) is not None}
     return BenchConfig(**{**asdict(base), **over})
 
 
@@ -150,7 +163,9 @@ def run(config: BenchConfig, only: Sequence[str] = KEYS,
     if want & {"loop_latency_us_p50", "loop_latency_us_p99", "deadline_miss_ratio"}:
         say(f"real-time loop on a virtual bus: {config.latency_s:g} s")
         rt = cases.realtime_loop(config.latency_s, config.reps, config.phase_us,
-                                 config.switch_interval_s, config.spin_us)
+                                 config.switch_interval_s, config.spin_us,
+                                 config.step_offset_us, config.rt_priority,
+                                 config.cycle_trigger)
         values["loop_latency_us_p50"] = cases.median(rt.p50_us)
         values["loop_latency_us_p99"] = cases.median(rt.p99_us)
         values["deadline_miss_ratio"] = cases.median(rt.miss_ratio)

@@ -256,7 +256,8 @@ class RealtimeResult:
 def realtime_loop(duration_s: float, windows: int, phase_us: float = 100.0,
                   switch_interval_s: float | None = None,
                   spin_us: float = 0.0, step_offset_us: float = 0.0,
-                  rt_priority: int | None = None) -> RealtimeResult:
+                  rt_priority: int | None = None,
+                  cycle_trigger: str = "clock") -> RealtimeResult:
     """Service and vehicle node in real time on a ``virtual`` bus for ``duration_s``.
 
     Loop latency of a control cycle: from the node's ``send`` of the MotorSpeeds frame the
@@ -275,20 +276,20 @@ def realtime_loop(duration_s: float, windows: int, phase_us: float = 100.0,
         sys.setswitchinterval(switch_interval_s)
     try:
         return _realtime_loop(duration_s, windows, phase_us, spin_us * 1e-6,
-                              step_offset_us * 1e-6, rt_priority)
+                              step_offset_us * 1e-6, rt_priority, cycle_trigger)
     finally:
         sys.setswitchinterval(old_switch)
 
 
 def _realtime_loop(duration_s: float, windows: int, phase_us: float,
                    spin_s: float, step_offset_s: float,
-                   rt_priority: int | None) -> RealtimeResult:
+                   rt_priority: int | None, cycle_trigger: str) -> RealtimeResult:
     codec = default_codec()
     scenario = load_scenario(SCENARIO)
     channel = f"wecs-bench-{uuid.uuid4().hex}"
     period = CONTROL_PERIOD_S
     config = ServiceConfig(controller=CONTROLLER, autostart=True, cycle_period_s=period,
-                           late_threshold_s=5e-4)
+                           late_threshold_s=5e-4, cycle_trigger=cycle_trigger)
     core = ServiceCore(config, scenario=scenario)
     speeds_stats = core.validator.stats["MotorSpeeds"]
     service_bus = _StampingBus(channel, codec.frame_id("ValveCommand"),
@@ -351,7 +352,7 @@ def _realtime_loop(duration_s: float, windows: int, phase_us: float,
     details = {
         "duration_s": duration_s, "windows": windows, "phase_us": phase_us,
         "spin_us": spin_s * 1e6, "step_offset_us": step_offset_s * 1e6,
-        "rt_priority": rt_priority,
+        "rt_priority": rt_priority, "cycle_trigger": cycle_trigger,
         "switch_interval_s": sys.getswitchinterval(),
         "pooled_p50_us": percentile(all_lat, 50), "pooled_p99_us": percentile(all_lat, 99),
         "pooled_max_us": max(all_lat, default=math.nan),

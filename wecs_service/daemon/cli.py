@@ -33,7 +33,7 @@ from typing import Any, NoReturn
 import can
 
 from wecs_service.control.walking import CONTROLLERS
-from wecs_service.daemon.config import ConfigError, ServiceConfig, load_config
+from wecs_service.daemon.config import CYCLE_TRIGGERS, ConfigError, ServiceConfig, load_config
 from wecs_service.daemon.core import ServiceCore
 from wecs_service.daemon.record import RecordError, Recording
 from wecs_service.daemon.runtime import ServiceRuntime
@@ -92,6 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="stop after S seconds (default: run until SIGINT/SIGTERM)")
     run.add_argument("--rt-priority", type=int, metavar="1..99",
                      help="run the control thread under SCHED_FIFO (Linux, root/CAP_SYS_NICE)")
+    run.add_argument("--cycle-trigger", choices=CYCLE_TRIGGERS,
+                     help="start each control cycle on a fixed clock grid (default) or on "
+                          "the arrival of each MotorSpeeds frame")
     run.add_argument("--log-level", default="INFO",
                      choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="logging level")
     tel = add_zenoh_args(p)
@@ -108,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _cli_values(args: argparse.Namespace) -> dict[str, Any]:
     keys = ("interface", "channel", "bitrate", "controller", "scenario", "autostart",
-            "robot_id", "log_can", "rt_priority", "telemetry", "zenoh_config",
+            "robot_id", "log_can", "rt_priority", "cycle_trigger", "telemetry", "zenoh_config",
             "allow_remote_control", "remote_token_file")
     values = {key: getattr(args, key) for key in keys}
     for key in ("zenoh_connect", "zenoh_listen"):

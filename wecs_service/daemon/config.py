@@ -31,6 +31,8 @@ from typing import Any, Final
 from wecs_service.control.walking import CONTROLLERS
 from wecs_service.scenario import ScenarioError, load_scenario
 
+CYCLE_TRIGGERS: Final = ("clock", "frame")
+"""The values of ``cycle_trigger``."""
 ENV_PREFIX: Final = "WECS_"
 """Environment variables ``WECS_<FIELD IN CAPITALS>`` set fields of :class:`ServiceConfig`."""
 ENV_CONFIG_FILE: Final = "WECS_CONFIG"
@@ -75,6 +77,10 @@ class ServiceConfig:
     """An EStop source counts as released after this long without an Active=1 frame, s."""
     spool_rate_per_s: float = 50.0
     """Largest spool change, full strokes per second (50/s = 0.05 per 1 ms cycle)."""
+    cycle_trigger: str = "clock"
+    """What starts a control cycle: ``"clock"`` — a fixed grid of ``cycle_period_s`` slots;
+    ``"frame"`` — the arrival of each MotorSpeeds frame (the slot is its arrival), with the
+    grid as fallback when none comes (see :mod:`wecs_service.daemon.runtime`)."""
     late_threshold_s: float = 0.0005
     """A cycle starting later than this after its slot counts as late, s."""
     late_cycles_fault: int = 20
@@ -146,6 +152,7 @@ class ServiceConfig:
 FIELD_TYPES: Final[dict[str, type]] = {
     "interface": str, "channel": str, "bitrate": int, "controller": str, "scenario": str,
     "autostart": bool, "log_can": str, "robot_id": str, "rt_priority": int,
+    "cycle_trigger": str,
     "telemetry": bool, "zenoh_connect": str, "zenoh_listen": str, "zenoh_config": str,
     "allow_remote_control": bool, "remote_token_file": str,
     "late_cycles_fault": int, "send_fail_cycles_fault": int, "e2e_error_count": int,
@@ -186,6 +193,8 @@ def check_field(name: str, value: Any) -> str | None:
         return f"must be >= {COUNT_FIELDS[name]}, got {value!r}"
     if name == "rt_priority" and isinstance(value, int) and not 1 <= value <= 99:
         return f"must be 1..99, got {value!r}"
+    if name == "cycle_trigger" and value not in CYCLE_TRIGGERS:
+        return f"unknown cycle trigger {value!r} (choose from {', '.join(CYCLE_TRIGGERS)})"
     if name == "controller" and value not in CONTROLLERS:
         return f"unknown controller {value!r} (choose from {', '.join(CONTROLLERS)})"
     if name == "interface":

@@ -6,7 +6,13 @@
 - the control thread wakes on a fixed grid of ``cycle_period_s`` slots, reads every frame
   waiting in the bus's receive buffer (``bus.recv(timeout=0)``, at most
   :data:`MAX_RX_PER_CYCLE`) into the core, stamped with the cycle's start time, runs
-  ``core.cycle(t)`` and sends the returned frames with ``bus.send``. Times handed to the
+  ``core.cycle(t)`` and sends the returned frames with ``bus.send``. With
+  ``cycle_trigger = "frame"`` it instead blocks in ``bus.recv``, hands each frame to the
+  core as it arrives, and starts a cycle on each MotorSpeeds frame (no sooner than half a
+  period after the last; without one, ``late_threshold_s`` after the expected slot): the
+  command then answers the sensor frame within the cycle's execution time instead of up
+  to a period later, and the loop follows the sensor's clock instead of drifting
+  against it (:meth:`ServiceRuntime._frame_loop`). Times handed to the
   core are ``clock.now() − t0`` s. There is no receive thread: with one, a busy machine could
   leave that thread unscheduled (or waiting for the GIL) for longer than the 20 ms speed
   watchdog while the frames sat in the socket buffer, and the service faulted on a vehicle
@@ -202,6 +208,9 @@ class ServiceRuntime:
         self._thread: threading.Thread | None = None
         self._stopped = False
         self._valve_id = core.codec.frame_id("ValveCommand")
+        self._trigger_id = core.codec.frame_id("MotorSpeeds")
+        self._exec_prev = float("nan")
+        self._rx_failed = False
 
     # -- lifecycle ---------------------------------------------------------------------
 
@@ -303,20 +312,29 @@ class ServiceRuntime:
 
     def _read_bus(self, t: float) -> None:
         """Control thread: hand every waiting frame (stamped ``t``) to the core; record it."""
-        core, recorder = self.core, self.recorder
         for _ in range(MAX_RX_PER_CYCLE):
-            try:
-                msg = self.bus.recv(timeout=0.0)
-            except can.CanError as exc:
-                self.rx_errors += 1
-                if self.rx_errors in (1, 10, 100) or self.rx_errors % 1000 == 0:
-                    log.warning("CAN receive failed (%d so far): %s", self.rx_errors, exc)
+            if self._recv_one(0.0, t) is None:
                 return
-            if msg is None:
-                return
-            core.on_message(msg, t)
-            if recorder is not None:
-                recorder.record(msg)
+
+    def _recv_one(self, timeout: float, t: float | None = None) -> can.Message | None:
+        """Control thread: receive one frame (waiting up to ``timeout`` s), hand it to the
+        core stamped ``t`` (None: its arrival, now) and record it; None if there was none
+        or the bus failed (counted and logged; a failing bus is not waited on)."""
+        self._rx_failed = False
+        try:
+            msg = self.bus.recv(timeout=max(0.0, timeout))
+        except can.CanError as exc:
+            self._rx_failed = True
+            self.rx_errors += 1
+            if self.rx_errors in (1, 10, 100) or self.rx_errors % 1000 == 0:
+                log.warning("CAN receive failed (%d so far): %s", self.rx_errors, exc)
+            return None
+        if msg is None:
+            return None
+        self.core.on_message(msg, self.clock.now() - self._t0 if t is None else t)
+        if self.recorder is not None:
+            self.recorder.record(msg)
+        return msg
 
     def _control_loop(self) -> None:
         if self.rt_priority is not None:
@@ -329,54 +347,116 @@ class ServiceRuntime:
             self._stop_requested.set()
 
     def _loop(self) -> None:
-        core, clock, stats = self.core, self.clock, self.core.cycle_stats
-        period = core.config.cycle_period_s
-        late_after = core.config.late_threshold_s
+        if self.core.config.cycle_trigger == "frame":
+            self._frame_loop()
+        else:
+            self._clock_loop()
+
+    def _clock_loop(self) -> None:
+        """Cycles on the fixed grid of slots ``t0 + k·period``."""
+        clock, stats = self.clock, self.core.cycle_stats
+        period = self.core.config.cycle_period_s
         k = 0
-        exec_prev = float("nan")
         while not self._stop.is_set():
             slot = self._t0 + k * period
             clock.sleep_until(slot)
             start = clock.now()
-            lateness = start - slot
-            stats.max_lateness_s = max(stats.max_lateness_s, lateness)
-            late = lateness > late_after
-            if late:
-                stats.late += 1
-            t = start - self._t0
-            core.report_cycle_timing(late, t)
-            self._read_bus(t)
-            self._drain_commands(t)
-            retry, self._retry = self._retry, []
-            ok = all([self._send_one(m) for m in retry + core.cycle(t)])
-            core.report_send_cycle(ok, t)
-            if ok:
-                self._backoff.reset()
-            elif (self.reopen is not None
-                  and core.failed_sends.streak >= core.config.send_fail_cycles_fault
-                  and self._backoff.due(t)):
-                self._reopen_bus(t)
-            if self.telemetry is not None and stats.count % self.telemetry_every == 0:
-                try:
-                    self.telemetry(core.snapshot(t))
-                except Exception:  # noqa: BLE001 - telemetry never stops control
-                    log.exception("telemetry hook failed; disabled")
-                    self.telemetry = None
-            if self.cycle_hook is not None:
-                try:
-                    self.cycle_hook(core, t, exec_prev)
-                except Exception:  # noqa: BLE001 - telemetry never stops control
-                    log.exception("cycle hook failed; disabled")
-                    self.cycle_hook = None
-            end = clock.now()
-            exec_prev = end - start
-            stats.max_exec_s = max(stats.max_exec_s, exec_prev)
+            self._read_bus(start - self._t0)
+            end = self._cycle(start, slot)
             k += 1
             if end > self._t0 + k * period:
                 stats.overruns += 1
                 k_next = int((end - self._t0) / period) + 1
                 stats.skipped += k_next - k
                 k = k_next
+
+    def _frame_loop(self) -> None:
+        """Cycles started by the arrival of each MotorSpeeds frame (``cycle_trigger="frame"``).
+
+        The thread blocks in ``bus.recv`` and hands each frame to the core as it arrives
+        (stamped with its arrival). A MotorSpeeds frame starts the next cycle at once — its
+        arrival is the cycle's slot — but never sooner than half a period after the last
+        cycle began (a flood of frames cannot run the loop faster than 2 kHz). Without
+        one, a cycle starts ``late_threshold_s`` after the expected slot, one period after
+        the last (the watchdogs see the silence).
+        """
+        clock, stats, config = self.clock, self.core.cycle_stats, self.core.config
+        period, grace = config.cycle_period_s, config.late_threshold_s
+        last = clock.now() - period
+        while not self._stop.is_set():
+            arrival = self._await_trigger(last + 0.5 * period, last + period + grace)
+            start = clock.now()
+            slot = last + period + grace if arrival is None else arrival
+            end = self._cycle(start, slot)
+            if end > start + period:
+                stats.overruns += 1
+            last = start
+
+    def _await_trigger(self, earliest: float, latest: float) -> float | None:
+        """Read frames into the core until a MotorSpeeds frame has arrived and ``earliest``
+        has passed (return its arrival on :attr:`clock`), or until ``latest`` (None)."""
+        clock, trigger = self.clock, self._trigger_id
+        arrival: float | None = None
+        while True:
+            now = clock.now()
+            if arrival is not None and now >= earliest:
+                return arrival
+            if now >= latest:
+                return arrival
+            until = earliest if arrival is not None else latest
+            msg = self._recv_one(until - now)
+            if msg is None:
+                if self._rx_failed:  # don't spin on a failing bus: wait out the slot
+                    clock.sleep_until(until)
+                continue
+            if arrival is None and msg.arbitration_id == trigger:
+                arrival = self._arrival(msg)
+
+    def _arrival(self, msg: can.Message) -> float:
+        """When ``msg`` reached the bus, on :attr:`clock`: its timestamp (wall-clock
+        seconds, set by the interface on reception) as an age before now; now if that age
+        is not plausible (an interface without timestamps, or the wall clock stepped)."""
+        now = self.clock.now()
+        age = time.time() - msg.timestamp
+        return now - age if 0.0 <= age < 1.0 else now
+
+    def _cycle(self, start: float, slot: float) -> float:
+        """Control thread: one cycle that began at ``start`` for ``slot`` (both on
+        :attr:`clock`), its frames already read; return the end time."""
+        core, clock, stats = self.core, self.clock, self.core.cycle_stats
+        lateness = start - slot
+        stats.max_lateness_s = max(stats.max_lateness_s, lateness)
+        late = lateness > core.config.late_threshold_s
+        if late:
+            stats.late += 1
+        t = start - self._t0
+        core.report_cycle_timing(late, t)
+        self._drain_commands(t)
+        retry, self._retry = self._retry, []
+        ok = all([self._send_one(m) for m in retry + core.cycle(t)])
+        core.report_send_cycle(ok, t)
+        if ok:
+            self._backoff.reset()
+        elif (self.reopen is not None
+              and core.failed_sends.streak >= core.config.send_fail_cycles_fault
+              and self._backoff.due(t)):
+            self._reopen_bus(t)
+        if self.telemetry is not None and stats.count % self.telemetry_every == 0:
+            try:
+                self.telemetry(core.snapshot(t))
+            except Exception:  # noqa: BLE001 - telemetry never stops control
+                log.exception("telemetry hook failed; disabled")
+                self.telemetry = None
+        if self.cycle_hook is not None:
+            try:
+                self.cycle_hook(core, t, self._exec_prev)
+            except Exception:  # noqa: BLE001 - telemetry never stops control
+                log.exception("cycle hook failed; disabled")
+                self.cycle_hook = None
+        end = clock.now()
+        self._exec_prev = end - start
+        stats.max_exec_s = max(stats.max_exec_s, self._exec_prev)
+        return end
 
     def _shutdown_bus(self) -> None:
         try:
