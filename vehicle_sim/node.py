@@ -241,10 +241,11 @@ class VehicleNode:
             self._timed_out = True
             self.stats.valve_timeouts += 1
         t_end = t + self.period_s
-        stuck = self.faults.stuck_spools(t)
-        for side, position in enumerate(stuck):
-            if position is not None:
-                self.vehicle.plant.stuck[side] = position
+        faults = self.faults  # empty (false) in most runs: then no fault is looked up
+        if faults:
+            for side, position in enumerate(faults.stuck_spools(t)):
+                if position is not None:
+                    self.vehicle.plant.stuck[side] = position
         left, right = self.spools(t)
         sample = self.vehicle.step(left * SPOOL_VOLTS, right * SPOOL_VOLTS, self.period_s)
         out: list[can.Message] = []
@@ -254,7 +255,7 @@ class VehicleNode:
             msg = self._frame(name, values, t_end)
             if msg is None:
                 continue
-            delay = self.faults.delay_s(name, t_end)
+            delay = faults.delay_s(name, t_end) if faults else 0.0
             if delay > 0.0:
                 self._seq += 1
                 heapq.heappush(self._delayed, (t_end + delay, self._seq, msg))
@@ -267,10 +268,11 @@ class VehicleNode:
     def _frame(self, name: str, values: dict[str, float], t: float) -> can.Message | None:
         """Encode one sensor frame sampled at ``t`` (s), with its faults; None: not sent."""
         faults = self.faults
-        if faults.stopped(name, t):
+        if faults and faults.stopped(name, t):
             self.stats.suppressed += 1
             return None
-        values = faults.freeze(name, values, t)
+        if faults:
+            values = faults.freeze(name, values, t)
         clamped: dict[str, float] = {}
         for signal, value in values.items():
             low, high = self._limits[name][signal]
@@ -286,7 +288,7 @@ class VehicleNode:
         except FrameEncodeError:
             self.stats.encode_errors += 1
             return None
-        if faults.corrupt(name, t):
+        if faults and faults.corrupt(name, t):
             # Byte 0 is the E2E CRC of every protected frame (layout enforced by the codec
             # when it loads the DBC); inverting it can never give the right CRC.
             msg.data[0] ^= 0xFF

@@ -450,9 +450,11 @@ class ServiceCore:
         """Limit bits that the latest valid sensor frames violate."""
         c, over = self.config, Fault.NONE
         for name, (_, signals) in self._latest.items():
-            over |= limit_faults(name, signals, speed_limit_radps=c.speed_limit_radps,
-                                 pressure_limit_mpa=c.pressure_limit_mpa,
-                                 tilt_limit_rad=c.tilt_limit_rad)
+            bit = limit_faults(name, signals, speed_limit_radps=c.speed_limit_radps,
+                               pressure_limit_mpa=c.pressure_limit_mpa,
+                               tilt_limit_rad=c.tilt_limit_rad)
+            if bit:  # Flag arithmetic is slow (µs): none at all in a healthy cycle
+                over |= bit
         return over
 
     # -- the control cycle -------------------------------------------------------------
@@ -476,7 +478,7 @@ class ServiceCore:
                 log.warning("watchdog: %s", lost.name or int(lost))
                 self._enter(ServiceState.FAULT, t, cause)
             over = self._limits() if self._supervising() else Fault.NONE
-            if over & ~self._faults:
+            if over and over & ~self._faults:
                 self._fault(over, t, f"limit: {fault_names(over)}")
         if (self._state is ServiceState.INIT and self._fresh("MotorSpeeds", t)
                 and self._fresh("Attitude", t)):
