@@ -86,6 +86,20 @@ def _positive(kind: type[int] | type[float]) -> Callable[[str], Any]:
     return parse
 
 
+def _in_range(kind: type[int] | type[float], low: float, high: float,
+              high_open: bool = False) -> Callable[[str], Any]:
+    def parse(text: str) -> Any:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if not (low <= value < high if high_open else low <= value <= high):
+            raise argparse.ArgumentTypeError(
+                f"must be in [{low:g}, {high:g}{')' if high_open else ']'}, got {text!r}")
+        return value
+    return parse
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface of ``wecs-bench``."""
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0],
@@ -108,10 +122,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--spin-us", type=float,
                    help="busy-wait tail of the service's and the node's sleeps, µs (default 0: "
                         "two spinning threads in one process fight over the GIL)")
-    p.add_argument("--step-offset-us", type=float,
+    p.add_argument("--step-offset-us", type=_in_range(float, 0.0, 1000.0, high_open=True),
                    help="the vehicle node steps its plant this long into each period, µs "
                         "(default 0; see NodeRuntime)")
-    p.add_argument("--rt-priority", type=int, metavar="1..99",
+    p.add_argument("--rt-priority", type=_in_range(int, 1, 99), metavar="1..99",
                    help="SCHED_FIFO priority of the service's and the node's threads "
                         "(default: normal scheduling)")
     p.add_argument("--cycle-trigger", choices=CYCLE_TRIGGERS,

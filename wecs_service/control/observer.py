@@ -82,7 +82,8 @@ class RBFObserver:
         self.weights: list[float] = []
         self.added = 0
         self.merged = 0
-        self._last: tuple[list[float], list[float]] | None = None
+        self._last: tuple[list[float], list[float], list[float]] | None = None
+        """(z, ‖z − c_j‖², h_j(z)) of the last :meth:`estimate`, for :meth:`update`."""
         self.reset()
 
     def reset(self) -> None:
@@ -97,10 +98,8 @@ class RBFObserver:
     def n_neurons(self) -> int:
         return len(self.weights)
 
-    def activations(self, z: list[float]) -> list[float]:
-        """h_j(z) for every unit (eq. 16)."""
-        k = self._inv_2b2
-        exp = math.exp
+    def distances2(self, z: list[float]) -> list[float]:
+        """‖z − c_j‖² for every unit (the squared norm of eq. 16)."""
         inputs = range(len(z))
         out = []
         for c in self.centres:
@@ -108,13 +107,22 @@ class RBFObserver:
             for i in inputs:
                 diff = z[i] - c[i]
                 d2 += diff * diff
-            out.append(exp(-d2 * k))
+            out.append(d2)
         return out
+
+    def activations(self, z: list[float]) -> list[float]:
+        """h_j(z) for every unit (eq. 16)."""
+        k = self._inv_2b2
+        exp = math.exp
+        return [exp(-d2 * k) for d2 in self.distances2(z)]
 
     def estimate(self, z: list[float]) -> float:
         """F̂(z) = Ŵᵀ h(z) (eq. 20); remembers h(z) for the following :meth:`update`."""
-        h = self.activations(z)
-        self._last = (z, h)
+        d2 = self.distances2(z)
+        k = self._inv_2b2
+        exp = math.exp
+        h = [exp(-x * k) for x in d2]
+        self._last = (z, d2, h)
         w = self.weights
         f_hat = 0.0  # summed in unit order, as sum() did up to Python 3.11
         for j in range(len(h)):
@@ -129,7 +137,11 @@ class RBFObserver:
         """
         cfg = self.config
         last = self._last
-        h = last[1] if last is not None and last[0] is z else self.activations(z)
+        if last is not None and last[0] is z:
+            d2, h = last[1], last[2]
+        else:
+            d2 = self.distances2(z)
+            h = [math.exp(-x * self._inv_2b2) for x in d2]
         self._last = None
         lim = cfg.max_weight
         g = cfg.gain * dt
@@ -151,18 +163,19 @@ class RBFObserver:
             w = w if w < lim else lim
             weights.append(w if w > -lim else -lim)
         self.weights = weights
-        self._adapt_structure(z, s)
+        self._adapt_structure(z, s, d2)
 
-    def _adapt_structure(self, z: list[float], s: float) -> None:
+    def _adapt_structure(self, z: list[float], s: float, d2: list[float]) -> None:
+        """Grow or move the hidden layer (eq. 17–18); ``d2``: ‖z − c_j‖² of every unit."""
         cfg = self.config
         centres = self.centres
-        # eq. 17: the nearest centre (the first of equally near ones)
-        dist = math.dist
-        winner, nearest = 0, dist(z, centres[0])
-        for j in range(1, len(centres)):
-            d = dist(z, centres[j])
-            if d < nearest:
-                winner, nearest = j, d
+        # eq. 17: the nearest centre (the first of equally near ones), from the squared
+        # distances eq. 16 already took
+        winner, nearest2 = 0, d2[0]
+        for j in range(1, len(d2)):
+            if d2[j] < nearest2:
+                winner, nearest2 = j, d2[j]
+        nearest = math.sqrt(nearest2)
         if (
             nearest > cfg.add_distance
             and abs(s) > cfg.add_error
