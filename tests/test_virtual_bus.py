@@ -93,3 +93,28 @@ def test_full_queue_and_closed_bus_raise() -> None:
         sender.shutdown()
     with pytest.raises(can.CanOperationError):
         sender.send(msg)
+
+
+def test_poll_returns_frames_in_order_then_none_and_honours_filters() -> None:
+    channel = f"wecs-test-{uuid.uuid4().hex}"
+    sender, receiver = LightVirtualBus(channel=channel), LightVirtualBus(channel=channel)
+    try:
+        assert receiver.recv(timeout=0) is None and receiver.recv(timeout=0.0) is None
+        for i in range(5):
+            sender.send(can.Message(arbitration_id=0x100 + i, is_extended_id=False, data=[i]))
+        got = [receiver.recv(timeout=0) for _ in range(6)]
+        assert [m.arbitration_id for m in got[:5] if m is not None] == [0x100 + i
+                                                                        for i in range(5)]
+        assert got[5] is None
+        receiver.set_filters([{"can_id": 0x102, "can_mask": 0x7FF}])
+        for i in range(5):
+            sender.send(can.Message(arbitration_id=0x100 + i, is_extended_id=False, data=[i]))
+        # python-can's recv(0) looks at one frame and drops it if it does not match
+        polled = [receiver.recv(timeout=0) for _ in range(5)]
+        assert [m.arbitration_id for m in polled if m is not None] == [0x102]
+        assert receiver.recv(timeout=0.01) is None  # with a timeout: python-can's recv
+    finally:
+        sender.shutdown()
+        receiver.shutdown()
+    with pytest.raises(can.CanOperationError):
+        receiver.recv(timeout=0)

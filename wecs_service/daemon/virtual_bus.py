@@ -8,6 +8,11 @@ timestamps, ``is_rx`` and error on a full queue) whose copy is made with the
 ``can.Message`` constructor and a new ``bytearray`` of the payload, as ``deepcopy``
 makes (1 µs): a receiver that mutates its frame still changes nobody else's.
 Handles of both classes can share one channel.
+
+``recv(timeout=0)`` — the poll the service and the node make every cycle until the
+queue is empty — also skips :meth:`can.BusABC.recv`'s generic loop (timing, filter
+matching, a debug log call) and the ``queue.Empty`` exception of an empty queue when no
+filters are set; with filters or a timeout it is python-can's own.
 """
 
 from __future__ import annotations
@@ -21,6 +26,19 @@ from can.interfaces.virtual import VirtualBus
 
 class LightVirtualBus(VirtualBus):
     """A ``virtual`` bus handle whose ``send`` copies frames without ``deepcopy``."""
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """The next frame, or None (see the module docstring for the fast poll)."""
+        if timeout != 0 or self._filters is not None:
+            return super().recv(timeout)
+        self._check_if_open()
+        rx = self.queue
+        if not rx.qsize():
+            return None
+        try:
+            return rx.get_nowait()
+        except queue.Empty:  # taken by another thread in between
+            return None
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Queue a copy of ``msg`` for every other handle on the channel (see module doc).
