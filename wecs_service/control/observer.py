@@ -26,8 +26,17 @@ weight is also projected onto |w| ≤ ``max_weight``.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
+
+import numpy as np
+
+from wecs_service.control.observer_kernel import (
+    SENTINEL,
+    config_vector,
+    estimate_column,
+    merge_units,
+    update_column,
+)
 
 
 @dataclass(frozen=True)
@@ -66,9 +75,12 @@ class ObserverConfig:
 class RBFObserver:
     """An RBF network with growing/merging hidden layer and adaptive weights.
 
-    Explicit state: ``centres`` (list of input vectors) and ``weights``. Call
-    :meth:`estimate` with the current input to get F̂, then :meth:`update` with the
-    same input and the sliding variable s once per control period.
+    Explicit state: the hidden layer in fixed-capacity arrays (``max_neurons`` slots, the
+    first :attr:`n_neurons` active, in unit-list order) that the compiled rules of
+    :mod:`wecs_service.control.observer_kernel` update in place; :attr:`centres` and
+    :attr:`weights` read and set them as lists. Call :meth:`estimate` with the current
+    input to get F̂, then :meth:`update` with the same input and the sliding variable s
+    once per control period.
     """
 
     def __init__(self, config: ObserverConfig, initial_centre: list[float] | None = None) -> None:
@@ -76,139 +88,101 @@ class RBFObserver:
         first = initial_centre if initial_centre is not None else [0.0] * config.n_inputs
         if len(first) != config.n_inputs:
             raise ValueError("initial centre has the wrong dimension")
-        self._initial_centre = list(first)
+        self._initial_centre = [float(x) for x in first]
         self._inv_2b2 = 1.0 / (2.0 * config.width * config.width)
-        self.centres: list[list[float]] = []
-        self.weights: list[float] = []
+        self._cfg = config_vector(config)
+        cap, dim = config.max_neurons, config.n_inputs
+        self._c = np.full((cap, dim), SENTINEL)
+        self._w = np.zeros(cap)
+        self._n = 1
+        self._z = np.zeros(dim)  # the input of the last estimate, as an array
+        self._h = np.zeros(cap)  # h_j and ‖z − c_j‖² of the last estimate
+        self._d2 = np.zeros(cap)
+        self._last: list[float] | None = None
+        """The input (object) of the last :meth:`estimate`, whose h the update reuses."""
         self.added = 0
         self.merged = 0
-        self._last: tuple[list[float], list[float], list[float]] | None = None
-        """(z, ‖z − c_j‖², h_j(z)) of the last :meth:`estimate`, for :meth:`update`."""
         self.reset()
 
     def reset(self) -> None:
         """Back to one unit at the initial centre with weight 0 (F̂ = 0)."""
-        self.centres = [list(self._initial_centre)]
+        self.centres = [self._initial_centre]
         self.weights = [0.0]
         self.added = 0
         self.merged = 0
-        self._last = None
 
     @property
     def n_neurons(self) -> int:
-        return len(self.weights)
+        return self._n
 
-    def distances2(self, z: list[float]) -> list[float]:
-        """‖z − c_j‖² for every unit (the squared norm of eq. 16)."""
-        inputs = range(len(z))
-        out = []
-        for c in self.centres:
-            d2 = 0.0
-            for i in inputs:
-                diff = z[i] - c[i]
-                d2 += diff * diff
-            out.append(d2)
-        return out
+    @property
+    def centres(self) -> list[list[float]]:
+        """The active units' centres, in unit order (a copy)."""
+        return self._c[: self._n].tolist()
+
+    @centres.setter
+    def centres(self, centres: list[list[float]]) -> None:
+        n = len(centres)
+        if not 1 <= n <= self.config.max_neurons:
+            raise ValueError(f"1..{self.config.max_neurons} units, got {n}")
+        self._c[:] = SENTINEL
+        self._c[:n] = centres
+        self._w[n:] = 0.0
+        self._n = n
+        self._last = None
+
+    @property
+    def weights(self) -> list[float]:
+        """The active units' weights, in unit order (a copy)."""
+        return self._w[: self._n].tolist()
+
+    @weights.setter
+    def weights(self, weights: list[float]) -> None:
+        if len(weights) != self._n:
+            raise ValueError(f"{self._n} weights expected, got {len(weights)}")
+        self._w[: self._n] = weights
+
+    def _load(self, z: list[float]) -> None:
+        zz = self._z
+        for i, value in enumerate(z):
+            zz[i] = value
 
     def activations(self, z: list[float]) -> list[float]:
         """h_j(z) for every unit (eq. 16)."""
-        k = self._inv_2b2
-        exp = math.exp
-        return [exp(-d2 * k) for d2 in self.distances2(z)]
+        self._load(z)
+        estimate_column(self._c, self._w, self._n, self._z, self._h, self._d2, self._inv_2b2)
+        self._last = None
+        return self._h[: self._n].tolist()
 
     def estimate(self, z: list[float]) -> float:
         """F̂(z) = Ŵᵀ h(z) (eq. 20); remembers h(z) for the following :meth:`update`."""
-        d2 = self.distances2(z)
-        k = self._inv_2b2
-        exp = math.exp
-        h = [exp(-x * k) for x in d2]
-        self._last = (z, d2, h)
-        w = self.weights
-        f_hat = 0.0  # summed in unit order, as sum() did up to Python 3.11
-        for j in range(len(h)):
-            f_hat += w[j] * h[j]
-        return f_hat
+        self._load(z)
+        self._last = z
+        return float(estimate_column(self._c, self._w, self._n, self._z, self._h,
+                                     self._d2, self._inv_2b2))
 
     def update(self, z: list[float], s: float, dt: float) -> None:
         """One period of learning: weights (eq. 38) at h(z), then structure (eq. 17–18).
 
         The weights learn with the same h(z) that produced F̂ this period (reused from
-        :meth:`estimate` when z is the same), then the hidden layer grows, moves or merges.
+        :meth:`estimate` when z is the same object), then the hidden layer grows, moves
+        or merges.
         """
-        cfg = self.config
-        last = self._last
-        if last is not None and last[0] is z:
-            d2, h = last[1], last[2]
-        else:
-            d2 = self.distances2(z)
-            h = [math.exp(-x * self._inv_2b2) for x in d2]
+        if self._last is not z:
+            self.estimate(z)
         self._last = None
-        lim = cfg.max_weight
-        g = cfg.gain * dt
-        if cfg.normalised:
-            h2 = 0.0
-            for hj in h:
-                h2 += hj * hj
-            g /= 0.1 if 0.1 > h2 else h2  # max(h2, 0.1)
-        sig = cfg.leakage
-        s_max = cfg.learn_error_max
-        s_learn = s if s < s_max else s_max  # max(-s_max, min(s_max, s))
-        s_learn = s_learn if s_learn > -s_max else -s_max
-        old = self.weights
-        weights = []
-        for j in range(len(old)):
-            w = old[j]
-            w += g * (h[j] * s_learn - sig * w)
-            # projection onto |w| <= lim, i.e. max(-lim, min(lim, w)) (also for NaN)
-            w = w if w < lim else lim
-            weights.append(w if w > -lim else -lim)
-        self.weights = weights
-        self._adapt_structure(z, s, d2)
-
-    def _adapt_structure(self, z: list[float], s: float, d2: list[float]) -> None:
-        """Grow or move the hidden layer (eq. 17–18); ``d2``: ‖z − c_j‖² of every unit."""
-        cfg = self.config
-        centres = self.centres
-        # eq. 17: the nearest centre (the first of equally near ones), from the squared
-        # distances eq. 16 already took
-        winner, nearest2 = 0, d2[0]
-        for j in range(1, len(d2)):
-            if d2[j] < nearest2:
-                winner, nearest2 = j, d2[j]
-        nearest = math.sqrt(nearest2)
-        if (
-            nearest > cfg.add_distance
-            and abs(s) > cfg.add_error
-            and len(centres) < cfg.max_neurons
-        ):
-            centres.append(list(z))
-            self.weights.append(0.0)
-            self.added += 1
-            return
-        c = centres[winner]
-        rate = cfg.centre_rate
-        moved = []
-        for i in range(len(z)):
-            moved.append(c[i] + rate * (z[i] - c[i]))
-        centres[winner] = moved
-        self._merge_close(winner)
-
-    def _merge_close(self, moved: int) -> None:
-        """Merge the moved unit with any unit closer than ω₁ (eq. 18)."""
-        cfg = self.config
-        c = self.centres[moved]
-        for j, other in enumerate(self.centres):
-            if j != moved and math.dist(c, other) < cfg.merge_distance:
-                self.merge(moved, j)
-                return
+        self._n, added, merged = update_column(self._c, self._w, self._n, self._z,
+                                               float(s), self._h, self._d2, float(dt),
+                                               self._cfg)
+        self.added += added
+        self.merged += merged
 
     def merge(self, p: int, q: int) -> None:
         """Replace units p and q by one at their midpoint with the summed weight (eq. 18)."""
-        mid = [(a + b) / 2.0 for a, b in zip(self.centres[p], self.centres[q], strict=True)]
-        w = self.weights[p] + self.weights[q]
-        for idx in sorted((p, q), reverse=True):
-            del self.centres[idx]
-            del self.weights[idx]
-        self.centres.append(mid)
-        self.weights.append(w)
+        n = self._n
+        if not (0 <= p < n and 0 <= q < n and p != q):
+            raise ValueError(f"units {p} and {q}: two different units of 0..{n - 1}")
+        merge_units(self._c, self._w, n, p, q)
+        self._n = n - 1
+        self._last = None
         self.merged += 1
