@@ -262,11 +262,16 @@ def realtime_loop(duration_s: float, windows: int, phase_us: float = 100.0,
 
     Loop latency of a control cycle: from the node's ``send`` of the MotorSpeeds frame the
     cycle used (the last one the service's validator had accepted when the cycle ran) to
-    the return of the service's ``send`` of that cycle's ValveCommand. The service's slot
-    grid is started ``phase_us`` after a node tick (the node sends its sensor frames at the
-    start of each tick): the runtime is time-triggered, so without that alignment the
-    latency would include up to one period of phase. Deadline misses: cycles that started
-    more than 0.5 ms after their slot (``ServiceRuntime``'s ``cycle_stats.late``).
+    the return of the service's ``send`` of that cycle's ValveCommand. With
+    ``cycle_trigger="clock"`` the service's slot grid is started ``phase_us`` after a node
+    tick (the node sends its sensor frames at the start of each tick): without that
+    alignment the latency would include up to one period of phase. With ``"frame"`` the
+    MotorSpeeds arrival starts the cycle and ``phase_us`` does not matter.
+    ``step_offset_us`` moves the node's plant step into the period (NodeRuntime), so that
+    the two threads — one interpreter, one GIL — take turns instead of the service
+    waiting for the step; ``rt_priority`` runs both under ``SCHED_FIFO``. Deadline
+    misses: cycles that started more than 0.5 ms after their slot (``ServiceRuntime``'s
+    ``cycle_stats.late``; with the frame trigger the slot is the frame's arrival).
 
     The run is split into ``windows`` equal windows (the repetitions); the first 0.2 s
     (start-up, READY → RUNNING) are left out of the latency.
