@@ -36,30 +36,30 @@ period; the stiffest terms — the smoothed resistances at standstill, ≈ 700 1
 λ·h ≤ 0.35, well inside RK4's stability bound of 2.8, and the state after 3 s of a
 varying command differs from a 62.5 µs reference run by < 1e-6 relative), the
 valve command held constant over a control period (zero-order hold).
+
+The equations and the RK4 loop are compiled (numba, IEEE-exact: no fastmath) in
+:mod:`vehicle_sim.plant_kernel`; :class:`Plant` holds the state and the inputs.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from math import cos, sin, sqrt, tanh
 from typing import NamedTuple
 
+import numpy as np
+
+from vehicle_sim import plant_kernel as kernel
 from vehicle_sim.params import PlantParams
+from vehicle_sim.plant_kernel import ORIFICE_LINEAR_DP as ORIFICE_LINEAR_DP
+from vehicle_sim.plant_kernel import RELIEF_GAIN as RELIEF_GAIN
+from vehicle_sim.plant_kernel import RELIEF_PRESSURE as RELIEF_PRESSURE
 from vehicle_sim.roadway import Roadway, slip_factor, step_load_torque
 from wecs_service.scenario import DisturbanceSpec
 
-#: Cracking pressure of the safety relief valves (paper Fig. 2, item 10), Pa.
-RELIEF_PRESSURE = 25e6
-#: Relief valve flow per pressure above cracking, m³/(s·Pa).
-RELIEF_GAIN = 2e-10
-#: Below this pressure drop across the metering land the orifice law is linearised
-#: (keeps dq/dp finite), Pa.
-ORIFICE_LINEAR_DP = 0.2e6
-
 # indices into the state vector
 XL, XR, VXL, VXR, PL, PR, WL, WR, TL, TR, X, Y, PHI = range(13)
-N_STATES = 13  # Plant.step writes RK4 out over these 13
+N_STATES = kernel.N_STATES  # Plant.step writes RK4 out over these 13
 
 
 class Pose(NamedTuple):
@@ -132,8 +132,10 @@ class Plant:
     def _precompute(self) -> None:
         """Constants of the equations, computed once from the parameters.
 
-        Each is a sub-expression made of parameters only, written as the equations below
-        used to compute it on every call, so the arithmetic (and every rounding) is the same.
+        Each is a sub-expression made of parameters only, written as the equations used
+        to compute it on every call, so the arithmetic (and every rounding) is the same.
+        They go into ``self._c`` (float64, indexed by ``plant_kernel``'s names) for the
+        compiled equations; those the Python side needs are kept as floats too.
         """
         p = self.p
         k = p.track_per_motor
@@ -144,135 +146,84 @@ class Plant:
         m11 = p.motor_inertia + k * k / eta * a_d
         m12 = k * k / eta * a_o
         det = m11 * m11 - m12 * m12
-        self._minv = (m11 / det, -m12 / det)  # symmetric inverse: [[a, b], [b, a]]
+        w = p.weight
         self._k = k
         self._load_per_force = k / eta
-        w = p.weight
-        # valve: ω_v² and 2ζ_v ω_v
-        self._wv2 = p.valve_natural_freq * p.valve_natural_freq
-        self._valve_damp = 2.0 * p.valve_damping * p.valve_natural_freq
-        # orifice and continuity
-        self._supply = p.supply_pressure
-        self._rated_flow = p.rated_flow
-        self._linear_root = math.sqrt(ORIFICE_LINEAR_DP * p.supply_pressure)
-        self._hg = p.hydraulic_gain
-        self._dm = p.motor_displacement
-        self._leak = p.leakage
-        self._bm = p.viscous_damping
-        # resistances
-        self._weight = w
         self._half_w = 0.5 * w
-        self._roll = p.rolling_coeff * 0.5 * w  # f·(W/2)
-        self._eps = p.smoothing_speed
-        self._two_eps = 2.0 * p.smoothing_speed
-        self._icr_spacing = spacing
-        self._gauge = p.track_gauge
-        self._mu_max = p.lateral_coeff_max
-        self._mass = p.mass
         self._length = p.contact_length
         self._half_l = 0.5 * p.contact_length
+        self._gauge = p.track_gauge
+        c = np.zeros(kernel.N_CONSTANTS)
+        c[kernel.MINV_A] = m11 / det  # symmetric inverse: [[a, b], [b, a]]
+        c[kernel.MINV_B] = -m12 / det
+        c[kernel.K] = k
+        c[kernel.LOAD_PER_FORCE] = self._load_per_force
+        # valve: ω_v² and 2ζ_v ω_v
+        c[kernel.WV2] = p.valve_natural_freq * p.valve_natural_freq
+        c[kernel.VALVE_DAMP] = 2.0 * p.valve_damping * p.valve_natural_freq
+        # orifice and continuity
+        c[kernel.SUPPLY] = p.supply_pressure
+        c[kernel.RATED_FLOW] = p.rated_flow
+        c[kernel.LINEAR_ROOT] = math.sqrt(ORIFICE_LINEAR_DP * p.supply_pressure)
+        c[kernel.HG] = p.hydraulic_gain
+        c[kernel.DM] = p.motor_displacement
+        c[kernel.LEAK] = p.leakage
+        c[kernel.BM] = p.viscous_damping
+        # resistances
+        c[kernel.WEIGHT] = w
+        c[kernel.HALF_W] = self._half_w
+        c[kernel.ROLL] = p.rolling_coeff * 0.5 * w  # f·(W/2)
+        c[kernel.EPS] = p.smoothing_speed
+        c[kernel.TWO_EPS] = 2.0 * p.smoothing_speed
+        c[kernel.ICR_SPACING] = spacing
+        c[kernel.GAUGE] = p.track_gauge
+        c[kernel.MU_MAX] = p.lateral_coeff_max
+        c[kernel.MASS] = p.mass
+        c[kernel.LENGTH] = p.contact_length
+        c[kernel.HALF_L] = self._half_l
+        self._c = c
 
     def _set_slip(self, factor: float) -> None:
         """Hold the slip factor of the period and the slip constants that follow from it."""
         p = self.p
         self._slip = factor
-        self._slip_gain = p.slip_per_traction * factor  # k_s
-        self._ground_spacing = (1.0 + (p.icr_expansion - 1.0) * factor) * p.track_gauge  # χB
+        self._c[kernel.SLIP_GAIN] = p.slip_per_traction * factor  # k_s
+        # χB of the ground speeds
+        self._c[kernel.GROUND_SPACING] = (1.0 + (p.icr_expansion - 1.0) * factor) * p.track_gauge
 
     # ------------------------------------------------------------------ dynamics
     def _track_motion(self, vl: float, vr: float) -> tuple[float, float, float, float, float]:
-        """Resistances and body motion at track speeds V_L, V_R (m/s).
-
-        Returns the track resistance forces F_res_L, F_res_R (N) and the body velocities
-        v_x, v_y (m/s), ω_z (rad/s). Resistances (Wong): rolling, steering with the
-        turning-centre shift x_0; then the ground speed of each track with the
-        longitudinal slip V·(1 − k_s·F/(W/2)), the ICR form with y_L,R = ±χB/2
-        (DESIGN §4 item 3) and the side slip −ω_z·x_0 (eq. 1–3).
-        """
-        eps = self._eps
-        w = self._weight
-        vx = 0.5 * (vl + vr)
-        wz = (vr - vl) / self._icr_spacing
-        # rolling resistance, Wong: R_i = f (W/2) sgn(V_i), sgn smoothed near standstill
-        roll_l = self._roll * tanh(vl / eps)
-        roll_r = self._roll * tanh(vr / eps)
-        # lateral coefficient, Wong: μ_t = μ_max/(0.925 + 0.15 R/B), R = |v_x/ω_z|,
-        # written as μ_max|ω_z|/(0.925|ω_z| + 0.15|v_x|/B) so it is finite going straight
-        awz = abs(wz)
-        mu_t = self._mu_max * awz / (0.925 * awz + 0.15 * abs(vx) / self._gauge + 1e-9)
-        # centrifugal force and turning-centre shift x_0 = F_c L/(2 μ_t W) (≤ L/2)
-        f_c = self._mass * vx * wz
-        half_l = self._half_l
-        x0 = abs(f_c) * self._length / (2.0 * mu_t * w + 1e-9)
-        x0 = half_l if half_l < x0 else x0  # min(x0, L/2)
-        # steering resistance moment M_r = μ_t (W L/4)(1 − (2 x_0/L)²), against ω_z
-        m_r = mu_t * w * self._length / 4.0 * (1.0 - (x0 / half_l) ** 2)
-        m_r *= tanh(wz * self._gauge / self._two_eps)
-        steer = m_r / self._gauge  # (F_R − F_L)·B/2 = M_r  →  ±M_r/B per track
-        fres_l = roll_l - steer
-        fres_r = roll_r + steer
-        # ground speeds with the longitudinal slip k_s·F/(W/2), bounded to ±0.3
-        half_w = self._half_w
-        slip = self._slip_gain
-        slip_l = slip * fres_l / half_w
-        slip_r = slip * fres_r / half_w
-        slip_l = 0.3 if slip_l > 0.3 else (-0.3 if slip_l < -0.3 else slip_l)
-        slip_r = 0.3 if slip_r > 0.3 else (-0.3 if slip_r < -0.3 else slip_r)
-        vgl = vl * (1.0 - slip_l)
-        vgr = vr * (1.0 - slip_r)
-        wz_g = (vgr - vgl) / self._ground_spacing
-        return fres_l, fres_r, 0.5 * (vgl + vgr), -wz_g * x0, wz_g
+        """Resistances F_res_L, F_res_R (N) and body velocities v_x, v_y (m/s), ω_z
+        (rad/s) at track speeds V_L, V_R (m/s): :func:`plant_kernel.track_motion`."""
+        return kernel.track_motion(self._c, vl, vr)
 
     def _flow(self, x: float, pres: float) -> float:
         """Valve flow to the motor, m³/s (nonlinear orifice law, DESIGN §4)."""
-        return _orifice_flow(x, pres, self._supply, self._rated_flow, self._linear_root)
-
-    def _rhs(self, xl: float, xr: float, vxl: float, vxr: float, pl: float, pr: float,
-             wl: float, wr: float, phi: float) -> tuple[float, ...]:
-        """ds/dt (13 values, state order) from the states the dynamics depend on.
-
-        The motor angles θ and the position X, Y feed back into nothing, so they are not
-        arguments; the inputs are those held by :meth:`hold_inputs`.
-        """
-        ul, ur = self._cmd
-        # valve spools (a stuck spool has no dynamics)
-        wv2, damp = self._wv2, self._valve_damp
-        dvxl = wv2 * (ul - xl) - damp * vxl
-        dvxr = wv2 * (ur - xr) - damp * vxr
-        stuck = self.stuck
-        if stuck[0] is not None:
-            dvxl = 0.0
-        if stuck[1] is not None:
-            dvxr = 0.0
-        # continuity (eq. 6) with the relief valves
-        hg, dm, leak = self._hg, self._dm, self._leak
-        ps, rated, lin = self._supply, self._rated_flow, self._linear_root
-        relief_l = _relief(pl) if pl > RELIEF_PRESSURE or pl < -RELIEF_PRESSURE else 0.0
-        relief_r = _relief(pr) if pr > RELIEF_PRESSURE or pr < -RELIEF_PRESSURE else 0.0
-        dpl = hg * (_orifice_flow(xl, pl, ps, rated, lin) - dm * wl - leak * pl - relief_l)
-        dpr = hg * (_orifice_flow(xr, pr, ps, rated, lin) - dm * wr - leak * pr - relief_r)
-        # motors + chassis through the reducer: M_eff ω̇ = τ − (r/(n η)) F_res − T_ext
-        k = self._k
-        vl, vr = k * wl, k * wr
-        fres_l, fres_r, vx, vy, wz = self._track_motion(vl, vr)
-        lpf, bm = self._load_per_force, self._bm
-        ext_l, ext_r = self._ext
-        tau_l = dm * pl - bm * wl - lpf * fres_l - ext_l
-        tau_r = dm * pr - bm * wr - lpf * fres_r - ext_r
-        a, b = self._minv
-        c, sn = cos(phi), sin(phi)
-        return (
-            vxl, vxr, dvxl, dvxr, dpl, dpr, a * tau_l + b * tau_r, b * tau_l + a * tau_r,
-            wl, wr, vx * c - vy * sn, vx * sn + vy * c, wz,
-        )
+        c = self._c
+        return kernel.orifice_flow(
+            x, pres, c[kernel.SUPPLY], c[kernel.RATED_FLOW], c[kernel.LINEAR_ROOT])
 
     def derivatives(self, s: list[float]) -> list[float]:
         """Right-hand side ds/dt at state ``s`` with the inputs held (:meth:`hold_inputs`).
 
-        Exposed so that another integrator can run the same equations (``wecs-bench``).
+        Exposed so that another integrator can run the same equations (``wecs-bench``);
+        :meth:`derivatives_array` is the same for arrays.
         """
-        return list(self._rhs(s[XL], s[XR], s[VXL], s[VXR], s[PL], s[PR], s[WL], s[WR],
-                              s[PHI]))
+        ul, ur = self._cmd
+        ext_l, ext_r = self._ext
+        stuck_l, stuck_r = self.stuck
+        return list(kernel.rhs(self._c, ul, ur, ext_l, ext_r, stuck_l is not None,
+                               stuck_r is not None, s[XL], s[XR], s[VXL], s[VXR], s[PL],
+                               s[PR], s[WL], s[WR], s[PHI]))
+
+    def derivatives_array(self, s: np.ndarray) -> np.ndarray:
+        """:meth:`derivatives` for a float64 array ``s`` (13 values), as a new array: one
+        compiled call, for ODE solvers that work on arrays (``scipy.integrate``)."""
+        ul, ur = self._cmd
+        ext_l, ext_r = self._ext
+        stuck_l, stuck_r = self.stuck
+        return kernel.rhs_array(
+            self._c, ul, ur, ext_l, ext_r, stuck_l is not None, stuck_r is not None, s)
 
     # ------------------------------------------------------------------ stepping
     def hold_inputs(self, u_left: float, u_right: float) -> None:
@@ -287,7 +238,7 @@ class Plant:
         half_w = self._half_w
         grade_l = half_w * self.roadway.slope(0, self._k * self.state[TL]) * self._load_per_force
         grade_r = half_w * self.roadway.slope(1, self._k * self.state[TR]) * self._load_per_force
-        self._ext = (grade_l + step_l, grade_r + step_r)
+        self._ext = (float(grade_l + step_l), float(grade_r + step_r))
         slip = slip_factor(self.disturbance, self.t)
         if slip != self._slip:
             self._set_slip(slip)
@@ -295,56 +246,19 @@ class Plant:
     def step(self, u_left: float, u_right: float, dt: float) -> None:
         """Hold the valve commands (V) for ``dt`` s and integrate (RK4 sub-steps).
 
-        Classic RK4, s ← s + h/6·(k1 + 2·k2 + 2·k3 + k4), written out over the states in
-        plain floats (the stage states of θ and X, Y are never needed: nothing depends
-        on them, so only their slopes enter the final sum).
+        Classic RK4 at ``substep_s`` (:func:`plant_kernel.rk4_period`, one compiled call
+        per period), with the spool end stops and stuck spools (``self.stuck``).
         """
         self.hold_inputs(u_left, u_right)
         n = max(1, round(dt / self.substep_s))
-        h = dt / n
-        hh = 0.5 * h
-        h6 = h / 6.0
-        xl, xr, vxl, vxr, pl, pr, wl, wr, tl, tr, x, y, phi = self.state
-        f = self._rhs
+        ul, ur = self._cmd
+        ext_l, ext_r = self._ext
         stuck_l, stuck_r = self.stuck
-        for _ in range(n):
-            k1 = f(xl, xr, vxl, vxr, pl, pr, wl, wr, phi)
-            k2 = f(xl + hh * k1[0], xr + hh * k1[1], vxl + hh * k1[2], vxr + hh * k1[3],
-                   pl + hh * k1[4], pr + hh * k1[5], wl + hh * k1[6], wr + hh * k1[7],
-                   phi + hh * k1[12])
-            k3 = f(xl + hh * k2[0], xr + hh * k2[1], vxl + hh * k2[2], vxr + hh * k2[3],
-                   pl + hh * k2[4], pr + hh * k2[5], wl + hh * k2[6], wr + hh * k2[7],
-                   phi + hh * k2[12])
-            k4 = f(xl + h * k3[0], xr + h * k3[1], vxl + h * k3[2], vxr + h * k3[3],
-                   pl + h * k3[4], pr + h * k3[5], wl + h * k3[6], wr + h * k3[7],
-                   phi + h * k3[12])
-            xl = xl + h6 * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
-            xr = xr + h6 * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
-            vxl = vxl + h6 * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
-            vxr = vxr + h6 * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3])
-            pl = pl + h6 * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4])
-            pr = pr + h6 * (k1[5] + 2.0 * k2[5] + 2.0 * k3[5] + k4[5])
-            wl = wl + h6 * (k1[6] + 2.0 * k2[6] + 2.0 * k3[6] + k4[6])
-            wr = wr + h6 * (k1[7] + 2.0 * k2[7] + 2.0 * k3[7] + k4[7])
-            tl = tl + h6 * (k1[8] + 2.0 * k2[8] + 2.0 * k3[8] + k4[8])
-            tr = tr + h6 * (k1[9] + 2.0 * k2[9] + 2.0 * k3[9] + k4[9])
-            x = x + h6 * (k1[10] + 2.0 * k2[10] + 2.0 * k3[10] + k4[10])
-            y = y + h6 * (k1[11] + 2.0 * k2[11] + 2.0 * k3[11] + k4[11])
-            phi = phi + h6 * (k1[12] + 2.0 * k2[12] + 2.0 * k3[12] + k4[12])
-            # spool end stops
-            if xl > 1.0 or xl < -1.0:
-                xl = _clip(xl, 1.0)
-                vxl = 0.0
-            if xr > 1.0 or xr < -1.0:
-                xr = _clip(xr, 1.0)
-                vxr = 0.0
-            if stuck_l is not None:
-                xl = stuck_l
-                vxl = 0.0
-            if stuck_r is not None:
-                xr = stuck_r
-                vxr = 0.0
-        self.state = [xl, xr, vxl, vxr, pl, pr, wl, wr, tl, tr, x, y, phi]
+        self.state = list(kernel.rk4_period(
+            self._c, ul, ur, ext_l, ext_r,
+            stuck_l is not None, 0.0 if stuck_l is None else float(stuck_l),
+            stuck_r is not None, 0.0 if stuck_r is None else float(stuck_r),
+            n, dt / n, *self.state))
         self.t += dt
 
     # ------------------------------------------------------------------ observation
@@ -406,26 +320,5 @@ class Plant:
 
 
 def _clip(v: float, lim: float) -> float:
+    """v bounded to ±lim (Python floats; :func:`plant_kernel.clip` in the compiled code)."""
     return lim if v > lim else (-lim if v < -lim else v)
-
-
-def _relief(pres: float) -> float:
-    """Flow through the relief valve (both directions), m³/s."""
-    excess = abs(pres) - RELIEF_PRESSURE
-    if excess <= 0.0:
-        return 0.0
-    return math.copysign(RELIEF_GAIN * excess, pres)
-
-
-def _orifice_flow(x: float, pres: float, ps: float, rated_flow: float,
-                  linear_root: float) -> float:
-    """Valve flow q = K_u·x·sqrt((P_s − sgn(x)·p)/P_s), m³/s, linear below
-    ``ORIFICE_LINEAR_DP`` across the land (``linear_root`` = sqrt(ORIFICE_LINEAR_DP·P_s))."""
-    dp = ps - pres if x >= 0.0 else ps + pres
-    if dp >= ORIFICE_LINEAR_DP:
-        root = sqrt(dp / ps)
-    elif dp > 0.0:
-        root = dp / linear_root
-    else:
-        root = 0.0
-    return rated_flow * x * root
