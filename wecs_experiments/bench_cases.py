@@ -465,7 +465,13 @@ def _run_rk4(plant: Plant, commands: list[tuple[float, float]]) -> np.ndarray:
 
 def _run_solve_ivp(plant: Plant, commands: list[tuple[float, float]], rtol: float,
                    scale: np.ndarray) -> tuple[np.ndarray, int]:
-    """The same plant, inputs held per period, integrated by RK45 period by period."""
+    """The same plant, inputs held per period, integrated by RK45 period by period.
+
+    The right-hand side is the fastest one the plant has: :meth:`Plant.derivatives_array`,
+    the compiled equations of ``Plant.step`` (``plant_kernel.rhs``) on SciPy's array, one
+    compiled call per evaluation. The solver restarts every period: the held command
+    jumps there, as a zero-order hold does.
+    """
     from scipy.integrate import solve_ivp
 
     dt = CONTROL_PERIOD_S
@@ -473,9 +479,10 @@ def _run_solve_ivp(plant: Plant, commands: list[tuple[float, float]], rtol: floa
     atol = rtol * scale
     out = np.empty((len(commands), y.shape[0]))
     nfev = 0
+    derivatives = plant.derivatives_array
 
-    def rhs(_t: float, yy: np.ndarray) -> list[float]:
-        return plant.derivatives(yy.tolist())
+    def rhs(_t: float, yy: np.ndarray) -> np.ndarray:
+        return derivatives(yy)
 
     for k, (ul, ur) in enumerate(commands):
         plant.t = k * dt
@@ -508,11 +515,15 @@ def _error(run: np.ndarray, ref: np.ndarray, scale: np.ndarray) -> float:
 def solve_ivp_comparison(reps: int, duration_s: float) -> Figure:
     """Wall time of SciPy's RK45 over wall time of the plant's RK4, at equal accuracy.
 
-    Both integrate ``Plant.derivatives`` over ``duration_s`` with the same commands held
-    per 1 ms period (:func:`command_sequence`). Accuracy is the largest error against an
-    RK4 run at :data:`REFERENCE_SUBSTEP_S`, over the 1 ms grid and all states, each state
-    relative to its largest magnitude in the reference. RK45's tolerance is the loosest of
-    :data:`RTOL_CANDIDATES` (atol = rtol × that scale) whose error is at most ours.
+    Both run the same compiled equations (``vehicle_sim.plant_kernel``) over
+    ``duration_s`` with the same commands held per 1 ms period (:func:`command_sequence`):
+    our RK4 is ``Plant.step`` (one compiled call per period, two 0.5 ms sub-steps), RK45
+    calls :meth:`Plant.derivatives_array` (one compiled call per evaluation) from SciPy's
+    Python stepper, which is the cost measured against ours. Accuracy is the largest error
+    against an RK4 run at :data:`REFERENCE_SUBSTEP_S`, over the 1 ms grid and all states,
+    each state relative to its largest magnitude in the reference. RK45's tolerance is the
+    loosest of :data:`RTOL_CANDIDATES` (atol = rtol × that scale) whose error is at most
+    ours.
     """
     commands = command_sequence(duration_s)
 
@@ -554,6 +565,8 @@ def solve_ivp_comparison(reps: int, duration_s: float) -> Figure:
         "rk4_wall_s": median(ours_wall), "rk45_wall_s": median(ivp_wall),
         "rk4_cpu_s": median(ours_cpu), "rk45_cpu_s": median(ivp_cpu),
         "speedup_cpu": median(ivp_cpu) / median(ours_cpu), "reps": reps,
+        "rk4_integrator": "Plant.step: plant_kernel.rk4_period, one compiled call per period",
+        "rk45_rhs": "Plant.derivatives_array: plant_kernel.rhs_array, compiled, per evaluation",
     }
     if chosen is None:
         details["note"] = "no candidate tolerance reached the RK4 accuracy; the tightest is used"
