@@ -238,7 +238,7 @@ class Plant:
         half_w = self._half_w
         grade_l = half_w * self.roadway.slope(0, self._k * self.state[TL]) * self._load_per_force
         grade_r = half_w * self.roadway.slope(1, self._k * self.state[TR]) * self._load_per_force
-        self._ext = (float(grade_l + step_l), float(grade_r + step_r))
+        self._ext = (grade_l + step_l, grade_r + step_r)
         slip = slip_factor(self.disturbance, self.t)
         if slip != self._slip:
             self._set_slip(slip)
@@ -266,7 +266,7 @@ class Plant:
         """Forward speed v_x (m/s) and yaw rate ω_z (rad/s) of the chassis now."""
         s = self.state
         k = self._k
-        _, _, vx, _, wz = self._track_motion(k * s[WL], k * s[WR])
+        _, _, vx, _, wz = kernel.track_motion(self._c, k * s[WL], k * s[WR])
         return vx, wz
 
     def tilt(self) -> tuple[float, float]:

@@ -43,6 +43,7 @@ class Vehicle:
         self._tick = 0
         self._theta = (0.0, 0.0)
         self._truth: Truth | None = None
+        self._every = (0.0, 1, 1)  # (dt, attitude every n periods, pressures every n)
 
     @property
     def t(self) -> float:
@@ -73,12 +74,16 @@ class Vehicle:
         theta = (s[TL], s[TR])
         speeds = self.sensors.motor_speeds(t_prev, self._theta, t, theta)
         self._theta = theta
+        if self._every[0] != dt:
+            self._every = (dt, max(1, round(ATTITUDE_PERIOD_S / dt)),
+                           max(1, round(PRESSURE_PERIOD_S / dt)))
+        _, att_every, pres_every = self._every
         att = None
-        if self._tick % max(1, round(ATTITUDE_PERIOD_S / dt)) == 0:
+        if self._tick % att_every == 0:
             _, yaw_rate = plant.body_velocity()
             pitch, roll = plant.tilt()
             att = self.sensors.attitude(s[PHI], yaw_rate, pitch, roll)
         pres = None
-        if self._tick % max(1, round(PRESSURE_PERIOD_S / dt)) == 0:
+        if self._tick % pres_every == 0:
             pres = self.sensors.pressures(s[PL], s[PR])
         return SensorSample(t, speeds, att, pres)
