@@ -127,6 +127,7 @@ class Plant:
         self._ext = (0.0, 0.0)  # external torques (grade + step load) held per period
         self._precompute()
         self._set_slip(1.0)
+        kernel.load()  # the compiled equations, ready before the first step
 
     # ------------------------------------------------------------------ parameters
     def _precompute(self) -> None:

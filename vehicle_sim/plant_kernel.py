@@ -255,3 +255,27 @@ def rk4_period(c: np.ndarray, ul: float, ur: float, ext_l: float, ext_r: float,
             xr = x_stuck_r
             vxr = 0.0
     return xl, xr, vxl, vxr, pl, pr, wl, wr, tl, tr, x, y, phi
+
+
+_loaded = False
+
+
+def load() -> None:
+    """Make every compiled function ready for the argument types ``Plant`` passes.
+
+    Numba compiles (≈ 2 s, the first time on a machine) or loads from its cache
+    (``__pycache__``, ≈ 0.25 s in a new process) at a function's first call. ``Plant``
+    calls this on construction so that the cost falls there, not on the first step of a
+    real-time loop. Calls after the first return at once.
+    """
+    global _loaded
+    if _loaded:
+        return
+    c = np.ones(N_CONSTANTS)
+    zeros = (0.0,) * N_STATES
+    rk4_period(c, 0.0, 0.0, 0.0, 0.0, False, 0.0, False, 0.0, 0, 5e-4, *zeros)
+    rhs(c, 0.0, 0.0, 0.0, 0.0, False, False, *zeros[:9])
+    rhs_array(c, 0.0, 0.0, 0.0, 0.0, False, False, np.zeros(N_STATES))
+    track_motion(c, 0.0, 0.0)
+    orifice_flow(0.0, 0.0, c[SUPPLY], c[RATED_FLOW], c[LINEAR_ROOT])
+    _loaded = True
