@@ -125,6 +125,7 @@ class Plant:
         self.stuck: list[float | None] = [None, None]  # stuck spool positions (fault)
         self._cmd = (0.0, 0.0)
         self._ext = (0.0, 0.0)  # external torques (grade + step load) held per period
+        self._dt, self._sub, self._n, self._h = 0.0, 0.0, 1, 0.0  # set by step for its dt
         self._precompute()
         self._set_slip(1.0)
         kernel.load()  # the compiled equations, ready before the first step
@@ -235,12 +236,14 @@ class Plant:
         """
         fs = self.p.command_full_scale_v
         self._cmd = (_clip(float(u_left) / fs, 1.0), _clip(float(u_right) / fs, 1.0))
-        step_l, step_r = step_load_torque(self.disturbance, self.t)
-        half_w = self._half_w
-        grade_l = half_w * self.roadway.slope(0, self._k * self.state[TL]) * self._load_per_force
-        grade_r = half_w * self.roadway.slope(1, self._k * self.state[TR]) * self._load_per_force
+        t, dist = self.t, self.disturbance
+        step_l, step_r = step_load_torque(dist, t)
+        state, road, k = self.state, self.roadway, self._k
+        half_w, lpf = self._half_w, self._load_per_force
+        grade_l = half_w * road.slope(0, k * state[TL]) * lpf
+        grade_r = half_w * road.slope(1, k * state[TR]) * lpf
         self._ext = (grade_l + step_l, grade_r + step_r)
-        slip = slip_factor(self.disturbance, self.t)
+        slip = slip_factor(dist, t)
         if slip != self._slip:
             self._set_slip(slip)
 
@@ -251,7 +254,9 @@ class Plant:
         per period), with the spool end stops and stuck spools (``self.stuck``).
         """
         self.hold_inputs(u_left, u_right)
-        n = max(1, round(dt / self.substep_s))
+        if dt != self._dt or self.substep_s != self._sub:  # sub-steps of this period length
+            n = max(1, round(dt / self.substep_s))
+            self._dt, self._sub, self._n, self._h = dt, self.substep_s, n, dt / n
         ul, ur = self._cmd
         ext_l, ext_r = self._ext
         stuck_l, stuck_r = self.stuck
@@ -259,7 +264,7 @@ class Plant:
             self._c, ul, ur, ext_l, ext_r,
             stuck_l is not None, 0.0 if stuck_l is None else float(stuck_l),
             stuck_r is not None, 0.0 if stuck_r is None else float(stuck_r),
-            n, dt / n, *self.state))
+            self._n, self._h, *self.state))
         self.t += dt
 
     # ------------------------------------------------------------------ observation
