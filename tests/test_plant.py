@@ -19,7 +19,7 @@ from vehicle_sim.params import (
     hydraulic_natural_frequency,
     steering_mode_inertia,
 )
-from vehicle_sim.plant import PHI, PL, PR, TL, TR, WL, WR, XL, Plant, X, Y
+from vehicle_sim.plant import PHI, PL, PR, TL, TR, VXR, WL, WR, XL, XR, Plant, X, Y
 from vehicle_sim.roadway import SLOPE_RMS, WAVELENGTH_MAX_M, WAVELENGTH_MIN_M, Roadway
 from wecs_service.scenario import DisturbanceSpec
 
@@ -429,3 +429,31 @@ def test_roadway_lookup_just_behind_the_start_wraps_to_the_first_sample() -> Non
     for side in (0, 1):
         assert road.height(side, -1e-20) == road.height(side, 0.0)
         assert road.slope(side, -1e-20) == road.slope(side, 0.0)
+
+
+# --------------------------------------------------------------------------- compiled equations
+
+
+def test_compiled_step_is_rk4_of_derivatives_on_python_floats() -> None:
+    """Plant.step runs plant_kernel's compiled RK4 (one call per period). One sub-step of
+    classic RK4 written here over ``derivatives`` (the same compiled right-hand side),
+    s + h/6·(k1 + 2k2 + 2k3 + k4), gives its state bit for bit; ``derivatives_array``
+    agrees; the state stays a list of Python floats whatever number types come in (an int
+    command, a stuck spool given as an int)."""
+    plant = Plant(PlantParams(), DisturbanceSpec(roughness=1.0), seed=4)
+    _settle(plant, 6.0, 3.0, 0.2)
+    plant.stuck[1] = 0
+    s0 = list(plant.state)
+    h = 5e-4
+    plant.hold_inputs(7, 3.0)
+    k1 = plant.derivatives(s0)
+    k2 = plant.derivatives([a + 0.5 * h * b for a, b in zip(s0, k1, strict=True)])
+    k3 = plant.derivatives([a + 0.5 * h * b for a, b in zip(s0, k2, strict=True)])
+    k4 = plant.derivatives([a + h * b for a, b in zip(s0, k3, strict=True)])
+    by_hand = [a + h / 6.0 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+               for a, b1, b2, b3, b4 in zip(s0, k1, k2, k3, k4, strict=True)]
+    by_hand[XR], by_hand[VXR] = 0.0, 0.0  # the stuck spool: held, rate 0
+    assert plant.derivatives_array(np.asarray(s0)).tolist() == k1
+    plant.step(7, 3.0, h)
+    assert plant.state == by_hand
+    assert all(type(v) is float for v in plant.state)
