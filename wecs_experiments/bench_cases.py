@@ -59,6 +59,8 @@ from wecs_service.scenario import PlantScales, Scenario, load_scenario
 #: Scenario and controller of every closed-loop measurement.
 SCENARIO = "step"
 CONTROLLER = "smc-so"
+#: Simulated length of the untimed warm-up run before the lockstep repetitions, s.
+WARMUP_S = 0.05
 #: Shortest batch run, s (the step scenario's metrics need samples after its 0.5 s step).
 BATCH_MIN_S = 1.0
 
@@ -378,10 +380,18 @@ def _realtime_loop(duration_s: float, windows: int, phase_us: float,
 # -- lockstep real-time factor -------------------------------------------------------------
 
 def lockstep_rtf(via_can: bool, reps: int, duration_s: float | None) -> Figure:
-    """Simulated s per wall s of one lockstep run of :data:`CONTROLLER` on ``step``."""
+    """Simulated s per wall s of one lockstep run of :data:`CONTROLLER` on ``step``.
+
+    A short run first (not timed: ``warmup_s`` in the details) loads the compiled kernels
+    (numba's cache, ≈ 0.3–0.4 s once per process), which would otherwise weigh on the
+    first repetition only.
+    """
     scenario = load_scenario(SCENARIO)
     duration = scenario.duration_s if duration_s is None else duration_s
     run = run_via_can if via_can else run_direct
+    w0 = time.perf_counter()
+    run(scenario, CONTROLLER, duration_s=WARMUP_S)
+    warmup_s = time.perf_counter() - w0
     wall, cpu = [], []
     for _ in range(reps):
         gc.collect()
@@ -391,7 +401,7 @@ def lockstep_rtf(via_can: bool, reps: int, duration_s: float | None) -> Figure:
         cpu.append(duration / (time.process_time() - c0))
     return Figure(median(wall), {"reps_rtf": wall, "reps_rtf_cpu": cpu, "rtf_cpu": median(cpu),
                                  "simulated_s": duration, "scenario": SCENARIO,
-                                 "controller": CONTROLLER})
+                                 "controller": CONTROLLER, "warmup_s": warmup_s})
 
 
 # -- batch ------------------------------------------------------------------------------------
