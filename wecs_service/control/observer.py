@@ -37,6 +37,7 @@ from wecs_service.control.observer_kernel import (
     merge_units,
     update_column,
 )
+from wecs_service.control.observer_kernel import load as load_kernels
 
 
 @dataclass(frozen=True)
@@ -91,6 +92,7 @@ class RBFObserver:
         self._initial_centre = [float(x) for x in first]
         self._inv_2b2 = 1.0 / (2.0 * config.width * config.width)
         self._cfg = config_vector(config)
+        load_kernels()  # the compiled rules, ready before the first control period
         cap, dim = config.max_neurons, config.n_inputs
         self._c = np.full((cap, dim), SENTINEL)
         self._w = np.zeros(cap)

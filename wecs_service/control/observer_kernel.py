@@ -141,3 +141,28 @@ def merge_units(c: Array, w: Array, n: int, p: int, q: int) -> None:
         c[dst + 1, i] = SENTINEL
     w[dst] = wsum
     w[dst + 1] = 0.0
+
+
+_loaded = False
+
+
+def load() -> None:
+    """Make every compiled function ready for the argument types the observers pass.
+
+    Numba compiles (≈ 1–2 s, the first time on a machine) or loads from its cache
+    (``__pycache__``, a few tenths of a second in a new process) at a function's first
+    call. :class:`~wecs_service.control.observer.RBFObserver` and the service core call
+    this when they are built, so the cost falls at start-up, never in a control cycle
+    (e.g. the first one after a switch to SMC-SO). Calls after the first return at once.
+    """
+    global _loaded
+    if _loaded:
+        return
+    c, w = np.full((2, 1), SENTINEL), np.zeros(2)
+    h, d2, z = np.zeros(2), np.zeros(2), np.zeros(1)
+    cfg = np.zeros(C_MERGE_DISTANCE + 1)
+    cfg[C_CAP] = 2.0
+    estimate_column(c, w, 1, z, h, d2, 1.0)
+    update_column(c, w, 1, z, 0.0, h, d2, 1e-3, cfg)
+    merge_units(c, w, 2, 0, 1)
+    _loaded = True

@@ -85,6 +85,7 @@ import can
 
 from vehicle_sim.params import PlantParams
 from wecs_service.control.nominal import MachineParams, NominalModel
+from wecs_service.control.observer_kernel import load as load_observer_kernels
 from wecs_service.control.walking import CONTROLLERS, Measurement, WalkingController
 from wecs_service.daemon.config import ServiceConfig
 from wecs_service.daemon.monitors import (
@@ -182,6 +183,9 @@ class ServiceCore:
         and :class:`~wecs_service.scenario.ScenarioError` for a bad scenario.
         """
         self.config = config
+        # the compiled observer rules, loaded now whatever the controller: a later switch
+        # to SMC-SO must not compile (or load numba's cache) inside a control cycle
+        load_observer_kernels()
         self.codec = codec if codec is not None else default_codec()
         self.validator = FrameValidator(self.codec)
         self.scenario = scenario if scenario is not None else load_scenario(config.scenario)
