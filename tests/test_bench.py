@@ -123,16 +123,16 @@ def test_parser_defaults_match_the_documented_configuration() -> None:
 
 def test_realtime_options_reach_the_run(capsys: pytest.CaptureFixture[str]) -> None:
     code, out = _run(capsys, "--only", "loop_latency_us_p50,deadline_miss_ratio",
-                     "--cycle-trigger", "frame", "--step-offset-us", "400")
+                     "--cycle-trigger", "frame", "--step-offset-us", "400", "--cpu", "0")
     assert code == 0
     result = json.loads(out)
     realtime = result["details"]["realtime"]
     assert realtime["cycle_trigger"] == "frame"
-    assert realtime["step_offset_us"] == pytest.approx(400.0)
+    assert realtime["step_offset_us"] == pytest.approx(400.0) and realtime["cpu"] == 0
     assert realtime["cycles"] > 0 and realtime["motor_speeds_accepted"] > 0
     assert result["lockstep_rtf_direct"] is None  # not asked for
     for argv in (["--cycle-trigger", "sometimes"], ["--step-offset-us", "1000"],
-                 ["--step-offset-us", "-1"], ["--rt-priority", "100"]):
+                 ["--step-offset-us", "-1"], ["--rt-priority", "100"], ["--cpu", "-1"]):
         with pytest.raises(SystemExit) as exc:
             bench.main([*TINY, *argv])
         assert exc.value.code == 2

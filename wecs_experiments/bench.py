@@ -68,6 +68,7 @@ class BenchConfig:
     step_offset_us: float = 0.0
     rt_priority: int | None = None
     cycle_trigger: str = "clock"
+    cpu: int | None = None
 
 
 QUICK = BenchConfig(reps=3, cycles=1000, latency_s=5.0, lockstep_s=2.0, ivp_s=0.2,
@@ -128,6 +129,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rt-priority", type=_in_range(int, 1, 99), metavar="1..99",
                    help="SCHED_FIFO priority of the service's and the node's threads "
                         "(default: normal scheduling)")
+    p.add_argument("--cpu", type=_in_range(int, 0, (os.cpu_count() or 1) - 1),
+                   help="pin the real-time run's threads to this CPU (default: not pinned)")
     p.add_argument("--cycle-trigger", choices=CYCLE_TRIGGERS,
                    help="the service's cycle trigger (default clock; see wecs-service)")
     p.add_argument("--switch-interval-s", type=_positive(float),
@@ -145,7 +148,7 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
     over = {name: getattr(args, name) for name in
             ("reps", "cycles", "latency_s", "lockstep_s", "ivp_s", "batch_robots", "batch_s",
              "phase_us", "switch_interval_s", "spin_us", "step_offset_us", "rt_priority",
-             "cycle_trigger") if getattr(args, name) is not None}
+             "cycle_trigger", "cpu") if getattr(args, name) is not None}
     return BenchConfig(**{**asdict(base), **over})
 
 
@@ -179,7 +182,7 @@ def run(config: BenchConfig, only: Sequence[str] = KEYS,
         rt = cases.realtime_loop(config.latency_s, config.reps, config.phase_us,
                                  config.switch_interval_s, config.spin_us,
                                  config.step_offset_us, config.rt_priority,
-                                 config.cycle_trigger)
+                                 config.cycle_trigger, config.cpu)
         values["loop_latency_us_p50"] = cases.median(rt.p50_us)
         values["loop_latency_us_p99"] = cases.median(rt.p99_us)
         values["deadline_miss_ratio"] = cases.median(rt.miss_ratio)

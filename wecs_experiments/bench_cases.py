@@ -259,7 +259,7 @@ def realtime_loop(duration_s: float, windows: int, phase_us: float = 100.0,
                   switch_interval_s: float | None = None,
                   spin_us: float = 0.0, step_offset_us: float = 0.0,
                   rt_priority: int | None = None,
-                  cycle_trigger: str = "clock") -> RealtimeResult:
+                  cycle_trigger: str = "clock", cpu: int | None = None) -> RealtimeResult:
     """Service and vehicle node in real time on a ``virtual`` bus for ``duration_s``.
 
     Loop latency of a control cycle: from the node's ``send`` of the MotorSpeeds frame the
@@ -271,7 +271,9 @@ def realtime_loop(duration_s: float, windows: int, phase_us: float = 100.0,
     MotorSpeeds arrival starts the cycle and ``phase_us`` does not matter.
     ``step_offset_us`` moves the node's plant step into the period (NodeRuntime), so that
     the two threads — one interpreter, one GIL — take turns instead of the service
-    waiting for the step; ``rt_priority`` runs both under ``SCHED_FIFO``. Deadline
+    waiting for the step; ``rt_priority`` runs both under ``SCHED_FIFO``; ``cpu`` pins
+    both to that CPU (they never run Python at the same time anyway, and a wake-up on
+    the same CPU needs no inter-processor interrupt, which costs ≈ 100 µs on these VMs). Deadline
     misses: cycles that started more than 0.5 ms after their slot (``ServiceRuntime``'s
     ``cycle_stats.late``; with the frame trigger the slot is the frame's arrival).
 
@@ -279,13 +281,19 @@ def realtime_loop(duration_s: float, windows: int, phase_us: float = 100.0,
     (start-up, READY → RUNNING) are left out of the latency.
     """
     old_switch = sys.getswitchinterval()
+    old_cpus = os.sched_getaffinity(0)
     if switch_interval_s is not None:
         sys.setswitchinterval(switch_interval_s)
+    if cpu is not None:
+        os.sched_setaffinity(0, {cpu})  # this thread; the two threads it starts inherit it
     try:
-        return _realtime_loop(duration_s, windows, phase_us, spin_us * 1e-6,
-                              step_offset_us * 1e-6, rt_priority, cycle_trigger)
+        result = _realtime_loop(duration_s, windows, phase_us, spin_us * 1e-6,
+                                step_offset_us * 1e-6, rt_priority, cycle_trigger)
     finally:
         sys.setswitchinterval(old_switch)
+        os.sched_setaffinity(0, old_cpus)
+    result.details["cpu"] = cpu
+    return result
 
 
 def _realtime_loop(duration_s: float, windows: int, phase_us: float,
