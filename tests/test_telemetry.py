@@ -201,6 +201,7 @@ def test_zenoh_config_rules(tmp_path: Path) -> None:
     for conf in (default, make_config([], ["tcp/127.0.0.1:7447"])):
         assert _conf(conf, "scouting/multicast/enabled") is False
         assert _conf(conf, "scouting/gossip/enabled") is False
+        assert _conf(conf, "transport/shared_memory/enabled") is False
     hub = make_config(["tcp/127.0.0.1:7448"], ["tcp/127.0.0.1:7447"])
     assert _conf(hub, "mode") == "router"
     assert _conf(hub, "connect/endpoints") == ["tcp/127.0.0.1:7448"]
@@ -215,6 +216,7 @@ def test_zenoh_config_rules(tmp_path: Path) -> None:
     assert _conf(from_file, "listen/endpoints") == ["tcp/127.0.0.1:7449"]
     assert _conf(from_file, "scouting/multicast/enabled") is False  # forced off
     assert _conf(from_file, "scouting/gossip/enabled") is False
+    assert _conf(from_file, "transport/shared_memory/enabled") is False
     file.write_text('{mode: "peer"}')  # zenoh's peer default would listen on [::]:0
     with pytest.raises(ZenohConfigError, match="explicit listen"):
         make_config([], [], str(file))

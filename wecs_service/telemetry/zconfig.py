@@ -24,6 +24,10 @@ Network rules, enforced whatever the source (a ``--zenoh-config`` JSON5 file inc
 - nothing listens unless ``--zenoh-listen`` (or a config file) says so; a listen endpoint
   that is not on loopback (``127.0.0.0/8``, ``::1``, ``localhost``; or a unix socket) is
   logged as a WARNING naming the address, since other machines can reach it;
+- ``transport/shared_memory/enabled = false``: zenoh's default maps a 16 MiB
+  shared-memory pool per process (``/dev/shm/*.zenoh``) the first time a sample exceeds
+  3 KiB — a telemetry batch does — which showed as a 16–17 MB step of resident memory at a
+  random moment of a soak run; every sample goes through the loopback link instead;
 - a ``mode`` set in the file is kept (``client``/``router``; ``peer`` only with a listen
   endpoint), otherwise the role follows the rule above.
 
@@ -153,7 +157,8 @@ def make_config(connect: Sequence[str] = (), listen: Sequence[str] = (),
     for name, value in (("mode", mode), ("listen/endpoints", listen_eps),
                         ("connect/endpoints", connect_eps),
                         ("scouting/multicast/enabled", False),
-                        ("scouting/gossip/enabled", False)):
+                        ("scouting/gossip/enabled", False),
+                        ("transport/shared_memory/enabled", False)):
         conf.insert_json5(name, json.dumps(value))
     return conf
 
