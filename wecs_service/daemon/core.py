@@ -216,6 +216,8 @@ class ServiceCore:
         self._faults = Fault.NONE
         self._bus_error = False
         self._latest: dict[str, tuple[float, dict[str, int | float]]] = {}
+        self._over: dict[str, Fault] = {}
+        """The limit bits each message's latest valid frame violates."""
         self._estop: dict[int, float] = {}
         self._ready_since = -math.inf
         self._run_start = 0.0
@@ -322,6 +324,11 @@ class ServiceCore:
         signals = result.signals
         if name in SENSOR_MESSAGES:
             self._latest[name] = (t, signals)
+            c = self.config  # checked once per frame here, not in every cycle
+            self._over[name] = limit_faults(name, signals,
+                                            speed_limit_radps=c.speed_limit_radps,
+                                            pressure_limit_mpa=c.pressure_limit_mpa,
+                                            tilt_limit_rad=c.tilt_limit_rad)
         elif name == "EStop":
             self._on_estop(int(signals["Source"]), int(signals["Active"]) == 1, t)
         elif name == "ServiceControl":
@@ -451,12 +458,9 @@ class ServiceCore:
         return ""
 
     def _limits(self) -> Fault:
-        """Limit bits that the latest valid sensor frames violate."""
-        c, over = self.config, Fault.NONE
-        for name, (_, signals) in self._latest.items():
-            bit = limit_faults(name, signals, speed_limit_radps=c.speed_limit_radps,
-                               pressure_limit_mpa=c.pressure_limit_mpa,
-                               tilt_limit_rad=c.tilt_limit_rad)
+        """Limit bits that the latest valid sensor frames violate (found on arrival)."""
+        over = Fault.NONE
+        for bit in self._over.values():
             if bit:  # Flag arithmetic is slow (µs): none at all in a healthy cycle
                 over |= bit
         return over
