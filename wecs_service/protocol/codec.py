@@ -21,14 +21,20 @@ enums and bit fields (compare them with the enums of :mod:`wecs_service.protocol
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
-from typing import TYPE_CHECKING, Final, cast
+from typing import TYPE_CHECKING, Final, NamedTuple, cast
 
 import cantools
-from cantools.database.can import Database, Message
+from cantools.database.can import Database, Message, Signal
+from cantools.database.conversion import (
+    BaseConversion,
+    IdentityConversion,
+    LinearConversion,
+    LinearIntegerConversion,
+)
 
 from wecs_service.protocol.e2e import (
     COUNTER_MODULUS,
@@ -75,6 +81,73 @@ class _Check:
     choices: frozenset[int] | None
 
 
+_TO_RAW_IDENTITY: Final = 0
+"""Encode ``round(value)``: cantools ``IdentityConversion`` of an integer signal."""
+_TO_RAW_LINEAR: Final = 1
+"""Encode ``round((value - offset) / scale)``: cantools ``LinearConversion``."""
+_TO_RAW_CALL: Final = 2
+"""Encode through the conversion's own ``numeric_scaled_to_raw`` (``LinearIntegerConversion``)."""
+
+
+class _DecodeField(NamedTuple):
+    """How :meth:`Codec.decode` reads one application signal from the frame integer.
+
+    The frame integer is ``int.from_bytes(data, "little")``, in which a little-endian (Intel)
+    DBC signal of start bit ``start`` and ``length`` bits is bits ``start .. start+length-1``.
+    """
+
+    name: str
+    shift: int
+    """Start bit of the signal (its least significant bit)."""
+    mask: int
+    """``2**length - 1``."""
+    sign: int
+    """``2**(length - 1)`` for a signed signal, 0 for an unsigned one:
+    ``(raw ^ sign) - sign`` is the two's complement value (and ``raw`` itself if unsigned)."""
+    scale: int | float
+    offset: int | float
+    """Physical value = ``raw * scale + offset``, with cantools' own ``scale``/``offset``
+    objects, so the result is an ``int`` or a ``float`` exactly when cantools' is."""
+    low: float
+    high: float
+    choices: frozenset[int] | None
+    """The range check of :class:`_Check` (DBC [min, max] with slack, value table)."""
+
+
+class _EncodeField(NamedTuple):
+    """How :meth:`Codec.encode` writes one application signal into the frame integer."""
+
+    name: str
+    shift: int
+    mask: int
+    raw_min: int
+    raw_max: int
+    """The raw values the signal's bits can hold (cantools/bitstruct refuse others)."""
+    to_raw: int
+    """One of ``_TO_RAW_*``: how cantools turns the physical value into the raw one."""
+    scale: int | float
+    offset: int | float
+    convert: Callable[[float], int | float]
+    """The conversion's ``numeric_scaled_to_raw`` (used for ``_TO_RAW_CALL``)."""
+    low: float
+    high: float
+    """cantools' strict range check (DBC [min, max] with slack)."""
+
+
+@dataclass(frozen=True, slots=True)
+class _Plan:
+    """Decode/encode plan of one message, built from its cantools signals at load time.
+
+    Used instead of cantools' generic ``Message.decode``/``encode`` (bitstruct, dicts,
+    conversion objects) on the hot path; cantools stays the reference, and every case the
+    plan does not cover (see :func:`_make_plan`) still goes through cantools.
+    """
+
+    decode_fields: tuple[_DecodeField, ...]
+    encode_fields: tuple[_EncodeField, ...]
+    """Both in DBC signal order, without ``Crc``/``Counter``."""
+
+
 @dataclass(frozen=True, slots=True)
 class _Spec:
     """What the codec precomputes per message."""
@@ -91,6 +164,8 @@ class _Spec:
     """``checks`` as plain tuples (name, low, high, choices), for the decode loop."""
     app_signals: tuple[str, ...]
     app_signal_set: frozenset[str]
+    plan: _Plan | None
+    """The fast decode/encode plan, or None: this message goes through cantools."""
 
 
 def _attribute(message: Message, name: str) -> int | None:
@@ -102,8 +177,11 @@ def _attribute(message: Message, name: str) -> int | None:
     return None if attribute is None else int(attribute.value)
 
 
-def _make_spec(message: Message) -> _Spec:
-    """Validate ``message`` against the protocol rules and precompute its decode data."""
+def _make_spec(message: Message, fast: bool = True) -> _Spec:
+    """Validate ``message`` against the protocol rules and precompute its decode data.
+
+    ``fast=False`` builds no plan: the message goes through cantools (the reference).
+    """
     if message.is_extended_frame or message.frame_id > _MAX_STANDARD_ID:
         raise ProtocolConfigError(f"{message.name}: only 11-bit identifiers are allowed")
     if message.is_fd or message.length > 8:
@@ -163,19 +241,104 @@ def _make_spec(message: Message) -> _Spec:
         limits=tuple((c.name, c.low, c.high, c.choices) for c in checks),
         app_signals=tuple(app),
         app_signal_set=frozenset(app),
+        plan=_make_plan(message, checks) if fast else None,
     )
+
+
+def _numeric_conversion(signal: Signal) -> BaseConversion:
+    """The conversion cantools applies to the signal's numbers (its value table aside).
+
+    A ``NamedSignalConversion`` (signal with a value table) converts numbers through an
+    inner conversion that ``BaseConversion.factory`` builds from the same parameters
+    without choices; this rebuilds that one.
+    """
+    conversion = signal.conversion
+    if conversion.choices is None:
+        return conversion
+    return BaseConversion.factory(
+        scale=conversion.scale, offset=conversion.offset, choices=None,
+        is_float=conversion.is_float,
+    )
+
+
+def _fast_signal(signal: Signal) -> bool:
+    """True if the plan can read and write ``signal`` exactly as cantools does."""
+    return (
+        signal.byte_order == "little_endian"
+        and not signal.conversion.is_float
+        and signal.multiplexer_ids is None
+        and type(_numeric_conversion(signal))
+        in (IdentityConversion, LinearConversion, LinearIntegerConversion)
+    )
+
+
+def _make_plan(message: Message, checks: list[_Check]) -> _Plan | None:
+    """Build the fast decode/encode plan of ``message``, or None if it needs cantools.
+
+    The plan covers little-endian (Intel) integer signals of a plain (not multiplexed, not
+    container) message with identity, linear or integer-linear scaling and optional value
+    tables: everything in ``wecs.dbc``. A DBC message with a big-endian (Motorola) or
+    float (``SIG_VALTYPE_``) signal, or a multiplexed one, is still loaded: it is decoded
+    and encoded by cantools (slower, same results). ``Crc``/``Counter`` must be identity
+    conversions for the plan, as their layout already is (see :func:`_make_spec`).
+    """
+    if message.is_container or message.is_multiplexed():
+        return None
+    if not all(_fast_signal(signal) for signal in message.signals):
+        return None
+    for signal in message.signals:
+        if signal.name in (CRC_SIGNAL, COUNTER_SIGNAL) and type(
+            signal.conversion
+        ) is not IdentityConversion:
+            return None
+    check_of = {check.name: check for check in checks}
+    decode_fields: list[_DecodeField] = []
+    encode_fields: list[_EncodeField] = []
+    for signal in message.signals:
+        check = check_of.get(signal.name)
+        if check is None:  # Crc, Counter
+            continue
+        conversion = _numeric_conversion(signal)
+        mask = (1 << signal.length) - 1
+        sign = 1 << (signal.length - 1) if signal.is_signed else 0
+        decode_fields.append(
+            _DecodeField(
+                signal.name, signal.start, mask, sign, conversion.scale, conversion.offset,
+                check.low, check.high, check.choices,
+            )
+        )
+        if type(conversion) is IdentityConversion:
+            to_raw = _TO_RAW_IDENTITY
+        elif type(conversion) is LinearConversion:
+            to_raw = _TO_RAW_LINEAR
+        else:
+            to_raw = _TO_RAW_CALL
+        encode_fields.append(
+            _EncodeField(
+                signal.name, signal.start, mask, -sign, mask - sign if sign else mask, to_raw,
+                conversion.scale, conversion.offset, conversion.numeric_scaled_to_raw,
+                check.low, check.high,
+            )
+        )
+    return _Plan(tuple(decode_fields), tuple(encode_fields))
 
 
 class Codec:
     """Strict encoder / never-raising decoder of the frames in one DBC."""
 
-    def __init__(self, dbc_path: Path | str = DBC_PATH) -> None:
-        """Load ``dbc_path`` once (cantools, ``strict=True``) and check the protocol rules."""
+    def __init__(self, dbc_path: Path | str = DBC_PATH, *, fast: bool = True) -> None:
+        """Load ``dbc_path`` once (cantools, ``strict=True``) and check the protocol rules.
+
+        With ``fast`` (the default) each message whose layout allows it gets a decode/encode
+        plan (see :meth:`uses_fast_path`); ``fast=False`` sends every frame through cantools'
+        generic ``Message.decode``/``encode``: same results, slower (the reference of the
+        tests and benchmarks).
+        """
         db = cantools.database.load_file(str(dbc_path), strict=True)
         if not isinstance(db, Database):
             raise ProtocolConfigError(f"{dbc_path}: not a CAN database")
         self.db: Database = db
-        specs = [_make_spec(m) for m in self.db.messages]
+        specs = [_make_spec(m, fast) for m in self.db.messages]
         data_ids = [s.data_id for s in specs if s.data_id is not None]
         if len(set(data_ids)) != len(data_ids):
             raise ProtocolConfigError("E2E data IDs must be unique per message")
@@ -222,6 +385,15 @@ class Codec:
         """The signals a caller passes to :meth:`encode` (all but ``Crc``/``Counter``)."""
         return self._spec(name).app_signals
 
+    def uses_fast_path(self, name: str) -> bool:
+        """True if message ``name`` is decoded and encoded by its precomputed plan.
+
+        False: it goes through cantools, because the codec was built with ``fast=False`` or
+        the message has a layout the plan does not cover (big-endian or float signals,
+        multiplexing); the results are the same either way.
+        """
+        return self._spec(name).plan is not None
+
     def cycle_time_ms(self, name: str) -> int:
         """``GenMsgCycleTime`` of message ``name`` in ms; 0 for an event-driven message."""
         return self._spec(name).message.cycle_time or 0
@@ -242,6 +414,12 @@ class Codec:
         Raises :class:`FrameEncodeError` on any problem.
         """
         spec = self._spec(name)
+        plan = spec.plan
+        if plan is not None and type(signals) is dict:
+            payload = _encode_plan(spec, plan, signals, counter)
+            if payload is not None:
+                return payload
+        # Not the plain case (or no plan): cantools encodes, or says what is wrong.
         data: dict[str, SignalValue] = dict(signals)
         if data.keys() != spec.app_signal_set:
             missing = sorted(spec.app_signal_set - data.keys())
@@ -363,6 +541,22 @@ class Codec:
                     spec.name,
                     f"CRC 0x{data[0]:02X}, expected 0x{crc:02X}",
                 )
+        plan = spec.plan
+        if plan is not None:
+            # cantools' decode of little-endian integer signals, without bitstruct: one int,
+            # then per signal a shift, a mask, two's complement and ``raw * scale + offset``.
+            bits = int.from_bytes(data, "little")
+            if spec.protected:
+                counter = (bits >> 8) & 0xF
+            decoded: dict[str, int | float] = {}
+            for signal_name, shift, mask, sign, scale, offset, low, high, choices in (
+                plan.decode_fields
+            ):
+                value = ((((bits >> shift) & mask) ^ sign) - sign) * scale + offset
+                if not low <= value <= high or (choices is not None and value not in choices):
+                    return self._range_rejection(spec, arbitration_id, signal_name, value, counter)
+                decoded[signal_name] = value
+            return DecodedFrame(spec.name, arbitration_id, decoded, counter)
         # Non-container message, scaled, no choices: a dict of int | float.
         signals = cast("dict[str, int | float]", spec.message.decode(data, decode_choices=False))
         if spec.protected:
@@ -389,6 +583,53 @@ class Codec:
         return Rejection(
             reason, arbitration_id, spec.name, f"{signal_name} = {value!r} {why}", counter
         )
+
+
+def _encode_plan(
+    spec: _Spec, plan: _Plan, signals: dict[str, SignalValue], counter: int | None
+) -> bytes | None:
+    """Encode ``signals`` through ``plan`` as cantools would, or return None.
+
+    None means "not the plain case": a signal missing or extra, a value that is not a
+    plain ``float``/``int`` within its range (value-table names, bools, numpy scalars,
+    NaN, …), a raw value its bits cannot hold, a bad counter. :meth:`Codec.encode` then
+    takes the cantools path, which encodes it or raises the :class:`FrameEncodeError`.
+    Raw values are rounded like cantools (``round``: half to even).
+    """
+    fields = plan.encode_fields
+    if len(signals) != len(fields):
+        return None
+    bits = 0
+    try:
+        for name, shift, mask, raw_min, raw_max, to_raw, scale, offset, convert, low, high in (
+            fields
+        ):
+            value = signals.get(name)
+            if type(value) is not float and type(value) is not int:
+                return None
+            if not low <= value <= high:
+                return None
+            if to_raw == _TO_RAW_LINEAR:
+                raw = round((value - offset) / scale)
+            elif to_raw == _TO_RAW_IDENTITY:
+                raw = round(value)
+            else:
+                raw = cast("int", convert(value))
+            if not raw_min <= raw <= raw_max:
+                return None
+            bits |= (raw & mask) << shift
+    except (OverflowError, ValueError):  # round() of an infinity or NaN of an unbounded signal
+        return None
+    if not spec.protected:
+        return bits.to_bytes(spec.length, "little")
+    if type(counter) is not int or not 0 <= counter < COUNTER_MODULUS:
+        return None
+    tail = (bits | counter << 8).to_bytes(spec.length, "little")[1:]
+    crc = spec.crc_seed
+    table = CRC8_TABLE
+    for byte in tail:  # crc8_update(), inlined
+        crc = table[crc ^ byte]
+    return bytes((crc ^ CRC8_XOR_OUT,)) + tail
 
 
 @cache
