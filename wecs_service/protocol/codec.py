@@ -63,6 +63,11 @@ COUNTER_SIGNAL: Final = "Counter"
 DATA_ID_ATTRIBUTE: Final = "E2EDataID"
 """Message attribute of the DBC holding each protected message's 16-bit E2E data ID."""
 
+_new_tuple: Final = tuple.__new__
+"""``_new_tuple(DecodedFrame, (name, arbitration_id, signals, counter))`` is
+``DecodedFrame(name, arbitration_id, signals, counter)`` without the named tuple's Python-level
+``__new__`` (0.1 µs less per frame on CPython 3.11)."""
+
 _MAX_STANDARD_ID: Final = 0x7FF
 _RANGE_TOLERANCE: Final = 1e-6
 """Range slack in units of the signal's scale, as cantools' strict encoder allows."""
@@ -413,7 +418,9 @@ class Codec:
         ``counter`` (0..15) is required for protected messages and ignored otherwise.
         Raises :class:`FrameEncodeError` on any problem.
         """
-        spec = self._spec(name)
+        spec = self._by_name.get(name)
+        if spec is None:
+            spec = self._spec(name)  # raises the FrameEncodeError
         plan = spec.plan
         if plan is not None and type(signals) is dict:
             payload = _encode_plan(spec, plan, signals, counter)
@@ -518,8 +525,9 @@ class Codec:
             return Rejection(
                 RejectReason.UNKNOWN_ID, arbitration_id, None, f"unknown ID {arbitration_id!r}"
             )
-        if type(data) is not bytes:
-            data = bytes(data)
+        plan = spec.plan
+        if type(data) is not bytes and (plan is None or type(data) is not bytearray):
+            data = bytes(data)  # the plan reads a bytearray (can.Message.data) as it is
         if len(data) != spec.length:
             return Rejection(
                 RejectReason.BAD_DLC,
@@ -541,7 +549,6 @@ class Codec:
                     spec.name,
                     f"CRC 0x{data[0]:02X}, expected 0x{crc:02X}",
                 )
-        plan = spec.plan
         if plan is not None:
             # cantools' decode of little-endian integer signals, without bitstruct: one int,
             # then per signal a shift, a mask, two's complement and ``raw * scale + offset``.
@@ -556,9 +563,12 @@ class Codec:
                 if not low <= value <= high or (choices is not None and value not in choices):
                     return self._range_rejection(spec, arbitration_id, signal_name, value, counter)
                 decoded[signal_name] = value
-            return DecodedFrame(spec.name, arbitration_id, decoded, counter)
-        # Non-container message, scaled, no choices: a dict of int | float.
-        signals = cast("dict[str, int | float]", spec.message.decode(data, decode_choices=False))
+            return _new_tuple(DecodedFrame, (spec.name, arbitration_id, decoded, counter))
+        # Non-container message, scaled, no choices: a dict of int | float (``data`` is bytes).
+        signals = cast(
+            "dict[str, int | float]",
+            spec.message.decode(cast("bytes", data), decode_choices=False),
+        )
         if spec.protected:
             counter = int(signals.pop(COUNTER_SIGNAL))
             del signals[CRC_SIGNAL]

@@ -95,7 +95,15 @@ class CounterStatus(enum.Enum):
     @property
     def accepted(self) -> bool:
         """True if a frame with this status may be used."""
-        return self is CounterStatus.INITIAL or self is CounterStatus.OK
+        return self is _INITIAL or self is _OK
+
+
+# Module-level aliases: an ``Enum`` class attribute costs ~0.1 µs per access on CPython
+# 3.11, and :meth:`CounterMonitor.check` runs for every received frame.
+_INITIAL: Final = CounterStatus.INITIAL
+_OK: Final = CounterStatus.OK
+_REPEATED: Final = CounterStatus.REPEATED
+_JUMP: Final = CounterStatus.JUMP
 
 
 class CounterMonitor:
@@ -141,15 +149,15 @@ class CounterMonitor:
         last = self._last
         if last is None:
             self._last = counter
-            return CounterStatus.INITIAL
+            return _INITIAL
         delta = (counter - last) % COUNTER_MODULUS
         if delta == 0:
-            return CounterStatus.REPEATED
+            return _REPEATED
         self._last = counter
         if delta <= self.max_delta:
             self.lost += delta - 1
-            return CounterStatus.OK
-        return CounterStatus.JUMP
+            return _OK
+        return _JUMP
 
 
 class TxCounter:

@@ -26,6 +26,12 @@ if TYPE_CHECKING:
 DEFAULT_COUNTER_KEYS: Final[Mapping[str, str]] = {"EStop": "Source"}
 """Messages with several senders → the signal telling the senders apart."""
 
+# Module-level aliases (an ``Enum`` class attribute costs ~0.1 µs per access on CPython 3.11;
+# :meth:`FrameValidator._account` runs for every received frame).
+_INITIAL: Final = CounterStatus.INITIAL
+_OK: Final = CounterStatus.OK
+_REPEATED: Final = CounterStatus.REPEATED
+
 
 @dataclass(slots=True)
 class MessageStats:
@@ -127,25 +133,28 @@ class FrameValidator:
                 self.monitor(name).check(result.counter)
             stats.reject(result.reason)
             return result
-        if result.counter is not None:
-            key_signal = self._keys.get(result.name)
+        name, counter = result.name, result.counter  # a DecodedFrame: name is a str
+        if counter is not None:
+            key_signal = self._keys.get(name)
             key = None if key_signal is None else result.signals.get(key_signal)
-            monitor = self.monitor(result.name, key)
+            monitor = self._monitors.get((name, key))
+            if monitor is None:
+                monitor = self.monitor(name, key)
             lost_before = monitor.lost
-            status = monitor.check(result.counter)
-            if not status.accepted:
+            status = monitor.check(counter)
+            if status is not _OK and status is not _INITIAL:  # not status.accepted
                 reason = (
                     RejectReason.REPEATED_COUNTER
-                    if status is CounterStatus.REPEATED
+                    if status is _REPEATED
                     else RejectReason.COUNTER_JUMP
                 )
                 stats.reject(reason)
                 return Rejection(
                     reason,
                     result.arbitration_id,
-                    result.name,
-                    f"counter {result.counter}: {status.value}",
-                    result.counter,
+                    name,
+                    f"counter {counter}: {status.value}",
+                    counter,
                 )
             stats.lost += monitor.lost - lost_before
         stats.accepted += 1
