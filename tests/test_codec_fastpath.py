@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import can
 import numpy as np
@@ -204,7 +204,7 @@ def test_accepted_values_are_cantools_values_with_their_types(
     result = fast.decode(fast.frame_id(name), data)
     assume(isinstance(result, DecodedFrame))
     assert isinstance(result, DecodedFrame)
-    expected = message.decode(data, decode_choices=False)
+    expected = dict(cast("dict[str, Any]", message.decode(data, decode_choices=False)))
     counter = expected.pop("Counter", None)
     expected.pop("Crc", None)
     assert [(k, type(v), v) for k, v in result.signals.items()] == [
@@ -233,7 +233,8 @@ def test_decode_message_matches_cantools(
 @pytest.mark.parametrize("bad", [None, "text", 3.5, 6, [1, 2, 300], [1] * 6, object()])
 def test_decode_of_bad_input_types_matches_cantools(bad: Any) -> None:
     fast, reference = WECS
-    for arbitration_id in (0x110, 0x210, [1], 272.0):
+    ids: list[Any] = [0x110, 0x210, [1], 272.0]
+    for arbitration_id in ids:
         assert _typed(fast.decode(arbitration_id, bad)) == _typed(
             reference.decode(arbitration_id, bad)
         )
@@ -257,15 +258,17 @@ def _in_range_values(signal: Signal) -> st.SearchStrategy[Any]:
         scale, offset = signal.conversion.scale, signal.conversion.offset
         bits_low = max(bits_low, math.floor((signal.minimum - offset) / scale))
         bits_high = min(bits_high, math.ceil((signal.maximum - offset) / scale))
-    raw_values = st.integers(bits_low, bits_high).filter(
-        lambda raw: signal.minimum is None
-        or signal.minimum <= _physical(signal, raw) <= signal.maximum
-    )
+    def in_range(raw: int) -> bool:
+        return signal.minimum is None or signal.maximum is None or (
+            signal.minimum <= _physical(signal, raw) <= signal.maximum
+        )
+
+    raw_values: st.SearchStrategy[int] = st.integers(bits_low, bits_high).filter(in_range)
     steps = st.sampled_from([0.0, 0.5, -0.5, 0.49999, -0.50001, 1e-7])
     on_grid = st.tuples(raw_values, steps).map(
         lambda pair: (pair[0] + pair[1]) * signal.conversion.scale + signal.conversion.offset
     )
-    values = on_grid | raw_values.map(lambda raw: _physical(signal, raw))
+    values: st.SearchStrategy[Any] = on_grid | raw_values.map(lambda raw: _physical(signal, raw))
     if signal.minimum is not None and signal.maximum is not None:
         values |= st.floats(signal.minimum, signal.maximum)
     if signal.choices:

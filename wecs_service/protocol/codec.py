@@ -16,6 +16,20 @@ Decoded values are physical (scaled) numbers: ``float`` for scaled signals, ``in
 enums and bit fields (compare them with the enums of :mod:`wecs_service.protocol.enums`).
 ``Crc`` and ``Counter`` are not part of the decoded ``signals``; the counter is returned in
 :attr:`DecodedFrame.counter`.
+
+Fast path. cantools' generic ``Message.decode``/``encode`` (bitstruct, per-call dicts,
+conversion objects) cost ≈ 3 µs per frame, and the service decodes three frames and encodes
+one every 1 ms cycle. So :class:`Codec` builds at load time, from the same cantools signal
+objects (start bit, length, byte order, signedness, scale, offset, value table), a plan per
+message: decoding is one ``int.from_bytes(data, "little")`` then a shift, a mask and
+``raw * scale + offset`` per signal, encoding the reverse with cantools' rounding (``round``,
+half to even). Results are identical to cantools' — values, their ``int``/``float`` types,
+rejections, bytes and error messages (``tests/test_codec_fastpath.py`` checks it with
+hypothesis). The DBC stays the only place that knows bit positions. Messages the plan does
+not cover — big-endian (Motorola) or float signals, multiplexing — are *not* refused: they
+fall back to cantools (:meth:`Codec.uses_fast_path` tells which). On encode, anything but
+the plain case (a value that is not a plain in-range ``float``/``int``, a wrong signal set, a
+bad counter) also takes the cantools path, which encodes it or raises the error.
 """
 
 from __future__ import annotations
