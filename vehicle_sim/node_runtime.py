@@ -8,9 +8,11 @@ receive thread can fall behind the ticks on a busy machine.
 
 Each tick k at node time ``t = k·dt``, in the same order as the lockstep runner:
 
-1. send the sensor frames the previous step produced (they are the samples of ``t``; at
-   tick 0 the node's :meth:`~vehicle_sim.node.VehicleNode.power_on` frames);
-2. read the waiting frames into ``node.on_message(msg, t)``;
+1. read the waiting frames into ``node.on_message(msg, t)``;
+2. send the sensor frames the previous step produced (they are the samples of ``t``; at
+   tick 0 the node's :meth:`~vehicle_sim.node.VehicleNode.power_on` frames) — after the
+   reading, so that a controller woken by them finds the node idle (the same instant
+   ``t`` either way: what the node reads cannot answer what it has not sent yet);
 3. wait until ``step_offset_s`` into the period, then ``node.step(t)`` — advance the vehicle
    over ``[t, t + dt]``, keep its frames for tick k+1;
 4. ``on_step(node, t + dt)`` if given (e.g. the truth publisher's queue append: it must not
@@ -197,9 +199,9 @@ class NodeRuntime:
                 t0 += skipped * dt
                 stats.resyncs += skipped
             t = k * dt
+            self._read_bus(t)
             for msg in pending:  # built by the previous tick (none after an unsent one)
                 self._send(msg)
-            self._read_bus(t)
             if silent:
                 stats.unsent_ticks += 1
             elif offset:
