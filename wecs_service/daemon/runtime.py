@@ -382,11 +382,13 @@ class ServiceRuntime:
         """
         clock, stats, config = self.clock, self.core.cycle_stats, self.core.config
         period, grace = config.cycle_period_s, config.late_threshold_s
-        last = clock.now() - period
+        begin = clock.now()
+        last = begin - period
         while not self._stop.is_set():
             arrival = self._await_trigger(last + 0.5 * period, last + period + grace)
             start = clock.now()
             slot = last + period + grace if arrival is None else arrival
+            slot = max(slot, begin)  # frames queued before the loop began are not late
             end = self._cycle(start, slot)
             if end > start + period:
                 stats.overruns += 1
