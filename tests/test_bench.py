@@ -117,6 +117,9 @@ def test_parser_defaults_match_the_documented_configuration() -> None:
     assert config.latency_s >= 30.0  # the loop-latency run lasts at least 30 s
     assert config.reps >= 3
     assert config.batch_robots >= 1000  # issue 6: the batch figure is for N >= 1,000
+    # the real-time run as deployed (deploy/service.toml, deploy/wecs-service.service)
+    assert (config.cycle_trigger, config.rt_priority, config.step_offset_us) == \
+        ("frame", 50, 400.0)
     quick = bench.config_from_args(bench.build_parser().parse_args(["--quick", "--reps", "2"]))
     assert quick.latency_s < config.latency_s and quick.reps == 2
 
@@ -132,7 +135,7 @@ def test_realtime_options_reach_the_run(capsys: pytest.CaptureFixture[str]) -> N
     assert realtime["cycles"] > 0 and realtime["motor_speeds_accepted"] > 0
     assert result["lockstep_rtf_direct"] is None  # not asked for
     for argv in (["--cycle-trigger", "sometimes"], ["--step-offset-us", "1000"],
-                 ["--step-offset-us", "-1"], ["--rt-priority", "100"], ["--cpu", "-1"]):
+                 ["--step-offset-us", "-1"], ["--rt-priority", "100"], ["--cpu", "-2"]):
         with pytest.raises(SystemExit) as exc:
             bench.main([*TINY, *argv])
         assert exc.value.code == 2

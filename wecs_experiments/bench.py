@@ -5,6 +5,8 @@ Usage::
     wecs-bench [--quick] [--reps N] [--markdown] [--out FILE.json] [--only KEY,...]
                [--cycles N] [--latency-s S] [--lockstep-s S] [--ivp-s S]
                [--batch-robots N] [--batch-s S] [--phase-us US] [--switch-interval-s S]
+               [--cycle-trigger clock|frame] [--step-offset-us US] [--rt-priority P]
+               [--cpu N]
 
 Prints one JSON object on stdout: every figure (the median of ``--reps`` repetitions in
 this run, see :mod:`wecs_experiments.bench_cases`), its target and whether it was met,
@@ -15,6 +17,11 @@ stderr (``--quiet`` silences it). ``--only`` measures only the listed keys (the 
 ``null``). Exit status 0 whether or not the targets are met; 2 on bad arguments.
 Timing is noisy on shared machines: compare figures of the same run, and look at the
 ``*_cpu`` details and the load average before trusting a wall-clock figure.
+
+The real-time run is by default the deployed configuration (``deploy/``): the service
+triggered by each MotorSpeeds frame, both threads under ``SCHED_FIFO`` 50 and pinned to
+the last CPU; without the privilege for ``SCHED_FIFO`` it runs under normal scheduling
+(a warning, and ``details.realtime.thread_policies`` says which it got).
 """
 
 from __future__ import annotations
@@ -49,6 +56,9 @@ TARGETS: dict[str, tuple[str, float | None, str, str]] = {
     "bus_load_pct_1mbit": ("<=", 35.0, "%", "worst case, wecs.dbc, 1 Mbit/s"),
 }
 KEYS = tuple(TARGETS)
+LAST_CPU = max(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else -1
+"""The CPU the real-time run is pinned to by default (deploy/wecs-service.service pins the
+service to CPU 1 of the 2)."""
 
 
 @dataclass(frozen=True)
@@ -65,10 +75,12 @@ class BenchConfig:
     phase_us: float = 100.0
     switch_interval_s: float | None = None
     spin_us: float = 0.0
-    step_offset_us: float = 0.0
-    rt_priority: int | None = None
-    cycle_trigger: str = "clock"
-    cpu: int | None = None
+    # the real-time run as deployed (deploy/: SCHED_FIFO 50, one CPU, frame trigger), the
+    # simulated vehicle stepping its plant after the service's cycle (it shares the GIL)
+    step_offset_us: float = 400.0
+    rt_priority: int = 50  # 0: normal scheduling
+    cycle_trigger: str = "frame"
+    cpu: int = LAST_CPU  # -1: not pinned
 
 
 QUICK = BenchConfig(reps=3, cycles=1000, latency_s=5.0, lockstep_s=2.0, ivp_s=0.2,
@@ -125,14 +137,16 @@ def build_parser() -> argparse.ArgumentParser:
                         "two spinning threads in one process fight over the GIL)")
     p.add_argument("--step-offset-us", type=_in_range(float, 0.0, 1000.0, high_open=True),
                    help="the vehicle node steps its plant this long into each period, µs "
-                        "(default 0; see NodeRuntime)")
-    p.add_argument("--rt-priority", type=_in_range(int, 1, 99), metavar="1..99",
+                        "(default 400; 0: at the tick, see NodeRuntime)")
+    p.add_argument("--rt-priority", type=_in_range(int, 0, 99), metavar="0..99",
                    help="SCHED_FIFO priority of the service's and the node's threads "
-                        "(default: normal scheduling)")
-    p.add_argument("--cpu", type=_in_range(int, 0, (os.cpu_count() or 1) - 1),
-                   help="pin the real-time run's threads to this CPU (default: not pinned)")
+                        "(default 50, as deploy/service.toml; 0: normal scheduling)")
+    p.add_argument("--cpu", type=_in_range(int, -1, (os.cpu_count() or 1) - 1),
+                   help=f"pin the real-time run's threads to this CPU (default {LAST_CPU}, "
+                        "the last; -1: not pinned)")
     p.add_argument("--cycle-trigger", choices=CYCLE_TRIGGERS,
-                   help="the service's cycle trigger (default clock; see wecs-service)")
+                   help="the service's cycle trigger (default frame, as deploy/service.toml; "
+                        "see wecs-service)")
     p.add_argument("--switch-interval-s", type=_positive(float),
                    help="sys.setswitchinterval during the real-time run (default: Python's)")
     p.add_argument("--only", help=f"comma-separated keys to measure (of: {', '.join(KEYS)})")
@@ -181,8 +195,8 @@ def run(config: BenchConfig, only: Sequence[str] = KEYS,
         say(f"real-time loop on a virtual bus: {config.latency_s:g} s")
         rt = cases.realtime_loop(config.latency_s, config.reps, config.phase_us,
                                  config.switch_interval_s, config.spin_us,
-                                 config.step_offset_us, config.rt_priority,
-                                 config.cycle_trigger, config.cpu)
+                                 config.step_offset_us, config.rt_priority or None,
+                                 config.cycle_trigger, None if config.cpu < 0 else config.cpu)
         values["loop_latency_us_p50"] = cases.median(rt.p50_us)
         values["loop_latency_us_p99"] = cases.median(rt.p99_us)
         values["deadline_miss_ratio"] = cases.median(rt.miss_ratio)

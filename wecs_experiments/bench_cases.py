@@ -29,6 +29,7 @@ import os
 import platform
 import statistics
 import sys
+import threading
 import time
 import uuid
 from collections.abc import Callable, Sequence
@@ -330,10 +331,13 @@ def _realtime_loop(duration_s: float, windows: int, phase_us: float,
         service_start = time.perf_counter()
         service_rt.start()
         marks = [(0, 0)]  # (cycles, late) at each window end
+        policies: dict[str, str] = {}
         for i in range(1, windows + 1):
             pause = service_start + duration_s * i / windows - time.perf_counter()
             time.sleep(max(0.0, pause))
             marks.append((stats.count, stats.late))
+            if i == 1:
+                policies = _thread_policies(("wecs-control", "wecs-sim-tick"))
     finally:
         service_rt.stop()
         node_rt.join(timeout=2.0)
@@ -368,6 +372,7 @@ def _realtime_loop(duration_s: float, windows: int, phase_us: float,
         "duration_s": duration_s, "windows": windows, "phase_us": phase_us,
         "spin_us": spin_s * 1e6, "step_offset_us": step_offset_s * 1e6,
         "rt_priority": rt_priority, "cycle_trigger": cycle_trigger,
+        "thread_policies": policies,
         "switch_interval_s": sys.getswitchinterval(),
         "pooled_p50_us": percentile(all_lat, 50), "pooled_p99_us": percentile(all_lat, 99),
         "pooled_max_us": max(all_lat, default=math.nan),
@@ -383,6 +388,22 @@ def _realtime_loop(duration_s: float, windows: int, phase_us: float,
         "process_cpu_s_per_wall_s": cpu / duration_s,
     }
     return RealtimeResult(p50, p99, miss, details)
+
+
+def _thread_policies(names: Sequence[str]) -> dict[str, str]:
+    """Scheduling policy (``SCHED_FIFO``, ``SCHED_OTHER``, …) of the running threads
+    ``names`` of this process, as the kernel has them (Linux)."""
+    known = {getattr(os, n): n for n in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR",
+                                         "SCHED_BATCH", "SCHED_IDLE") if hasattr(os, n)}
+    out = {}
+    for thread in threading.enumerate():
+        if thread.name in names and thread.native_id is not None:
+            try:
+                policy = os.sched_getscheduler(thread.native_id)
+            except OSError:
+                continue
+            out[thread.name] = known.get(policy, str(policy))
+    return out
 
 
 # -- lockstep real-time factor -------------------------------------------------------------
