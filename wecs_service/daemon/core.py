@@ -79,7 +79,7 @@ import logging
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from typing import Any, Final, cast
+from typing import Any, Final, NamedTuple, cast
 
 import can
 
@@ -149,9 +149,9 @@ class CycleStats:
     bus_reopens: int = 0
 
 
-@dataclass(frozen=True)
-class ValveOutput:
-    """The valve command of one cycle: mode and spools (fractions of full stroke, −1..1)."""
+class ValveOutput(NamedTuple):
+    """The valve command of one cycle: mode and spools (fractions of full stroke, −1..1).
+    (A NamedTuple: one is built every cycle, a frozen dataclass costs 3× as much.)"""
 
     mode: ValveMode = ValveMode.NEUTRAL
     left: float = 0.0
@@ -678,6 +678,13 @@ def fault_names(faults: Fault) -> str:
 
 
 def _limit(target: float, previous: float, step: float) -> float:
-    """``target`` clamped to ±1, moved from ``previous`` by at most ``step`` (fractions)."""
-    target = min(1.0, max(-1.0, target))
-    return min(1.0, max(-1.0, previous + min(step, max(-step, target - previous))))
+    """``target`` clamped to ±1, moved from ``previous`` by at most ``step`` (fractions).
+
+    ``min(1, max(−1, previous + min(step, max(−step, clamp(target) − previous))))``,
+    written with comparisons (a builtin call per bound costs more than the arithmetic).
+    """
+    target = 1.0 if target > 1.0 else (-1.0 if target < -1.0 else target)
+    move = target - previous
+    move = step if move > step else (-step if move < -step else move)
+    out = previous + move
+    return 1.0 if out > 1.0 else (-1.0 if out < -1.0 else out)

@@ -24,7 +24,7 @@ import math
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Final, Protocol
+from typing import Final, NamedTuple, Protocol
 
 from wecs_service.angles import wrap_angle
 from wecs_service.protocol import Fault, RejectReason
@@ -124,10 +124,10 @@ def limit_faults(
     return Fault.NONE
 
 
-@dataclass(frozen=True)
-class TrackingError:
+class TrackingError(NamedTuple):
     """Dead-reckoned pose error against the reference: cross-track (m, + = left of the
-    path, along the reference heading's normal) and heading (rad, wrapped to ±π)."""
+    path, along the reference heading's normal) and heading (rad, wrapped to ±π).
+    (A NamedTuple: one is built every cycle, a frozen dataclass costs 3× as much.)"""
 
     cross_track_m: float
     heading_rad: float
