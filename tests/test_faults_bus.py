@@ -151,9 +151,18 @@ def test_reopen_failures_are_counted_and_retried() -> None:
     bus.failing = True
     run_cycles(runtime, 1700)
     vehicle.bus.shutdown()  # (the failing bus was shut down by the first reopen attempt)
-    # failing from cycle 0: latched at t = 0.049 s once READY... the streak counts from 0
-    assert calls == [0.149, 0.349, 0.749, 1.549]
-    assert runtime.reopen_errors == 4
+    # failing from cycle 0: latched at t = 0.049 s once READY... the streak counts from 0;
+    # the attempts back off 0.1 s doubling up to bus_reopen_max_s = 5 s. The loop may run
+    # on past 1,700 cycles before stop() (it runs on a manual clock, as fast as it can):
+    # every attempt made follows the same schedule
+    expected, t, delay = [], 0.149, 0.1
+    while t < 100.0:
+        expected.append(round(t, 6))
+        delay = min(2.0 * delay, 5.0)
+        t += delay
+    assert len(calls) >= 4 and calls == expected[:len(calls)], calls
+    assert expected[:4] == [0.149, 0.349, 0.749, 1.549]
+    assert runtime.reopen_errors == len(calls)
     assert runtime.error is None
     assert Fault.BUS_ERROR in runtime.core.faults
 
