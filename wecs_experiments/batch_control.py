@@ -16,13 +16,15 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit, prange
 from numpy.typing import NDArray
 
-from wecs_experiments.batch_observer import BatchRBF
+from wecs_experiments.batch_observer import C_INV_2B2, BatchRBF, estimate_column, update_column
 from wecs_service.angles import TWO_PI
 from wecs_service.control import walking as wk
 from wecs_service.control.laws import PIDGains, SMCGains
 from wecs_service.control.nominal import NominalModel
+from wecs_service.control.observer import ObserverConfig
 from wecs_service.reference import expected_track_speeds
 
 Array = NDArray[np.float64]
@@ -78,48 +80,76 @@ class BatchPID:
         return py_clamp(u, lim)
 
 
+@njit(cache=True, parallel=True)
+def _smc_kernel(e: Array, f0: Array, ref_rate: float, dt: float, gains: Array, g: float,
+                lim: float, integral: Array, s_out: Array, f_hat: Array, u_out: Array,
+                with_observer: bool, z: Array, c: Array, w: Array, n: NDArray[np.int64],
+                added: NDArray[np.int64], merged: NDArray[np.int64], h: Array, d2: Array,
+                cfg: Array) -> None:
+    """``SlidingModeLaw.step`` on every column (with its RBF observer if with_observer):
+    u = (ẏ_ref − f₀ − F̂ − k₁e − (k₂ + k₃)s − ε sat(s/Φ))/g, s = e + k₁∫e (eq. 21–37)."""
+    k1, k23, eps, boundary = gains[0], gains[1], gains[2], gains[3]
+    inv_2b2 = cfg[C_INV_2B2]
+    for j in prange(e.shape[0]):
+        ej = e[j]
+        trial = integral[j] + ej * dt
+        s = ej + k1 * trial
+        fh = 0.0
+        if with_observer:
+            fh = estimate_column(c[j], w[j], n[j], z[j], h[j], d2[j], inv_2b2)
+        x = s / boundary
+        sat = 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
+        u = (ref_rate - f0[j] - fh - k1 * ej - k23 * s - eps * sat) / g
+        big = abs(u) > lim
+        if big and (u > 0) == (-ej * g > 0):
+            # saturated and the error keeps pushing: freeze ∫e (anti-windup)
+            s = ej + k1 * integral[j]
+        else:
+            integral[j] = trial
+        s_out[j] = s
+        if with_observer and not (big and (u > 0) == (-s * g > 0)):
+            n[j], a, m = update_column(c[j], w[j], n[j], z[j], s, h[j], d2[j], dt, cfg)
+            added[j] += a
+            merged[j] += m
+        f_hat[j] = fh
+        if not math.isfinite(u):
+            u = 0.0
+        u = u if u < lim else lim
+        u_out[j] = u if u > -lim else -lim
+
+
 class BatchSMC:
-    """:class:`~wecs_service.control.laws.SlidingModeLaw` over M columns."""
+    """:class:`~wecs_service.control.laws.SlidingModeLaw` over M columns (compiled)."""
 
     def __init__(self, gains: SMCGains, g: float, limit: float, columns: int,
                  observer: BatchRBF | None = None) -> None:
         self.gains = gains
+        self._gains = np.array([gains.k1, gains.k2 + gains.k3, gains.eps, gains.boundary])
         self.g = g
         self.limit = limit
         self.observer = observer
         self.integral = np.zeros(columns)
         self.s = np.zeros(columns)
         self.f_hat = np.zeros(columns)
+        self._u = np.zeros(columns)
+        # placeholders of the observer arrays when there is none
+        self._none = BatchRBF(ObserverConfig(max_neurons=1), 1) if observer is None else None
 
     def step(self, e: Array, f0: Array | float, ref_rate: float, dt: float,
              z: Array | None = None) -> Array:
-        """One period (see the scalar law); z (dim, M): normalised observer inputs."""
-        k = self.gains
-        trial = self.integral + e * dt
-        s = e + k.k1 * trial
+        """One period (see the scalar law); z (M, dim): normalised observer inputs."""
         obs = self.observer
-        f_hat: Array | float = 0.0
-        if obs is not None:
-            if z is None:
-                raise ValueError("SMC-SO needs observer inputs z")
-            f_hat = obs.estimate(z)
-        sat = np.clip(s / k.boundary, -1.0, 1.0)
-        u = (ref_rate - f0 - f_hat - k.k1 * e - (k.k2 + k.k3) * s - k.eps * sat) / self.g
-        lim = self.limit
-        big = np.abs(u) > lim
-        pos = u > 0
-        hold = big & (pos == (-e * self.g > 0))
-        if hold.any():
-            s = np.where(hold, e + k.k1 * self.integral, s)
-            self.integral = np.where(hold, self.integral, trial)
-        else:
-            self.integral = trial
-        self.s = s
-        if obs is not None and z is not None:
-            obs.update(z, s, dt, ~(big & (pos == (-s * self.g > 0))))
-        self.f_hat = np.broadcast_to(np.asarray(f_hat, dtype=float), s.shape)
-        u = np.where(np.isfinite(u), u, 0.0)
-        return py_clamp(u, lim)
+        if obs is not None and z is None:
+            raise ValueError("SMC-SO needs observer inputs z")
+        o = obs if obs is not None else self._none
+        assert o is not None
+        zz = z if z is not None else o.h
+        f0a = np.broadcast_to(np.asarray(f0, dtype=float), e.shape)
+        _smc_kernel(np.ascontiguousarray(e, dtype=float), np.ascontiguousarray(f0a),
+                    float(ref_rate), dt, self._gains, self.g, self.limit, self.integral,
+                    self.s, self.f_hat, self._u, obs is not None, np.ascontiguousarray(zz),
+                    o.c, o.w, o.n, o.added, o.merged, o.h, o.d2, o.cfg)
+        return self._u.copy()
 
 
 class BatchHeadingFilter:
@@ -178,7 +208,7 @@ class BatchWalking:
                          BatchSMC(wk.PAPER_SMC_HEADING, nominal.g_heading, wk.DELTA_LIMIT, n,
                                   obs_h))
         sc = wk.SPEED_INPUT_SCALE
-        self._speed_scale = np.array([[sc[0]], [sc[1]], [sc[2]]])
+        self._speed_scale = np.array([sc[0], sc[1], sc[2]])
 
     def step(self, omega: Array, heading: Array, yaw_rate: Array, pressure: Array,
              ref: wk.ReferenceLike, dt: float) -> Array:
@@ -207,17 +237,17 @@ class BatchWalking:
             sh = wk.HEADING_INPUT_SCALE
             z_h = None
             if smc_h.observer is not None:
-                z_h = np.empty((3, n))
-                np.divide(e_phi, sh[0], out=z_h[0])
-                z_h[1] = ref.yaw_rate_radps / sh[1]
-                np.divide(pressure[1] - pressure[0], sh[2], out=z_h[2])
+                z_h = np.empty((n, 3))
+                np.divide(e_phi, sh[0], out=z_h[:, 0])
+                z_h[:, 1] = ref.yaw_rate_radps / sh[1]
+                np.divide(pressure[1] - pressure[0], sh[2], out=z_h[:, 2])
             delta = smc_h.step(e_phi, 0.0, 0.0, dt, z_h)
             np.subtract(ff_l, delta, out=w_ref[0])
             np.add(ff_r, delta, out=w_ref[1])
             wr = w_ref.reshape(-1)
             z = None
             if smc_s.observer is not None:
-                z = np.stack((om, wr, pressure.reshape(-1))) / self._speed_scale
+                z = np.stack((om, wr, pressure.reshape(-1)), axis=1) / self._speed_scale
             u = smc_s.step(om - wr, -nom.a * om, acc, dt, z)
             self.diag.f_hat[:2] = smc_s.f_hat.reshape(2, n)
             self.diag.f_hat[2] = smc_h.f_hat

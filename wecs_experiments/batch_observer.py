@@ -1,24 +1,28 @@
 """The improved-RBF observer of ``wecs_service.control.observer``, over M columns at once.
 
 Each column is one :class:`~wecs_service.control.observer.RBFObserver` with its own
-hidden layer. The variable layer lives in fixed-capacity arrays: centres (dim, N_max, M)
-and weights (N_max, M), with ``n`` (M,) active units per column. Column j's units are
-slots ``0 .. n[j]−1`` *in the scalar list's order* (append on add; a merge deletes both
-units and appends the midpoint), so sums, ``argmin`` ties and the "first unit closer
-than ω₁" are taken in the same order as the scalar code. Free slots hold a far-away
-sentinel centre (their Gaussian is exactly 0) and a zero weight, so the sums over all
-slots equal the sums over the active units.
+hidden layer, in fixed-capacity arrays: centres (M, N_max, dim) and weights (M, N_max),
+with ``n`` (M,) active units per column. Column j's units are slots ``0 .. n[j]−1`` *in
+the scalar list's order* (append on add; a merge deletes both units and appends the
+midpoint), so sums, ties of the nearest unit and the "first unit closer than ω₁" are
+taken in the same order as the scalar code. Free slots hold a far-away sentinel centre
+and a zero weight. The per-column rules are compiled (numba) and loop over the column's
+active units only, in the scalar code's order of operations:
 
-The rules are the scalar ones: eq. 16 activations, F̂ = Ŵᵀh; the normalised,
-σ-modified, projected weight law with clipped s; eq. 17 add-or-move of the winner; eq.
-18 merge of the moved unit with the first unit closer than ω₁. Departure (rounding
-level): distances are compared squared (d² > δ_add² instead of ``math.dist(z, c) >
-δ_add``), which can differ only when a distance is within ~1e-16 of a threshold.
+eq. 16 activations, F̂ = Ŵᵀh (eq. 20); the normalised, σ-modified, projected weight law
+with clipped s (eq. 38); eq. 17 add-or-move of the winner; eq. 18 merge of the moved
+unit with the first unit closer than ω₁. Departure (rounding level): a distance is
+``sqrt`` of the summed squares where the scalar code calls ``math.dist``, which can
+differ in the last bit, so a comparison with δ_add or ω₁ can differ only when a distance
+is within ~1e-16 of the threshold.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from numba import njit, prange
 from numpy.typing import NDArray
 
 from wecs_service.control.observer import ObserverConfig
@@ -26,8 +30,134 @@ from wecs_service.control.observer import ObserverConfig
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-#: Coordinate of an unused slot's centre (its Gaussian underflows to exactly 0).
+#: Coordinate of an unused slot's centre.
 SENTINEL = 1e100
+#: Entries of the packed configuration vector (:func:`config_vector`).
+(C_INV_2B2, C_GAIN, C_NORMALISED, C_LEARN_MAX, C_LEAKAGE, C_MAX_WEIGHT, C_ADD_DISTANCE,
+ C_ADD_ERROR, C_CAP, C_CENTRE_RATE, C_MERGE_DISTANCE) = range(11)
+
+
+def config_vector(cfg: ObserverConfig) -> Array:
+    """The constants of one :class:`ObserverConfig` as a float64 vector (``C_*``)."""
+    return np.array([1.0 / (2.0 * cfg.width * cfg.width), cfg.gain, float(cfg.normalised),
+                     cfg.learn_error_max, cfg.leakage, cfg.max_weight, cfg.add_distance,
+                     cfg.add_error, float(cfg.max_neurons), cfg.centre_rate,
+                     cfg.merge_distance])
+
+
+@njit(cache=True)
+def estimate_column(c: Array, w: Array, n: int, z: Array, h: Array, d2: Array,
+                    inv_2b2: float) -> float:
+    """F̂(z) = Σ_j w_j h_j (eq. 20), h_j = exp(−‖z − c_j‖²/(2b²)) (eq. 16), over the n
+    active units of one column (c (N_max, dim), w (N_max,)); h and the squared
+    distances d2 are kept for :func:`update_column`."""
+    f_hat = 0.0
+    for u in range(n):
+        acc = 0.0
+        for i in range(z.shape[0]):
+            diff = z[i] - c[u, i]
+            acc += diff * diff
+        d2[u] = acc
+        hu = math.exp(-acc * inv_2b2)
+        h[u] = hu
+        f_hat += w[u] * hu
+    return f_hat
+
+
+@njit(cache=True)
+def update_column(c: Array, w: Array, n: int, z: Array, s: float, h: Array, d2: Array,
+                  dt: float, cfg: Array) -> tuple[int, int, int]:
+    """One period of learning of one column (``RBFObserver.update``) at the h, d2 of
+    :func:`estimate_column`: weights (eq. 38), then structure (eq. 17–18).
+
+    Returns the new unit count and whether a unit was added, merged (0/1)."""
+    # weight law: Ŵ ← Ŵ + Γ dt/max(Σh², 0.1) (h sat(s) − σ Ŵ), projected on |w| ≤ lim
+    lim = cfg[C_MAX_WEIGHT]
+    g = cfg[C_GAIN] * dt
+    if cfg[C_NORMALISED] != 0.0:
+        h2 = 0.0
+        for u in range(n):
+            h2 += h[u] * h[u]
+        g /= 0.1 if 0.1 > h2 else h2
+    sig = cfg[C_LEAKAGE]
+    s_max = cfg[C_LEARN_MAX]
+    s_learn = s if s < s_max else s_max
+    s_learn = s_learn if s_learn > -s_max else -s_max
+    for u in range(n):
+        wu = w[u]
+        wu += g * (h[u] * s_learn - sig * wu)
+        wu = wu if wu < lim else lim
+        w[u] = wu if wu > -lim else -lim
+    # eq. 17: the nearest unit (the first of equally near ones)
+    win = 0
+    nearest = math.sqrt(d2[0])
+    for u in range(1, n):
+        d = math.sqrt(d2[u])
+        if d < nearest:
+            win, nearest = u, d
+    dim = z.shape[0]
+    if nearest > cfg[C_ADD_DISTANCE] and abs(s) > cfg[C_ADD_ERROR] and n < cfg[C_CAP]:
+        for i in range(dim):
+            c[n, i] = z[i]
+        w[n] = 0.0
+        return n + 1, 1, 0
+    rate = cfg[C_CENTRE_RATE]
+    for i in range(dim):
+        c[win, i] = c[win, i] + rate * (z[i] - c[win, i])
+    # eq. 18: merge the moved unit with the first other unit closer than ω₁
+    for u in range(n):
+        if u == win:
+            continue
+        acc = 0.0
+        for i in range(dim):
+            diff = c[win, i] - c[u, i]
+            acc += diff * diff
+        if math.sqrt(acc) < cfg[C_MERGE_DISTANCE]:
+            _merge(c, w, n, win, u)
+            return n - 1, 0, 1
+    return n, 0, 0
+
+
+@njit(cache=True)
+def _merge(c: Array, w: Array, n: int, p: int, q: int) -> None:
+    """Units p, q → one at their midpoint with the summed weight, appended after the
+    others (kept in order), as ``RBFObserver.merge``."""
+    dim = c.shape[1]
+    mid = np.empty(dim)
+    for i in range(dim):
+        mid[i] = (c[p, i] + c[q, i]) / 2.0
+    wsum = w[p] + w[q]
+    dst = 0
+    for u in range(n):
+        if u == p or u == q:
+            continue
+        for i in range(dim):
+            c[dst, i] = c[u, i]
+        w[dst] = w[u]
+        dst += 1
+    for i in range(dim):
+        c[dst, i] = mid[i]
+        c[dst + 1, i] = SENTINEL
+    w[dst] = wsum
+    w[dst + 1] = 0.0
+
+
+@njit(cache=True, parallel=True)
+def _estimate_kernel(z: Array, c: Array, w: Array, n: IntArray, h: Array, d2: Array,
+                     inv_2b2: float, out: Array) -> None:
+    for j in prange(c.shape[0]):
+        out[j] = estimate_column(c[j], w[j], n[j], z[j], h[j], d2[j], inv_2b2)
+
+
+@njit(cache=True, parallel=True)
+def _update_kernel(z: Array, s: Array, dt: float, active: NDArray[np.bool_], c: Array,
+                   w: Array, n: IntArray, added: IntArray, merged: IntArray, h: Array,
+                   d2: Array, cfg: Array) -> None:
+    for j in prange(c.shape[0]):
+        if active[j]:
+            n[j], a, m = update_column(c[j], w[j], n[j], z[j], s[j], h[j], d2[j], dt, cfg)
+            added[j] += a
+            merged[j] += m
 
 
 class BatchRBF:
@@ -37,141 +167,45 @@ class BatchRBF:
         self.config = config
         self.m = columns
         self.cap = config.max_neurons
-        self._inv_2b2 = 1.0 / (2.0 * config.width * config.width)
-        self._add2 = config.add_distance * config.add_distance
-        self._merge2 = config.merge_distance * config.merge_distance
-        self._cols = np.arange(columns)
-        self.centres = np.full((config.n_inputs, self.cap, columns), SENTINEL)
-        self.weights = np.zeros((self.cap, columns))
+        self.cfg = config_vector(config)
+        self.c = np.full((columns, self.cap, config.n_inputs), SENTINEL)
+        self.w = np.zeros((columns, self.cap))
         self.n = np.ones(columns, dtype=np.int64)
-        self.centres[:, 0, :] = 0.0  # the initial unit at the origin, weight 0
+        self.c[:, 0, :] = 0.0  # the initial unit at the origin, weight 0
         self.added = np.zeros(columns, dtype=np.int64)
         self.merged = np.zeros(columns, dtype=np.int64)
-        # merge screening: while the centres' summed movement since the last exact check
-        # (drift) stays below gap = (closest pair's distance − ω₁), no unit can have come
-        # within ω₁ of another, so the exact eq. 18 check is skipped (same result)
-        self._gap = np.full(columns, np.inf)
-        self._drift = np.zeros(columns)
-        self._h: Array | None = None
-        self._d2: Array | None = None
+        self.h = np.zeros((columns, self.cap))  #: activations of the last estimate
+        self.d2 = np.zeros((columns, self.cap))  #: squared distances of the last estimate
+
+    @property
+    def centres(self) -> Array:
+        """Centres as (dim, N_max, M) (a view)."""
+        out: Array = self.c.transpose(2, 1, 0)
+        return out
+
+    @property
+    def weights(self) -> Array:
+        """Weights as (N_max, M) (a view)."""
+        out: Array = self.w.T
+        return out
 
     @property
     def k(self) -> int:
-        """Slots in use by the fullest column (the arrays are sliced to it)."""
+        """Slots in use by the fullest column."""
         return int(self.n.max())
 
     def estimate(self, z: Array) -> Array:
         """F̂(z) (M,) for inputs z (dim, M); keeps h and the distances for :meth:`update`."""
-        k = self.k
-        c = self.centres[:, :k]
-        diff = z[0] - c[0]
-        d2 = diff * diff
-        for i in range(1, z.shape[0]):
-            diff = z[i] - c[i]
-            d2 += diff * diff
-        h = np.exp(-d2 * self._inv_2b2)
-        self._h, self._d2 = h, d2
-        out: Array = np.sum(self.weights[:k] * h, axis=0)
+        out = np.empty(self.m)
+        _estimate_kernel(np.ascontiguousarray(z.T), self.c, self.w, self.n, self.h, self.d2,
+                         float(self.cfg[C_INV_2B2]), out)
         return out
 
     def update(self, z: Array, s: Array, dt: float, active: NDArray[np.bool_]) -> None:
         """One period of learning in the columns where ``active``: weights, then structure.
 
-        z: the inputs of the last :meth:`estimate`; s: the sliding variable (M,).
+        z: the inputs of the last :meth:`estimate` (dim, M); s: the sliding variable (M,).
         """
-        cfg = self.config
-        h, d2 = self._h, self._d2
-        assert h is not None and d2 is not None, "estimate() first"
-        k = h.shape[0]
-        lim = cfg.max_weight
-        g = cfg.gain * dt
-        if cfg.normalised:
-            g = g / np.maximum(np.sum(h * h, axis=0), 0.1)
-        s_learn = np.clip(s, -cfg.learn_error_max, cfg.learn_error_max)
-        w = self.weights[:k]
-        new = w + g * (h * s_learn - cfg.leakage * w)
-        new = np.where(new < lim, new, lim)
-        new = np.where(new > -lim, new, -lim)
-        self.weights[:k] = np.where(active, new, w)
-        self._h = self._d2 = None
-        self._structure(z, s, d2, active)
-
-    def _structure(self, z: Array, s: Array, d2: Array, active: NDArray[np.bool_]) -> None:
-        cfg = self.config
-        cols = self._cols
-        win = np.argmin(d2, axis=0)
-        add = active & (d2[win, cols] > self._add2) & (np.abs(s) > cfg.add_error) & (
-            self.n < self.cap)
-        dwin = np.sqrt(d2[win, cols])
-        if add.any():
-            ac = cols[add]
-            slot = self.n[ac]
-            self.centres[:, slot, ac] = z[:, ac]
-            self.weights[slot, ac] = 0.0
-            self.n[ac] += 1
-            self.added[ac] += 1
-            # the new unit is at least dwin from every other one
-            self._gap[ac] = np.minimum(self._gap[ac] - self._drift[ac],
-                                       dwin[ac] - cfg.merge_distance)
-            self._drift[ac] = 0.0
-        move = active & ~add
-        self._drift += np.where(move, cfg.centre_rate * dwin, 0.0)
-        check = move & ~(self._drift < self._gap - 1e-9)
-        mc = cols[move]
-        if mc.size == 0:
-            return
-        wm = win[move]
-        cw = self.centres[:, wm, mc]
-        cw = cw + cfg.centre_rate * (z[:, mc] - cw)
-        self.centres[:, wm, mc] = cw
-        sel = check[mc]
-        if sel.any():
-            self._merge_close(mc[sel], wm[sel], cw[:, sel])
-            self._reset_gap(mc[sel])
-
-    def _merge_close(self, mc: IntArray, wm: IntArray, cw: Array) -> None:
-        """Merge each moved unit with the first other unit closer than ω₁ (eq. 18)."""
-        k = self.k
-        c = self.centres[:, :k, mc]
-        diff = c[0] - cw[0]
-        dm2 = diff * diff
-        for i in range(1, c.shape[0]):
-            diff = c[i] - cw[i]
-            dm2 += diff * diff
-        close = dm2 < self._merge2
-        close[wm, np.arange(mc.size)] = False
-        hit = close.any(axis=0)
-        if not hit.any():
-            return
-        first = np.argmax(close, axis=0)
-        for col, p, q in zip(mc[hit], wm[hit], first[hit], strict=True):
-            self._merge(int(col), int(p), int(q))
-
-    def _reset_gap(self, cols: IntArray) -> None:
-        """Exact closest-pair distance − ω₁ of these columns; their drift restarts at 0."""
-        k = self.k
-        c = self.centres[:, :k, cols]  # (dim, k, m)
-        diff = c[:, :, None, :] - c[:, None, :, :]
-        dist = np.sqrt(np.sum(diff * diff, axis=0))  # (k, k, m)
-        dist[np.arange(k), np.arange(k)] = np.inf
-        unused = np.arange(k)[:, None] >= self.n[cols][None, :]  # (k, m)
-        dist[unused[:, None, :] | unused[None, :, :]] = np.inf
-        self._gap[cols] = dist.min(axis=(0, 1)) - self.config.merge_distance
-        self._drift[cols] = 0.0
-
-    def _merge(self, col: int, p: int, q: int) -> None:
-        """Units p, q of column ``col`` → one at their midpoint with the summed weight."""
-        n = int(self.n[col])
-        c = self.centres[:, :n, col]
-        w = self.weights[:n, col]
-        mid = (c[:, p] + c[:, q]) / 2.0
-        wsum = w[p] + w[q]
-        keep = [j for j in range(n) if j not in (p, q)]
-        new_c = np.concatenate((c[:, keep], mid[:, None]), axis=1)
-        new_w = np.concatenate((w[keep], [wsum]))
-        self.centres[:, :n, col] = SENTINEL
-        self.weights[:n, col] = 0.0
-        self.centres[:, : n - 1, col] = new_c
-        self.weights[: n - 1, col] = new_w
-        self.n[col] = n - 1
-        self.merged[col] += 1
+        _update_kernel(np.ascontiguousarray(z.T), np.ascontiguousarray(s, dtype=float), dt,
+                       np.ascontiguousarray(active), self.c, self.w, self.n, self.added,
+                       self.merged, self.h, self.d2, self.cfg)

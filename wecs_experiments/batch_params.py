@@ -1,8 +1,8 @@
 """Per-robot inputs of the batch plant: true parameters and roadway slopes (numpy).
 
 :class:`RobotParams` holds, per robot, the constants :class:`vehicle_sim.plant.Plant`
-derives from its ``PlantParams`` (computed with the scalar ``scaled`` and the scalar
-``_precompute`` arithmetic, so they are bit-identical). :class:`BatchRoadway` holds each
+derives from its ``PlantParams`` (:func:`plant_constants`: the scalar ``scaled`` and the
+scalar ``_precompute`` arithmetic, so they are bit-identical). :class:`BatchRoadway` holds each
 robot's roadway slope, made exactly as ``vehicle_sim.roadway.Roadway`` makes it, but only
 over the distance a run can cover: N = 1000 robots × 2 tracks × the full 40,000-sample
 profile would be 640 MB in float64; a 25 s run needs ≈ 16 m forward + 1 m back, 1,700
@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 
 from vehicle_sim import roadway as rw
 from vehicle_sim.params import PlantParams
+from vehicle_sim.plant import ORIFICE_LINEAR_DP
 from wecs_service.scenario import PlantScales
 
 Array = NDArray[np.float64]
@@ -35,52 +36,77 @@ WINDOW_MARGIN_M = 1.0
 PROFILE_CHUNK = 32
 
 
+#: Columns of the per-robot constant table (:func:`plant_constants`), each the named
+#: attribute ``vehicle_sim.plant.Plant._precompute`` derives from the robot's parameters.
+(K_WV2, K_VALVE_DAMP, K_SUPPLY, K_RATED_FLOW, K_LINEAR_ROOT, K_HG, K_DM, K_LEAK, K_BM,
+ K_MINV_A, K_MINV_B, K_K, K_LOAD_PER_FORCE, K_WEIGHT, K_HALF_W, K_ROLL, K_EPS, K_TWO_EPS,
+ K_ICR_SPACING, K_GAUGE, K_MU_MAX, K_MASS, K_LENGTH, K_HALF_L, K_SLIP_PER_TRACTION,
+ K_ICR_EXPANSION, K_FULL_SCALE) = range(27)
+N_CONSTANTS = 27
+
+
+def plant_constants(p: PlantParams) -> Array:
+    """The constants of ``Plant._precompute`` for the parameters p, as one float64 vector
+    (columns ``K_*``), with the scalar code's own arithmetic (bit-identical).
+
+    This vector is all a compiled per-robot right-hand side needs
+    (:func:`wecs_experiments.batch_plant.rhs`); ``vehicle_sim.plant.Plant`` could hand the
+    same vector to the same kernel.
+    """
+    k = p.track_per_motor
+    eta = p.reducer_efficiency
+    spacing = p.icr_spacing
+    a_d = p.mass / 4.0 + p.yaw_inertia / (spacing * p.track_gauge)
+    a_o = p.mass / 4.0 - p.yaw_inertia / (spacing * p.track_gauge)
+    m11 = p.motor_inertia + k * k / eta * a_d
+    m12 = k * k / eta * a_o
+    det = m11 * m11 - m12 * m12
+    w = p.weight
+    out = np.empty(N_CONSTANTS)
+    out[K_WV2] = p.valve_natural_freq * p.valve_natural_freq
+    out[K_VALVE_DAMP] = 2.0 * p.valve_damping * p.valve_natural_freq
+    out[K_SUPPLY] = p.supply_pressure
+    out[K_RATED_FLOW] = p.rated_flow
+    out[K_LINEAR_ROOT] = math.sqrt(ORIFICE_LINEAR_DP * p.supply_pressure)
+    out[K_HG] = p.hydraulic_gain
+    out[K_DM] = p.motor_displacement
+    out[K_LEAK] = p.leakage
+    out[K_BM] = p.viscous_damping
+    out[K_MINV_A] = m11 / det
+    out[K_MINV_B] = -m12 / det
+    out[K_K] = k
+    out[K_LOAD_PER_FORCE] = k / eta
+    out[K_WEIGHT] = w
+    out[K_HALF_W] = 0.5 * w
+    out[K_ROLL] = p.rolling_coeff * 0.5 * w
+    out[K_EPS] = p.smoothing_speed
+    out[K_TWO_EPS] = 2.0 * p.smoothing_speed
+    out[K_ICR_SPACING] = spacing
+    out[K_GAUGE] = p.track_gauge
+    out[K_MU_MAX] = p.lateral_coeff_max
+    out[K_MASS] = p.mass
+    out[K_LENGTH] = p.contact_length
+    out[K_HALF_L] = 0.5 * p.contact_length
+    out[K_SLIP_PER_TRACTION] = p.slip_per_traction
+    out[K_ICR_EXPANSION] = p.icr_expansion
+    out[K_FULL_SCALE] = p.command_full_scale_v
+    return out
+
+
 @dataclass(frozen=True)
 class RobotParams:
-    """Per-robot constants of the true plant, arrays of shape (N,) (SI units)."""
+    """Per-robot constants of the true plant: row i is :func:`plant_constants` of robot
+    i's ``nominal.scaled(scales[i])``, shape (N, N_CONSTANTS) (SI units)."""
 
-    hydraulic_gain: Array  #: 4β_e/V_t, Pa/m³
-    leakage: Array  #: C_m, m³/(s·Pa)
-    viscous_damping: Array  #: B_m, N·m·s/rad
-    minv_a: Array  #: diagonal of the inverse 2×2 motor mass matrix, 1/(kg·m²)
-    minv_b: Array  #: off-diagonal of it, 1/(kg·m²)
-    weight: Array  #: W = M g, N
-    rolling: Array  #: f·W/2, N
-    inv_spacing: Array  #: 1/(χB), 1/m
-    mass: Array  #: M, kg
-    two_weight: Array  #: 2W, N
-    steer_moment: Array  #: W·L/(4B) (M_r/μ_t per track force lever), N
-    half_weight: Array  #: W/2, N
-    slip: Array  #: k_s, per unit traction
-    icr_expansion: Array  #: χ
+    table: Array
 
     @classmethod
     def from_scales(cls, nominal: PlantParams, scales: Sequence[PlantScales]) -> RobotParams:
         """Constants of every robot, computed with the scalar code's own ``scaled``."""
-        cols: dict[str, list[float]] = {name: [] for name in cls.__dataclass_fields__}
-        for sc in scales:
-            p = nominal.scaled(sc)
-            k = p.track_per_motor
-            eta = p.reducer_efficiency
-            spacing = p.icr_spacing
-            a_d = p.mass / 4.0 + p.yaw_inertia / (spacing * p.track_gauge)
-            a_o = p.mass / 4.0 - p.yaw_inertia / (spacing * p.track_gauge)
-            m11 = p.motor_inertia + k * k / eta * a_d
-            m12 = k * k / eta * a_o
-            det = m11 * m11 - m12 * m12
-            w = p.weight
-            for name, value in (
-                ("hydraulic_gain", p.hydraulic_gain), ("leakage", p.leakage),
-                ("viscous_damping", p.viscous_damping), ("minv_a", m11 / det),
-                ("minv_b", -m12 / det), ("weight", w),
-                ("rolling", p.rolling_coeff * 0.5 * w), ("inv_spacing", 1.0 / spacing),
-                ("mass", p.mass), ("two_weight", 2.0 * w),
-                ("steer_moment", w * p.contact_length / 4.0 / p.track_gauge),
-                ("half_weight", 0.5 * w), ("slip", p.slip_per_traction),
-                ("icr_expansion", p.icr_expansion),
-            ):
-                cols[name].append(value)
-        return cls(**{name: np.asarray(v, dtype=float) for name, v in cols.items()})
+        table = np.empty((len(scales), N_CONSTANTS))
+        for i, sc in enumerate(scales):
+            table[i] = plant_constants(nominal.scaled(sc))
+        return cls(table)
 
 
 class BatchRoadway:

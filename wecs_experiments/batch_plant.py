@@ -30,12 +30,43 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit, prange
 from numpy.typing import NDArray
 
 from vehicle_sim import roadway as rw
 from vehicle_sim.params import PlantParams
 from vehicle_sim.plant import ORIFICE_LINEAR_DP, RELIEF_GAIN, RELIEF_PRESSURE
-from wecs_experiments.batch_params import BatchRoadway, RobotParams
+from wecs_experiments.batch_params import (
+    K_BM,
+    K_DM,
+    K_EPS,
+    K_FULL_SCALE,
+    K_GAUGE,
+    K_HALF_L,
+    K_HALF_W,
+    K_HG,
+    K_ICR_EXPANSION,
+    K_ICR_SPACING,
+    K_K,
+    K_LEAK,
+    K_LENGTH,
+    K_LINEAR_ROOT,
+    K_LOAD_PER_FORCE,
+    K_MASS,
+    K_MINV_A,
+    K_MINV_B,
+    K_MU_MAX,
+    K_RATED_FLOW,
+    K_ROLL,
+    K_SLIP_PER_TRACTION,
+    K_SUPPLY,
+    K_TWO_EPS,
+    K_VALVE_DAMP,
+    K_WEIGHT,
+    K_WV2,
+    BatchRoadway,
+    RobotParams,
+)
 from wecs_service.scenario import DisturbanceSpec
 
 Array = NDArray[np.float64]
@@ -44,17 +75,139 @@ Array = NDArray[np.float64]
 #: period; 9–12 are integrated only (motor angles and the period's local displacement).
 XL, XR, VXL, VXR, PL, PR, WL, WR, PHI, TL, TR, XI, ETA = range(13)
 N_ROWS = 13
-N_CORE = 9
+#: Rows of ``BatchPlant.truth``: track resistances F_L, F_R (N), body v_x, v_y (m/s), ω_z.
+T_FL, T_FR, T_VX, T_VY, T_WZ = range(5)
 #: Largest stage heading change (rad) for the δ³ series (its error δ⁴/24 < 1e-17).
 SMALL_ANGLE_RAD = 1e-4
 #: Periods between exact recomputations of cos φ₀, sin φ₀.
 TRIG_REFRESH = 64
 
 
-def _rotate(c: Array, s: Array, delta: Array) -> tuple[Array, Array]:
-    """cos and sin of (φ + δ) from c = cos φ, s = sin φ (exact series for |δ| ≤ 1e-3)."""
-    if float(np.abs(delta).max(initial=0.0)) > 1e-3:
-        cd, sd = np.cos(delta), np.sin(delta)
+# ---------------------------------------------------------------------- one robot (compiled)
+# The functions below are vehicle_sim.plant's equations for ONE robot, operation for
+# operation (same order, same divisions), on its constant vector c (batch_params.K_*).
+# They hold no batch logic, so vehicle_sim/plant.py can call the same kernels.
+
+#: |x| beyond which tanh(x) rounds to ±1.0 exactly in float64 (the crossing is at
+#: 19.0615…); the rolling resistances' tanh(V/ε) sit there at any walking speed.
+TANH_ONE = 19.5
+
+
+@njit(cache=True)
+def tanh(x: float) -> float:
+    """math.tanh, bit for bit, without the libm call where the result is ±1.0."""
+    if x > TANH_ONE:
+        return 1.0
+    if x < -TANH_ONE:
+        return -1.0
+    return math.tanh(x)
+
+
+@njit(cache=True)
+def track_motion(vl: float, vr: float, c: Array, slip_gain: float,
+                 ground_spacing: float) -> tuple[float, float, float, float, float]:
+    """``Plant._track_motion``: resistances F_res_L, F_res_R (N) and body v_x, v_y (m/s),
+    ω_z (rad/s) at track speeds V_L, V_R (m/s) (Wong; ICR kinematics, eq. 1–3)."""
+    eps = c[K_EPS]
+    w = c[K_WEIGHT]
+    vx = 0.5 * (vl + vr)
+    wz = (vr - vl) / c[K_ICR_SPACING]
+    # rolling resistance, Wong: R_i = f (W/2) sgn(V_i), sgn smoothed near standstill
+    roll_l = c[K_ROLL] * tanh(vl / eps)
+    roll_r = c[K_ROLL] * tanh(vr / eps)
+    # lateral coefficient μ_t = μ_max|ω_z|/(0.925|ω_z| + 0.15|v_x|/B) (Wong)
+    awz = abs(wz)
+    mu_t = c[K_MU_MAX] * awz / (0.925 * awz + 0.15 * abs(vx) / c[K_GAUGE] + 1e-9)
+    # centrifugal force and turning-centre shift x_0 = F_c L/(2 μ_t W) (≤ L/2)
+    f_c = c[K_MASS] * vx * wz
+    half_l = c[K_HALF_L]
+    x0 = abs(f_c) * c[K_LENGTH] / (2.0 * mu_t * w + 1e-9)
+    x0 = half_l if half_l < x0 else x0
+    # steering resistance moment M_r = μ_t (W L/4)(1 − (2 x_0/L)²), against ω_z
+    r = x0 / half_l
+    m_r = mu_t * w * c[K_LENGTH] / 4.0 * (1.0 - r * r)
+    m_r *= tanh(wz * c[K_GAUGE] / c[K_TWO_EPS])
+    steer = m_r / c[K_GAUGE]  # ±M_r/B per track
+    fres_l = roll_l - steer
+    fres_r = roll_r + steer
+    # ground speeds with the longitudinal slip k_s·F/(W/2), bounded to ±0.3
+    half_w = c[K_HALF_W]
+    slip_l = slip_gain * fres_l / half_w
+    slip_r = slip_gain * fres_r / half_w
+    slip_l = 0.3 if slip_l > 0.3 else (-0.3 if slip_l < -0.3 else slip_l)
+    slip_r = 0.3 if slip_r > 0.3 else (-0.3 if slip_r < -0.3 else slip_r)
+    vgl = vl * (1.0 - slip_l)
+    vgr = vr * (1.0 - slip_r)
+    wz_g = (vgr - vgl) / ground_spacing
+    return fres_l, fres_r, 0.5 * (vgl + vgr), -wz_g * x0, wz_g
+
+
+@njit(cache=True)
+def orifice_flow(x: float, pres: float, ps: float, rated_flow: float,
+                 linear_root: float) -> float:
+    """q = K_u·x·sqrt((P_s − sgn(x)·p)/P_s), m³/s, linear below ORIFICE_LINEAR_DP."""
+    dp = ps - pres if x >= 0.0 else ps + pres
+    if dp >= ORIFICE_LINEAR_DP:
+        root = math.sqrt(dp / ps)
+    elif dp > 0.0:
+        root = dp / linear_root
+    else:
+        root = 0.0
+    return rated_flow * x * root
+
+
+@njit(cache=True)
+def relief_flow(pres: float) -> float:
+    """Flow through the relief valve (both directions) above cracking, m³/s."""
+    excess = abs(pres) - RELIEF_PRESSURE
+    if excess <= 0.0:
+        return 0.0
+    return math.copysign(RELIEF_GAIN * excess, pres)
+
+
+@njit(cache=True)
+def rhs(xl: float, xr: float, vxl: float, vxr: float, pl: float, pr: float, wl: float,
+        wr: float, ul: float, ur: float, ext_l: float, ext_r: float, fres_l: float,
+        fres_r: float, c: Array) -> tuple[float, float, float, float, float, float,
+                                            float, float]:
+    """``Plant._rhs`` for the valve, hydraulic and motor states: d/dt of x_L,R, ẋ_L,R,
+    p_L,R, ω_L,R, given the held commands u (normalised), external torques (N·m) and the
+    track resistances F_res (:func:`track_motion` at ω). dθ/dt = ω, dφ/dt = ω_z."""
+    # valve spools: ẍ = ω_v²(u − x) − 2ζ_v ω_v ẋ
+    wv2, damp = c[K_WV2], c[K_VALVE_DAMP]
+    dvxl = wv2 * (ul - xl) - damp * vxl
+    dvxr = wv2 * (ur - xr) - damp * vxr
+    # continuity (eq. 6) with the relief valves
+    hg, dm, leak = c[K_HG], c[K_DM], c[K_LEAK]
+    ps, rated, lin = c[K_SUPPLY], c[K_RATED_FLOW], c[K_LINEAR_ROOT]
+    relief_l = relief_flow(pl) if pl > RELIEF_PRESSURE or pl < -RELIEF_PRESSURE else 0.0
+    relief_r = relief_flow(pr) if pr > RELIEF_PRESSURE or pr < -RELIEF_PRESSURE else 0.0
+    dpl = hg * (orifice_flow(xl, pl, ps, rated, lin) - dm * wl - leak * pl - relief_l)
+    dpr = hg * (orifice_flow(xr, pr, ps, rated, lin) - dm * wr - leak * pr - relief_r)
+    # motors + chassis through the reducer (eq. 4–6, 13–14): M_eff ω̇ = τ − (r/(n η)) F − T
+    lpf, bm = c[K_LOAD_PER_FORCE], c[K_BM]
+    tau_l = dm * pl - bm * wl - lpf * fres_l - ext_l
+    tau_r = dm * pr - bm * wr - lpf * fres_r - ext_r
+    a, b = c[K_MINV_A], c[K_MINV_B]
+    return vxl, vxr, dvxl, dvxr, dpl, dpr, a * tau_l + b * tau_r, b * tau_l + a * tau_r
+
+
+@njit(cache=True)
+def _turn(vx: float, vy: float, delta: float) -> tuple[float, float]:
+    """(v_x, v_y) turned by δ (the stage's heading change in the period's frame)."""
+    if abs(delta) <= SMALL_ANGLE_RAD:
+        omc = delta * delta * 0.5  # 1 − cos δ
+        sd = delta - omc * (1.0 / 3.0) * delta  # sin δ = δ − δ³/6
+        return vx - vx * omc - vy * sd, vx * sd + vy - vy * omc
+    cd, sd = math.cos(delta), math.sin(delta)
+    return vx * cd - vy * sd, vx * sd + vy * cd
+
+
+@njit(cache=True)
+def _rotate1(c: float, s: float, delta: float) -> tuple[float, float]:
+    """cos and sin of (φ + δ) from c = cos φ, s = sin φ (series for |δ| ≤ 1e-3)."""
+    if abs(delta) > 1e-3:
+        cd, sd = math.cos(delta), math.sin(delta)
     else:
         d2 = delta * delta
         cd = 1.0 - d2 * (0.5 - d2 * (1.0 / 24.0))
@@ -62,20 +215,126 @@ def _rotate(c: Array, s: Array, delta: Array) -> tuple[Array, Array]:
     return c * cd - s * sd, s * cd + c * sd
 
 
-class _Motion:
-    """Track speeds, resistances and body motion at one state (buffers, (2, N) / (N,))."""
+@njit(cache=True)
+def _clip1(v: float) -> float:
+    return 1.0 if v > 1.0 else (-1.0 if v < -1.0 else v)
 
-    def __init__(self, n: int) -> None:
-        self.v = np.zeros((2, n))  #: track speeds V_L, V_R, m/s
-        self.f = np.zeros((2, n))  #: resistance forces, N
-        self.x0 = np.zeros(n)  #: turning-centre shift, m
-        self.vx = np.zeros(n)  #: body forward speed, m/s
-        self.vy = np.zeros(n)  #: body side speed, m/s
-        self.wz = np.zeros(n)  #: yaw rate, rad/s
+
+@njit(cache=True, parallel=True)
+def _step_kernel(s: Array, pos: Array, trig: Array, truth: Array, u: Array, ext: Array,
+                 table: Array, slipf: float, reuse_truth: bool, n_sub: int, h: float,
+                 refresh: bool) -> None:
+    """One control period of every column (``Plant.step``: RK4, command held)."""
+    hh = 0.5 * h
+    h6 = h / 6.0
+    for i in prange(s.shape[1]):
+        c = table[i]
+        slip_gain = c[K_SLIP_PER_TRACTION] * slipf
+        gsp = (1.0 + (c[K_ICR_EXPANSION] - 1.0) * slipf) * c[K_GAUGE]
+        fs = c[K_FULL_SCALE]
+        k = c[K_K]
+        ul = _clip1(u[0, i] / fs)
+        ur = _clip1(u[1, i] / fs)
+        el, er = ext[0, i], ext[1, i]
+        xl, xr, vxl, vxr = s[XL, i], s[XR, i], s[VXL, i], s[VXR, i]
+        pl, pr, wl, wr = s[PL, i], s[PR, i], s[WL, i], s[WR, i]
+        phi, tl, tr = s[PHI, i], s[TL, i], s[TR, i]
+        phi0 = phi
+        xi = 0.0
+        eta = 0.0
+        for sub in range(n_sub):
+            # k1
+            if sub == 0 and reuse_truth:
+                fl, fr, vx, vy, wz = (truth[T_FL, i], truth[T_FR, i], truth[T_VX, i],
+                                      truth[T_VY, i], truth[T_WZ, i])
+            else:
+                fl, fr, vx, vy, wz = track_motion(k * wl, k * wr, c, slip_gain, gsp)
+            a0, a1, a2, a3, a4, a5, a6, a7 = rhs(xl, xr, vxl, vxr, pl, pr, wl, wr, ul, ur,
+                                                 el, er, fl, fr, c)
+            a8, a9 = wl, wr
+            a10, a11 = _turn(vx, vy, phi - phi0)
+            a12 = wz
+            # k2 at s + h/2·k1
+            sw_l, sw_r = wl + hh * a6, wr + hh * a7
+            fl, fr, vx, vy, wz = track_motion(k * sw_l, k * sw_r, c, slip_gain, gsp)
+            b0, b1, b2, b3, b4, b5, b6, b7 = rhs(
+                xl + hh * a0, xr + hh * a1, vxl + hh * a2, vxr + hh * a3, pl + hh * a4,
+                pr + hh * a5, sw_l, sw_r, ul, ur, el, er, fl, fr, c)
+            b8, b9 = sw_l, sw_r
+            b10, b11 = _turn(vx, vy, phi + hh * a12 - phi0)
+            b12 = wz
+            # k3 at s + h/2·k2
+            sw_l, sw_r = wl + hh * b6, wr + hh * b7
+            fl, fr, vx, vy, wz = track_motion(k * sw_l, k * sw_r, c, slip_gain, gsp)
+            c0, c1, c2, c3, c4, c5, c6, c7 = rhs(
+                xl + hh * b0, xr + hh * b1, vxl + hh * b2, vxr + hh * b3, pl + hh * b4,
+                pr + hh * b5, sw_l, sw_r, ul, ur, el, er, fl, fr, c)
+            c8, c9 = sw_l, sw_r
+            c10, c11 = _turn(vx, vy, phi + hh * b12 - phi0)
+            c12 = wz
+            # k4 at s + h·k3
+            sw_l, sw_r = wl + h * c6, wr + h * c7
+            fl, fr, vx, vy, wz = track_motion(k * sw_l, k * sw_r, c, slip_gain, gsp)
+            d0, d1, d2, d3, d4, d5, d6, d7 = rhs(
+                xl + h * c0, xr + h * c1, vxl + h * c2, vxr + h * c3, pl + h * c4,
+                pr + h * c5, sw_l, sw_r, ul, ur, el, er, fl, fr, c)
+            d8, d9 = sw_l, sw_r
+            d10, d11 = _turn(vx, vy, phi + h * c12 - phi0)
+            d12 = wz
+            # s ← s + h/6 (k1 + 2 k2 + 2 k3 + k4)
+            xl = xl + h6 * (a0 + 2.0 * b0 + 2.0 * c0 + d0)
+            xr = xr + h6 * (a1 + 2.0 * b1 + 2.0 * c1 + d1)
+            vxl = vxl + h6 * (a2 + 2.0 * b2 + 2.0 * c2 + d2)
+            vxr = vxr + h6 * (a3 + 2.0 * b3 + 2.0 * c3 + d3)
+            pl = pl + h6 * (a4 + 2.0 * b4 + 2.0 * c4 + d4)
+            pr = pr + h6 * (a5 + 2.0 * b5 + 2.0 * c5 + d5)
+            wl = wl + h6 * (a6 + 2.0 * b6 + 2.0 * c6 + d6)
+            wr = wr + h6 * (a7 + 2.0 * b7 + 2.0 * c7 + d7)
+            tl = tl + h6 * (a8 + 2.0 * b8 + 2.0 * c8 + d8)
+            tr = tr + h6 * (a9 + 2.0 * b9 + 2.0 * c9 + d9)
+            xi = xi + h6 * (a10 + 2.0 * b10 + 2.0 * c10 + d10)
+            eta = eta + h6 * (a11 + 2.0 * b11 + 2.0 * c11 + d11)
+            phi = phi + h6 * (a12 + 2.0 * b12 + 2.0 * c12 + d12)
+            # spool end stops
+            if xl > 1.0 or xl < -1.0:
+                xl = _clip1(xl)
+                vxl = 0.0
+            if xr > 1.0 or xr < -1.0:
+                xr = _clip1(xr)
+                vxr = 0.0
+        s[XL, i], s[XR, i], s[VXL, i], s[VXR, i] = xl, xr, vxl, vxr
+        s[PL, i], s[PR, i], s[WL, i], s[WR, i] = pl, pr, wl, wr
+        s[PHI, i], s[TL, i], s[TR, i], s[XI, i], s[ETA, i] = phi, tl, tr, xi, eta
+        # the period's displacement, turned into the world frame by φ₀
+        cs, sn = trig[0, i], trig[1, i]
+        pos[0, i] += cs * xi - sn * eta
+        pos[1, i] += sn * xi + cs * eta
+        if refresh:
+            trig[0, i], trig[1, i] = math.cos(phi), math.sin(phi)
+        else:
+            trig[0, i], trig[1, i] = _rotate1(cs, sn, phi - phi0)
+        # truth at the new state (reused by the next period's first stage)
+        fl, fr, vx, vy, wz = track_motion(k * wl, k * wr, c, slip_gain, gsp)
+        truth[T_FL, i], truth[T_FR, i], truth[T_VX, i] = fl, fr, vx
+        truth[T_VY, i], truth[T_WZ, i] = vy, wz
+
+
+@njit(cache=True, parallel=True)
+def _truth_kernel(s: Array, truth: Array, table: Array, slipf: float) -> None:
+    """Truth (forces, body motion) of every column at its current state."""
+    for i in prange(s.shape[1]):
+        c = table[i]
+        slip_gain = c[K_SLIP_PER_TRACTION] * slipf
+        gsp = (1.0 + (c[K_ICR_EXPANSION] - 1.0) * slipf) * c[K_GAUGE]
+        k = c[K_K]
+        fl, fr, vx, vy, wz = track_motion(k * s[WL, i], k * s[WR, i], c, slip_gain, gsp)
+        truth[T_FL, i], truth[T_FR, i], truth[T_VX, i] = fl, fr, vx
+        truth[T_VY, i], truth[T_WZ, i] = vy, wz
 
 
 class BatchPlant:
-    """N vehicles as one ODE system, state ``self.s`` of shape (13, N) (see the rows).
+    """N vehicles, state ``self.s`` of shape (13, N) (see the rows), stepped by a compiled
+    kernel that runs ``Plant.step`` on every column (numba, parallel over columns).
 
     ``step(u)`` holds the valve commands u (2, N) in V for one control period ``dt`` and
     integrates; afterwards ``speed`` and ``yaw_rate`` hold the true body speed (m/s) and
@@ -87,7 +346,7 @@ class BatchPlant:
     def __init__(self, nominal: PlantParams, params: RobotParams, roadway: BatchRoadway,
                  robot: NDArray[np.int64], disturbance: DisturbanceSpec,
                  dt: float = 1e-3, substep_s: float = 5e-4) -> None:
-        self.p = p = nominal
+        self.p = nominal
         self.roadway = roadway
         self.robot = robot
         self.dist = disturbance
@@ -97,263 +356,51 @@ class BatchPlant:
         self.h = dt / self.n_sub
         self.t = 0.0
         self.s = np.zeros((N_ROWS, n))
-        self.x = np.zeros(n)
-        self.y = np.zeros(n)
-        c = RobotParams(**{name: getattr(params, name)[robot]
-                           for name in RobotParams.__dataclass_fields__})
-        self.c = c
-
-        def pair(a: Array) -> Array:
-            return np.ascontiguousarray(np.broadcast_to(a, (2, n)))
-
-        self._hg2, self._leak2 = pair(c.hydraulic_gain), pair(c.leakage)
-        self._visc2, self._roll2 = pair(c.viscous_damping), pair(c.rolling)
-        self._ma2, self._mb2 = pair(c.minv_a), pair(c.minv_b)
-        self._halfw2 = pair(c.half_weight)
-        self._mass_l = c.mass * p.contact_length
-        self._wv2 = p.valve_natural_freq * p.valve_natural_freq
-        self._c2v = 2.0 * p.valve_damping * p.valve_natural_freq
-        self._k = p.track_per_motor
-        self._lpf = p.track_per_motor / p.reducer_efficiency
-        self._inv_eps = 1.0 / p.smoothing_speed
-        self._steer_arg = p.track_gauge / (2.0 * p.smoothing_speed)
-        self._mu_c1 = 0.15 / p.track_gauge
-        self._half_l = 0.5 * p.contact_length
-        self._inv_half_l = 1.0 / self._half_l
-        self._lin_root = math.sqrt(ORIFICE_LINEAR_DP * p.supply_pressure)
-        self._u = np.zeros((2, n))
+        self.pos = np.zeros((2, n))
+        self.x, self.y = self.pos[0], self.pos[1]
+        self.table = np.ascontiguousarray(params.table[robot])
+        self._trig = np.zeros((2, n))
+        self._trig[0] = 1.0
+        self.truth = np.zeros((5, n))
+        tab = self.table
+        # grade torque (W/2)·slope·(r/(n η)) per track (Plant.hold_inputs)
+        self._half_w = np.ascontiguousarray(np.broadcast_to(tab[:, K_HALF_W], (2, n)))
+        self._lpf = np.ascontiguousarray(np.broadcast_to(tab[:, K_LOAD_PER_FORCE], (2, n)))
+        self._k = tab[:, K_K]
         self._ext = np.zeros((2, n))
-        self._pb = [np.zeros((2, n)) for _ in range(4)]
-        self._sb = [np.zeros(n) for _ in range(6)]
-        self._k_buf = [np.zeros((N_ROWS, n)) for _ in range(2)]
-        self._acc = np.zeros((N_ROWS, n))
-        self._stage = np.zeros((N_CORE, n))
-        self._motion = _Motion(n)
-        self._truth = _Motion(n)
-        self._truth_valid = False
-        self._set_slip(1.0)
+        self._slipf = 1.0
         self._periods = 0
-        self._cos = np.ones(n)
-        self._sin = np.zeros(n)
-        self._update_truth()
+        _truth_kernel(self.s, self.truth, self.table, self._slipf)
 
-    # ------------------------------------------------------------------ inputs
-    def _set_slip(self, slipf: float) -> None:
-        c = self.c
-        self._slipf = slipf
-        self._slip_c2 = np.ascontiguousarray(
-            np.broadcast_to(c.slip * slipf / c.half_weight, (2, self.n)))
-        self._inv_sp_g = 1.0 / ((1.0 + (c.icr_expansion - 1.0) * slipf) * self.p.track_gauge)
-
-    def _hold_inputs(self, u: Array) -> None:
-        """Command, grade + step load and slip factor held over the period (plant.py)."""
-        np.divide(u, self.p.command_full_scale_v, out=self._u)
-        np.clip(self._u, -1.0, 1.0, out=self._u)
+    def _hold_inputs(self) -> bool:
+        """Grade + step load and slip factor held over the period (``hold_inputs``);
+        whether the slip factor stayed (the truth's forces hold for the first stage)."""
         step_l, step_r = rw.step_load_torque(self.dist, self.t)
         slope = self.roadway.slope(self._k * self.s[TL:TR + 1], self.robot)
-        np.multiply(self._halfw2, slope, out=self._ext)
+        np.multiply(self._half_w, slope, out=self._ext)
         self._ext *= self._lpf
         self._ext[0] += step_l
         self._ext[1] += step_r
         slipf = rw.slip_factor(self.dist, self.t)
-        if slipf != self._slipf:
-            self._set_slip(slipf)
-            self._truth_valid = False
+        same = slipf == self._slipf
+        self._slipf = slipf
+        return same
 
-    # ------------------------------------------------------------------ dynamics
-    def _forces(self, w2: Array, mo: _Motion) -> None:
-        """Track speeds, resistances (Wong) and body motion (ICR with slip) at ω = w2."""
-        p, c = self.p, self.c
-        s1, s2, s3, s4, s5, _ = self._sb
-        p1 = self._pb[0]
-        v, f, x0 = mo.v, mo.f, mo.x0
-        np.multiply(w2, self._k, out=v)
-        vl, vr = v[0], v[1]
-        np.add(vl, vr, out=s1)
-        s1 *= 0.5  # v_x
-        np.subtract(vr, vl, out=s2)
-        s2 *= c.inv_spacing  # ω_z
-        # rolling resistance R_i = f (W/2) tanh(V_i/ε)
-        np.multiply(v, self._inv_eps, out=p1)
-        np.tanh(p1, out=p1)
-        p1 *= self._roll2
-        # μ_t = μ_max|ω_z|/(0.925|ω_z| + 0.15|v_x|/B + 1e-9)
-        np.abs(s2, out=s3)
-        np.abs(s1, out=s4)
-        s4 *= self._mu_c1
-        np.multiply(s3, 0.925, out=s5)
-        s5 += s4
-        s5 += 1e-9
-        s3 *= p.lateral_coeff_max
-        s3 /= s5  # μ_t
-        # x_0 = min(|M v_x ω_z| L/(2 μ_t W + 1e-9), L/2)
-        np.multiply(s1, self._mass_l, out=s4)
-        s4 *= s2
-        np.abs(s4, out=s4)
-        np.multiply(s3, c.two_weight, out=s5)
-        s5 += 1e-9
-        np.divide(s4, s5, out=x0)
-        np.minimum(x0, self._half_l, out=x0)
-        # steering moment M_r = μ_t (W L/4)(1 − (2x_0/L)²) tanh(ω_z B/(2ε)), ±M_r/B per track
-        np.multiply(x0, self._inv_half_l, out=s4)
-        s4 *= s4
-        np.subtract(1.0, s4, out=s4)
-        np.multiply(s2, self._steer_arg, out=s5)
-        np.tanh(s5, out=s5)
-        s5 *= s4
-        s5 *= s3
-        s5 *= c.steer_moment
-        np.subtract(p1[0], s5, out=f[0])
-        np.add(p1[1], s5, out=f[1])
-        # ground speeds V (1 − k_s F/(W/2)), ICR kinematics, side slip −ω_z x_0
-        np.multiply(f, self._slip_c2, out=p1)
-        np.clip(p1, -0.3, 0.3, out=p1)
-        np.subtract(1.0, p1, out=p1)
-        p1 *= v
-        np.subtract(p1[1], p1[0], out=mo.wz)
-        mo.wz *= self._inv_sp_g
-        np.add(p1[0], p1[1], out=mo.vx)
-        mo.vx *= 0.5
-        np.multiply(mo.wz, x0, out=mo.vy)
-        np.negative(mo.vy, out=mo.vy)
-
-    def _derivatives(self, s: Array, d: Array, phi0: Array, first: bool) -> None:
-        """d (13, N) ← d/dt of the rows at the core state s (≥ 9 rows); rows XI, ETA get
-        the body velocity turned by δ = φ − φ₀ (the period's local frame)."""
-        p = self.p
-        p1, p2, p3, _ = self._pb
-        s1, s2, s3, s4, _, s6 = self._sb
-        x2, v2s, pr2, w2 = s[XL:XR + 1], s[VXL:VXR + 1], s[PL:PR + 1], s[WL:WR + 1]
-        # valve spools: ẍ = ω_v²(u − x) − 2ζ_v ω_v ẋ
-        d[XL:XR + 1] = v2s
-        dv = d[VXL:VXR + 1]
-        np.subtract(self._u, x2, out=dv)
-        dv *= self._wv2
-        np.multiply(v2s, self._c2v, out=p1)
-        dv -= p1
-        # orifice flow q = K_u x sqrt((P_s − sgn(x) p)/P_s), linear below ORIFICE_LINEAR_DP
-        if float(x2.min()) >= 0.0:
-            np.subtract(p.supply_pressure, pr2, out=p1)
-        else:
-            np.subtract(p.supply_pressure, np.where(x2 >= 0.0, pr2, -pr2), out=p1)
-        np.divide(p1, p.supply_pressure, out=p2)
-        np.sqrt(p2, out=p2)
-        pmax = float(np.abs(pr2, out=p3).max())
-        slow = not pmax < min(p.supply_pressure - ORIFICE_LINEAR_DP, RELIEF_PRESSURE)
-        if slow:
-            p2[:] = np.where(p1 >= ORIFICE_LINEAR_DP, p2,
-                             np.where(p1 > 0.0, p1 / self._lin_root, 0.0))
-        np.multiply(x2, p.rated_flow, out=p3)
-        p3 *= p2
-        # continuity ṗ = (4β_e/V_t)(q − D_m ω − C_m p − q_relief)
-        np.multiply(w2, p.motor_displacement, out=p1)
-        p3 -= p1
-        np.multiply(pr2, self._leak2, out=p1)
-        p3 -= p1
-        if slow:
-            excess = np.abs(pr2) - RELIEF_PRESSURE
-            p3 -= np.where(excess > 0.0, np.copysign(RELIEF_GAIN * excess, pr2), 0.0)
-        np.multiply(p3, self._hg2, out=d[PL:PR + 1])
-        # motors + chassis: M_eff ω̇ = D_m p − B_m ω − (r/(n η)) F_res − T_ext
-        if first and self._truth_valid:
-            mo = self._truth
-        else:
-            mo = self._motion
-            self._forces(w2, mo)
-        np.multiply(pr2, p.motor_displacement, out=p1)
-        np.multiply(w2, self._visc2, out=p2)
-        p1 -= p2
-        np.multiply(mo.f, self._lpf, out=p2)
-        p1 -= p2
-        p1 -= self._ext
-        np.multiply(p1, self._ma2, out=p2)
-        np.multiply(p1, self._mb2, out=p3)
-        np.add(p2[0], p3[1], out=d[WL])
-        np.add(p3[0], p2[1], out=d[WR])
-        d[PHI] = mo.wz
-        d[TL:TR + 1] = w2
-        # kinematics in the local frame of φ₀: (v_x, v_y) turned by δ
-        np.subtract(s[PHI], phi0, out=s1)
-        if max(float(s1.max()), -float(s1.min())) <= SMALL_ANGLE_RAD:
-            np.multiply(s1, s1, out=s2)
-            s2 *= 0.5  # 1 − cos δ
-            np.multiply(s2, 1.0 / 3.0, out=s3)
-            s3 *= s1
-            np.subtract(s1, s3, out=s3)  # sin δ = δ − δ³/6
-            np.multiply(mo.vx, s2, out=s4)
-            np.subtract(mo.vx, s4, out=d[XI])
-            np.multiply(mo.vy, s3, out=s4)
-            d[XI] -= s4
-            np.multiply(mo.vx, s3, out=d[ETA])
-            d[ETA] += mo.vy
-            np.multiply(mo.vy, s2, out=s6)
-            d[ETA] -= s6
-        else:
-            cd, sd = _rotate(np.ones(self.n), np.zeros(self.n), s1)
-            d[XI] = mo.vx * cd - mo.vy * sd
-            d[ETA] = mo.vx * sd + mo.vy * cd
-
-    # ------------------------------------------------------------------ stepping
     def step(self, u: Array) -> None:
         """Hold the valve commands u (2, N), V, for one period ``dt`` and integrate."""
-        self._hold_inputs(u)
-        h = self.h
-        hh = 0.5 * h
-        h6 = h / 6.0
-        s = self.s
-        s[XI] = 0.0
-        s[ETA] = 0.0
-        phi0 = s[PHI].copy()
-        f = self._derivatives
-        k, kb = self._k_buf
-        acc, st = self._acc, self._stage
-        core = s[:N_CORE]
-        for sub in range(self.n_sub):
-            f(s, acc, phi0, sub == 0)  # k1 straight into the sum
-            np.multiply(acc[:N_CORE], hh, out=st)
-            st += core
-            f(st, k, phi0, False)
-            np.multiply(k[:N_CORE], hh, out=st)
-            st += core
-            k *= 2.0
-            acc += k
-            f(st, kb, phi0, False)
-            np.multiply(kb[:N_CORE], h, out=st)
-            st += core
-            kb *= 2.0
-            acc += kb
-            f(st, k, phi0, False)
-            acc += k
-            acc *= h6
-            s += acc
-            xs = s[XL:XR + 1]
-            if float(xs.max()) > 1.0 or float(xs.min()) < -1.0:
-                over = np.abs(xs) > 1.0
-                np.clip(xs, -1.0, 1.0, out=xs)
-                s[VXL:VXR + 1][over] = 0.0
-        c0, s0 = self._cos, self._sin
-        self.x += c0 * s[XI] - s0 * s[ETA]
-        self.y += s0 * s[XI] + c0 * s[ETA]
+        same = self._hold_inputs()
         self._periods += 1
-        if self._periods % TRIG_REFRESH == 0:
-            self._cos, self._sin = np.cos(s[PHI]), np.sin(s[PHI])
-        else:
-            self._cos, self._sin = _rotate(c0, s0, s[PHI] - phi0)
+        _step_kernel(self.s, self.pos, self._trig, self.truth, np.ascontiguousarray(u),
+                     self._ext, self.table, self._slipf, same, self.n_sub, self.h,
+                     self._periods % TRIG_REFRESH == 0)
         self.t += self.dt
-        self._truth_valid = False
-        self._update_truth()
-
-    def _update_truth(self) -> None:
-        """Forces and body motion at the current state (reused by the next first stage)."""
-        self._forces(self.s[WL:WR + 1], self._truth)
-        self._truth_valid = True
 
     @property
     def speed(self) -> Array:
         """True body forward speed v_x, m/s (N,)."""
-        return self._truth.vx
+        return self.truth[T_VX]
 
     @property
     def yaw_rate(self) -> Array:
         """True yaw rate ω_z, rad/s (N,)."""
-        return self._truth.wz
+        return self.truth[T_WZ]

@@ -22,6 +22,7 @@ import random
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit, prange
 from numpy.typing import NDArray
 
 from vehicle_sim.sensors import (
@@ -44,41 +45,82 @@ EDGE_CAPACITY = 64
 MAX_COUNTS_PER_PERIOD = 256
 
 
+@njit(cache=True)
+def _twist(mt: IntArray) -> None:
+    """The Mersenne Twister's state update (MT19937, as CPython's ``_randommodule.c``)."""
+    for kk in range(624):
+        y = (mt[kk] & 0x80000000) | (mt[(kk + 1) % 624] & 0x7FFFFFFF)
+        v = mt[(kk + 397) % 624] ^ (y >> 1)
+        if y & 1:
+            v ^= 0x9908B0DF
+        mt[kk] = v
+
+
+@njit(cache=True)
+def _genrand(mt: IntArray, pos: IntArray, j: int) -> int:
+    """Next 32-bit word of stream j (``genrand_uint32``); state words held in int64."""
+    p = pos[j]
+    if p >= 624:
+        _twist(mt[j])
+        p = 0
+    y = mt[j, p]
+    pos[j] = p + 1
+    y ^= y >> 11
+    y ^= (y << 7) & 0x9D2C5680
+    y ^= (y << 15) & 0xEFC60000
+    y ^= y >> 18
+    return y
+
+
+@njit(cache=True)
+def _random(mt: IntArray, pos: IntArray, j: int) -> float:
+    """``random.random()``: 53 bits from two words, (a·2²⁶ + b)/2⁵³."""
+    a = _genrand(mt, pos, j) >> 5
+    b = _genrand(mt, pos, j) >> 6
+    return (a * 67108864.0 + b) * (1.0 / 9007199254740992.0)
+
+
+@njit(cache=True, parallel=True)
+def _gauss_kernel(mt: IntArray, pos: IntArray, has_next: NDArray[np.bool_], nxt: Array,
+                  out: Array) -> None:
+    """``random.gauss(0, 1)`` (Box–Muller pairs, the second one kept) ``out.shape[1]``
+    times for every stream."""
+    for j in prange(out.shape[0]):
+        for i in range(out.shape[1]):
+            if has_next[j]:
+                has_next[j] = False
+                out[j, i] = nxt[j]
+                continue
+            x2pi = _random(mt, pos, j) * _TWOPI
+            g2rad = math.sqrt(-2.0 * math.log(1.0 - _random(mt, pos, j)))
+            out[j, i] = math.cos(x2pi) * g2rad
+            nxt[j] = math.sin(x2pi) * g2rad
+            has_next[j] = True
+
+
 class GaussStreams:
     """Standard normal draws z of ``random.Random(seed).gauss`` for many seeds.
 
     ``gauss(mu, sigma)`` returns ``mu + z*sigma``; :meth:`draw` returns the z, (R, count).
+    Each stream's Mersenne Twister state is copied from ``random.Random(seed)`` and run
+    by a compiled copy of CPython's generator, ``random()`` and ``gauss`` (same libm
+    ``log``/``sqrt``/``cos``/``sin``), so the values are those of the scalar code.
     """
 
     def __init__(self, seeds: list[int]) -> None:
-        self._gens = []
-        for seed in seeds:
-            _, internal, _ = random.Random(seed).getstate()
-            gen = np.random.MT19937()
-            gen.state = {"bit_generator": "MT19937",
-                         "state": {"key": np.asarray(internal[:624], dtype=np.uint32),
-                                   "pos": int(internal[624])}}
-            self._gens.append(gen)
-        self._left = np.zeros((len(seeds), 0))
+        self._mt = np.empty((len(seeds), 624), dtype=np.int64)
+        self._pos = np.empty(len(seeds), dtype=np.int64)
+        for j, seed in enumerate(seeds):
+            _, internal, gauss_next = random.Random(seed).getstate()
+            self._mt[j] = internal[:624]
+            self._pos[j] = internal[624]
+        self._has_next = np.zeros(len(seeds), dtype=np.bool_)
+        self._next = np.zeros(len(seeds))
 
     def draw(self, count: int) -> Array:
         """The next ``count`` draws of every stream, (R, count)."""
-        need = count - self._left.shape[1]
-        if need > 0:
-            pairs = (need + 1) // 2
-            raw = np.stack([g.random_raw(4 * pairs) for g in self._gens]).reshape(-1, pairs, 4)
-            raw = raw.astype(np.float64)
-            a = np.floor(raw / 32.0)  # >> 5
-            b = np.floor(raw / 64.0)  # >> 6
-            r1 = (a[..., 0] * 67108864.0 + b[..., 1]) * (1.0 / 9007199254740992.0)
-            r2 = (a[..., 2] * 67108864.0 + b[..., 3]) * (1.0 / 9007199254740992.0)
-            x2pi = r1 * _TWOPI
-            g2rad = np.sqrt(-2.0 * np.log(1.0 - r2))
-            z = np.empty((len(self._gens), pairs, 2))
-            z[..., 0] = np.cos(x2pi) * g2rad
-            z[..., 1] = np.sin(x2pi) * g2rad
-            self._left = np.concatenate((self._left, z.reshape(len(self._gens), -1)), axis=1)
-        out, self._left = self._left[:, :count], self._left[:, count:]
+        out = np.empty((self._mt.shape[0], count))
+        _gauss_kernel(self._mt, self._pos, self._has_next, self._next, out)
         return out
 
 
@@ -124,8 +166,85 @@ def draw_schedule(first_tick: int, n_ticks: int, speed_noise: bool, heading_nois
                         np.asarray(pres, dtype=np.int64).reshape(-1, 2))
 
 
+@njit(cache=True, parallel=True)
+def _encoder_need(theta: Array, count: IntArray, started: bool, n_edges: IntArray,
+                  first: IntArray) -> int:
+    """Ring slots the next :func:`_encoder_kernel` call needs at most (live + new edges)."""
+    most = 0
+    if not started:
+        return 1
+    for j in prange(theta.shape[0]):
+        raw = math.floor(theta[j] / _COUNT)
+        m = abs(raw - count[j])
+        if m <= MAX_COUNTS_PER_PERIOD:
+            most = max(most, n_edges[j] - first[j] + int(m))
+    return most
+
+
+@njit(cache=True, parallel=True)
+def _encoder_kernel(t_prev: float, theta_prev: Array, t: float, theta: Array,
+                    started: bool, ring_t: Array, ring_c: IntArray, n_edges: IntArray,
+                    first: IntArray, count: IntArray, speed: Array,
+                    dead: NDArray[np.bool_]) -> None:
+    """``EncoderMT.sample`` on every channel (the edge list ``ring[first:n_edges]``)."""
+    cap = ring_t.shape[1]
+    mask = cap - 1  # cap is a power of two
+    for j in prange(theta.shape[0]):
+        raw = math.floor(theta[j] / _COUNT)
+        if not started:
+            if not math.isfinite(raw):
+                dead[j] = True
+        elif not abs(raw - count[j]) <= MAX_COUNTS_PER_PERIOD:
+            dead[j] = True
+        if dead[j]:
+            raw = float(count[j]) if started else 0.0
+        cnt = int(raw)
+        if not started:
+            count[j] = cnt
+            ring_t[j, 0] = t
+            ring_c[j, 0] = cnt
+            n_edges[j] = 1
+            first[j] = 0
+            speed[j] = math.nan if dead[j] else 0.0
+            continue
+        ne = n_edges[j]
+        if cnt != count[j]:
+            step = 1 if cnt > count[j] else -1
+            offset = 0 if step > 0 else 1  # a downward edge at c is the top of count c
+            dtheta = theta[j] - theta_prev[j]
+            span = t - t_prev
+            for c in range(count[j] + step, cnt + step, step):
+                frac = ((c + offset) * _COUNT - theta_prev[j]) / dtheta if dtheta != 0.0 \
+                    else 1.0
+                frac = 0.0 if frac < 0.0 else (1.0 if frac > 1.0 else frac)
+                te = t_prev + frac * span
+                te = np.rint(te / TIMER_RESOLUTION_S) * TIMER_RESOLUTION_S
+                ring_t[j, ne & mask] = te
+                ring_c[j, ne & mask] = c
+                ne += 1
+            n_edges[j] = ne
+            count[j] = cnt
+        last_t = ring_t[j, (ne - 1) & mask]
+        last_c = ring_c[j, (ne - 1) & mask]
+        if t - last_t > MT_TIMEOUT_S:
+            first[j] = ne - 1
+            speed[j] = math.nan if dead[j] else 0.0
+            continue
+        # the oldest edge that still leaves a window of at least MT_MIN_WINDOW_S
+        f = first[j]
+        while ne - f > 2 and last_t - ring_t[j, (f + 1) & mask] >= MT_MIN_WINDOW_S:
+            f += 1
+        first[j] = f
+        first_t = ring_t[j, f & mask]
+        first_c = ring_c[j, f & mask]
+        if last_t > first_t and last_c != first_c:
+            speed[j] = (last_c - first_c) * _COUNT / (last_t - first_t)
+        if dead[j]:
+            speed[j] = math.nan
+
+
 class BatchEncoder:
-    """M/T speed measurement on M channels (rad/s), as ``EncoderMT`` on each.
+    """M/T speed measurement on M channels (rad/s), as ``EncoderMT`` on each (compiled).
 
     Channel j's edge list is ``ring_t/ring_c[j, (first .. n_edges − 1) % cap]`` (absolute
     edge numbers ``first`` ≤ e < ``n_edges``): the scalar list is ``edges[first:]``.
@@ -143,7 +262,6 @@ class BatchEncoder:
         self.count = np.zeros(channels, dtype=np.int64)
         self.speed = np.zeros(channels)
         self.dead = np.zeros(channels, dtype=bool)
-        self._base = np.arange(channels, dtype=np.int64) * capacity
         self._started = False
 
     def _grow(self, need: int) -> None:
@@ -153,90 +271,20 @@ class BatchEncoder:
             cap *= 2
         rt = np.zeros((self.m, cap))
         rc = np.zeros((self.m, cap), dtype=np.int64)
-        rows = np.arange(self.m)
-        for off in range(int((self.n_edges - self.first).max())):
-            e = self.first + off
-            ok = e < self.n_edges
-            dst, src = (e % cap)[ok], (e % self.cap)[ok]
-            rt[rows[ok], dst] = self.ring_t[rows[ok], src]
-            rc[rows[ok], dst] = self.ring_c[rows[ok], src]
+        for j in range(self.m):
+            e = np.arange(self.first[j], self.n_edges[j])
+            rt[j, e % cap] = self.ring_t[j, e % self.cap]
+            rc[j, e % cap] = self.ring_c[j, e % self.cap]
         self.ring_t, self.ring_c, self.cap = rt, rc, cap
-        self._base = np.arange(self.m, dtype=np.int64) * cap
-
-    def _flat(self, e: IntArray) -> IntArray:
-        """Flat ring index of absolute edge numbers e (…, M)."""
-        out: IntArray = self._base + (e & (self.cap - 1))  # cap is a power of two
-        return out
 
     def sample(self, t_prev: float, theta_prev: Array, t: float, theta: Array) -> Array:
         """Feed the true angles (M,) at the end of a period; return the speeds (M,)."""
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return self._sample(t_prev, theta_prev, t, theta)
-
-    def _sample(self, t_prev: float, theta_prev: Array, t: float, theta: Array) -> Array:
-        raw = np.floor(theta / _COUNT)
-        if not self._started:
-            self.dead |= ~np.isfinite(raw)
-            raw[self.dead] = 0.0
-        else:
-            self.dead |= ~(np.abs(raw - self.count) <= MAX_COUNTS_PER_PERIOD)
-        if self.dead.any():
-            raw = np.where(self.dead, self.count, raw)
-        count = raw.astype(np.int64)
-        if not self._started:
-            self._started = True
-            self.count = count
-            self.ring_t[:, 0] = t
-            self.ring_c[:, 0] = count
-            self.n_edges[:] = 1
-            return np.where(self.dead, np.nan, 0.0)
-        rt = self.ring_t.reshape(-1)
-        rc = self.ring_c.reshape(-1)
-        m = count - self.count
-        n_step = np.abs(m)
-        most = int(n_step.max())
-        if most > 0:
-            live = int((self.n_edges - self.first).max())
-            if live + most > self.cap:
-                self._grow(live + most)
-                rt, rc = self.ring_t.reshape(-1), self.ring_c.reshape(-1)
-            # the edges crossed in this period, all at once: (most, M); the entries of a
-            # channel past its own crossings land behind its list (never read)
-            j = np.arange(1, most + 1, dtype=np.int64)[:, None]
-            step = np.sign(m)
-            c = self.count + step * j
-            edge_angle = (c + (step < 0)) * _COUNT
-            frac = (edge_angle - theta_prev) / (theta - theta_prev)
-            te = t_prev + np.clip(frac, 0.0, 1.0) * (t - t_prev)
-            te = np.rint(te / TIMER_RESOLUTION_S) * TIMER_RESOLUTION_S
-            idx = self._flat(self.n_edges + (j - 1))
-            rt[idx] = te
-            rc[idx] = c
-            self.n_edges += n_step
-            self.count = count
-        last = self._flat(self.n_edges - 1)
-        last_t = rt[last]
-        last_c = rc[last]
-        timeout = t - last_t > MT_TIMEOUT_S
-        if timeout.any():
-            self.first = np.where(timeout, self.n_edges - 1, self.first)
-        # drop the oldest edge while the next one still leaves a window >= MT_MIN_WINDOW_S
-        # (both conditions only become false further on, so the pops are a prefix)
-        tries = max(most, 1) + 2
-        while True:
-            jj = np.arange(1, tries + 1, dtype=np.int64)[:, None]
-            cand = self.first + jj
-            ok = (self.n_edges - cand + 1 > 2) & (last_t - rt[self._flat(cand)] >= MT_MIN_WINDOW_S)
-            pops = ok.sum(axis=0)
-            self.first += pops
-            if int(pops.max()) < tries:
-                break
-        f = self._flat(self.first)
-        first_t = rt[f]
-        first_c = rc[f]
-        upd = (last_t > first_t) & (last_c != first_c)
-        speed = np.where(upd, (last_c - first_c) * _COUNT / (last_t - first_t), self.speed)
-        speed[timeout] = 0.0
-        speed[self.dead] = np.nan
-        self.speed = speed
-        return speed
+        theta = np.ascontiguousarray(theta, dtype=float)
+        need = _encoder_need(theta, self.count, self._started, self.n_edges, self.first)
+        if need > self.cap:
+            self._grow(need)
+        _encoder_kernel(t_prev, np.ascontiguousarray(theta_prev, dtype=float), t, theta,
+                        self._started, self.ring_t, self.ring_c, self.n_edges, self.first,
+                        self.count, self.speed, self.dead)
+        self._started = True
+        return self.speed.copy()
