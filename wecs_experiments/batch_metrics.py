@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit, prange
 from numpy.typing import NDArray
 
 from wecs_experiments import metrics as mt
@@ -56,7 +57,7 @@ class StreamingMetrics:
         self._ring = span + 2
         self._csum_hist = np.zeros((self._ring, n))
         self._csum = np.zeros(n)
-        self._last_out = np.full(n, -1)
+        self._last_out = np.full(n, -1, dtype=np.int64)
         self._sum = np.zeros((5, n))
         self._sq = np.zeros((5, n))
         self._max = np.zeros((5, n))
@@ -71,39 +72,14 @@ class StreamingMetrics:
             ref_heading: float, speed_ref: float) -> None:
         """Sample k: pose (m, m, rad), speed (m/s), ω and ω_ref (2, N) rad/s, u (2, N) V,
         f_hat (3, N), and the reference pose and speed at t[k]."""
-        # trailing mean of the walking speed (cumulative sum, as metrics._trailing_mean)
-        self._csum += speed
-        ring = self._ring
-        self._csum_hist[(k + 1) % ring] = self._csum
         first = int(self.win_first[k])
-        mean = (self._csum - self._csum_hist[first % ring]) / (k + 1 - first)
-        pos = int(self._judged_pos[k])
-        if pos >= 0:
-            inside = np.abs(mean - speed_ref) <= mt.SETTLING_BAND * abs(speed_ref)
-            self._last_out[~inside] = pos
-        dx = x - ref_x
-        dy = y - ref_y
         c, s = float(np.cos(ref_heading)), float(np.sin(ref_heading))
-        e_d = -s * dx + c * dy
-        d_phi = heading - ref_heading
-        np.maximum(self._all_max[0], np.abs(e_d), out=self._all_max[0])
-        np.maximum(self._all_max[1], np.abs(d_phi), out=self._all_max[1])
-        np.maximum(self._all_max[2:], np.abs(omega), out=self._all_max[2:])
-        self._nan += 0.0 * (f_hat[0] + f_hat[1] + f_hat[2] + u[0] + u[1] + omega_ref[0]
-                            + omega_ref[1] + speed)
-        if not self.evaluated[k]:
-            return
-        e_s = c * dx + s * dy
-        for i, err in enumerate((dx, dy, d_phi, e_s, e_d)):
-            a = np.abs(err)
-            self._sum[i] += a
-            self._sq[i] += a * a
-            np.maximum(self._max[i], a, out=self._max[i])
-        e_w = omega - omega_ref
-        self._speed_sq += e_w[0] * e_w[0] + e_w[1] * e_w[1]
-        if k > self.first_eval:
-            self._tv += np.abs(u[0] - self._u_prev[0]) + np.abs(u[1] - self._u_prev[1])
-        self._u_prev = u.copy()
+        _add_kernel(k, self._ring, first, int(self._judged_pos[k]),
+                    mt.SETTLING_BAND * abs(speed_ref), speed_ref, bool(self.evaluated[k]),
+                    k > self.first_eval, ref_x, ref_y, ref_heading, c, s, x, y, heading,
+                    speed, omega, omega_ref, u, f_hat, self._csum, self._csum_hist,
+                    self._last_out, self._sum, self._sq, self._max, self._all_max,
+                    self._speed_sq, self._tv, self._u_prev, self._nan)
 
     def result(self) -> dict[str, Array]:
         """Every metric of ``compute_metrics`` per robot (``stable`` as 0/1 floats)."""
@@ -133,3 +109,56 @@ class StreamingMetrics:
                   & (am[3] < mt.STABLE_MAX_OMEGA_RADPS))
         out["stable"] = stable.astype(float)
         return {key: out[key] for key in METRIC_KEYS}
+
+
+@njit(cache=True)
+def _nanmax(a: float, b: float) -> float:
+    """``np.maximum(a, b)``: NaN if either is NaN."""
+    if a != a or b != b:
+        return math.nan
+    return a if a >= b else b
+
+
+@njit(cache=True, parallel=True)
+def _add_kernel(k: int, ring: int, first: int, pos: int, band: float, speed_ref: float,
+                evaluated: bool, after_first: bool, ref_x: float, ref_y: float,
+                ref_heading: float, c: float, s: float, x: Array, y: Array, heading: Array,
+                speed: Array, omega: Array, omega_ref: Array, u: Array, f_hat: Array,
+                csum: Array, csum_hist: Array, last_out: NDArray[np.int64], e_sum: Array,
+                e_sq: Array, e_max: Array, all_max: Array, speed_sq: Array, tv: Array,
+                u_prev: Array, nan: Array) -> None:
+    """:meth:`StreamingMetrics.add` for every column (same operations, column by column)."""
+    for j in prange(x.shape[0]):
+        # trailing mean of the walking speed (cumulative sum, as metrics._trailing_mean)
+        csum[j] += speed[j]
+        csum_hist[(k + 1) % ring, j] = csum[j]
+        mean = (csum[j] - csum_hist[first % ring, j]) / (k + 1 - first)
+        if pos >= 0 and not abs(mean - speed_ref) <= band:
+            last_out[j] = pos
+        dx = x[j] - ref_x
+        dy = y[j] - ref_y
+        e_d = -s * dx + c * dy
+        d_phi = heading[j] - ref_heading
+        all_max[0, j] = _nanmax(all_max[0, j], abs(e_d))
+        all_max[1, j] = _nanmax(all_max[1, j], abs(d_phi))
+        all_max[2, j] = _nanmax(all_max[2, j], abs(omega[0, j]))
+        all_max[3, j] = _nanmax(all_max[3, j], abs(omega[1, j]))
+        nan[j] += 0.0 * (f_hat[0, j] + f_hat[1, j] + f_hat[2, j] + u[0, j] + u[1, j]
+                         + omega_ref[0, j] + omega_ref[1, j] + speed[j])
+        if not evaluated:
+            continue
+        e_s = c * dx + s * dy
+        for i in range(5):
+            err = dx if i == 0 else (dy if i == 1 else (d_phi if i == 2 else (
+                e_s if i == 3 else e_d)))
+            a = abs(err)
+            e_sum[i, j] += a
+            e_sq[i, j] += a * a
+            e_max[i, j] = _nanmax(e_max[i, j], a)
+        ew_l = omega[0, j] - omega_ref[0, j]
+        ew_r = omega[1, j] - omega_ref[1, j]
+        speed_sq[j] += ew_l * ew_l + ew_r * ew_r
+        if after_first:
+            tv[j] += abs(u[0, j] - u_prev[0, j]) + abs(u[1, j] - u_prev[1, j])
+        u_prev[0, j] = u[0, j]
+        u_prev[1, j] = u[1, j]

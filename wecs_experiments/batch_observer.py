@@ -11,10 +11,11 @@ active units only, in the scalar code's order of operations:
 
 eq. 16 activations, F̂ = Ŵᵀh (eq. 20); the normalised, σ-modified, projected weight law
 with clipped s (eq. 38); eq. 17 add-or-move of the winner; eq. 18 merge of the moved
-unit with the first unit closer than ω₁. Departure (rounding level): a distance is
+unit with the first unit closer than ω₁. Departures (rounding level): a distance is
 ``sqrt`` of the summed squares where the scalar code calls ``math.dist``, which can
-differ in the last bit, so a comparison with δ_add or ω₁ can differ only when a distance
-is within ~1e-16 of the threshold.
+differ in the last bit, and the nearest unit is the first smallest squared distance, so
+a comparison with δ_add or ω₁, or the winner among two units, can differ only when two
+distances are within ~1e-16 of each other or of the threshold.
 """
 
 from __future__ import annotations
@@ -90,13 +91,11 @@ def update_column(c: Array, w: Array, n: int, z: Array, s: float, h: Array, d2: 
         w[u] = wu if wu > -lim else -lim
     # eq. 17: the nearest unit (the first of equally near ones)
     win = 0
-    nearest = math.sqrt(d2[0])
     for u in range(1, n):
-        d = math.sqrt(d2[u])
-        if d < nearest:
-            win, nearest = u, d
+        if d2[u] < d2[win]:
+            win = u
     dim = z.shape[0]
-    if nearest > cfg[C_ADD_DISTANCE] and abs(s) > cfg[C_ADD_ERROR] and n < cfg[C_CAP]:
+    if math.sqrt(d2[win]) > cfg[C_ADD_DISTANCE] and abs(s) > cfg[C_ADD_ERROR] and n < cfg[C_CAP]:
         for i in range(dim):
             c[n, i] = z[i]
         w[n] = 0.0

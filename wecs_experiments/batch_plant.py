@@ -221,10 +221,13 @@ def _clip1(v: float) -> float:
 
 
 @njit(cache=True, parallel=True)
-def _step_kernel(s: Array, pos: Array, trig: Array, truth: Array, u: Array, ext: Array,
-                 table: Array, slipf: float, reuse_truth: bool, n_sub: int, h: float,
-                 refresh: bool) -> None:
-    """One control period of every column (``Plant.step``: RK4, command held)."""
+def _step_kernel(s: Array, pos: Array, trig: Array, truth: Array, u: Array, table: Array,
+                 slipf: float, step_l: float, step_r: float, reuse_truth: bool,
+                 n_sub: int, h: float, refresh: bool, road: Array, robot: NDArray[np.int64],
+                 road_step: float, slope: Array, use_road: bool) -> None:
+    """One control period of every column: ``Plant.hold_inputs`` and ``Plant.step``
+    (RK4 with the command held), the same arithmetic per column. The grade comes from
+    the roadway window ``road`` (R, 2, W) if use_road, else from ``slope`` (2, N)."""
     hh = 0.5 * h
     h6 = h / 6.0
     for i in prange(s.shape[1]):
@@ -235,7 +238,14 @@ def _step_kernel(s: Array, pos: Array, trig: Array, truth: Array, u: Array, ext:
         k = c[K_K]
         ul = _clip1(u[0, i] / fs)
         ur = _clip1(u[1, i] / fs)
-        el, er = ext[0, i], ext[1, i]
+        # grade (W/2)·dh/ds·r/(n η) under each track + the step load (hold_inputs)
+        if use_road:
+            sl = _lookup(road[robot[i], 0], k * s[TL, i], road_step)
+            sr = _lookup(road[robot[i], 1], k * s[TR, i], road_step)
+        else:
+            sl, sr = slope[0, i], slope[1, i]
+        el = c[K_HALF_W] * sl * c[K_LOAD_PER_FORCE] + step_l
+        er = c[K_HALF_W] * sr * c[K_LOAD_PER_FORCE] + step_r
         xl, xr, vxl, vxr = s[XL, i], s[XR, i], s[VXL, i], s[VXR, i]
         pl, pr, wl, wr = s[PL, i], s[PR, i], s[WL, i], s[WR, i]
         phi, tl, tr = s[PHI, i], s[TL, i], s[TR, i]
@@ -319,6 +329,17 @@ def _step_kernel(s: Array, pos: Array, trig: Array, truth: Array, u: Array, ext:
         truth[T_VY, i], truth[T_WZ, i] = vy, wz
 
 
+@njit(cache=True)
+def _lookup(table: Array, dist: float, step: float) -> float:
+    """Slope at track distance dist (m) inside the stored forward window (linear
+    interpolation, ``BatchRoadway.slope``'s fast path)."""
+    p = dist / step
+    i = int(p)
+    frac = p - i
+    ti = table[i]
+    return ti + frac * (table[i + 1] - ti)
+
+
 @njit(cache=True, parallel=True)
 def _truth_kernel(s: Array, truth: Array, table: Array, slipf: float) -> None:
     """Truth (forces, body motion) of every column at its current state."""
@@ -363,36 +384,35 @@ class BatchPlant:
         self._trig[0] = 1.0
         self.truth = np.zeros((5, n))
         tab = self.table
-        # grade torque (W/2)·slope·(r/(n η)) per track (Plant.hold_inputs)
-        self._half_w = np.ascontiguousarray(np.broadcast_to(tab[:, K_HALF_W], (2, n)))
-        self._lpf = np.ascontiguousarray(np.broadcast_to(tab[:, K_LOAD_PER_FORCE], (2, n)))
         self._k = tab[:, K_K]
-        self._ext = np.zeros((2, n))
         self._slipf = 1.0
+        self._slope = np.zeros((2, n))
+        self._road = roadway.table
+        self._road_max = roadway.n_fwd * rw.PROFILE_STEP_M
+
         self._periods = 0
         _truth_kernel(self.s, self.truth, self.table, self._slipf)
 
-    def _hold_inputs(self) -> bool:
-        """Grade + step load and slip factor held over the period (``hold_inputs``);
-        whether the slip factor stayed (the truth's forces hold for the first stage)."""
+    def step(self, u: Array) -> None:
+        """Hold the valve commands u (2, N), V, for one period ``dt`` and integrate.
+
+        The grade under each track comes from the roadway's stored window inside the
+        kernel; a period where some track is outside it (backwards, or beyond the
+        window) takes every slope from ``BatchRoadway.slope`` instead.
+        """
         step_l, step_r = rw.step_load_torque(self.dist, self.t)
-        slope = self.roadway.slope(self._k * self.s[TL:TR + 1], self.robot)
-        np.multiply(self._half_w, slope, out=self._ext)
-        self._ext *= self._lpf
-        self._ext[0] += step_l
-        self._ext[1] += step_r
         slipf = rw.slip_factor(self.dist, self.t)
         same = slipf == self._slipf
         self._slipf = slipf
-        return same
-
-    def step(self, u: Array) -> None:
-        """Hold the valve commands u (2, N), V, for one period ``dt`` and integrate."""
-        same = self._hold_inputs()
+        dist = self._k * self.s[TL:TR + 1]
+        use_road = bool(float(dist.min()) >= 0.0 and float(dist.max()) < self._road_max)
+        if not use_road:
+            self._slope = self.roadway.slope(dist, self.robot)
         self._periods += 1
         _step_kernel(self.s, self.pos, self._trig, self.truth, np.ascontiguousarray(u),
-                     self._ext, self.table, self._slipf, same, self.n_sub, self.h,
-                     self._periods % TRIG_REFRESH == 0)
+                     self.table, slipf, step_l, step_r, same, self.n_sub, self.h,
+                     self._periods % TRIG_REFRESH == 0, self._road, self.robot,
+                     rw.PROFILE_STEP_M, self._slope, use_road)
         self.t += self.dt
 
     @property
