@@ -41,8 +41,9 @@ PROFILE_CHUNK = 32
 (K_WV2, K_VALVE_DAMP, K_SUPPLY, K_RATED_FLOW, K_LINEAR_ROOT, K_HG, K_DM, K_LEAK, K_BM,
  K_MINV_A, K_MINV_B, K_K, K_LOAD_PER_FORCE, K_WEIGHT, K_HALF_W, K_ROLL, K_EPS, K_TWO_EPS,
  K_ICR_SPACING, K_GAUGE, K_MU_MAX, K_MASS, K_LENGTH, K_HALF_L, K_SLIP_PER_TRACTION,
- K_ICR_EXPANSION, K_FULL_SCALE) = range(27)
-N_CONSTANTS = 27
+ K_ICR_EXPANSION, K_FULL_SCALE, K_INV_EPS, K_INV_ICR_SPACING, K_INV_GAUGE, K_INV_HALF_L,
+ K_STEER_ARG, K_INV_HALF_W, K_STEER_MOMENT) = range(34)
+N_CONSTANTS = 34
 
 
 def plant_constants(p: PlantParams) -> Array:
@@ -90,6 +91,14 @@ def plant_constants(p: PlantParams) -> Array:
     out[K_SLIP_PER_TRACTION] = p.slip_per_traction
     out[K_ICR_EXPANSION] = p.icr_expansion
     out[K_FULL_SCALE] = p.command_full_scale_v
+    # the divisions by constants of _track_motion, as multiplications by the inverse
+    out[K_INV_EPS] = 1.0 / p.smoothing_speed
+    out[K_INV_ICR_SPACING] = 1.0 / spacing
+    out[K_INV_GAUGE] = 1.0 / p.track_gauge
+    out[K_INV_HALF_L] = 1.0 / (0.5 * p.contact_length)
+    out[K_STEER_ARG] = p.track_gauge / (2.0 * p.smoothing_speed)
+    out[K_INV_HALF_W] = 1.0 / (0.5 * w)
+    out[K_STEER_MOMENT] = w * p.contact_length / 4.0
     return out
 
 

@@ -39,14 +39,17 @@ from vehicle_sim.plant import ORIFICE_LINEAR_DP, RELIEF_GAIN, RELIEF_PRESSURE
 from wecs_experiments.batch_params import (
     K_BM,
     K_DM,
-    K_EPS,
     K_FULL_SCALE,
     K_GAUGE,
     K_HALF_L,
     K_HALF_W,
     K_HG,
     K_ICR_EXPANSION,
-    K_ICR_SPACING,
+    K_INV_EPS,
+    K_INV_GAUGE,
+    K_INV_HALF_L,
+    K_INV_HALF_W,
+    K_INV_ICR_SPACING,
     K_K,
     K_LEAK,
     K_LENGTH,
@@ -59,8 +62,9 @@ from wecs_experiments.batch_params import (
     K_RATED_FLOW,
     K_ROLL,
     K_SLIP_PER_TRACTION,
+    K_STEER_ARG,
+    K_STEER_MOMENT,
     K_SUPPLY,
-    K_TWO_EPS,
     K_VALVE_DAMP,
     K_WEIGHT,
     K_WV2,
@@ -105,40 +109,41 @@ def tanh(x: float) -> float:
 
 @njit(cache=True)
 def track_motion(vl: float, vr: float, c: Array, slip_gain: float,
-                 ground_spacing: float) -> tuple[float, float, float, float, float]:
+                 inv_ground_spacing: float) -> tuple[float, float, float, float, float]:
     """``Plant._track_motion``: resistances F_res_L, F_res_R (N) and body v_x, v_y (m/s),
-    ω_z (rad/s) at track speeds V_L, V_R (m/s) (Wong; ICR kinematics, eq. 1–3)."""
-    eps = c[K_EPS]
-    w = c[K_WEIGHT]
+    ω_z (rad/s) at track speeds V_L, V_R (m/s) (Wong; ICR kinematics, eq. 1–3).
+
+    The scalar code's divisions by constants are multiplications by their inverses
+    (``K_INV_*``, rounding level); the two divisions by states remain.
+    """
     vx = 0.5 * (vl + vr)
-    wz = (vr - vl) / c[K_ICR_SPACING]
+    wz = (vr - vl) * c[K_INV_ICR_SPACING]
     # rolling resistance, Wong: R_i = f (W/2) sgn(V_i), sgn smoothed near standstill
-    roll_l = c[K_ROLL] * tanh(vl / eps)
-    roll_r = c[K_ROLL] * tanh(vr / eps)
+    roll_l = c[K_ROLL] * tanh(vl * c[K_INV_EPS])
+    roll_r = c[K_ROLL] * tanh(vr * c[K_INV_EPS])
     # lateral coefficient μ_t = μ_max|ω_z|/(0.925|ω_z| + 0.15|v_x|/B) (Wong)
     awz = abs(wz)
-    mu_t = c[K_MU_MAX] * awz / (0.925 * awz + 0.15 * abs(vx) / c[K_GAUGE] + 1e-9)
+    mu_t = c[K_MU_MAX] * awz / (0.925 * awz + 0.15 * abs(vx) * c[K_INV_GAUGE] + 1e-9)
     # centrifugal force and turning-centre shift x_0 = F_c L/(2 μ_t W) (≤ L/2)
     f_c = c[K_MASS] * vx * wz
     half_l = c[K_HALF_L]
-    x0 = abs(f_c) * c[K_LENGTH] / (2.0 * mu_t * w + 1e-9)
+    x0 = abs(f_c) * c[K_LENGTH] / (2.0 * mu_t * c[K_WEIGHT] + 1e-9)
     x0 = half_l if half_l < x0 else x0
     # steering resistance moment M_r = μ_t (W L/4)(1 − (2 x_0/L)²), against ω_z
-    r = x0 / half_l
-    m_r = mu_t * w * c[K_LENGTH] / 4.0 * (1.0 - r * r)
-    m_r *= tanh(wz * c[K_GAUGE] / c[K_TWO_EPS])
-    steer = m_r / c[K_GAUGE]  # ±M_r/B per track
+    r = x0 * c[K_INV_HALF_L]
+    m_r = mu_t * c[K_STEER_MOMENT] * (1.0 - r * r)
+    m_r *= tanh(wz * c[K_STEER_ARG])
+    steer = m_r * c[K_INV_GAUGE]  # ±M_r/B per track
     fres_l = roll_l - steer
     fres_r = roll_r + steer
     # ground speeds with the longitudinal slip k_s·F/(W/2), bounded to ±0.3
-    half_w = c[K_HALF_W]
-    slip_l = slip_gain * fres_l / half_w
-    slip_r = slip_gain * fres_r / half_w
+    slip_l = slip_gain * fres_l * c[K_INV_HALF_W]
+    slip_r = slip_gain * fres_r * c[K_INV_HALF_W]
     slip_l = 0.3 if slip_l > 0.3 else (-0.3 if slip_l < -0.3 else slip_l)
     slip_r = 0.3 if slip_r > 0.3 else (-0.3 if slip_r < -0.3 else slip_r)
     vgl = vl * (1.0 - slip_l)
     vgr = vr * (1.0 - slip_r)
-    wz_g = (vgr - vgl) / ground_spacing
+    wz_g = (vgr - vgl) * inv_ground_spacing
     return fres_l, fres_r, 0.5 * (vgl + vgr), -wz_g * x0, wz_g
 
 
@@ -233,7 +238,7 @@ def _step_kernel(s: Array, pos: Array, trig: Array, truth: Array, u: Array, tabl
     for i in prange(s.shape[1]):
         c = table[i]
         slip_gain = c[K_SLIP_PER_TRACTION] * slipf
-        gsp = (1.0 + (c[K_ICR_EXPANSION] - 1.0) * slipf) * c[K_GAUGE]
+        gsp = 1.0 / ((1.0 + (c[K_ICR_EXPANSION] - 1.0) * slipf) * c[K_GAUGE])
         fs = c[K_FULL_SCALE]
         k = c[K_K]
         ul = _clip1(u[0, i] / fs)
@@ -346,7 +351,7 @@ def _truth_kernel(s: Array, truth: Array, table: Array, slipf: float) -> None:
     for i in prange(s.shape[1]):
         c = table[i]
         slip_gain = c[K_SLIP_PER_TRACTION] * slipf
-        gsp = (1.0 + (c[K_ICR_EXPANSION] - 1.0) * slipf) * c[K_GAUGE]
+        gsp = 1.0 / ((1.0 + (c[K_ICR_EXPANSION] - 1.0) * slipf) * c[K_GAUGE])
         k = c[K_K]
         fl, fr, vx, vy, wz = track_motion(k * s[WL, i], k * s[WR, i], c, slip_gain, gsp)
         truth[T_FL, i], truth[T_FR, i], truth[T_VX, i] = fl, fr, vx
