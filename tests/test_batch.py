@@ -79,6 +79,25 @@ def test_mixed_batch_equals_separate_batches() -> None:
             np.testing.assert_array_equal(both.metrics[name][key], value, err_msg=key)
 
 
+def test_results_do_not_depend_on_the_thread_count() -> None:
+    """The robots split over threads give bit for bit the single loop's metrics/traces."""
+    sc = load_scenario("curve")
+    seeds = [5, 6, 7, 8, 9]
+    scales = [SCALES[i % 3] for i in range(5)]
+    one = simulate(sc, ("smc-so", "pid"), 5, scales=scales, seeds=seeds, duration_s=0.8,
+                   record=[1, 4], threads=1)
+    for threads in (2, 3):
+        split = simulate(sc, ("smc-so", "pid"), 5, scales=scales, seeds=seeds,
+                         duration_s=0.8, record=[1, 4], threads=threads)
+        for name in ("smc-so", "pid"):
+            for key, value in one.metrics[name].items():
+                np.testing.assert_array_equal(split.metrics[name][key], value, err_msg=key)
+        assert split.traces.keys() == one.traces.keys()
+        for key, tr in one.traces.items():
+            np.testing.assert_array_equal(split.traces[key].x, tr.x)
+            np.testing.assert_array_equal(split.traces[key].u_left, tr.u_left)
+
+
 def test_plant_open_loop_matches_scalar_plant() -> None:
     """Saturating, reversing commands, a step load and a slip change: same states."""
     dist = DisturbanceSpec(roughness=1.5, load_torque_Nm=400.0, load_time_s=0.4,

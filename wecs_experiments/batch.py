@@ -16,8 +16,10 @@ Faults (``[faults]``) are not simulated (``run_direct`` ignores them too).
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -39,6 +41,10 @@ from wecs_service.scenario import PlantScales, Scenario
 
 Array = NDArray[np.float64]
 
+#: Most threads :func:`simulate` uses by default.
+MAX_THREADS = 2
+#: Fewest robots per thread worth a thread of its own.
+MIN_ROBOTS_PER_THREAD = 64
 #: Offset of the sensor-noise seed from the roadway seed (``Vehicle``).
 SENSOR_SEED_OFFSET = 7919
 #: Control periods per block of pre-drawn sensor noise (a multiple of 10).
@@ -89,22 +95,35 @@ class BatchResult:
 def run_batch(scenario: Scenario, controller: str, n: int, *,
               scales: Sequence[PlantScales] | None = None, seeds: Sequence[int] | None = None,
               duration_s: float | None = None, tuned: dict[str, PIDGains] | None = None,
-              record: Sequence[int] = ()) -> BatchResult:
+              record: Sequence[int] = (), threads: int | None = None) -> BatchResult:
     """Run ``controller`` on n robots of ``scenario``; return their metrics.
 
     scales: each robot's plant scales (default: the scenario's for all); seeds: each
     robot's seed (default ``scenario.seed + i``); duration_s overrides the scenario's;
-    record: robots whose full trace to keep (``BatchResult.traces``).
+    record: robots whose full trace to keep (``BatchResult.traces``); threads: see
+    :func:`simulate`.
     """
     return simulate(scenario, (controller,), n, scales=scales, seeds=seeds,
-                    duration_s=duration_s, tuned=tuned, record=record)
+                    duration_s=duration_s, tuned=tuned, record=record, threads=threads)
+
+
+def default_threads(n: int) -> int:
+    """Threads :func:`simulate` uses for n robots by default: one per CPU (at most
+    ``MAX_THREADS``), none with fewer than ``MIN_ROBOTS_PER_THREAD`` robots each."""
+    return max(1, min(MAX_THREADS, os.cpu_count() or 1, n // MIN_ROBOTS_PER_THREAD))
 
 
 def simulate(scenario: Scenario, controllers: Sequence[str], n: int, *,
              scales: Sequence[PlantScales] | None = None, seeds: Sequence[int] | None = None,
              duration_s: float | None = None, tuned: dict[str, PIDGains] | None = None,
-             record: Sequence[int] = ()) -> BatchResult:
-    """Run every controller in ``controllers`` on the same n robots, in one batch."""
+             record: Sequence[int] = (), threads: int | None = None) -> BatchResult:
+    """Run every controller in ``controllers`` on the same n robots, in one batch.
+
+    threads: the robots are split into this many contiguous groups, each simulated by
+    its own loop in its own thread (default :func:`default_threads`). The compiled
+    kernels release the GIL and every robot's arithmetic is the same in any group, so
+    the results do not depend on the thread count.
+    """
     if n <= 0:
         raise ValueError(f"need at least one robot, got n={n}")
     scales = list(scales) if scales is not None else [scenario.plant] * n
@@ -113,12 +132,40 @@ def simulate(scenario: Scenario, controllers: Sequence[str], n: int, *,
         raise ValueError(f"scales and seeds must have n={n} entries")
     duration = scenario.duration_s if duration_s is None else duration_s
     scenario = replace(scenario, duration_s=duration)
+    ctrls = tuple(controllers)
+    rec = [int(i) for i in record]
+    for i in rec:
+        if not 0 <= i < n:
+            raise ValueError(f"record index {i} out of range 0..{n - 1}")
+    groups = max(1, min(n, threads if threads is not None else default_threads(n)))
+    bounds = [round(g * n / groups) for g in range(groups + 1)]
+    spans = [(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
     start = time.perf_counter()
-    with np.errstate(all="ignore"):
-        loop = _Loop(scenario, tuple(controllers), scales, seeds, tuned, record)
+
+    def build(span: tuple[int, int]) -> _Loop:
+        a, b = span
+        with np.errstate(all="ignore"):
+            return _Loop(scenario, ctrls, scales[a:b], seeds[a:b], tuned,
+                         [i - a for i in rec if a <= i < b])
+
+    def run(loop: _Loop) -> tuple[dict[str, dict[str, Array]], dict[tuple[str, int], Trace]]:
+        with np.errstate(all="ignore"):
+            return loop.run()
+
+    if len(spans) == 1:
+        loops = [build(spans[0])]
         setup = time.perf_counter() - start
-        metrics, traces = loop.run()
-    return BatchResult(scenario, tuple(controllers), scales, seeds, metrics, traces,
+        parts = [run(loops[0])]
+    else:
+        with ThreadPoolExecutor(max_workers=len(spans)) as ex:
+            loops = list(ex.map(build, spans))
+            setup = time.perf_counter() - start
+            parts = list(ex.map(run, loops))
+    metrics = {name: {key: np.concatenate([p[0][name][key] for p in parts])
+                      for key in parts[0][0][name]} for name in ctrls}
+    traces = {(name, a + i): tr for (a, _), p in zip(spans, parts, strict=True)
+              for (name, i), tr in p[1].items()}
+    return BatchResult(scenario, ctrls, scales, seeds, metrics, traces,
                        time.perf_counter() - start, setup)
 
 
@@ -159,9 +206,6 @@ class _Loop:
         self.sched = draw_schedule(1, self.block, self.sn > 0.0, self.hn > 0.0,
                                    self.att_every, self.pres_every)
         self.record = [int(i) for i in record]
-        for i in self.record:
-            if not 0 <= i < self.r:
-                raise ValueError(f"record index {i} out of range 0..{self.r - 1}")
         self.rec_cols = np.array([g * self.r + i for g in range(self.g) for i in self.record],
                                  dtype=np.int64)
         self.rec = np.zeros((self.steps, len(Trace.field_names()), self.rec_cols.size))

@@ -16,7 +16,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 from numpy.typing import NDArray
 
 from wecs_experiments.batch_observer import C_INV_2B2, BatchRBF, estimate_column, update_column
@@ -80,7 +80,7 @@ class BatchPID:
         return py_clamp(u, lim)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True)
 def _smc_kernel(e: Array, f0: Array, ref_rate: float, dt: float, gains: Array, g: float,
                 lim: float, integral: Array, s_out: Array, f_hat: Array, u_out: Array,
                 with_observer: bool, z: Array, c: Array, w: Array, n: NDArray[np.int64],
@@ -90,7 +90,7 @@ def _smc_kernel(e: Array, f0: Array, ref_rate: float, dt: float, gains: Array, g
     u = (ẏ_ref − f₀ − F̂ − k₁e − (k₂ + k₃)s − ε sat(s/Φ))/g, s = e + k₁∫e (eq. 21–37)."""
     k1, k23, eps, boundary = gains[0], gains[1], gains[2], gains[3]
     inv_2b2 = cfg[C_INV_2B2]
-    for j in prange(e.shape[0]):
+    for j in range(e.shape[0]):
         ej = e[j]
         trial = integral[j] + ej * dt
         s = ej + k1 * trial

@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 from numpy.typing import NDArray
 
 from wecs_experiments import metrics as mt
@@ -119,7 +119,7 @@ def _nanmax(a: float, b: float) -> float:
     return a if a >= b else b
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True)
 def _add_kernel(k: int, ring: int, first: int, pos: int, band: float, speed_ref: float,
                 evaluated: bool, after_first: bool, ref_x: float, ref_y: float,
                 ref_heading: float, c: float, s: float, x: Array, y: Array, heading: Array,
@@ -128,7 +128,7 @@ def _add_kernel(k: int, ring: int, first: int, pos: int, band: float, speed_ref:
                 e_sq: Array, e_max: Array, all_max: Array, speed_sq: Array, tv: Array,
                 u_prev: Array, nan: Array) -> None:
     """:meth:`StreamingMetrics.add` for every column (same operations, column by column)."""
-    for j in prange(x.shape[0]):
+    for j in range(x.shape[0]):
         # trailing mean of the walking speed (cumulative sum, as metrics._trailing_mean)
         csum[j] += speed[j]
         csum_hist[(k + 1) % ring, j] = csum[j]

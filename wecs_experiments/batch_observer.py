@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 from numpy.typing import NDArray
 
 from wecs_service.control.observer import ObserverConfig
@@ -141,18 +141,18 @@ def _merge(c: Array, w: Array, n: int, p: int, q: int) -> None:
     w[dst + 1] = 0.0
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True)
 def _estimate_kernel(z: Array, c: Array, w: Array, n: IntArray, h: Array, d2: Array,
                      inv_2b2: float, out: Array) -> None:
-    for j in prange(c.shape[0]):
+    for j in range(c.shape[0]):
         out[j] = estimate_column(c[j], w[j], n[j], z[j], h[j], d2[j], inv_2b2)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True)
 def _update_kernel(z: Array, s: Array, dt: float, active: NDArray[np.bool_], c: Array,
                    w: Array, n: IntArray, added: IntArray, merged: IntArray, h: Array,
                    d2: Array, cfg: Array) -> None:
-    for j in prange(c.shape[0]):
+    for j in range(c.shape[0]):
         if active[j]:
             n[j], a, m = update_column(c[j], w[j], n[j], z[j], s[j], h[j], d2[j], dt, cfg)
             added[j] += a

@@ -30,7 +30,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 from numpy.typing import NDArray
 
 from vehicle_sim import roadway as rw
@@ -225,7 +225,7 @@ def _clip1(v: float) -> float:
     return 1.0 if v > 1.0 else (-1.0 if v < -1.0 else v)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True)
 def _step_kernel(s: Array, pos: Array, trig: Array, truth: Array, u: Array, table: Array,
                  slipf: float, step_l: float, step_r: float, reuse_truth: bool,
                  n_sub: int, h: float, refresh: bool, road: Array, robot: NDArray[np.int64],
@@ -235,7 +235,7 @@ def _step_kernel(s: Array, pos: Array, trig: Array, truth: Array, u: Array, tabl
     the roadway window ``road`` (R, 2, W) if use_road, else from ``slope`` (2, N)."""
     hh = 0.5 * h
     h6 = h / 6.0
-    for i in prange(s.shape[1]):
+    for i in range(s.shape[1]):
         c = table[i]
         slip_gain = c[K_SLIP_PER_TRACTION] * slipf
         gsp = 1.0 / ((1.0 + (c[K_ICR_EXPANSION] - 1.0) * slipf) * c[K_GAUGE])
@@ -345,10 +345,10 @@ def _lookup(table: Array, dist: float, step: float) -> float:
     return ti + frac * (table[i + 1] - ti)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True)
 def _truth_kernel(s: Array, truth: Array, table: Array, slipf: float) -> None:
     """Truth (forces, body motion) of every column at its current state."""
-    for i in prange(s.shape[1]):
+    for i in range(s.shape[1]):
         c = table[i]
         slip_gain = c[K_SLIP_PER_TRACTION] * slipf
         gsp = 1.0 / ((1.0 + (c[K_ICR_EXPANSION] - 1.0) * slipf) * c[K_GAUGE])

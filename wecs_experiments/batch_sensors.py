@@ -22,7 +22,7 @@ import random
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 from numpy.typing import NDArray
 
 from vehicle_sim.sensors import (
@@ -80,12 +80,12 @@ def _random(mt: IntArray, pos: IntArray, j: int) -> float:
     return (a * 67108864.0 + b) * (1.0 / 9007199254740992.0)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True)
 def _gauss_kernel(mt: IntArray, pos: IntArray, has_next: NDArray[np.bool_], nxt: Array,
                   out: Array) -> None:
     """``random.gauss(0, 1)`` (Box–Muller pairs, the second one kept) ``out.shape[1]``
     times for every stream."""
-    for j in prange(out.shape[0]):
+    for j in range(out.shape[0]):
         for i in range(out.shape[1]):
             if has_next[j]:
                 has_next[j] = False
@@ -166,14 +166,14 @@ def draw_schedule(first_tick: int, n_ticks: int, speed_noise: bool, heading_nois
                         np.asarray(pres, dtype=np.int64).reshape(-1, 2))
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True)
 def _encoder_need(theta: Array, count: IntArray, started: bool, n_edges: IntArray,
                   first: IntArray) -> int:
     """Ring slots the next :func:`_encoder_kernel` call needs at most (live + new edges)."""
     most = 0
     if not started:
         return 1
-    for j in prange(theta.shape[0]):
+    for j in range(theta.shape[0]):
         raw = math.floor(theta[j] / _COUNT)
         m = abs(raw - count[j])
         if m <= MAX_COUNTS_PER_PERIOD:
@@ -181,7 +181,7 @@ def _encoder_need(theta: Array, count: IntArray, started: bool, n_edges: IntArra
     return most
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True)
 def _encoder_kernel(t_prev: float, theta_prev: Array, t: float, theta: Array,
                     started: bool, ring_t: Array, ring_c: IntArray, n_edges: IntArray,
                     first: IntArray, count: IntArray, speed: Array,
@@ -189,7 +189,7 @@ def _encoder_kernel(t_prev: float, theta_prev: Array, t: float, theta: Array,
     """``EncoderMT.sample`` on every channel (the edge list ``ring[first:n_edges]``)."""
     cap = ring_t.shape[1]
     mask = cap - 1  # cap is a power of two
-    for j in prange(theta.shape[0]):
+    for j in range(theta.shape[0]):
         raw = math.floor(theta[j] / _COUNT)
         if not started:
             if not math.isfinite(raw):

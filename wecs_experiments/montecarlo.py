@@ -135,12 +135,14 @@ def _chunks(n: int, controllers: int, workers: int) -> list[range]:
 
 
 def _run_chunk(scenario: Scenario, controllers: tuple[str, ...], scales: list[PlantScales],
-               seeds: list[int], tuned: dict[str, PIDGains] | None,
+               seeds: list[int], tuned: dict[str, PIDGains] | None, threads: int | None = 1,
                ) -> tuple[dict[str, dict[str, Array]], float]:
-    """One worker's share: every controller on these robots, in one batch; also the CPU
-    time it took, s."""
+    """One worker's share: every controller on these robots, in one batch (threads: see
+    ``batch.simulate``; 1 in worker processes, which already use every CPU); also the
+    CPU time it took, s."""
     cpu = time.process_time()
-    res = simulate(scenario, controllers, len(seeds), scales=scales, seeds=seeds, tuned=tuned)
+    res = simulate(scenario, controllers, len(seeds), scales=scales, seeds=seeds, tuned=tuned,
+                   threads=threads)
     return res.metrics, time.process_time() - cpu
 
 
@@ -161,7 +163,7 @@ def run_montecarlo(scenario: Scenario, n: int, controllers: Sequence[str], *,
              tuned) for c in chunks]
     if workers <= 1:
         for a, c in zip(args, chunks, strict=True):
-            parts.append(_run_chunk(*a))
+            parts.append(_run_chunk(*a, threads=None))
             if progress is not None:
                 progress(len(c))
     else:
