@@ -1,4 +1,4 @@
-"""The simulated vehicle of ``vehicle_sim.plant``, vectorised over N robots (numpy, float64).
+"""The simulated vehicle of ``vehicle_sim.plant`` for N robots: compiled (numba), float64.
 
 Every robot (column) has its own true parameters (the nominal set × its ``PlantScales``,
 :class:`~wecs_experiments.batch_params.RobotParams`) and its own roadway
@@ -8,16 +8,22 @@ disturbance timing. The equations are those of :class:`vehicle_sim.plant.Plant` 
 with the relief valves, motors through the 2×2 chassis mass matrix, Wong's rolling and
 steering resistances with the turning-centre shift, ICR kinematics with the longitudinal
 slip — integrated by the same RK4 (0.5 ms sub-steps, command held over the 1 ms
-period). Read it side by side with ``plant.py``: every expression has its scalar twin.
+period). Read it side by side with ``plant.py``: :func:`track_motion`, :func:`rhs`,
+:func:`orifice_flow` and :func:`relief_flow` are its ``_track_motion``, ``_rhs``,
+``_orifice_flow`` and ``_relief`` for one robot, on the robot's constant vector
+(:func:`~wecs_experiments.batch_params.plant_constants`), and :func:`_step_kernel` runs
+``hold_inputs`` + ``step`` column by column (no numpy temporaries: the whole period of a
+robot stays in registers). They hold no batch logic, so the single-robot
+``vehicle_sim.plant`` could call the same kernels.
 
 Departures from the scalar code, all at rounding level (``tests/test_batch.py`` measures
 the end result):
 
-- Constant factors are pre-multiplied (``W·L/(4B)``, ``0.15/B``, ``1/(χB)``, …) and a few
-  divisions by constants became multiplications by the inverse.
+- In :func:`track_motion` the divisions by constants are multiplications by the inverse
+  (``K_INV_*``), and ``W·L/4`` is pre-multiplied; the divisions by states remain.
 - The world-frame kinematics use ``cos φ₀, sin φ₀`` of the period's start and the small
   rotation by δ = φ − φ₀ of every RK stage (series, |δ| ≤ ``SMALL_ANGLE_RAD``, else
-  ``np.cos/np.sin``): the stages integrate the body velocity turned by δ (rows XI, ETA)
+  ``cos/sin``): the stages integrate the body velocity turned by δ (rows XI, ETA)
   and X, Y advance once per period. X, Y feed back into nothing, so this is the same
   RK4 sum regrouped. cos φ₀, sin φ₀ follow φ by the same exact rotation and are
   recomputed every ``TRIG_REFRESH`` periods.

@@ -47,10 +47,13 @@ MAX_COUNTS_PER_PERIOD = 256
 
 @njit(cache=True)
 def _twist(mt: IntArray) -> None:
-    """The Mersenne Twister's state update (MT19937, as CPython's ``_randommodule.c``)."""
+    """The Mersenne Twister's state update (MT19937, as CPython's ``_randommodule.c``:
+    the three index ranges written out, no modulo)."""
     for kk in range(624):
-        y = (mt[kk] & 0x80000000) | (mt[(kk + 1) % 624] & 0x7FFFFFFF)
-        v = mt[(kk + 397) % 624] ^ (y >> 1)
+        nxt = kk + 1 if kk < 623 else 0
+        far = kk + 397 if kk < 227 else kk - 227
+        y = (mt[kk] & 0x80000000) | (mt[nxt] & 0x7FFFFFFF)
+        v = mt[far] ^ (y >> 1)
         if y & 1:
             v ^= 0x9908B0DF
         mt[kk] = v
