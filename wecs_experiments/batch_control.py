@@ -96,7 +96,7 @@ def _smc_kernel(e: Array, f0: Array, ref_rate: float, dt: float, gains: Array, g
         s = ej + k1 * trial
         fh = 0.0
         if with_observer:
-            fh = estimate_column(c[j], w[j], n[j], z[j], h[j], d2[j], inv_2b2)
+            fh = estimate_column(c, w, h, d2, j, n[j], z, j, inv_2b2)
         x = s / boundary
         sat = 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
         u = (ref_rate - f0[j] - fh - k1 * ej - k23 * s - eps * sat) / g
@@ -108,7 +108,7 @@ def _smc_kernel(e: Array, f0: Array, ref_rate: float, dt: float, gains: Array, g
             integral[j] = trial
         s_out[j] = s
         if with_observer and not (big and (u > 0) == (-s * g > 0)):
-            n[j], a, m = update_column(c[j], w[j], n[j], z[j], s, h[j], d2[j], dt, cfg)
+            n[j], a, m = update_column(c, w, h, d2, j, n[j], z, j, s, dt, cfg)
             added[j] += a
             merged[j] += m
         f_hat[j] = fh

@@ -46,29 +46,32 @@ def config_vector(cfg: ObserverConfig) -> Array:
                      cfg.merge_distance])
 
 
+# The per-column functions take the whole arrays and the column index j (a view per
+# column would cost two atomic reference-count updates each, more than the arithmetic).
+
 @njit(cache=True)
-def estimate_column(c: Array, w: Array, n: int, z: Array, h: Array, d2: Array,
-                    inv_2b2: float) -> float:
-    """F̂(z) = Σ_j w_j h_j (eq. 20), h_j = exp(−‖z − c_j‖²/(2b²)) (eq. 16), over the n
-    active units of one column (c (N_max, dim), w (N_max,)); h and the squared
-    distances d2 are kept for :func:`update_column`."""
+def estimate_column(c: Array, w: Array, h: Array, d2: Array, j: int, n: int, z: Array,
+                    zj: int, inv_2b2: float) -> float:
+    """F̂(z) = Σ_u w_u h_u (eq. 20), h_u = exp(−‖z − c_u‖²/(2b²)) (eq. 16), over the n
+    active units of column j (c (M, N_max, dim), w (M, N_max)), z = z[zj] (dim,); h and
+    the squared distances d2 (M, N_max) are kept for :func:`update_column`."""
     f_hat = 0.0
     for u in range(n):
         acc = 0.0
-        for i in range(z.shape[0]):
-            diff = z[i] - c[u, i]
+        for i in range(z.shape[1]):
+            diff = z[zj, i] - c[j, u, i]
             acc += diff * diff
-        d2[u] = acc
+        d2[j, u] = acc
         hu = math.exp(-acc * inv_2b2)
-        h[u] = hu
-        f_hat += w[u] * hu
+        h[j, u] = hu
+        f_hat += w[j, u] * hu
     return f_hat
 
 
 @njit(cache=True)
-def update_column(c: Array, w: Array, n: int, z: Array, s: float, h: Array, d2: Array,
-                  dt: float, cfg: Array) -> tuple[int, int, int]:
-    """One period of learning of one column (``RBFObserver.update``) at the h, d2 of
+def update_column(c: Array, w: Array, h: Array, d2: Array, j: int, n: int, z: Array,
+                  zj: int, s: float, dt: float, cfg: Array) -> tuple[int, int, int]:
+    """One period of learning of column j (``RBFObserver.update``) at the h, d2 of
     :func:`estimate_column`: weights (eq. 38), then structure (eq. 17–18).
 
     Returns the new unit count and whether a unit was added, merged (0/1)."""
@@ -78,74 +81,75 @@ def update_column(c: Array, w: Array, n: int, z: Array, s: float, h: Array, d2: 
     if cfg[C_NORMALISED] != 0.0:
         h2 = 0.0
         for u in range(n):
-            h2 += h[u] * h[u]
+            h2 += h[j, u] * h[j, u]
         g /= 0.1 if 0.1 > h2 else h2
     sig = cfg[C_LEAKAGE]
     s_max = cfg[C_LEARN_MAX]
     s_learn = s if s < s_max else s_max
     s_learn = s_learn if s_learn > -s_max else -s_max
     for u in range(n):
-        wu = w[u]
-        wu += g * (h[u] * s_learn - sig * wu)
+        wu = w[j, u]
+        wu += g * (h[j, u] * s_learn - sig * wu)
         wu = wu if wu < lim else lim
-        w[u] = wu if wu > -lim else -lim
+        w[j, u] = wu if wu > -lim else -lim
     # eq. 17: the nearest unit (the first of equally near ones)
     win = 0
     for u in range(1, n):
-        if d2[u] < d2[win]:
+        if d2[j, u] < d2[j, win]:
             win = u
-    dim = z.shape[0]
-    if math.sqrt(d2[win]) > cfg[C_ADD_DISTANCE] and abs(s) > cfg[C_ADD_ERROR] and n < cfg[C_CAP]:
+    dim = z.shape[1]
+    if (math.sqrt(d2[j, win]) > cfg[C_ADD_DISTANCE] and abs(s) > cfg[C_ADD_ERROR]
+            and n < cfg[C_CAP]):
         for i in range(dim):
-            c[n, i] = z[i]
-        w[n] = 0.0
+            c[j, n, i] = z[zj, i]
+        w[j, n] = 0.0
         return n + 1, 1, 0
     rate = cfg[C_CENTRE_RATE]
     for i in range(dim):
-        c[win, i] = c[win, i] + rate * (z[i] - c[win, i])
+        c[j, win, i] = c[j, win, i] + rate * (z[zj, i] - c[j, win, i])
     # eq. 18: merge the moved unit with the first other unit closer than ω₁
     for u in range(n):
         if u == win:
             continue
         acc = 0.0
         for i in range(dim):
-            diff = c[win, i] - c[u, i]
+            diff = c[j, win, i] - c[j, u, i]
             acc += diff * diff
         if math.sqrt(acc) < cfg[C_MERGE_DISTANCE]:
-            _merge(c, w, n, win, u)
+            _merge(c, w, j, n, win, u)
             return n - 1, 0, 1
     return n, 0, 0
 
 
 @njit(cache=True)
-def _merge(c: Array, w: Array, n: int, p: int, q: int) -> None:
-    """Units p, q → one at their midpoint with the summed weight, appended after the
-    others (kept in order), as ``RBFObserver.merge``."""
-    dim = c.shape[1]
+def _merge(c: Array, w: Array, j: int, n: int, p: int, q: int) -> None:
+    """Units p, q of column j → one at their midpoint with the summed weight, appended
+    after the others (kept in order), as ``RBFObserver.merge``."""
+    dim = c.shape[2]
     mid = np.empty(dim)
     for i in range(dim):
-        mid[i] = (c[p, i] + c[q, i]) / 2.0
-    wsum = w[p] + w[q]
+        mid[i] = (c[j, p, i] + c[j, q, i]) / 2.0
+    wsum = w[j, p] + w[j, q]
     dst = 0
     for u in range(n):
         if u == p or u == q:
             continue
         for i in range(dim):
-            c[dst, i] = c[u, i]
-        w[dst] = w[u]
+            c[j, dst, i] = c[j, u, i]
+        w[j, dst] = w[j, u]
         dst += 1
     for i in range(dim):
-        c[dst, i] = mid[i]
-        c[dst + 1, i] = SENTINEL
-    w[dst] = wsum
-    w[dst + 1] = 0.0
+        c[j, dst, i] = mid[i]
+        c[j, dst + 1, i] = SENTINEL
+    w[j, dst] = wsum
+    w[j, dst + 1] = 0.0
 
 
 @njit(cache=True, nogil=True)
 def _estimate_kernel(z: Array, c: Array, w: Array, n: IntArray, h: Array, d2: Array,
                      inv_2b2: float, out: Array) -> None:
     for j in range(c.shape[0]):
-        out[j] = estimate_column(c[j], w[j], n[j], z[j], h[j], d2[j], inv_2b2)
+        out[j] = estimate_column(c, w, h, d2, j, n[j], z, j, inv_2b2)
 
 
 @njit(cache=True, nogil=True)
@@ -154,7 +158,7 @@ def _update_kernel(z: Array, s: Array, dt: float, active: NDArray[np.bool_], c: 
                    d2: Array, cfg: Array) -> None:
     for j in range(c.shape[0]):
         if active[j]:
-            n[j], a, m = update_column(c[j], w[j], n[j], z[j], s[j], h[j], d2[j], dt, cfg)
+            n[j], a, m = update_column(c, w, h, d2, j, n[j], z, j, s[j], dt, cfg)
             added[j] += a
             merged[j] += m
 

@@ -114,7 +114,7 @@ def tanh(x: float) -> float:
 
 
 @njit(cache=True)
-def track_motion(vl: float, vr: float, c: Array, slip_gain: float,
+def track_motion(vl: float, vr: float, c: Array, ci: int, slip_gain: float,
                  inv_ground_spacing: float) -> tuple[float, float, float, float, float]:
     """``Plant._track_motion``: resistances F_res_L, F_res_R (N) and body v_x, v_y (m/s),
     ω_z (rad/s) at track speeds V_L, V_R (m/s) (Wong; ICR kinematics, eq. 1–3).
@@ -123,28 +123,28 @@ def track_motion(vl: float, vr: float, c: Array, slip_gain: float,
     (``K_INV_*``, rounding level); the two divisions by states remain.
     """
     vx = 0.5 * (vl + vr)
-    wz = (vr - vl) * c[K_INV_ICR_SPACING]
+    wz = (vr - vl) * c[ci, K_INV_ICR_SPACING]
     # rolling resistance, Wong: R_i = f (W/2) sgn(V_i), sgn smoothed near standstill
-    roll_l = c[K_ROLL] * tanh(vl * c[K_INV_EPS])
-    roll_r = c[K_ROLL] * tanh(vr * c[K_INV_EPS])
+    roll_l = c[ci, K_ROLL] * tanh(vl * c[ci, K_INV_EPS])
+    roll_r = c[ci, K_ROLL] * tanh(vr * c[ci, K_INV_EPS])
     # lateral coefficient μ_t = μ_max|ω_z|/(0.925|ω_z| + 0.15|v_x|/B) (Wong)
     awz = abs(wz)
-    mu_t = c[K_MU_MAX] * awz / (0.925 * awz + 0.15 * abs(vx) * c[K_INV_GAUGE] + 1e-9)
+    mu_t = c[ci, K_MU_MAX] * awz / (0.925 * awz + 0.15 * abs(vx) * c[ci, K_INV_GAUGE] + 1e-9)
     # centrifugal force and turning-centre shift x_0 = F_c L/(2 μ_t W) (≤ L/2)
-    f_c = c[K_MASS] * vx * wz
-    half_l = c[K_HALF_L]
-    x0 = abs(f_c) * c[K_LENGTH] / (2.0 * mu_t * c[K_WEIGHT] + 1e-9)
+    f_c = c[ci, K_MASS] * vx * wz
+    half_l = c[ci, K_HALF_L]
+    x0 = abs(f_c) * c[ci, K_LENGTH] / (2.0 * mu_t * c[ci, K_WEIGHT] + 1e-9)
     x0 = half_l if half_l < x0 else x0
     # steering resistance moment M_r = μ_t (W L/4)(1 − (2 x_0/L)²), against ω_z
-    r = x0 * c[K_INV_HALF_L]
-    m_r = mu_t * c[K_STEER_MOMENT] * (1.0 - r * r)
-    m_r *= tanh(wz * c[K_STEER_ARG])
-    steer = m_r * c[K_INV_GAUGE]  # ±M_r/B per track
+    r = x0 * c[ci, K_INV_HALF_L]
+    m_r = mu_t * c[ci, K_STEER_MOMENT] * (1.0 - r * r)
+    m_r *= tanh(wz * c[ci, K_STEER_ARG])
+    steer = m_r * c[ci, K_INV_GAUGE]  # ±M_r/B per track
     fres_l = roll_l - steer
     fres_r = roll_r + steer
     # ground speeds with the longitudinal slip k_s·F/(W/2), bounded to ±0.3
-    slip_l = slip_gain * fres_l * c[K_INV_HALF_W]
-    slip_r = slip_gain * fres_r * c[K_INV_HALF_W]
+    slip_l = slip_gain * fres_l * c[ci, K_INV_HALF_W]
+    slip_r = slip_gain * fres_r * c[ci, K_INV_HALF_W]
     slip_l = 0.3 if slip_l > 0.3 else (-0.3 if slip_l < -0.3 else slip_l)
     slip_r = 0.3 if slip_r > 0.3 else (-0.3 if slip_r < -0.3 else slip_r)
     vgl = vl * (1.0 - slip_l)
@@ -179,27 +179,27 @@ def relief_flow(pres: float) -> float:
 @njit(cache=True)
 def rhs(xl: float, xr: float, vxl: float, vxr: float, pl: float, pr: float, wl: float,
         wr: float, ul: float, ur: float, ext_l: float, ext_r: float, fres_l: float,
-        fres_r: float, c: Array) -> tuple[float, float, float, float, float, float,
+        fres_r: float, c: Array, ci: int) -> tuple[float, float, float, float, float, float,
                                             float, float]:
     """``Plant._rhs`` for the valve, hydraulic and motor states: d/dt of x_L,R, ẋ_L,R,
     p_L,R, ω_L,R, given the held commands u (normalised), external torques (N·m) and the
     track resistances F_res (:func:`track_motion` at ω). dθ/dt = ω, dφ/dt = ω_z."""
     # valve spools: ẍ = ω_v²(u − x) − 2ζ_v ω_v ẋ
-    wv2, damp = c[K_WV2], c[K_VALVE_DAMP]
+    wv2, damp = c[ci, K_WV2], c[ci, K_VALVE_DAMP]
     dvxl = wv2 * (ul - xl) - damp * vxl
     dvxr = wv2 * (ur - xr) - damp * vxr
     # continuity (eq. 6) with the relief valves
-    hg, dm, leak = c[K_HG], c[K_DM], c[K_LEAK]
-    ps, rated, lin = c[K_SUPPLY], c[K_RATED_FLOW], c[K_LINEAR_ROOT]
+    hg, dm, leak = c[ci, K_HG], c[ci, K_DM], c[ci, K_LEAK]
+    ps, rated, lin = c[ci, K_SUPPLY], c[ci, K_RATED_FLOW], c[ci, K_LINEAR_ROOT]
     relief_l = relief_flow(pl) if pl > RELIEF_PRESSURE or pl < -RELIEF_PRESSURE else 0.0
     relief_r = relief_flow(pr) if pr > RELIEF_PRESSURE or pr < -RELIEF_PRESSURE else 0.0
     dpl = hg * (orifice_flow(xl, pl, ps, rated, lin) - dm * wl - leak * pl - relief_l)
     dpr = hg * (orifice_flow(xr, pr, ps, rated, lin) - dm * wr - leak * pr - relief_r)
     # motors + chassis through the reducer (eq. 4–6, 13–14): M_eff ω̇ = τ − (r/(n η)) F − T
-    lpf, bm = c[K_LOAD_PER_FORCE], c[K_BM]
+    lpf, bm = c[ci, K_LOAD_PER_FORCE], c[ci, K_BM]
     tau_l = dm * pl - bm * wl - lpf * fres_l - ext_l
     tau_r = dm * pr - bm * wr - lpf * fres_r - ext_r
-    a, b = c[K_MINV_A], c[K_MINV_B]
+    a, b = c[ci, K_MINV_A], c[ci, K_MINV_B]
     return vxl, vxr, dvxl, dvxr, dpl, dpr, a * tau_l + b * tau_r, b * tau_l + a * tau_r
 
 
@@ -242,21 +242,20 @@ def _step_kernel(s: Array, pos: Array, trig: Array, truth: Array, u: Array, tabl
     hh = 0.5 * h
     h6 = h / 6.0
     for i in range(s.shape[1]):
-        c = table[i]
-        slip_gain = c[K_SLIP_PER_TRACTION] * slipf
-        gsp = 1.0 / ((1.0 + (c[K_ICR_EXPANSION] - 1.0) * slipf) * c[K_GAUGE])
-        fs = c[K_FULL_SCALE]
-        k = c[K_K]
+        slip_gain = table[i, K_SLIP_PER_TRACTION] * slipf
+        gsp = 1.0 / ((1.0 + (table[i, K_ICR_EXPANSION] - 1.0) * slipf) * table[i, K_GAUGE])
+        fs = table[i, K_FULL_SCALE]
+        k = table[i, K_K]
         ul = _clip1(u[0, i] / fs)
         ur = _clip1(u[1, i] / fs)
         # grade (W/2)·dh/ds·r/(n η) under each track + the step load (hold_inputs)
         if use_road:
-            sl = _lookup(road[robot[i], 0], k * s[TL, i], road_step)
-            sr = _lookup(road[robot[i], 1], k * s[TR, i], road_step)
+            sl = _lookup(road, robot[i], 0, k * s[TL, i], road_step)
+            sr = _lookup(road, robot[i], 1, k * s[TR, i], road_step)
         else:
             sl, sr = slope[0, i], slope[1, i]
-        el = c[K_HALF_W] * sl * c[K_LOAD_PER_FORCE] + step_l
-        er = c[K_HALF_W] * sr * c[K_LOAD_PER_FORCE] + step_r
+        el = table[i, K_HALF_W] * sl * table[i, K_LOAD_PER_FORCE] + step_l
+        er = table[i, K_HALF_W] * sr * table[i, K_LOAD_PER_FORCE] + step_r
         xl, xr, vxl, vxr = s[XL, i], s[XR, i], s[VXL, i], s[VXR, i]
         pl, pr, wl, wr = s[PL, i], s[PR, i], s[WL, i], s[WR, i]
         phi, tl, tr = s[PHI, i], s[TL, i], s[TR, i]
@@ -269,36 +268,36 @@ def _step_kernel(s: Array, pos: Array, trig: Array, truth: Array, u: Array, tabl
                 fl, fr, vx, vy, wz = (truth[T_FL, i], truth[T_FR, i], truth[T_VX, i],
                                       truth[T_VY, i], truth[T_WZ, i])
             else:
-                fl, fr, vx, vy, wz = track_motion(k * wl, k * wr, c, slip_gain, gsp)
+                fl, fr, vx, vy, wz = track_motion(k * wl, k * wr, table, i, slip_gain, gsp)
             a0, a1, a2, a3, a4, a5, a6, a7 = rhs(xl, xr, vxl, vxr, pl, pr, wl, wr, ul, ur,
-                                                 el, er, fl, fr, c)
+                                                 el, er, fl, fr, table, i)
             a8, a9 = wl, wr
             a10, a11 = _turn(vx, vy, phi - phi0)
             a12 = wz
             # k2 at s + h/2·k1
             sw_l, sw_r = wl + hh * a6, wr + hh * a7
-            fl, fr, vx, vy, wz = track_motion(k * sw_l, k * sw_r, c, slip_gain, gsp)
+            fl, fr, vx, vy, wz = track_motion(k * sw_l, k * sw_r, table, i, slip_gain, gsp)
             b0, b1, b2, b3, b4, b5, b6, b7 = rhs(
                 xl + hh * a0, xr + hh * a1, vxl + hh * a2, vxr + hh * a3, pl + hh * a4,
-                pr + hh * a5, sw_l, sw_r, ul, ur, el, er, fl, fr, c)
+                pr + hh * a5, sw_l, sw_r, ul, ur, el, er, fl, fr, table, i)
             b8, b9 = sw_l, sw_r
             b10, b11 = _turn(vx, vy, phi + hh * a12 - phi0)
             b12 = wz
             # k3 at s + h/2·k2
             sw_l, sw_r = wl + hh * b6, wr + hh * b7
-            fl, fr, vx, vy, wz = track_motion(k * sw_l, k * sw_r, c, slip_gain, gsp)
+            fl, fr, vx, vy, wz = track_motion(k * sw_l, k * sw_r, table, i, slip_gain, gsp)
             c0, c1, c2, c3, c4, c5, c6, c7 = rhs(
                 xl + hh * b0, xr + hh * b1, vxl + hh * b2, vxr + hh * b3, pl + hh * b4,
-                pr + hh * b5, sw_l, sw_r, ul, ur, el, er, fl, fr, c)
+                pr + hh * b5, sw_l, sw_r, ul, ur, el, er, fl, fr, table, i)
             c8, c9 = sw_l, sw_r
             c10, c11 = _turn(vx, vy, phi + hh * b12 - phi0)
             c12 = wz
             # k4 at s + h·k3
             sw_l, sw_r = wl + h * c6, wr + h * c7
-            fl, fr, vx, vy, wz = track_motion(k * sw_l, k * sw_r, c, slip_gain, gsp)
+            fl, fr, vx, vy, wz = track_motion(k * sw_l, k * sw_r, table, i, slip_gain, gsp)
             d0, d1, d2, d3, d4, d5, d6, d7 = rhs(
                 xl + h * c0, xr + h * c1, vxl + h * c2, vxr + h * c3, pl + h * c4,
-                pr + h * c5, sw_l, sw_r, ul, ur, el, er, fl, fr, c)
+                pr + h * c5, sw_l, sw_r, ul, ur, el, er, fl, fr, table, i)
             d8, d9 = sw_l, sw_r
             d10, d11 = _turn(vx, vy, phi + h * c12 - phi0)
             d12 = wz
@@ -335,31 +334,30 @@ def _step_kernel(s: Array, pos: Array, trig: Array, truth: Array, u: Array, tabl
         else:
             trig[0, i], trig[1, i] = _rotate1(cs, sn, phi - phi0)
         # truth at the new state (reused by the next period's first stage)
-        fl, fr, vx, vy, wz = track_motion(k * wl, k * wr, c, slip_gain, gsp)
+        fl, fr, vx, vy, wz = track_motion(k * wl, k * wr, table, i, slip_gain, gsp)
         truth[T_FL, i], truth[T_FR, i], truth[T_VX, i] = fl, fr, vx
         truth[T_VY, i], truth[T_WZ, i] = vy, wz
 
 
 @njit(cache=True)
-def _lookup(table: Array, dist: float, step: float) -> float:
+def _lookup(road: Array, r: int, side: int, dist: float, step: float) -> float:
     """Slope at track distance dist (m) inside the stored forward window (linear
     interpolation, ``BatchRoadway.slope``'s fast path)."""
     p = dist / step
     i = int(p)
     frac = p - i
-    ti = table[i]
-    return ti + frac * (table[i + 1] - ti)
+    ti = road[r, side, i]
+    return ti + frac * (road[r, side, i + 1] - ti)
 
 
 @njit(cache=True, nogil=True)
 def _truth_kernel(s: Array, truth: Array, table: Array, slipf: float) -> None:
     """Truth (forces, body motion) of every column at its current state."""
     for i in range(s.shape[1]):
-        c = table[i]
-        slip_gain = c[K_SLIP_PER_TRACTION] * slipf
-        gsp = 1.0 / ((1.0 + (c[K_ICR_EXPANSION] - 1.0) * slipf) * c[K_GAUGE])
-        k = c[K_K]
-        fl, fr, vx, vy, wz = track_motion(k * s[WL, i], k * s[WR, i], c, slip_gain, gsp)
+        slip_gain = table[i, K_SLIP_PER_TRACTION] * slipf
+        gsp = 1.0 / ((1.0 + (table[i, K_ICR_EXPANSION] - 1.0) * slipf) * table[i, K_GAUGE])
+        k = table[i, K_K]
+        fl, fr, vx, vy, wz = track_motion(k * s[WL, i], k * s[WR, i], table, i, slip_gain, gsp)
         truth[T_FL, i], truth[T_FR, i], truth[T_VX, i] = fl, fr, vx
         truth[T_VY, i], truth[T_WZ, i] = vy, wz
 
