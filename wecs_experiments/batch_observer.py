@@ -11,11 +11,12 @@ active units only, in the scalar code's order of operations:
 
 eq. 16 activations, F̂ = Ŵᵀh (eq. 20); the normalised, σ-modified, projected weight law
 with clipped s (eq. 38); eq. 17 add-or-move of the winner; eq. 18 merge of the moved
-unit with the first unit closer than ω₁. Departures (rounding level): a distance is
-``sqrt`` of the summed squares where the scalar code calls ``math.dist``, which can
-differ in the last bit, and the nearest unit is the first smallest squared distance, so
-a comparison with δ_add or ω₁, or the winner among two units, can differ only when two
-distances are within ~1e-16 of each other or of the threshold.
+unit with the first unit closer than ω₁.
+
+Departure (rounding level): distances are compared squared (d² > δ_add², d² < ω₁², the
+nearest unit is the first smallest d²) where the scalar code compares ``math.dist``, so
+a decision can differ only when two distances are within ~1e-16 of each other or of the
+threshold.
 """
 
 from __future__ import annotations
@@ -34,16 +35,18 @@ IntArray = NDArray[np.int64]
 #: Coordinate of an unused slot's centre.
 SENTINEL = 1e100
 #: Entries of the packed configuration vector (:func:`config_vector`).
-(C_INV_2B2, C_GAIN, C_NORMALISED, C_LEARN_MAX, C_LEAKAGE, C_MAX_WEIGHT, C_ADD_DISTANCE,
- C_ADD_ERROR, C_CAP, C_CENTRE_RATE, C_MERGE_DISTANCE) = range(11)
+#: (C_ADD2, C_MERGE2: the squared distances δ_add², ω₁²)
+(C_INV_2B2, C_GAIN, C_NORMALISED, C_LEARN_MAX, C_LEAKAGE, C_MAX_WEIGHT, C_ADD2,
+ C_ADD_ERROR, C_CAP, C_CENTRE_RATE, C_MERGE2) = range(11)
 
 
 def config_vector(cfg: ObserverConfig) -> Array:
     """The constants of one :class:`ObserverConfig` as a float64 vector (``C_*``)."""
     return np.array([1.0 / (2.0 * cfg.width * cfg.width), cfg.gain, float(cfg.normalised),
-                     cfg.learn_error_max, cfg.leakage, cfg.max_weight, cfg.add_distance,
-                     cfg.add_error, float(cfg.max_neurons), cfg.centre_rate,
-                     cfg.merge_distance])
+                     cfg.learn_error_max, cfg.leakage, cfg.max_weight,
+                     cfg.add_distance * cfg.add_distance, cfg.add_error,
+                     float(cfg.max_neurons), cfg.centre_rate,
+                     cfg.merge_distance * cfg.merge_distance])
 
 
 # The per-column functions take the whole arrays and the column index j (a view per
@@ -98,8 +101,7 @@ def update_column(c: Array, w: Array, h: Array, d2: Array, j: int, n: int, z: Ar
         if d2[j, u] < d2[j, win]:
             win = u
     dim = z.shape[1]
-    if (math.sqrt(d2[j, win]) > cfg[C_ADD_DISTANCE] and abs(s) > cfg[C_ADD_ERROR]
-            and n < cfg[C_CAP]):
+    if d2[j, win] > cfg[C_ADD2] and abs(s) > cfg[C_ADD_ERROR] and n < cfg[C_CAP]:
         for i in range(dim):
             c[j, n, i] = z[zj, i]
         w[j, n] = 0.0
@@ -115,7 +117,7 @@ def update_column(c: Array, w: Array, h: Array, d2: Array, j: int, n: int, z: Ar
         for i in range(dim):
             diff = c[j, win, i] - c[j, u, i]
             acc += diff * diff
-        if math.sqrt(acc) < cfg[C_MERGE_DISTANCE]:
+        if acc < cfg[C_MERGE2]:
             _merge(c, w, j, n, win, u)
             return n - 1, 0, 1
     return n, 0, 0
