@@ -2,15 +2,22 @@
 
 The same loop as :func:`wecs_experiments.runner.run_direct` — at t_k the controller reads
 the latest sensor samples, the truth is recorded, the vehicle holds the commands over
-[t_k, t_k+1] and its sensors sample — for many robots at once, vectorised with numpy
-(:mod:`~wecs_experiments.batch_plant`, :mod:`~wecs_experiments.batch_sensors`,
-:mod:`~wecs_experiments.batch_control`). Robot i is the scenario with
+[t_k, t_k+1] and its sensors sample — for many robots at once, each step a compiled
+(numba) kernel over the columns (:mod:`~wecs_experiments.batch_plant`,
+:mod:`~wecs_experiments.batch_sensors`, :mod:`~wecs_experiments.batch_control`,
+:mod:`~wecs_experiments.batch_observer`, :mod:`~wecs_experiments.batch_metrics`); the
+kernels release the GIL, so :func:`simulate` runs groups of robots in threads.
+
+Numba's on-disk cache (``cache=True``) is invalidated only by a change of the file that
+holds the compiled function, not of a module it calls or takes constants from: after
+editing one ``batch_*`` module (or a constant they import from ``vehicle_sim``), delete
+``wecs_experiments/__pycache__/batch*.nb[ic]``. Robot i is the scenario with
 ``plant = scales[i]`` and ``seed = seeds[i]`` (its roadway from ``seed``, its sensor noise
 from ``seed + 7919``, as :class:`vehicle_sim.vehicle.Vehicle`), so it can be re-run alone
 with ``run_direct(replace(scenario, plant=scales[i], seed=seeds[i]), controller)``.
 
 Several controllers can run on the same robots in one batch (one column per controller
-and robot): they share the plant arrays, so numpy's per-call cost is spread wider.
+and robot): they share the kernel calls, so the per-call cost is spread wider.
 Faults (``[faults]``) are not simulated (``run_direct`` ignores them too).
 """
 

@@ -1,4 +1,4 @@
-"""The walking controller of ``wecs_service.control``, vectorised over N robots.
+"""The walking controller of ``wecs_service.control`` over N robots (SMC laws compiled).
 
 Mirrors, line by line, :class:`~wecs_service.control.laws.PIDLaw`,
 :class:`~wecs_service.control.laws.SlidingModeLaw` (SMC, and SMC-SO with

@@ -1,18 +1,18 @@
 """The sensors of ``vehicle_sim.sensors`` / ``vehicle.py``, vectorised over N robots.
 
 - :class:`GaussStreams`: each robot's ``random.Random(seed)`` ``gauss`` sequence, drawn in
-  blocks. The Mersenne Twister state is copied from ``random.Random(seed)`` into numpy's
-  ``MT19937``, so the same 32-bit words come out; ``random()`` and the Box–Muller pair of
-  ``random.gauss`` are then evaluated on arrays. Departure: ``np.log``/``np.sqrt``/
-  ``np.cos``/``np.sin`` may differ from libm in the last bit, so a value may differ from
-  ``gauss`` by ~1e-16 relative (never in the sequence or the pairing).
+  blocks. The Mersenne Twister state is copied from ``random.Random(seed)`` and advanced
+  by a compiled copy of CPython's generator; ``random()`` and the Box–Muller pair of
+  ``random.gauss`` use the same libm ``log``/``sqrt``/``cos``/``sin``, so the values are
+  the scalar code's.
 - :func:`draw_schedule`: where each draw of a block of ticks goes, in the order the
   scalar :class:`vehicle_sim.vehicle.Vehicle` makes them (speeds every tick, attitude
   every 5th — heading, yaw rate, pitch, roll —, pressures every 10th).
 - :class:`BatchEncoder`: the M/T method of :class:`vehicle_sim.sensors.EncoderMT` on M
-  channels, exactly (same edge interpolation, 1 µs rounding, window and timeout rules).
-  The edge list is a ring buffer per channel that grows when a channel's window would
-  not fit (never at walking speeds: 64 edges hold 2 ms at ~50 rad/s).
+  channels (compiled, channel by channel), exactly (same edge interpolation, 1 µs
+  rounding, window and timeout rules). The edge list is a ring buffer per channel that
+  grows when a channel's window would not fit (never at walking speeds: 64 edges hold
+  2 ms at ~50 rad/s).
 """
 
 from __future__ import annotations
