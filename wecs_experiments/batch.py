@@ -50,8 +50,11 @@ Array = NDArray[np.float64]
 
 #: Most threads :func:`simulate` uses by default.
 MAX_THREADS = 2
-#: Fewest robots per thread worth a thread of its own.
-MIN_ROBOTS_PER_THREAD = 64
+#: Fewest robots per thread worth a thread of its own: every kernel call hands the GIL
+#: over, and with fewer robots per call the hand-overs eat the gain (measured, 1 s of
+#: ``step``: 1000 robots 740 robot-s/s on 1 thread, ≈ 700 on 2; 2000: 757 → 932;
+#: 5000: 729 → 1250).
+MIN_ROBOTS_PER_THREAD = 1000
 #: Offset of the sensor-noise seed from the roadway seed (``Vehicle``).
 SENSOR_SEED_OFFSET = 7919
 #: Control periods per block of pre-drawn sensor noise (a multiple of 10).
