@@ -94,12 +94,13 @@ class RBFObserver:
         self._cfg = config_vector(config)
         load_kernels()  # the compiled rules, ready before the first control period
         cap, dim = config.max_neurons, config.n_inputs
-        self._c = np.full((cap, dim), SENTINEL)
-        self._w = np.zeros(cap)
+        # one column of the kernels' (M, capacity, dim) layout
+        self._c = np.full((1, cap, dim), SENTINEL)
+        self._w = np.zeros((1, cap))
         self._n = 1
-        self._z = np.zeros(dim)  # the input of the last estimate, as an array
-        self._h = np.zeros(cap)  # h_j and ‖z − c_j‖² of the last estimate
-        self._d2 = np.zeros(cap)
+        self._z = np.zeros((1, dim))  # the input of the last estimate, as an array
+        self._h = np.zeros((1, cap))  # h_j and ‖z − c_j‖² of the last estimate
+        self._d2 = np.zeros((1, cap))
         self._last: list[float] | None = None
         """The input (object) of the last :meth:`estimate`, whose h the update reuses."""
         self.added = 0
@@ -120,48 +121,49 @@ class RBFObserver:
     @property
     def centres(self) -> list[list[float]]:
         """The active units' centres, in unit order (a copy)."""
-        return self._c[: self._n].tolist()
+        return self._c[0, : self._n].tolist()
 
     @centres.setter
     def centres(self, centres: list[list[float]]) -> None:
         n = len(centres)
         if not 1 <= n <= self.config.max_neurons:
             raise ValueError(f"1..{self.config.max_neurons} units, got {n}")
-        self._c[:] = SENTINEL
-        self._c[:n] = centres
-        self._w[n:] = 0.0
+        self._c[0] = SENTINEL
+        self._c[0, :n] = centres
+        self._w[0, n:] = 0.0
         self._n = n
         self._last = None
 
     @property
     def weights(self) -> list[float]:
         """The active units' weights, in unit order (a copy)."""
-        return self._w[: self._n].tolist()
+        return self._w[0, : self._n].tolist()
 
     @weights.setter
     def weights(self, weights: list[float]) -> None:
         if len(weights) != self._n:
             raise ValueError(f"{self._n} weights expected, got {len(weights)}")
-        self._w[: self._n] = weights
+        self._w[0, : self._n] = weights
 
     def _load(self, z: list[float]) -> None:
         zz = self._z
         for i, value in enumerate(z):
-            zz[i] = value
+            zz[0, i] = value
 
     def activations(self, z: list[float]) -> list[float]:
         """h_j(z) for every unit (eq. 16)."""
         self._load(z)
-        estimate_column(self._c, self._w, self._n, self._z, self._h, self._d2, self._inv_2b2)
+        estimate_column(self._c, self._w, self._h, self._d2, 0, self._n, self._z, 0,
+                        self._inv_2b2)
         self._last = None
-        return self._h[: self._n].tolist()
+        return self._h[0, : self._n].tolist()
 
     def estimate(self, z: list[float]) -> float:
         """F̂(z) = Ŵᵀ h(z) (eq. 20); remembers h(z) for the following :meth:`update`."""
         self._load(z)
         self._last = z
-        return float(estimate_column(self._c, self._w, self._n, self._z, self._h,
-                                     self._d2, self._inv_2b2))
+        return float(estimate_column(self._c, self._w, self._h, self._d2, 0, self._n,
+                                     self._z, 0, self._inv_2b2))
 
     def update(self, z: list[float], s: float, dt: float) -> None:
         """One period of learning: weights (eq. 38) at h(z), then structure (eq. 17–18).
@@ -173,8 +175,8 @@ class RBFObserver:
         if self._last is not z:
             self.estimate(z)
         self._last = None
-        self._n, added, merged = update_column(self._c, self._w, self._n, self._z,
-                                               float(s), self._h, self._d2, float(dt),
+        self._n, added, merged = update_column(self._c, self._w, self._h, self._d2, 0,
+                                               self._n, self._z, 0, float(s), float(dt),
                                                self._cfg)
         self.added += added
         self.merged += merged
@@ -184,7 +186,7 @@ class RBFObserver:
         n = self._n
         if not (0 <= p < n and 0 <= q < n and p != q):
             raise ValueError(f"units {p} and {q}: two different units of 0..{n - 1}")
-        merge_units(self._c, self._w, n, p, q)
+        merge_units(self._c, self._w, 0, n, p, q)
         self._n = n - 1
         self._last = None
         self.merged += 1

@@ -1,10 +1,12 @@
 """The improved-RBF observer's rules, compiled (numba), on fixed-capacity arrays.
 
-One observer's hidden layer is ``c`` (capacity, dim) centres and ``w`` (capacity,) weights
-with ``n`` active units in slots ``0 .. n−1``, *in the order of the paper's unit list*
-(append on add; a merge deletes both units and appends the midpoint), so sums, ties of
-the nearest unit and "the first unit closer than ω₁" are taken in that order. Free slots
-hold a far-away :data:`SENTINEL` centre and a zero weight. :class:`~wecs_service.control.
+M observers' hidden layers are ``c`` (M, capacity, dim) centres and ``w`` (M, capacity)
+weights; column j has ``n`` active units in slots ``0 .. n−1``, *in the order of the
+paper's unit list* (append on add; a merge deletes both units and appends the midpoint),
+so sums, ties of the nearest unit and "the first unit closer than ω₁" are taken in that
+order. Free slots hold a far-away :data:`SENTINEL` centre and a zero weight. The
+functions take the whole arrays and the column index j (a view per column would cost two
+atomic reference-count updates, more than the arithmetic). :class:`~wecs_service.control.
 observer.RBFObserver` (one observer) and ``wecs_experiments.batch_observer`` (one per
 robot and loop) both run these functions, so the single-robot controller and the batch
 simulator learn with the same arithmetic.
@@ -13,7 +15,14 @@ The rules (paper eq. 16–20 and 38; signs and the squared norm as in
 :mod:`wecs_service.control.observer`): eq. 16 activations and F̂ = Ŵᵀh (eq. 20); the
 normalised, σ-modified, projected weight law with clipped s (eq. 38); eq. 17 add-or-move
 of the winner; eq. 18 merge of the moved unit with the first unit closer than ω₁.
-A distance is ``sqrt`` of the summed squares, in input order.
+Distances are compared squared (d² > δ_add², d² < ω₁², the nearest unit is the first
+smallest d²) where the paper compares distances: the same decisions but when two
+distances are within ~1e-16 of each other or of a threshold.
+
+numba's on-disk cache (``cache=True``) is keyed on the file that holds a compiled
+function, not on the files of the functions it calls: a kernel elsewhere that calls these
+(``wecs_experiments.batch_control``) keeps its cached machine code after an edit here
+until its own file changes — delete ``__pycache__/*.nb[ic]`` after editing this file.
 """
 
 from __future__ import annotations
@@ -34,41 +43,46 @@ if TYPE_CHECKING:
 #: Coordinate of an unused slot's centre.
 SENTINEL = 1e100
 #: Entries of the packed configuration vector (:func:`config_vector`).
-(C_INV_2B2, C_GAIN, C_NORMALISED, C_LEARN_MAX, C_LEAKAGE, C_MAX_WEIGHT, C_ADD_DISTANCE,
- C_ADD_ERROR, C_CAP, C_CENTRE_RATE, C_MERGE_DISTANCE) = range(11)
+#: (C_ADD2, C_MERGE2: the squared distances δ_add², ω₁²)
+(C_INV_2B2, C_GAIN, C_NORMALISED, C_LEARN_MAX, C_LEAKAGE, C_MAX_WEIGHT, C_ADD2,
+ C_ADD_ERROR, C_CAP, C_CENTRE_RATE, C_MERGE2) = range(11)
 
 
 def config_vector(cfg: ObserverConfig) -> Array:
     """The constants of one :class:`ObserverConfig` as a float64 vector (``C_*``)."""
     return np.array([1.0 / (2.0 * cfg.width * cfg.width), cfg.gain, float(cfg.normalised),
-                     cfg.learn_error_max, cfg.leakage, cfg.max_weight, cfg.add_distance,
-                     cfg.add_error, float(cfg.max_neurons), cfg.centre_rate,
-                     cfg.merge_distance])
+                     cfg.learn_error_max, cfg.leakage, cfg.max_weight,
+                     cfg.add_distance * cfg.add_distance, cfg.add_error,
+                     float(cfg.max_neurons), cfg.centre_rate,
+                     cfg.merge_distance * cfg.merge_distance])
 
+
+# The per-column functions take the whole arrays and the column index j (a view per
+# column would cost two atomic reference-count updates each, more than the arithmetic).
 
 @njit(cache=True)
-def estimate_column(c: Array, w: Array, n: int, z: Array, h: Array, d2: Array,
-                    inv_2b2: float) -> float:
-    """F̂(z) = Σ_j w_j h_j (eq. 20), h_j = exp(−‖z − c_j‖²/(2b²)) (eq. 16), over the n
-    active units (c (capacity, dim), w (capacity,)); h and the squared distances d2 are
-    kept for :func:`update_column`."""
+def estimate_column(c: Array, w: Array, h: Array, d2: Array, j: int, n: int, z: Array,
+                    zj: int, inv_2b2: float) -> float:
+    """F̂(z) = Σ_u w_u h_u (eq. 20), h_u = exp(−‖z − c_u‖²/(2b²)) (eq. 16), over the n
+    active units of column j (c (M, N_max, dim), w (M, N_max)), z = z[zj] (dim,); h and
+    the squared distances d2 (M, N_max) are kept for :func:`update_column`."""
     f_hat = 0.0
     for u in range(n):
         acc = 0.0
-        for i in range(z.shape[0]):
-            diff = z[i] - c[u, i]
+        for i in range(z.shape[1]):
+            diff = z[zj, i] - c[j, u, i]
             acc += diff * diff
-        d2[u] = acc
+        d2[j, u] = acc
         hu = math.exp(-acc * inv_2b2)
-        h[u] = hu
-        f_hat += w[u] * hu
+        h[j, u] = hu
+        f_hat += w[j, u] * hu
     return f_hat
 
 
 @njit(cache=True)
-def update_column(c: Array, w: Array, n: int, z: Array, s: float, h: Array, d2: Array,
-                  dt: float, cfg: Array) -> tuple[int, int, int]:
-    """One period of learning (``RBFObserver.update``) at the h, d2 of
+def update_column(c: Array, w: Array, h: Array, d2: Array, j: int, n: int, z: Array,
+                  zj: int, s: float, dt: float, cfg: Array) -> tuple[int, int, int]:
+    """One period of learning of column j (``RBFObserver.update``) at the h, d2 of
     :func:`estimate_column`: weights (eq. 38), then structure (eq. 17–18).
 
     Returns the new unit count and whether a unit was added, merged (0/1)."""
@@ -78,69 +92,69 @@ def update_column(c: Array, w: Array, n: int, z: Array, s: float, h: Array, d2: 
     if cfg[C_NORMALISED] != 0.0:
         h2 = 0.0
         for u in range(n):
-            h2 += h[u] * h[u]
+            h2 += h[j, u] * h[j, u]
         g /= 0.1 if 0.1 > h2 else h2
     sig = cfg[C_LEAKAGE]
     s_max = cfg[C_LEARN_MAX]
     s_learn = s if s < s_max else s_max
     s_learn = s_learn if s_learn > -s_max else -s_max
     for u in range(n):
-        wu = w[u]
-        wu += g * (h[u] * s_learn - sig * wu)
+        wu = w[j, u]
+        wu += g * (h[j, u] * s_learn - sig * wu)
         wu = wu if wu < lim else lim
-        w[u] = wu if wu > -lim else -lim
+        w[j, u] = wu if wu > -lim else -lim
     # eq. 17: the nearest unit (the first of equally near ones)
     win = 0
-    nearest = math.sqrt(d2[0])
     for u in range(1, n):
-        d = math.sqrt(d2[u])
-        if d < nearest:
-            win, nearest = u, d
-    dim = z.shape[0]
-    if nearest > cfg[C_ADD_DISTANCE] and abs(s) > cfg[C_ADD_ERROR] and n < cfg[C_CAP]:
+        if d2[j, u] < d2[j, win]:
+            win = u
+    dim = z.shape[1]
+    if d2[j, win] > cfg[C_ADD2] and abs(s) > cfg[C_ADD_ERROR] and n < cfg[C_CAP]:
         for i in range(dim):
-            c[n, i] = z[i]
-        w[n] = 0.0
+            c[j, n, i] = z[zj, i]
+        w[j, n] = 0.0
         return n + 1, 1, 0
     rate = cfg[C_CENTRE_RATE]
     for i in range(dim):
-        c[win, i] = c[win, i] + rate * (z[i] - c[win, i])
+        c[j, win, i] = c[j, win, i] + rate * (z[zj, i] - c[j, win, i])
     # eq. 18: merge the moved unit with the first other unit closer than ω₁
     for u in range(n):
         if u == win:
             continue
         acc = 0.0
         for i in range(dim):
-            diff = c[win, i] - c[u, i]
+            diff = c[j, win, i] - c[j, u, i]
             acc += diff * diff
-        if math.sqrt(acc) < cfg[C_MERGE_DISTANCE]:
-            merge_units(c, w, n, win, u)
+        if acc < cfg[C_MERGE2]:
+            merge_units(c, w, j, n, win, u)
             return n - 1, 0, 1
     return n, 0, 0
 
 
 @njit(cache=True)
-def merge_units(c: Array, w: Array, n: int, p: int, q: int) -> None:
-    """Units p, q (of n) → one at their midpoint with the summed weight (eq. 18),
-    appended after the others (kept in order); the freed slot gets the sentinel."""
-    dim = c.shape[1]
+def merge_units(c: Array, w: Array, j: int, n: int, p: int, q: int) -> None:
+    """Units p, q (of n) of column j → one at their midpoint with the summed weight
+    (eq. 18), appended after the others (kept in order); the freed slot gets the
+    sentinel."""
+    dim = c.shape[2]
     mid = np.empty(dim)
     for i in range(dim):
-        mid[i] = (c[p, i] + c[q, i]) / 2.0
-    wsum = w[p] + w[q]
+        mid[i] = (c[j, p, i] + c[j, q, i]) / 2.0
+    wsum = w[j, p] + w[j, q]
     dst = 0
     for u in range(n):
         if u == p or u == q:
             continue
         for i in range(dim):
-            c[dst, i] = c[u, i]
-        w[dst] = w[u]
+            c[j, dst, i] = c[j, u, i]
+        w[j, dst] = w[j, u]
         dst += 1
     for i in range(dim):
-        c[dst, i] = mid[i]
-        c[dst + 1, i] = SENTINEL
-    w[dst] = wsum
-    w[dst + 1] = 0.0
+        c[j, dst, i] = mid[i]
+        c[j, dst + 1, i] = SENTINEL
+    w[j, dst] = wsum
+    w[j, dst + 1] = 0.0
+
 
 
 _loaded = False
@@ -158,11 +172,11 @@ def load() -> None:
     global _loaded
     if _loaded:
         return
-    c, w = np.full((2, 1), SENTINEL), np.zeros(2)
-    h, d2, z = np.zeros(2), np.zeros(2), np.zeros(1)
-    cfg = np.zeros(C_MERGE_DISTANCE + 1)
+    c, w = np.full((1, 2, 1), SENTINEL), np.zeros((1, 2))
+    h, d2, z = np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 1))
+    cfg = np.zeros(C_MERGE2 + 1)
     cfg[C_CAP] = 2.0
-    estimate_column(c, w, 1, z, h, d2, 1.0)
-    update_column(c, w, 1, z, 0.0, h, d2, 1e-3, cfg)
-    merge_units(c, w, 2, 0, 1)
+    estimate_column(c, w, h, d2, 0, 1, z, 0, 1.0)
+    update_column(c, w, h, d2, 0, 1, z, 0, 0.0, 1e-3, cfg)
+    merge_units(c, w, 0, 2, 0, 1)
     _loaded = True
