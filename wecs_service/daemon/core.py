@@ -183,6 +183,7 @@ class ServiceCore:
         and :class:`~wecs_service.scenario.ScenarioError` for a bad scenario.
         """
         self.config = config
+        self._fresh_within = {name: self._timeout(name) + _SLACK_S for name in _TIMEOUT_FIELDS}
         # the compiled observer rules, loaded now whatever the controller: a later switch
         # to SMC-SO must not compile (or load numba's cache) inside a control cycle
         load_observer_kernels()
@@ -507,7 +508,10 @@ class ServiceCore:
         return float(getattr(self.config, _TIMEOUT_FIELDS[name]))
 
     def _fresh(self, name: str, t: float) -> bool:
-        return self.age(name, t) <= self._timeout(name) + _SLACK_S
+        """``age(name, t) <= timeout + slack``, with the bound taken once (:attr:`config`
+        is immutable)."""
+        latest = self._latest.get(name)
+        return latest is not None and t - latest[0] <= self._fresh_within[name]
 
     def _timeouts(self, t: float) -> Fault:
         lost = Fault.NONE
