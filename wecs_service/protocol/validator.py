@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Final
 
 from wecs_service.protocol.codec import Codec
-from wecs_service.protocol.e2e import CounterMonitor, CounterStatus
+from wecs_service.protocol.e2e import _INITIAL, _OK, _REPEATED, CounterMonitor
 from wecs_service.protocol.frames import DecodedFrame, Rejection, RejectReason
 
 if TYPE_CHECKING:
@@ -25,12 +25,6 @@ if TYPE_CHECKING:
 
 DEFAULT_COUNTER_KEYS: Final[Mapping[str, str]] = {"EStop": "Source"}
 """Messages with several senders → the signal telling the senders apart."""
-
-# Module-level aliases (an ``Enum`` class attribute costs ~0.1 µs per access on CPython 3.11;
-# :meth:`FrameValidator._account` runs for every received frame).
-_INITIAL: Final = CounterStatus.INITIAL
-_OK: Final = CounterStatus.OK
-_REPEATED: Final = CounterStatus.REPEATED
 
 
 @dataclass(slots=True)
@@ -142,7 +136,9 @@ class FrameValidator:
                 monitor = self.monitor(name, key)
             lost_before = monitor.lost
             status = monitor.check(counter)
-            if status is not _OK and status is not _INITIAL:  # not status.accepted
+            # not status.accepted, with e2e's module-level aliases (an Enum class attribute
+            # costs ~0.1 µs per access; this runs for every received frame)
+            if status is not _OK and status is not _INITIAL:
                 reason = (
                     RejectReason.REPEATED_COUNTER
                     if status is _REPEATED
