@@ -49,4 +49,7 @@ def test_systemd_unit_restarts_and_stops_cleanly() -> None:
     assert service["Restart"] == "on-failure"
     assert service["KillSignal"] == "SIGTERM"
     assert service["ExecStart"].startswith("/opt/wecs/.venv/bin/wecs-service ")
+    # numba needs a writable cache directory or it refuses to import a cached kernel
+    env = dict(item.split("=", 1) for item in service["Environment"].split())
+    assert env["NUMBA_CACHE_DIR"].startswith(service["ReadWritePaths"] + "/")
     assert unit["Install"]["WantedBy"] == "multi-user.target"
