@@ -7,6 +7,7 @@ machine cannot trip them).
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import threading
@@ -18,7 +19,13 @@ from typing import Any
 import can
 import pytest
 
-from wecs_service.daemon import MonotonicClock, ServiceConfig, ServiceCore, ServiceRuntime
+from wecs_service.daemon import (
+    ManualClock,
+    MonotonicClock,
+    ServiceConfig,
+    ServiceCore,
+    ServiceRuntime,
+)
 from wecs_service.daemon.cli import main
 from wecs_service.protocol import (
     DecodedFrame,
@@ -217,6 +224,66 @@ def test_frame_trigger_follows_the_frames_but_no_faster_than_2_khz() -> None:
     cycle_times = [runtime.clock.now() - runtime.now() + t for t in starts]
     delays = sorted(min(c - a for c in cycle_times if c >= a) for a in sent)
     assert delays[len(delays) // 2] < 0.3e-3, delays
+
+
+class ScriptedBus(can.BusABC):
+    """A bus whose frames arrive at scripted instants of a :class:`ManualClock`: ``recv``
+    moves the clock to the next arrival (or by its timeout), so a frame-triggered loop
+    runs deterministically, as fast as the CPU allows."""
+
+    def __init__(self, clock: ManualClock, script: list[tuple[float, can.Message]]) -> None:
+        super().__init__(channel="scripted")
+        self.clock, self.script = clock, sorted(script, key=lambda item: item[0])
+        self.sent: list[tuple[float, can.Message]] = []
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        now = self.clock.now()
+        if self.script and self.script[0][0] <= now + (timeout or 0.0):
+            t, msg = self.script.pop(0)
+            self.clock.set(max(now, t))
+            return msg
+        self.clock.advance(timeout or 0.0)
+        return None
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.sent.append((self.clock.now(), msg))
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        raise NotImplementedError  # recv is overridden
+
+
+def test_frame_trigger_takes_the_frames_sent_with_the_trigger_into_its_cycle() -> None:
+    """MotorSpeeds and Attitude arrive together every 5 ms (as the node sends them): the
+    cycle the MotorSpeeds frame starts already has that Attitude (heading k·0.01 rad),
+    not the one of 5 ms before."""
+    fake, clock, script = FakeVehicle(), ManualClock(), []
+    for k in range(1, 41):
+        t = 0.005 * k
+        for frame in (fake.speeds(),
+                      fake.encode("Attitude", Heading=0.01 * k, YawRate=0.0, Pitch=0.0,
+                                  Roll=0.0), fake.pressures()):
+            script.append((t, can.Message(arbitration_id=frame[0], data=frame[1],
+                                          is_extended_id=False, timestamp=0.0)))
+    bus = ScriptedBus(clock, script)
+    seen: list[tuple[float, float]] = []
+
+    def hook(core: ServiceCore, t: float, _exec: float) -> None:
+        attitude = core.snapshot(t)["sensors"].get("Attitude")
+        seen.append((t, math.nan if attitude is None else attitude["Heading"]))
+
+    core = ServiceCore(ServiceConfig(cycle_trigger="frame", **RELAXED))
+    runtime = ServiceRuntime(bus, core, clock, cycle_hook=hook)
+    runtime.start()
+    deadline = time.monotonic() + 60.0  # a guard against a hang, not a speed assertion
+    while bus.script or clock.now() < 0.21:
+        assert time.monotonic() < deadline and runtime.error is None, runtime.error
+        time.sleep(0.005)
+    runtime.stop()
+    triggered = [(t, h) for t, h in seen if any(abs(t - 0.005 * k) < 1e-9
+                                                for k in range(1, 41))]
+    assert len(triggered) == 40  # one cycle at each arrival
+    for t, heading in triggered:
+        assert heading == pytest.approx(round(t / 0.005) * 0.01, abs=1e-4), (t, heading)
 
 
 def test_stop_sends_neutral_commands_last() -> None:

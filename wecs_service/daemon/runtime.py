@@ -396,14 +396,18 @@ class ServiceRuntime:
 
     def _await_trigger(self, earliest: float, latest: float) -> float | None:
         """Read frames into the core until a MotorSpeeds frame has arrived and ``earliest``
-        has passed (return its arrival on :attr:`clock`), or until ``latest`` (None)."""
+        has passed (return its arrival on :attr:`clock`), or until ``latest`` (None); then
+        read what is already waiting, so it is in the cycle that starts now."""
         clock, trigger = self.clock, self._trigger_id
         arrival: float | None = None
         while True:
             now = clock.now()
-            if arrival is not None and now >= earliest:
-                return arrival
-            if now >= latest:
+            if (arrival is not None and now >= earliest) or now >= latest:
+                # the frames already waiting (e.g. the Attitude sent with the trigger)
+                # go into this cycle, not the next
+                for _ in range(MAX_RX_PER_CYCLE):
+                    if self._recv_one(0.0) is None:
+                        break
                 return arrival
             until = earliest if arrival is not None else latest
             msg = self._recv_one(until - now)
