@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from vehicle_sim import roadway as rw
@@ -34,6 +35,7 @@ WINDOW_MARGIN_M = 1.0
 #: Robots whose roadway profiles are shaped in one batch of FFTs (2 rows each; 32 robots
 #: ≈ 20 MB of temporaries).
 PROFILE_CHUNK = 32
+_PROFILE_STEP_M = rw.PROFILE_STEP_M
 
 
 #: Columns of the per-robot constant table (:func:`plant_constants`), each the named
@@ -143,10 +145,6 @@ class BatchRoadway:
                 rows = slice(r, r + full.shape[0])
                 self.table[rows, :, : self.n_fwd + 1] = full[:, :, : self.n_fwd + 1]
                 self.table[rows, :, self.n_fwd + 1:] = full[:, :, self.n - self.n_back:]
-        self._flat = self.table.reshape(-1)
-        self._width = width
-        self._base = (np.arange(len(self.seeds)) * 2 * width)[None, :] + (
-            np.arange(2) * width)[:, None]
 
     def full_slopes(self, seed: int) -> Array:
         """Both slope profiles of one seed, (2, n), as ``Roadway`` computes them."""
@@ -167,44 +165,16 @@ class BatchRoadway:
         return slopes.reshape(len(seeds), 2, self.n)
 
     def slope(self, s: Array, robots: NDArray[np.int64] | None = None) -> Array:
-        """Slope under the left (row 0) and right (row 1) track at distances s (2, N), m."""
-        base = self._base if robots is None else self._base[:, robots]
-        if float(s.min()) >= 0.0 and float(s.max()) < self.n_fwd * rw.PROFILE_STEP_M:
-            # fast path: inside the forward window, no wrap (x % n == x for 0 <= x < n)
-            pos = s / rw.PROFILE_STEP_M
-            i = pos.astype(np.int64)
-            frac = pos - i
-            idx = base + i
-            ti = self._flat[idx]
-            fast: Array = ti + frac * (self._flat[idx + 1] - ti)
-            return fast
-        finite = np.isfinite(s)
-        if not finite.all():  # a diverged robot: no roadway (it is unstable anyway)
-            s = np.where(finite, s, 0.0)
-        n = self.n
-        pos = np.remainder(s / rw.PROFILE_STEP_M, n)
-        i = pos.astype(np.int64)
-        frac = pos - i
-        j = i + 1
-        j[j >= n] = 0
-        inside_i = (i <= self.n_fwd) | (i >= n - self.n_back)
-        inside_j = (j <= self.n_fwd) | (j >= n - self.n_back)
-        ok = inside_i & inside_j
-        shift = n - self.n_fwd - 1 - self.n_back
-        wi = np.where(i <= self.n_fwd, i, i - shift)
-        wj = np.where(j <= self.n_fwd, j, j - shift)
-        if not ok.all():
-            wi = np.where(ok, wi, 0)
-            wj = np.where(ok, wj, 0)
-        ti = self._flat[base + wi]
-        tj = self._flat[base + wj]
-        out: Array = ti + frac * (tj - ti)
-        if not ok.all():
-            for side, col in zip(*np.nonzero(~ok), strict=True):
-                r = int(col if robots is None else robots[col])
-                out[side, col] = self._slow_slope(r, side, float(s[side, col]))
-        if not finite.all():
-            out[~finite] = 0.0
+        """Slope under the left (row 0) and right (row 1) track at distances s (2, N), m
+        (:func:`window_slopes`, and the full profile where a track is outside the
+        window)."""
+        rows = np.arange(s.shape[1]) if robots is None else robots
+        out = np.empty(s.shape)
+        outside = np.empty(s.shape, dtype=np.bool_)
+        window_slopes(self.table, rows, np.ascontiguousarray(s, dtype=float), self.n,
+                      self.n_fwd, self.n_back, out, outside)
+        for side, col in zip(*np.nonzero(outside), strict=True):
+            out[side, col] = self._slow_slope(int(rows[col]), side, float(s[side, col]))
         return out
 
     def _slow_slope(self, r: int, side: int, s: float) -> float:
@@ -217,9 +187,51 @@ class BatchRoadway:
         n = self.n
         pos = (s / rw.PROFILE_STEP_M) % n
         i = int(pos)
+        if i >= n:  # a hair below 0: the modulo rounds up to exactly n
+            i, pos = 0, 0.0
         frac = pos - i
         j = i + 1 if i + 1 < n else 0
         return float(full[side, i] + frac * (full[side, j] - full[side, i]))
+
+
+@njit(cache=True, nogil=True)
+def window_slopes(road: Array, robot: NDArray[np.int64], dist: Array, n: int, n_fwd: int,
+                  n_back: int, out: Array, outside: NDArray[np.bool_]) -> bool:
+    """Slope under each track of every column (``vehicle_sim.roadway.Roadway.slope``)
+    from the stored windows ``road`` (R, 2, W) of :class:`BatchRoadway`: ``out[side, j]``
+    at track distance ``dist[side, j]`` (m) on robot ``robot[j]``'s profile of ``n``
+    samples (periodic), 0.0 for a non-finite distance (a diverged robot has no roadway).
+    ``outside[side, j]`` tells where the lookup needs a sample outside the window; there
+    ``out`` is left to the caller (the full profile). Returns whether every lookup was in
+    the window."""
+    shift = n - n_fwd - 1 - n_back  # window slot = profile index − shift behind the start
+    ok = True
+    for j in range(dist.shape[1]):
+        r = robot[j]
+        for side in range(2):
+            d = dist[side, j]
+            outside[side, j] = False
+            if not math.isfinite(d):
+                out[side, j] = 0.0
+                continue
+            # Python's float modulo (fmod, then towards the divisor's sign), as Roadway
+            pos = np.fmod(d / _PROFILE_STEP_M, float(n))
+            if pos < 0.0:
+                pos += n
+            i = int(pos)
+            if i >= n:  # a hair below 0: the modulo rounds up to exactly n
+                i, pos = 0, 0.0
+            frac = pos - i
+            k = i + 1 if i + 1 < n else 0
+            if not ((i <= n_fwd or i >= n - n_back) and (k <= n_fwd or k >= n - n_back)):
+                outside[side, j] = True
+                ok = False
+                continue
+            wi = i if i <= n_fwd else i - shift
+            wk = k if k <= n_fwd else k - shift
+            ti = road[r, side, wi]
+            out[side, j] = ti + frac * (road[r, side, wk] - ti)
+    return ok
 
 
 def roadway_forward_m(duration_s: float) -> float:

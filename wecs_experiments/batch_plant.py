@@ -11,7 +11,7 @@ slip — integrated by the same RK4 (0.5 ms sub-steps, command held over the 1 m
 period). Read it side by side with ``plant.py``: :func:`track_motion`, :func:`rhs`,
 :func:`orifice_flow` and :func:`relief_flow` are its ``_track_motion``, ``_rhs``,
 ``_orifice_flow`` and ``_relief`` for one robot, on the robot's constant vector
-(:func:`~wecs_experiments.batch_params.plant_constants`), and :func:`_step_kernel` runs
+(:func:`~wecs_experiments.batch_params.plant_constants`), and :func:`step_kernel` runs
 ``hold_inputs`` + ``step`` column by column (no numpy temporaries: the whole period of a
 robot stays in registers). They hold no batch logic, so the single-robot
 ``vehicle_sim.plant`` could call the same kernels.
@@ -34,6 +34,7 @@ the end result):
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -76,6 +77,7 @@ from wecs_experiments.batch_params import (
     K_WV2,
     BatchRoadway,
     RobotParams,
+    window_slopes,
 )
 from wecs_service.scenario import DisturbanceSpec
 
@@ -232,13 +234,12 @@ def _clip1(v: float) -> float:
 
 
 @njit(cache=True, nogil=True)
-def _step_kernel(s: Array, pos: Array, trig: Array, truth: Array, u: Array, table: Array,
-                 slipf: float, step_l: float, step_r: float, reuse_truth: bool,
-                 n_sub: int, h: float, refresh: bool, road: Array, robot: NDArray[np.int64],
-                 road_step: float, slope: Array, use_road: bool) -> None:
+def step_kernel(s: Array, pos: Array, trig: Array, truth: Array, u: Array, table: Array,
+                slipf: float, step_l: float, step_r: float, reuse_truth: bool,
+                n_sub: int, h: float, refresh: bool, slope: Array) -> None:
     """One control period of every column: ``Plant.hold_inputs`` and ``Plant.step``
-    (RK4 with the command held), the same arithmetic per column. The grade comes from
-    the roadway window ``road`` (R, 2, W) if use_road, else from ``slope`` (2, N)."""
+    (RK4 with the command held), the same arithmetic per column, on the floor slopes
+    ``slope`` (2, N) under the tracks at the period's start."""
     hh = 0.5 * h
     h6 = h / 6.0
     for i in range(s.shape[1]):
@@ -249,11 +250,7 @@ def _step_kernel(s: Array, pos: Array, trig: Array, truth: Array, u: Array, tabl
         ul = _clip1(u[0, i] / fs)
         ur = _clip1(u[1, i] / fs)
         # grade (W/2)·dh/ds·r/(n η) under each track + the step load (hold_inputs)
-        if use_road:
-            sl = _lookup(road, robot[i], 0, k * s[TL, i], road_step)
-            sr = _lookup(road, robot[i], 1, k * s[TR, i], road_step)
-        else:
-            sl, sr = slope[0, i], slope[1, i]
+        sl, sr = slope[0, i], slope[1, i]
         el = table[i, K_HALF_W] * sl * table[i, K_LOAD_PER_FORCE] + step_l
         er = table[i, K_HALF_W] * sr * table[i, K_LOAD_PER_FORCE] + step_r
         xl, xr, vxl, vxr = s[XL, i], s[XR, i], s[VXL, i], s[VXR, i]
@@ -339,17 +336,6 @@ def _step_kernel(s: Array, pos: Array, trig: Array, truth: Array, u: Array, tabl
         truth[T_VY, i], truth[T_WZ, i] = vy, wz
 
 
-@njit(cache=True)
-def _lookup(road: Array, r: int, side: int, dist: float, step: float) -> float:
-    """Slope at track distance dist (m) inside the stored forward window (linear
-    interpolation, ``BatchRoadway.slope``'s fast path)."""
-    p = dist / step
-    i = int(p)
-    frac = p - i
-    ti = road[r, side, i]
-    return ti + frac * (road[r, side, i + 1] - ti)
-
-
 @njit(cache=True, nogil=True)
 def _truth_kernel(s: Array, truth: Array, table: Array, slipf: float) -> None:
     """Truth (forces, body motion) of every column at its current state."""
@@ -362,15 +348,31 @@ def _truth_kernel(s: Array, truth: Array, table: Array, slipf: float) -> None:
         truth[T_VY, i], truth[T_WZ, i] = vy, wz
 
 
+class PlantSchedule(NamedTuple):
+    """The inputs of consecutive control periods that depend on time alone (arrays over
+    the periods), as ``Plant.hold_inputs`` derives them from the disturbance at the
+    period's start."""
+
+    t: Array  #: plant time at the period's end, s (accumulated ``t += dt``, as ``Plant``)
+    step_l: Array  #: step load torque, left motor, N·m
+    step_r: Array  #: step load torque, right motor, N·m
+    slipf: Array  #: factor on the slip parameters
+    reuse: NDArray[np.bool_]  #: slip factor as in the period before: the truth is reusable
+    refresh: NDArray[np.bool_]  #: recompute cos φ, sin φ exactly after this period
+
+
 class BatchPlant:
     """N vehicles, state ``self.s`` of shape (13, N) (see the rows), stepped by a compiled
-    kernel that runs ``Plant.step`` on every column (numba, parallel over columns).
+    kernel that runs ``Plant.step`` on every column (:func:`step_kernel`).
 
     ``step(u)`` holds the valve commands u (2, N) in V for one control period ``dt`` and
     integrates; afterwards ``speed`` and ``yaw_rate`` hold the true body speed (m/s) and
     yaw rate (rad/s) at the new state as ``Plant.truth`` reports them, ``x``, ``y`` the
     position (m). ``robot`` maps each column to its row in ``params`` and ``roadway``
-    (several columns — one per controller — may share a robot).
+    (several columns — one per controller — may share a robot). The batch loop
+    (:mod:`~wecs_experiments.batch_loop`) runs the same kernels on the same arrays from
+    compiled code: :meth:`schedule`, :meth:`track_distances`, :meth:`fill_slopes` and
+    :meth:`advance` are the parts of a step it shares.
     """
 
     def __init__(self, nominal: PlantParams, params: RobotParams, roadway: BatchRoadway,
@@ -389,40 +391,61 @@ class BatchPlant:
         self.pos = np.zeros((2, n))
         self.x, self.y = self.pos[0], self.pos[1]
         self.table = np.ascontiguousarray(params.table[robot])
-        self._trig = np.zeros((2, n))
-        self._trig[0] = 1.0
+        self.trig = np.zeros((2, n))  #: cos φ₀, sin φ₀ of the period's start
+        self.trig[0] = 1.0
         self.truth = np.zeros((5, n))
-        tab = self.table
-        self._k = tab[:, K_K]
+        self.slope = np.zeros((2, n))  #: floor slopes under the tracks, this period
+        self.outside = np.zeros((2, n), dtype=np.bool_)  #: lookups outside the window
         self._slipf = 1.0
-        self._slope = np.zeros((2, n))
-        self._road = roadway.table
-        self._road_max = roadway.n_fwd * rw.PROFILE_STEP_M
-
         self._periods = 0
         _truth_kernel(self.s, self.truth, self.table, self._slipf)
 
-    def step(self, u: Array) -> None:
-        """Hold the valve commands u (2, N), V, for one period ``dt`` and integrate.
+    def schedule(self, periods: int) -> PlantSchedule:
+        """The time-dependent inputs of the next ``periods`` periods (nothing changes)."""
+        t, slipf_prev, dt = self.t, self._slipf, self.dt
+        out = PlantSchedule(np.empty(periods), np.empty(periods), np.empty(periods),
+                            np.empty(periods), np.empty(periods, dtype=np.bool_),
+                            np.empty(periods, dtype=np.bool_))
+        for m in range(periods):
+            out.step_l[m], out.step_r[m] = rw.step_load_torque(self.dist, t)
+            slipf = rw.slip_factor(self.dist, t)
+            out.slipf[m] = slipf
+            out.reuse[m] = slipf == slipf_prev
+            out.refresh[m] = (self._periods + m + 1) % TRIG_REFRESH == 0
+            slipf_prev = slipf
+            t += dt
+            out.t[m] = t
+        return out
 
-        The grade under each track comes from the roadway's stored window inside the
-        kernel; a period where some track is outside it (backwards, or beyond the
-        window) takes every slope from ``BatchRoadway.slope`` instead.
-        """
-        step_l, step_r = rw.step_load_torque(self.dist, self.t)
-        slipf = rw.slip_factor(self.dist, self.t)
-        same = slipf == self._slipf
-        self._slipf = slipf
-        dist = self._k * self.s[TL:TR + 1]
-        use_road = bool(float(dist.min()) >= 0.0 and float(dist.max()) < self._road_max)
-        if not use_road:
-            self._slope = self.roadway.slope(dist, self.robot)
-        self._periods += 1
-        _step_kernel(self.s, self.pos, self._trig, self.truth, np.ascontiguousarray(u),
-                     self.table, slipf, step_l, step_r, same, self.n_sub, self.h,
-                     self._periods % TRIG_REFRESH == 0, self._road, self.robot,
-                     rw.PROFILE_STEP_M, self._slope, use_road)
-        self.t += self.dt
+    def advance(self, schedule: PlantSchedule, periods: int) -> None:
+        """Note that the first ``periods`` periods of ``schedule`` were integrated."""
+        if periods > 0:
+            self.t = float(schedule.t[periods - 1])
+            self._slipf = float(schedule.slipf[periods - 1])
+            self._periods += periods
+
+    def track_distances(self) -> Array:
+        """Distance each track has run, k·θ (2, N), m (where its roadway slope is read)."""
+        out: Array = self.table[:, K_K] * self.s[TL:TR + 1]
+        return out
+
+    def fill_slopes(self) -> None:
+        """``slope`` at the current state: from the stored windows, and from the full
+        profiles (``BatchRoadway.slope``) for tracks outside them."""
+        dist = self.track_distances()
+        rd = self.roadway
+        if not window_slopes(rd.table, self.robot, dist, rd.n, rd.n_fwd, rd.n_back,
+                             self.slope, self.outside):
+            self.slope[:] = rd.slope(dist, self.robot)
+
+    def step(self, u: Array) -> None:
+        """Hold the valve commands u (2, N), V, for one period ``dt`` and integrate."""
+        sc = self.schedule(1)
+        self.fill_slopes()
+        step_kernel(self.s, self.pos, self.trig, self.truth, np.ascontiguousarray(u),
+                    self.table, sc.slipf[0], sc.step_l[0], sc.step_r[0], bool(sc.reuse[0]),
+                    self.n_sub, self.h, bool(sc.refresh[0]), self.slope)
+        self.advance(sc, 1)
 
     @property
     def speed(self) -> Array:
