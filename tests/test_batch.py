@@ -21,7 +21,7 @@ from vehicle_sim.plant import Plant
 from vehicle_sim.roadway import Roadway, band_limited_profiles
 from vehicle_sim.sensors import EncoderMT
 from wecs_experiments.batch import run_batch, simulate
-from wecs_experiments.batch_control import BatchPID, BatchSMC, py_clamp, wrap
+from wecs_experiments.batch_control import BatchPID, BatchSMC, wrap
 from wecs_experiments.batch_params import PROFILE_CHUNK, BatchRoadway, robot_params
 from wecs_experiments.batch_plant import PHI, TL, WL, XL, BatchPlant
 from wecs_experiments.batch_sensors import BatchEncoder, GaussStreams
@@ -208,10 +208,14 @@ def test_laws_match_scalar_laws() -> None:
         want = [law.step(float(x), float(f), 0.0, 1e-3) for law, x, f in
                 zip(smcs, e, f0, strict=True)]
         np.testing.assert_array_equal(got, want)
-    assert py_clamp(np.array([np.nan, 20.0, -20.0, 1.0]), 10.0).tolist() == [10.0, 10.0,
-                                                                               -10.0, 1.0]
-    a = np.array([-7.0, -math.pi, 0.0, math.pi, 3.5, 100.0])
-    assert wrap(a).tolist() == [wrap_angle(float(x)) for x in a]
+    # NaN, saturated and in-range errors, clamped as Python's max(-lim, min(lim, u))
+    nan_pid, nan_ref = BatchPID([gains] * 4, 10.0), [PIDLaw(gains, 10.0) for _ in range(4)]
+    e = np.array([np.nan, -20.0, 20.0, 0.01])
+    np.testing.assert_array_equal(nan_pid.step(e, 1e-3), [p.step(float(x), 1e-3) for p, x
+                                                          in zip(nan_ref, e, strict=True)])
+    assert nan_pid.step(e, 1e-3)[0] == 10.0
+    for x in (-7.0, -math.pi, 0.0, math.pi, 3.5, 100.0):
+        assert wrap(x) == wrap_angle(x)
 
 
 def test_run_batch_defaults_and_errors() -> None:

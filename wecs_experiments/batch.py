@@ -34,13 +34,25 @@ from numpy.typing import NDArray
 
 from vehicle_sim.params import PlantParams
 from vehicle_sim.vehicle import ATTITUDE_PERIOD_S, PRESSURE_PERIOD_S
-from wecs_experiments.batch_control import BatchWalking, wrap
+from wecs_experiments.batch_control import BatchWalking
+from wecs_experiments.batch_loop import (
+    DONE,
+    NEED_NOISE,
+    NEED_RING,
+    Outputs,
+    PlantArrays,
+    Record,
+    Schedule,
+    Sensors,
+    run_periods,
+)
 from wecs_experiments.batch_metrics import StreamingMetrics
 from wecs_experiments.batch_params import BatchRoadway, roadway_forward_m, robot_params
-from wecs_experiments.batch_plant import PHI, PL, PR, TL, TR, WL, WR, BatchPlant
+from wecs_experiments.batch_plant import BatchPlant
 from wecs_experiments.batch_sensors import BatchEncoder, GaussStreams, draw_schedule
 from wecs_experiments.runner import CONTROL_PERIOD_S
 from wecs_experiments.trace import Trace
+from wecs_service.control import walking as wk
 from wecs_service.control.laws import PIDGains
 from wecs_service.control.nominal import NominalModel
 from wecs_service.reference import Reference
@@ -54,7 +66,7 @@ MAX_THREADS = 2
 #: over, and with fewer robots per call the hand-overs eat the gain (measured, 1 s of
 #: ``step``: 1000 robots 740 robot-s/s on 1 thread, ≈ 700 on 2; 2000: 757 → 932;
 #: 5000: 729 → 1250).
-MIN_ROBOTS_PER_THREAD = 1000
+MIN_ROBOTS_PER_THREAD = 50
 #: Offset of the sensor-noise seed from the roadway seed (``Vehicle``).
 SENSOR_SEED_OFFSET = 7919
 #: Control periods per block of pre-drawn sensor noise (a multiple of 10).
@@ -198,8 +210,9 @@ class _Loop:
                             roadway_forward_m(scenario.duration_s))
         self.plant = BatchPlant(nominal, robot_params(scales, nominal), road, robot,
                                 scenario.disturbance, self.dt)
-        ctrl_model = NominalModel.from_params(nominal)
-        self.ctrls = [BatchWalking(name, ctrl_model, self.r, tuned) for name in controllers]
+        self.nominal = NominalModel.from_params(nominal)
+        self.ctrls = [BatchWalking(name, self.nominal, self.r, self.dt, tuned)
+                      for name in controllers]
         self.encoder = BatchEncoder(2 * self.n)
         self.streams = GaussStreams([s + SENSOR_SEED_OFFSET for s in seeds])
         ref = Reference.from_spec(scenario.reference)
@@ -220,86 +233,77 @@ class _Loop:
                                  dtype=np.int64)
         self.rec = np.zeros((self.steps, len(Trace.field_names()), self.rec_cols.size))
 
-    def _noise_block(self) -> None:
-        """Draw the next block of every robot's sensor noise (shape (ticks, …, R))."""
+    def _schedule(self) -> Schedule:
+        """The time-dependent inputs of every period (plant, setpoints, reference)."""
+        ps = self.plant_schedule = self.plant.schedule(self.steps)
+        refs = self.refs
+        sp = [self.ctrls[0].setpoint(r) for r in refs]
+        heading = [r.heading_rad for r in refs]
+        return Schedule(
+            np.concatenate(([self.plant.t], ps.t)), self.t, ps.step_l, ps.step_r, ps.slipf,
+            ps.reuse, ps.refresh, np.array([s.ff_l for s in sp]),
+            np.array([s.ff_r for s in sp]), np.array([s.acc for s in sp]), np.array(heading),
+            np.array([r.yaw_rate_radps for r in refs]), np.array([r.x_m for r in refs]),
+            np.array([r.y_m for r in refs]), np.array([float(np.cos(h)) for h in heading]),
+            np.array([float(np.sin(h)) for h in heading]),
+            np.array([r.speed_mps for r in refs]))
+
+    def _noise(self, sensors: Sensors) -> Sensors:
+        """The next block of every robot's sensor noise (shape (ticks, …, R)) in
+        ``sensors``; zero-length arrays for noise that is off."""
         z = self.streams.draw(self.sched.count)
         sc = self.sched
-        self.nz_speed = np.ascontiguousarray((z[:, sc.speed] * self.sn).transpose(1, 2, 0)) \
-            if self.sn > 0.0 else None
+        r = self.r
         att = z[:, sc.attitude]  # (R, B/5, 2)
-        self.nz_head = np.ascontiguousarray((att[..., 0] * self.hn).T) if self.hn > 0.0 \
-            else None
-        self.nz_yaw = np.ascontiguousarray((att[..., 1] * _YAW_NOISE).T)
-        self.nz_pres = np.ascontiguousarray((z[:, sc.pressure] * _PRESSURE_NOISE)
-                                            .transpose(1, 2, 0))
+        return sensors._replace(
+            nz_speed=np.ascontiguousarray((z[:, sc.speed] * self.sn).transpose(1, 2, 0))
+            if self.sn > 0.0 else np.zeros((0, 2, r)),
+            nz_head=np.ascontiguousarray((att[..., 0] * self.hn).T) if self.hn > 0.0
+            else np.zeros((0, r)),
+            nz_yaw=np.ascontiguousarray((att[..., 1] * _YAW_NOISE).T),
+            nz_pres=np.ascontiguousarray((z[:, sc.pressure] * _PRESSURE_NOISE)
+                                         .transpose(1, 2, 0)))
 
     def run(self) -> tuple[dict[str, dict[str, Array]], dict[tuple[str, int], Trace]]:
-        n, r, g, dt = self.n, self.r, self.g, self.dt
-        plant = self.plant
-        omega_m = np.zeros((2, n))
-        heading_m = np.zeros(n)
-        yaw_m = np.zeros(n)
-        pres_m = np.zeros((2, n))
-        theta_prev = np.zeros(2 * n)
-        u = np.zeros((2, n))
-        omega_ref = np.zeros((2, n))
-        f_hat = np.zeros((3, n))
-        neurons = np.zeros((3, n))
-        for k in range(self.steps):
-            i = k % self.block
-            if i == 0:
-                self._noise_block()
-            ref = self.refs[k]
-            for j, ctrl in enumerate(self.ctrls):
-                sl = slice(j * r, (j + 1) * r)
-                u[:, sl] = ctrl.step(omega_m[:, sl], heading_m[sl], yaw_m[sl], pres_m[:, sl],
-                                     ref, dt)
-                omega_ref[:, sl] = ctrl.diag.omega_ref
-                f_hat[:, sl] = ctrl.diag.f_hat
-                neurons[:, sl] = ctrl.diag.neurons
-            s = plant.s
-            self.metrics.add(k, plant.x, plant.y, s[PHI], plant.speed, s[WL:WR + 1],
-                             omega_ref, u, f_hat, ref.x_m, ref.y_m, ref.heading_rad,
-                             ref.speed_mps)
-            if self.rec_cols.size:
-                self._record(k, u, omega_ref, f_hat, neurons)
-            t_prev = plant.t
-            plant.step(u)
-            tick = k + 1
-            theta = plant.s[TL:TR + 1].reshape(-1).copy()
-            w = self.encoder.sample(t_prev, theta_prev, plant.t, theta)
-            theta_prev = theta
-            if self.nz_speed is not None:
-                w = (w.reshape(2, g, r) + self.nz_speed[i][:, None, :]).reshape(-1)
-            omega_m = w.reshape(2, n)
-            if tick % self.att_every == 0:
-                a = (i + 1) // self.att_every - 1
-                phi = plant.s[PHI]
-                if self.nz_head is not None:
-                    phi = (phi.reshape(g, r) + self.nz_head[a]).reshape(-1)
-                heading_m = wrap(phi)
-                yaw_m = (plant.yaw_rate.reshape(g, r) + self.nz_yaw[a]).reshape(-1)
-            if tick % self.pres_every == 0:
-                p = (i + 1) // self.pres_every - 1
-                raw = plant.s[PL:PR + 1].reshape(2, g, r) + self.nz_pres[p][:, None, :]
-                pres_m = (np.rint(raw / 1e4) / 100.0).reshape(2, n)
+        n, r = self.n, self.r
+        plant, road, enc = self.plant, self.plant.roadway, self.encoder
+        sched = self._schedule()
+        pa = PlantArrays(plant.s, plant.pos, plant.trig, plant.truth, plant.table,
+                         plant.slope, plant.outside, np.zeros((2, n)), road.table,
+                         plant.robot, road.n, road.n_fwd, road.n_back, plant.n_sub, plant.h)
+        empty = np.zeros((0, 0))
+        sensors = self._noise(Sensors(
+            np.zeros((2, n)), np.zeros(n), np.zeros(n), np.zeros((2, n)), np.zeros(2 * n),
+            np.zeros(2 * n), enc.arrays, np.zeros((0, 0, 0)), empty, empty,
+            np.zeros((0, 0, 0)), self.block, self.att_every, self.pres_every))
+        out = Outputs(np.zeros((2, n)), np.zeros((2, n)), np.zeros((3, n)), np.zeros((3, n)))
+        ctrls = tuple(c.arrays for c in self.ctrls)
+        rec = Record(self.rec_cols, self.rec)
+        speed_scale = np.array(wk.SPEED_INPUT_SCALE, dtype=float)
+        heading_scale = np.array(wk.HEADING_INPUT_SCALE, dtype=float)
+        k, due, ready, base = 0, False, False, 0
+        while True:
+            status, k, due, need = run_periods(
+                k, self.steps, due, ready, base, pa, ctrls, r, sched, sensors,
+                self.metrics.arrays, out, rec, self.dt, self.nominal.a, speed_scale,
+                heading_scale)
+            ready = False
+            if status == DONE:
+                break
+            if status == NEED_NOISE:
+                base += self.block
+                sensors = self._noise(sensors)
+            elif status == NEED_RING:
+                enc.grow(need)
+                sensors = sensors._replace(encoder=enc.arrays)
+            else:  # NEED_ROAD: a track outside the stored window, from the full profile
+                plant.fill_slopes()
+                ready = True
+        plant.advance(self.plant_schedule, self.steps)
         res = self.metrics.result()
         metrics = {name: {key: v[j * r:(j + 1) * r].copy() for key, v in res.items()}
                    for j, name in enumerate(self.controllers)}
         return metrics, self._traces()
-
-    def _record(self, k: int, u: Array, omega_ref: Array, f_hat: Array,
-                neurons: Array) -> None:
-        c = self.rec_cols
-        p = self.plant
-        s = p.s
-        r = self.refs[k]
-        row = (np.full(c.size, r.t), p.x[c], p.y[c], s[PHI, c], np.full(c.size, r.x_m),
-               np.full(c.size, r.y_m), np.full(c.size, r.heading_rad), p.speed[c],
-               np.full(c.size, r.speed_mps), s[WL, c], s[WR, c], omega_ref[0, c],
-               omega_ref[1, c], u[0, c], u[1, c], f_hat[0, c], f_hat[1, c], f_hat[2, c],
-               neurons[0, c], neurons[1, c], neurons[2, c])
-        self.rec[k] = np.stack(row)
 
     def _traces(self) -> dict[tuple[str, int], Trace]:
         out: dict[tuple[str, int], Trace] = {}

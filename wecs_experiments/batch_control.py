@@ -13,7 +13,7 @@ The left and right speed loops run as one law over 2N columns (left first).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -28,74 +28,114 @@ from wecs_service.control.observer import ObserverConfig
 from wecs_service.reference import expected_track_speeds
 
 Array = NDArray[np.float64]
+IntArray = NDArray[np.int64]
 
 
-def wrap(a: Array) -> Array:
-    """``wecs_service.angles.wrap_angle`` on an array: a wrapped to (−π, π], rad."""
-    out: Array = a - TWO_PI * np.ceil((a - math.pi) / TWO_PI)
-    return out
+@njit(cache=True)
+def wrap(a: float) -> float:
+    """``wecs_service.angles.wrap_angle``: a (rad) wrapped to (−π, π]."""
+    return a - TWO_PI * np.ceil((a - math.pi) / TWO_PI)
 
 
-def py_clamp(u: Array, lim: float | Array) -> Array:
-    """``max(-lim, min(lim, u))`` elementwise, as Python evaluates it (NaN → lim)."""
-    m = np.where(u < lim, u, lim)
-    out: Array = np.where(m > -lim, m, -lim)
-    return out
+class PIDArrays(NamedTuple):
+    """State and gains of :class:`~wecs_service.control.laws.PIDLaw` on M columns."""
+
+    kp: Array
+    ki: Array
+    kd: Array
+    tf: Array  #: derivative filter time constants, s
+    integral: Array
+    e_filt: Array
+    started: IntArray  #: (1,): 0 before the first step
+    out: Array  #: the last outputs
+    limit: float
+
+
+@njit(cache=True, nogil=True)
+def pid_kernel(p: PIDArrays, e: Array, dt: float) -> None:
+    """``PIDLaw.step`` on every column: u = −(k_p e + k_i ∫e + k_d ė_f), ė_f from the
+    first-order filtered error, ∫e frozen while saturated and pushing (anti-windup),
+    u clamped to ±limit as Python's ``max(-lim, min(lim, u))`` (NaN → +lim)."""
+    first = p.started[0] == 0
+    p.started[0] = 1
+    lim = p.limit
+    for j in range(e.shape[0]):
+        ej = e[j]
+        ef_old = ej if first else p.e_filt[j]
+        alpha = dt / (p.tf[j] + dt)
+        ef = ef_old + alpha * (ej - ef_old)
+        deriv = (ef - ef_old) / dt
+        p.e_filt[j] = ef
+        trial = p.integral[j] + ej * dt
+        kde = p.kp[j] * ej
+        kdd = p.kd[j] * deriv
+        u = -(kde + p.ki[j] * trial + kdd)
+        if abs(u) > lim and (u > 0) == (-ej > 0):
+            u = -(kde + p.ki[j] * p.integral[j] + kdd)
+        else:
+            p.integral[j] = trial
+        m = u if u < lim else lim
+        p.out[j] = m if m > -lim else -lim
 
 
 class BatchPID:
     """:class:`~wecs_service.control.laws.PIDLaw` over M columns (gains per column)."""
 
     def __init__(self, gains: list[PIDGains], limit: float) -> None:
-        self.kp = np.array([g.kp for g in gains])
-        self.ki = np.array([g.ki for g in gains])
-        self.kd = np.array([g.kd for g in gains])
-        self.tf = np.array([g.derivative_filter_s for g in gains])
-        self.limit = limit
         m = len(gains)
-        self.integral = np.zeros(m)
-        self.e_filt = np.zeros(m)
-        self._started = False
+        self.arrays = PIDArrays(
+            np.array([g.kp for g in gains], dtype=float),
+            np.array([g.ki for g in gains], dtype=float),
+            np.array([g.kd for g in gains], dtype=float),
+            np.array([g.derivative_filter_s for g in gains], dtype=float),
+            np.zeros(m), np.zeros(m), np.zeros(1, dtype=np.int64), np.zeros(m),
+            float(limit))
 
     def step(self, e: Array, dt: float) -> Array:
         """One period: output (M,) for errors e (M,)."""
-        if not self._started:
-            self._started = True
-            self.e_filt = e.copy()
-        alpha = dt / (self.tf + dt)
-        e_filt = self.e_filt + alpha * (e - self.e_filt)
-        deriv = (e_filt - self.e_filt) / dt
-        self.e_filt = e_filt
-        trial = self.integral + e * dt
-        kde = self.kp * e
-        kdd = self.kd * deriv
-        u = -(kde + self.ki * trial + kdd)
-        lim = self.limit
-        hold = (np.abs(u) > lim) & ((u > 0) == (-e > 0))
-        if hold.any():
-            u = np.where(hold, -(kde + self.ki * self.integral + kdd), u)
-            self.integral = np.where(hold, self.integral, trial)
-        else:
-            self.integral = trial
-        return py_clamp(u, lim)
+        pid_kernel(self.arrays, np.ascontiguousarray(e, dtype=float), dt)
+        return self.arrays.out.copy()
+
+
+class SMCArrays(NamedTuple):
+    """State and constants of :class:`~wecs_service.control.laws.SlidingModeLaw` on M
+    columns, with the arrays of its :class:`~wecs_experiments.batch_observer.BatchRBF`
+    (placeholders of one column when ``with_observer`` is False)."""
+
+    gains: Array  #: k₁, k₂ + k₃, ε, Φ
+    g: float  #: input gain of the nominal model
+    limit: float
+    integral: Array
+    s: Array  #: sliding variable of the last step
+    f_hat: Array  #: observer estimate of the last step (0 without observer)
+    u: Array  #: the last outputs
+    with_observer: bool
+    c: Array
+    w: Array
+    n: IntArray
+    added: IntArray
+    merged: IntArray
+    h: Array
+    d2: Array
+    cfg: Array
 
 
 @njit(cache=True, nogil=True)
-def _smc_kernel(e: Array, f0: Array, ref_rate: float, dt: float, gains: Array, g: float,
-                lim: float, integral: Array, s_out: Array, f_hat: Array, u_out: Array,
-                with_observer: bool, z: Array, c: Array, w: Array, n: NDArray[np.int64],
-                added: NDArray[np.int64], merged: NDArray[np.int64], h: Array, d2: Array,
-                cfg: Array) -> None:
-    """``SlidingModeLaw.step`` on every column (with its RBF observer if with_observer):
-    u = (ẏ_ref − f₀ − F̂ − k₁e − (k₂ + k₃)s − ε sat(s/Φ))/g, s = e + k₁∫e (eq. 21–37)."""
-    k1, k23, eps, boundary = gains[0], gains[1], gains[2], gains[3]
-    inv_2b2 = cfg[C_INV_2B2]
+def smc_kernel(p: SMCArrays, e: Array, f0: Array, ref_rate: float, dt: float,
+               z: Array) -> None:
+    """``SlidingModeLaw.step`` on every column (with its RBF observer if with_observer;
+    z (M, dim): its normalised inputs): u = (ẏ_ref − f₀ − F̂ − k₁e − (k₂ + k₃)s −
+    ε sat(s/Φ))/g, s = e + k₁∫e (eq. 21–37)."""
+    k1, k23, eps, boundary = p.gains[0], p.gains[1], p.gains[2], p.gains[3]
+    g, lim, obs = p.g, p.limit, p.with_observer
+    c, w, n, h, d2 = p.c, p.w, p.n, p.h, p.d2
+    inv_2b2 = p.cfg[C_INV_2B2]
     for j in range(e.shape[0]):
         ej = e[j]
-        trial = integral[j] + ej * dt
+        trial = p.integral[j] + ej * dt
         s = ej + k1 * trial
         fh = 0.0
-        if with_observer:
+        if obs:
             fh = estimate_column(c, w, h, d2, j, n[j], z, j, inv_2b2)
         x = s / boundary
         sat = 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
@@ -103,19 +143,19 @@ def _smc_kernel(e: Array, f0: Array, ref_rate: float, dt: float, gains: Array, g
         big = abs(u) > lim
         if big and (u > 0) == (-ej * g > 0):
             # saturated and the error keeps pushing: freeze ∫e (anti-windup)
-            s = ej + k1 * integral[j]
+            s = ej + k1 * p.integral[j]
         else:
-            integral[j] = trial
-        s_out[j] = s
-        if with_observer and not (big and (u > 0) == (-s * g > 0)):
-            n[j], a, m = update_column(c, w, h, d2, j, n[j], z, j, s, dt, cfg)
-            added[j] += a
-            merged[j] += m
-        f_hat[j] = fh
+            p.integral[j] = trial
+        p.s[j] = s
+        if obs and not (big and (u > 0) == (-s * g > 0)):
+            n[j], a, m = update_column(c, w, h, d2, j, n[j], z, j, s, dt, p.cfg)
+            p.added[j] += a
+            p.merged[j] += m
+        p.f_hat[j] = fh
         if not math.isfinite(u):
             u = 0.0
         u = u if u < lim else lim
-        u_out[j] = u if u > -lim else -lim
+        p.u[j] = u if u > -lim else -lim
 
 
 class BatchSMC:
@@ -124,64 +164,143 @@ class BatchSMC:
     def __init__(self, gains: SMCGains, g: float, limit: float, columns: int,
                  observer: BatchRBF | None = None) -> None:
         self.gains = gains
-        self._gains = np.array([gains.k1, gains.k2 + gains.k3, gains.eps, gains.boundary])
-        self.g = g
-        self.limit = limit
         self.observer = observer
-        self.integral = np.zeros(columns)
-        self.s = np.zeros(columns)
-        self.f_hat = np.zeros(columns)
-        self._u = np.zeros(columns)
-        # placeholders of the observer arrays when there is none
-        self._none = BatchRBF(ObserverConfig(max_neurons=1), 1) if observer is None else None
+        o = observer if observer is not None else BatchRBF(ObserverConfig(max_neurons=1), 1)
+        self.arrays = SMCArrays(
+            np.array([gains.k1, gains.k2 + gains.k3, gains.eps, gains.boundary]), float(g),
+            float(limit), np.zeros(columns), np.zeros(columns), np.zeros(columns),
+            np.zeros(columns), observer is not None, o.c, o.w, o.n, o.added, o.merged, o.h,
+            o.d2, o.cfg)
 
     def step(self, e: Array, f0: Array | float, ref_rate: float, dt: float,
              z: Array | None = None) -> Array:
         """One period (see the scalar law); z (M, dim): normalised observer inputs."""
-        obs = self.observer
-        if obs is not None and z is None:
+        if self.observer is not None and z is None:
             raise ValueError("SMC-SO needs observer inputs z")
-        o = obs if obs is not None else self._none
-        assert o is not None
-        zz = z if z is not None else o.h
         f0a = np.broadcast_to(np.asarray(f0, dtype=float), e.shape)
-        _smc_kernel(np.ascontiguousarray(e, dtype=float), np.ascontiguousarray(f0a),
-                    float(ref_rate), dt, self._gains, self.g, self.limit, self.integral,
-                    self.s, self.f_hat, self._u, obs is not None, np.ascontiguousarray(zz),
-                    o.c, o.w, o.n, o.added, o.merged, o.h, o.d2, o.cfg)
-        return self._u.copy()
+        zz = z if z is not None else self.arrays.h
+        smc_kernel(self.arrays, np.ascontiguousarray(e, dtype=float),
+                   np.ascontiguousarray(f0a), float(ref_rate), dt, np.ascontiguousarray(zz))
+        return self.arrays.u.copy()
 
 
-class BatchHeadingFilter:
-    """:class:`~wecs_service.control.walking.HeadingFilter` over N robots."""
-
-    def __init__(self, time_constant_s: float) -> None:
-        self.tau = time_constant_s
-        self.value: Array | None = None
-
-    def update(self, heading: Array, yaw_rate: Array, dt: float) -> Array:
-        if self.value is None:
-            self.value = heading.copy()
-            return heading
-        v = self.value + yaw_rate * dt
-        v += min(1.0, dt / self.tau) * wrap(heading - v)
-        self.value = v
-        return v
+#: Controller kinds of :class:`ControllerArrays` (``pid`` and ``pid-tuned`` are PID).
+KIND_PID, KIND_SMC = 0, 1
 
 
-@dataclass
-class BatchDiagnostics:
-    """Internals after the last step, per robot (see ``walking.Diagnostics``)."""
+class ControllerArrays(NamedTuple):
+    """Everything one walking controller on r robots keeps between periods (the cascade
+    of :class:`~wecs_service.control.walking.WalkingController`): the heading filter,
+    the heading law (r columns) and the speed law (2r columns: left, then right). The
+    laws of the other kind are zero-column placeholders."""
 
-    omega_ref: Array  #: (2, N) speed references, rad/s
-    f_hat: Array  #: (3, N) observer estimates left, right, heading (0 without)
-    neurons: Array  #: (3, N) neuron counts (0 without observer)
+    kind: int
+    hf_value: Array  #: heading filter output, rad (r,)
+    hf_started: IntArray  #: (1,): 0 before the first update
+    hf_gain: float  #: min(1, dt/τ) of the heading filter
+    pid_heading: PIDArrays
+    pid_speed: PIDArrays
+    smc_heading: SMCArrays
+    smc_speed: SMCArrays
+    # per-period work arrays
+    e: Array  #: speed errors (2r,)
+    f0: Array  #: nominal drift −a·ω (2r,), and the heading law's zero (first r)
+    z: Array  #: speed observer inputs (2r, 3)
+    e_phi: Array  #: heading errors (r,)
+    z_h: Array  #: heading observer inputs (r, 3)
+
+
+class Setpoint(NamedTuple):
+    """What the walking cascade takes from the reference at one period (same for every
+    robot): motor-speed feed-forwards and acceleration (rad/s, rad/s²), heading (rad)
+    and yaw rate (rad/s)."""
+
+    ff_l: float
+    ff_r: float
+    acc: float
+    heading: float
+    yaw_rate: float
+
+
+@njit(cache=True, nogil=True)
+def walking_kernel(ca: ControllerArrays, off: int, sp: Setpoint, omega: Array,
+                   heading: Array, yaw_rate: Array, pressure: Array, dt: float,
+                   drift: float, speed_scale: Array, heading_scale: Array, u: Array,
+                   omega_ref: Array, f_hat: Array, neurons: Array) -> None:
+    """One period of the controller on the robots in columns off … off + r − 1 of the
+    measurements omega (2, N) rad/s, heading, yaw_rate (N,) rad, rad/s, pressure (2, N)
+    MPa: valve commands into u (2, N), V, and the diagnostics omega_ref (2, N), f_hat and
+    neurons (3, N) (``WalkingController.step``; drift: the nominal model's a)."""
+    r = ca.hf_value.shape[0]
+    # heading filter (HeadingFilter.update): the first sample as it is
+    first = ca.hf_started[0] == 0
+    ca.hf_started[0] = 1
+    for i in range(r):
+        hd = heading[off + i]
+        if first:
+            v = hd
+        else:
+            v = ca.hf_value[i] + yaw_rate[off + i] * dt
+            v += ca.hf_gain * wrap(hd - v)
+        ca.hf_value[i] = v
+        ca.e_phi[i] = wrap(v - sp.heading)
+    # heading loop → Δ (rad/s), bounded by DELTA_LIMIT
+    if ca.kind == KIND_PID:
+        pid_kernel(ca.pid_heading, ca.e_phi, dt)
+        delta = ca.pid_heading.out
+    else:
+        sh = ca.smc_heading
+        if sh.with_observer:
+            for i in range(r):
+                ca.z_h[i, 0] = ca.e_phi[i] / heading_scale[0]
+                ca.z_h[i, 1] = sp.yaw_rate / heading_scale[1]
+                ca.z_h[i, 2] = (pressure[1, off + i] - pressure[0, off + i]) / heading_scale[2]
+        for i in range(r):
+            ca.f0[i] = 0.0
+        smc_kernel(sh, ca.e_phi, ca.f0, 0.0, dt, ca.z_h)
+        delta = sh.u
+    # speed references and errors (left columns first)
+    for i in range(r):
+        wl = sp.ff_l - delta[i]
+        wr = sp.ff_r + delta[i]
+        omega_ref[0, off + i] = wl
+        omega_ref[1, off + i] = wr
+        ca.e[i] = omega[0, off + i] - wl
+        ca.e[r + i] = omega[1, off + i] - wr
+    if ca.kind == KIND_PID:
+        pid_kernel(ca.pid_speed, ca.e, dt)
+        out = ca.pid_speed.out
+    else:
+        ss = ca.smc_speed
+        for side in range(2):
+            for i in range(r):
+                j = side * r + i
+                om = omega[side, off + i]
+                ca.f0[j] = -drift * om
+                if ss.with_observer:
+                    ca.z[j, 0] = om / speed_scale[0]
+                    ca.z[j, 1] = omega_ref[side, off + i] / speed_scale[1]
+                    ca.z[j, 2] = pressure[side, off + i] / speed_scale[2]
+        smc_kernel(ss, ca.e, ca.f0, sp.acc, dt, ca.z)
+        out = ss.u
+        for i in range(r):
+            f_hat[0, off + i] = ss.f_hat[i]
+            f_hat[1, off + i] = ss.f_hat[r + i]
+            f_hat[2, off + i] = ca.smc_heading.f_hat[i]
+            if ss.with_observer and ca.smc_heading.with_observer:
+                neurons[0, off + i] = ss.n[i]
+                neurons[1, off + i] = ss.n[r + i]
+                neurons[2, off + i] = ca.smc_heading.n[i]
+    for i in range(r):
+        u[0, off + i] = out[i]
+        u[1, off + i] = out[r + i]
 
 
 class BatchWalking:
-    """One controller (``pid``, ``pid-tuned``, ``smc``, ``smc-so``) on N robots."""
+    """One controller (``pid``, ``pid-tuned``, ``smc``, ``smc-so``) on r robots: the
+    arrays (:attr:`arrays`) that :func:`walking_kernel` steps."""
 
-    def __init__(self, name: str, nominal: NominalModel, n: int,
+    def __init__(self, name: str, nominal: NominalModel, n: int, dt: float,
                  tuned: dict[str, PIDGains] | None = None) -> None:
         if name not in wk.CONTROLLERS:
             raise ValueError(f"unknown controller {name!r}; choose from "
@@ -189,70 +308,34 @@ class BatchWalking:
         self.name = name
         self.nominal = nominal
         self.n = n
-        self.heading_filter = BatchHeadingFilter(wk.HEADING_FILTER_S)
-        self.diag = BatchDiagnostics(np.zeros((2, n)), np.zeros((3, n)), np.zeros((3, n)))
         u_max = nominal.u_max
-        self._pid: tuple[BatchPID, BatchPID] | None = None
-        self._smc: tuple[BatchSMC, BatchSMC] | None = None
         if name in ("pid", "pid-tuned"):
             gains = {"speed": wk.PAPER_PID, "heading": wk.PAPER_PID}
             if name == "pid-tuned":
                 gains = tuned if tuned is not None else wk.load_tuned_pid()
-            self._pid = (BatchPID([gains["speed"]] * 2 * n, u_max),
-                         BatchPID([gains["heading"]] * n, wk.DELTA_LIMIT))
+            kind = KIND_PID
+            pid_h = BatchPID([gains["heading"]] * n, wk.DELTA_LIMIT)
+            pid_s = BatchPID([gains["speed"]] * 2 * n, u_max)
+            smc_h = BatchSMC(wk.PAPER_SMC_HEADING, nominal.g_heading, wk.DELTA_LIMIT, 0)
+            smc_s = BatchSMC(wk.PAPER_SMC_SPEED, nominal.g, u_max, 0)
         else:
+            kind = KIND_SMC
             with_obs = name == "smc-so"
-            obs_s = BatchRBF(wk.SPEED_OBSERVER, 2 * n) if with_obs else None
-            obs_h = BatchRBF(wk.HEADING_OBSERVER, n) if with_obs else None
-            self._smc = (BatchSMC(wk.PAPER_SMC_SPEED, nominal.g, u_max, 2 * n, obs_s),
-                         BatchSMC(wk.PAPER_SMC_HEADING, nominal.g_heading, wk.DELTA_LIMIT, n,
-                                  obs_h))
-        sc = wk.SPEED_INPUT_SCALE
-        self._speed_scale = np.array([sc[0], sc[1], sc[2]])
+            pid_h = BatchPID([], wk.DELTA_LIMIT)
+            pid_s = BatchPID([], u_max)
+            smc_h = BatchSMC(wk.PAPER_SMC_HEADING, nominal.g_heading, wk.DELTA_LIMIT, n,
+                             BatchRBF(wk.HEADING_OBSERVER, n) if with_obs else None)
+            smc_s = BatchSMC(wk.PAPER_SMC_SPEED, nominal.g, u_max, 2 * n,
+                             BatchRBF(wk.SPEED_OBSERVER, 2 * n) if with_obs else None)
+        self.arrays = ControllerArrays(
+            kind, np.zeros(n), np.zeros(1, dtype=np.int64),
+            min(1.0, dt / wk.HEADING_FILTER_S), pid_h.arrays, pid_s.arrays, smc_h.arrays,
+            smc_s.arrays, np.zeros(2 * n), np.zeros(2 * n), np.zeros((2 * n, 3)),
+            np.zeros(n), np.zeros((n, 3)))
 
-    def step(self, omega: Array, heading: Array, yaw_rate: Array, pressure: Array,
-             ref: wk.ReferenceLike, dt: float) -> Array:
-        """One period: valve commands (2, N), V, from the latest measurements.
-
-        omega (2, N) rad/s; heading, yaw_rate (N,) rad, rad/s; pressure (2, N) MPa.
-        """
+    def setpoint(self, ref: wk.ReferenceLike) -> Setpoint:
+        """The reference sample as the cascade uses it (``WalkingController.step``)."""
         nom = self.nominal
-        n = self.n
         v_l, v_r = expected_track_speeds(ref.speed_mps, ref.yaw_rate_radps, nom.icr_spacing)
-        ff_l, ff_r = nom.motor_speed(v_l), nom.motor_speed(v_r)
-        acc = nom.motor_speed(ref.accel_mps2)
-        h = self.heading_filter.update(heading, yaw_rate, dt)
-        e_phi = wrap(h - ref.heading_rad)
-        w_ref = np.empty((2, n))
-        om = omega.reshape(-1)
-        if self._pid is not None:
-            pid_s, pid_h = self._pid
-            delta = pid_h.step(e_phi, dt)
-            np.subtract(ff_l, delta, out=w_ref[0])
-            np.add(ff_r, delta, out=w_ref[1])
-            u = pid_s.step(om - w_ref.reshape(-1), dt)
-        else:
-            assert self._smc is not None
-            smc_s, smc_h = self._smc
-            sh = wk.HEADING_INPUT_SCALE
-            z_h = None
-            if smc_h.observer is not None:
-                z_h = np.empty((n, 3))
-                np.divide(e_phi, sh[0], out=z_h[:, 0])
-                z_h[:, 1] = ref.yaw_rate_radps / sh[1]
-                np.divide(pressure[1] - pressure[0], sh[2], out=z_h[:, 2])
-            delta = smc_h.step(e_phi, 0.0, 0.0, dt, z_h)
-            np.subtract(ff_l, delta, out=w_ref[0])
-            np.add(ff_r, delta, out=w_ref[1])
-            wr = w_ref.reshape(-1)
-            z = None
-            if smc_s.observer is not None:
-                z = np.stack((om, wr, pressure.reshape(-1)), axis=1) / self._speed_scale
-            u = smc_s.step(om - wr, -nom.a * om, acc, dt, z)
-            self.diag.f_hat[:2] = smc_s.f_hat.reshape(2, n)
-            self.diag.f_hat[2] = smc_h.f_hat
-            if smc_s.observer is not None and smc_h.observer is not None:
-                self.diag.neurons[:2] = smc_s.observer.n.reshape(2, n)
-                self.diag.neurons[2] = smc_h.observer.n
-        self.diag.omega_ref = w_ref
-        return u.reshape(2, n)
+        return Setpoint(nom.motor_speed(v_l), nom.motor_speed(v_r),
+                        nom.motor_speed(ref.accel_mps2), ref.heading_rad, ref.yaw_rate_radps)

@@ -12,6 +12,7 @@ values differ by rounding only (≲ 1e-12 relative; ``tests/test_batch.py`` chec
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -20,6 +21,7 @@ from numpy.typing import NDArray
 from wecs_experiments import metrics as mt
 
 Array = NDArray[np.float64]
+IntArray = NDArray[np.int64]
 
 #: The per-robot metric keys, in ``compute_metrics`` order.
 METRIC_KEYS = (
@@ -55,40 +57,32 @@ class StreamingMetrics:
         self._judged_pos[self.judged] = np.arange(self.judged.size)
         span = int((np.arange(t.shape[0]) + 1 - self.win_first).max())
         self._ring = span + 2
-        self._csum_hist = np.zeros((self._ring, n))
-        self._csum = np.zeros(n)
-        self._last_out = np.full(n, -1, dtype=np.int64)
-        self._sum = np.zeros((5, n))
-        self._sq = np.zeros((5, n))
-        self._max = np.zeros((5, n))
-        self._all_max = np.zeros((4, n))  # |e_d|, |dφ|, |ω_L|, |ω_R| over every sample
-        self._speed_sq = np.zeros(n)
-        self._tv = np.zeros(n)
-        self._u_prev = np.zeros((2, n))
-        self._nan = np.zeros(n)
+        self.arrays = MetricsArrays(
+            self.win_first.astype(np.int64), self._judged_pos.astype(np.int64),
+            self.evaluated.copy(), self.first_eval, self._ring, np.zeros(n),
+            np.zeros((self._ring, n)), np.full(n, -1, dtype=np.int64), np.zeros((5, n)),
+            np.zeros((5, n)), np.zeros((5, n)), np.zeros((4, n)), np.zeros(n), np.zeros(n),
+            np.zeros((2, n)), np.zeros(n))
 
     def add(self, k: int, x: Array, y: Array, heading: Array, speed: Array, omega: Array,
             omega_ref: Array, u: Array, f_hat: Array, ref_x: float, ref_y: float,
             ref_heading: float, speed_ref: float) -> None:
         """Sample k: pose (m, m, rad), speed (m/s), ω and ω_ref (2, N) rad/s, u (2, N) V,
         f_hat (3, N), and the reference pose and speed at t[k]."""
-        first = int(self.win_first[k])
-        c, s = float(np.cos(ref_heading)), float(np.sin(ref_heading))
-        _add_kernel(k, self._ring, first, int(self._judged_pos[k]),
-                    mt.SETTLING_BAND * abs(speed_ref), speed_ref, bool(self.evaluated[k]),
-                    k > self.first_eval, ref_x, ref_y, ref_heading, c, s, x, y, heading,
-                    speed, omega, omega_ref, u, f_hat, self._csum, self._csum_hist,
-                    self._last_out, self._sum, self._sq, self._max, self._all_max,
-                    self._speed_sq, self._tv, self._u_prev, self._nan)
+        add_kernel(self.arrays, k, RefSample(ref_x, ref_y, ref_heading, speed_ref,
+                                             float(np.cos(ref_heading)),
+                                             float(np.sin(ref_heading))),
+                   x, y, heading, speed, omega, omega_ref, u, f_hat)
 
     def result(self) -> dict[str, Array]:
         """Every metric of ``compute_metrics`` per robot (``stable`` as 0/1 floats)."""
         out: dict[str, Array] = {}
         judged = self.judged
+        ma = self.arrays
         if judged.size == 0:
             settle = np.full(self.n, math.nan)
         else:
-            last = self._last_out
+            last = ma.last_out
             k = np.where(last < 0, 0, np.minimum(last + 1, judged.size - 1))
             settle = self.t[judged[k]] - self.step_time
             settle[last == judged.size - 1] = math.nan
@@ -96,15 +90,15 @@ class StreamingMetrics:
         m = self.n_eval
         for i, (name, scale) in enumerate(_ERRORS):
             unit = "rad" if name == "heading" else "mm"
-            out[f"mae_{name}_{unit}"] = self._sum[i] * scale / m
-            out[f"rmse_{name}_{unit}"] = np.sqrt(self._sq[i] * (scale * scale) / m)
-            out[f"max_{name}_{unit}"] = self._max[i] * scale
-        out["rmse_speed_radps"] = np.sqrt(self._speed_sq / (2 * m))
+            out[f"mae_{name}_{unit}"] = ma.e_sum[i] * scale / m
+            out[f"rmse_{name}_{unit}"] = np.sqrt(ma.e_sq[i] * (scale * scale) / m)
+            out[f"max_{name}_{unit}"] = ma.e_max[i] * scale
+        out["rmse_speed_radps"] = np.sqrt(ma.speed_sq / (2 * m))
         span = float(self.t[self.evaluated][-1] - self.t[self.first_eval])
-        out["control_tv_per_s"] = self._tv / span / 2.0 if span > 0.0 else np.full(
+        out["control_tv_per_s"] = ma.tv / span / 2.0 if span > 0.0 else np.full(
             self.n, math.nan)
-        am = self._all_max
-        stable = (np.isfinite(self._nan) & (am[0] < mt.STABLE_MAX_LATERAL_M)
+        am = ma.all_max
+        stable = (np.isfinite(ma.nan) & (am[0] < mt.STABLE_MAX_LATERAL_M)
                   & (am[1] < mt.STABLE_MAX_HEADING_RAD) & (am[2] < mt.STABLE_MAX_OMEGA_RADPS)
                   & (am[3] < mt.STABLE_MAX_OMEGA_RADPS))
         out["stable"] = stable.astype(float)
@@ -119,15 +113,52 @@ def _nanmax(a: float, b: float) -> float:
     return a if a >= b else b
 
 
+class MetricsArrays(NamedTuple):
+    """The running sums of :class:`StreamingMetrics` and its per-sample schedule."""
+
+    win_first: IntArray  #: first sample of the trailing window ending at k
+    judged_pos: IntArray  #: position of k among the judged samples (−1: not judged)
+    evaluated: NDArray[np.bool_]  #: k at or after the step
+    first_eval: int
+    ring: int  #: length of the ring of cumulative speed sums
+    csum: Array
+    csum_hist: Array
+    last_out: IntArray  #: last judged position outside the band
+    e_sum: Array  #: Σ|error| of x, y, heading, longitudinal, lateral (5, N)
+    e_sq: Array
+    e_max: Array
+    all_max: Array  #: |e_d|, |dφ|, |ω_L|, |ω_R| over every sample (4, N)
+    speed_sq: Array
+    tv: Array
+    u_prev: Array
+    nan: Array  #: 0, or NaN once any sample was
+
+
+class RefSample(NamedTuple):
+    """The reference at one sample: position (m), heading (rad, with its cos and sin),
+    walking speed (m/s)."""
+
+    x: float
+    y: float
+    heading: float
+    speed: float
+    cos: float
+    sin: float
+
+
 @njit(cache=True, nogil=True)
-def _add_kernel(k: int, ring: int, first: int, pos: int, band: float, speed_ref: float,
-                evaluated: bool, after_first: bool, ref_x: float, ref_y: float,
-                ref_heading: float, c: float, s: float, x: Array, y: Array, heading: Array,
-                speed: Array, omega: Array, omega_ref: Array, u: Array, f_hat: Array,
-                csum: Array, csum_hist: Array, last_out: NDArray[np.int64], e_sum: Array,
-                e_sq: Array, e_max: Array, all_max: Array, speed_sq: Array, tv: Array,
-                u_prev: Array, nan: Array) -> None:
+def add_kernel(ma: MetricsArrays, k: int, ref: RefSample, x: Array, y: Array,
+               heading: Array, speed: Array, omega: Array, omega_ref: Array, u: Array,
+               f_hat: Array) -> None:
     """:meth:`StreamingMetrics.add` for every column (same operations, column by column)."""
+    ring, first, pos = ma.ring, ma.win_first[k], ma.judged_pos[k]
+    band = mt.SETTLING_BAND * abs(ref.speed)
+    speed_ref, ref_x, ref_y, ref_heading, c, s = (ref.speed, ref.x, ref.y, ref.heading,
+                                                   ref.cos, ref.sin)
+    evaluated, after_first = ma.evaluated[k], k > ma.first_eval
+    csum, csum_hist, last_out = ma.csum, ma.csum_hist, ma.last_out
+    e_sum, e_sq, e_max, all_max = ma.e_sum, ma.e_sq, ma.e_max, ma.all_max
+    speed_sq, tv, u_prev, nan = ma.speed_sq, ma.tv, ma.u_prev, ma.nan
     for j in range(x.shape[0]):
         # trailing mean of the walking speed (cumulative sum, as metrics._trailing_mean)
         csum[j] += speed[j]

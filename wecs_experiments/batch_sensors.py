@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 import random
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -169,27 +170,43 @@ def draw_schedule(first_tick: int, n_ticks: int, speed_noise: bool, heading_nois
                         np.asarray(pres, dtype=np.int64).reshape(-1, 2))
 
 
+class EncoderArrays(NamedTuple):
+    """The edge rings and counters of :class:`BatchEncoder` (M channels)."""
+
+    ring_t: Array  #: edge times, s (M, cap)
+    ring_c: IntArray  #: edge counts (M, cap)
+    n_edges: IntArray  #: edges so far (absolute numbers)
+    first: IntArray  #: the oldest edge of the window
+    last_count: IntArray  #: the last count read
+    speed: Array  #: the last speed, rad/s
+    dead: NDArray[np.bool_]  #: channels that read NaN for good
+    started: IntArray  #: (1,): 0 before the first sample
+
+
 @njit(cache=True, nogil=True)
-def _encoder_need(theta: Array, count: IntArray, started: bool, n_edges: IntArray,
-                  first: IntArray) -> int:
-    """Ring slots the next :func:`_encoder_kernel` call needs at most (live + new edges)."""
+def encoder_need(e: EncoderArrays, theta: Array) -> int:
+    """Ring slots the next :func:`encoder_kernel` call needs at most (live + new edges)."""
     most = 0
-    if not started:
+    if e.started[0] == 0:
         return 1
     for j in range(theta.shape[0]):
         raw = math.floor(theta[j] / _COUNT)
-        m = abs(raw - count[j])
+        m = abs(raw - e.last_count[j])
         if m <= MAX_COUNTS_PER_PERIOD:
-            most = max(most, n_edges[j] - first[j] + int(m))
+            most = max(most, e.n_edges[j] - e.first[j] + int(m))
     return most
 
 
 @njit(cache=True, nogil=True)
-def _encoder_kernel(t_prev: float, theta_prev: Array, t: float, theta: Array,
-                    started: bool, ring_t: Array, ring_c: IntArray, n_edges: IntArray,
-                    first: IntArray, count: IntArray, speed: Array,
-                    dead: NDArray[np.bool_]) -> None:
-    """``EncoderMT.sample`` on every channel (the edge list ``ring[first:n_edges]``)."""
+def encoder_kernel(e: EncoderArrays, t_prev: float, theta_prev: Array, t: float,
+                   theta: Array) -> None:
+    """``EncoderMT.sample`` on every channel (the edge list ``ring[first:n_edges]``) at
+    the true angles theta (M,), rad, at t; the speeds into ``e.speed``."""
+    ring_t, ring_c, n_edges, first = e.ring_t, e.ring_c, e.n_edges, e.first
+    count = e.last_count
+    speed, dead = e.speed, e.dead
+    started = e.started[0] != 0
+    e.started[0] = 1
     cap = ring_t.shape[1]
     mask = cap - 1  # cap is a power of two
     for j in range(theta.shape[0]):
@@ -265,9 +282,15 @@ class BatchEncoder:
         self.count = np.zeros(channels, dtype=np.int64)
         self.speed = np.zeros(channels)
         self.dead = np.zeros(channels, dtype=bool)
-        self._started = False
+        self.started = np.zeros(1, dtype=np.int64)
 
-    def _grow(self, need: int) -> None:
+    @property
+    def arrays(self) -> EncoderArrays:
+        """The arrays the kernels work on (new ones after a :meth:`grow`)."""
+        return EncoderArrays(self.ring_t, self.ring_c, self.n_edges, self.first, self.count,
+                             self.speed, self.dead, self.started)
+
+    def grow(self, need: int) -> None:
         """Re-lay every channel's live edges into a ring of at least ``need`` slots."""
         cap = self.cap
         while cap < need:
@@ -283,11 +306,9 @@ class BatchEncoder:
     def sample(self, t_prev: float, theta_prev: Array, t: float, theta: Array) -> Array:
         """Feed the true angles (M,) at the end of a period; return the speeds (M,)."""
         theta = np.ascontiguousarray(theta, dtype=float)
-        need = _encoder_need(theta, self.count, self._started, self.n_edges, self.first)
+        need = encoder_need(self.arrays, theta)
         if need > self.cap:
-            self._grow(need)
-        _encoder_kernel(t_prev, np.ascontiguousarray(theta_prev, dtype=float), t, theta,
-                        self._started, self.ring_t, self.ring_c, self.n_edges, self.first,
-                        self.count, self.speed, self.dead)
-        self._started = True
+            self.grow(need)
+        encoder_kernel(self.arrays, t_prev, np.ascontiguousarray(theta_prev, dtype=float), t,
+                       theta)
         return self.speed.copy()
