@@ -2,16 +2,18 @@
 
 The same loop as :func:`wecs_experiments.runner.run_direct` — at t_k the controller reads
 the latest sensor samples, the truth is recorded, the vehicle holds the commands over
-[t_k, t_k+1] and its sensors sample — for many robots at once, each step a compiled
-(numba) kernel over the columns (:mod:`~wecs_experiments.batch_plant`,
+[t_k, t_k+1] and its sensors sample — for many robots at once, compiled (numba):
+:func:`wecs_experiments.batch_loop.run_periods` runs whole blocks of periods of every
+column (the kernels of :mod:`~wecs_experiments.batch_plant`,
 :mod:`~wecs_experiments.batch_sensors`, :mod:`~wecs_experiments.batch_control`,
-:mod:`~wecs_experiments.batch_observer`, :mod:`~wecs_experiments.batch_metrics`); the
-kernels release the GIL, so :func:`simulate` runs groups of robots in threads.
+:mod:`~wecs_experiments.batch_observer`, :mod:`~wecs_experiments.batch_metrics`) without
+the GIL, so :func:`simulate` runs groups of robots in threads side by side. Python
+draws the sensor noise a block at a time and steps in where the loop cannot go on alone
+(an encoder ring to grow, a track outside its stored roadway window).
 
-Numba's on-disk cache (``cache=True``) is invalidated only by a change of the file that
-holds the compiled function, not of a module it calls or takes constants from: after
-editing one ``batch_*`` module (or a constant they import from ``vehicle_sim``), delete
-``wecs_experiments/__pycache__/batch*.nb[ic]``. Robot i is the scenario with
+Numba's on-disk cache of these kernels is dropped by
+:mod:`~wecs_experiments.kernel_cache` whenever a source they are compiled from changes.
+Robot i is the scenario with
 ``plant = scales[i]`` and ``seed = seeds[i]`` (its roadway from ``seed``, its sensor noise
 from ``seed + 7919``, as :class:`vehicle_sim.vehicle.Vehicle`), so it can be re-run alone
 with ``run_direct(replace(scenario, plant=scales[i], seed=seeds[i]), controller)``.
@@ -62,10 +64,9 @@ Array = NDArray[np.float64]
 
 #: Most threads :func:`simulate` uses by default.
 MAX_THREADS = 2
-#: Fewest robots per thread worth a thread of its own: every kernel call hands the GIL
-#: over, and with fewer robots per call the hand-overs eat the gain (measured, 1 s of
-#: ``step``: 1000 robots 740 robot-s/s on 1 thread, ≈ 700 on 2; 2000: 757 → 932;
-#: 5000: 729 → 1250).
+#: Fewest robots per thread worth a thread of its own (a thread holds the GIL only to
+#: start a block of 500 periods; measured, 2 s of ``step``, SMC-SO: 1000 robots 430 → 796
+#: robot-s/s on 1 → 2 threads, 200 robots 465 → 804).
 MIN_ROBOTS_PER_THREAD = 50
 #: Offset of the sensor-noise seed from the roadway seed (``Vehicle``).
 SENSOR_SEED_OFFSET = 7919

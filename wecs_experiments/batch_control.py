@@ -20,6 +20,7 @@ from numba import njit
 from numpy.typing import NDArray
 
 from wecs_experiments.batch_observer import C_INV_2B2, BatchRBF, estimate_column, update_column
+from wecs_experiments.kernel_cache import refresh
 from wecs_service.angles import TWO_PI
 from wecs_service.control import walking as wk
 from wecs_service.control.laws import PIDGains, SMCGains
@@ -339,3 +340,6 @@ class BatchWalking:
         v_l, v_r = expected_track_speeds(ref.speed_mps, ref.yaw_rate_radps, nom.icr_spacing)
         return Setpoint(nom.motor_speed(v_l), nom.motor_speed(v_r),
                         nom.motor_speed(ref.accel_mps2), ref.heading_rad, ref.yaw_rate_radps)
+
+
+refresh(__name__)

@@ -30,6 +30,7 @@ from wecs_experiments.batch_metrics import MetricsArrays, RefSample, add_kernel
 from wecs_experiments.batch_params import K_K, window_slopes
 from wecs_experiments.batch_plant import PHI, PL, T_VX, T_WZ, TL, TR, WL, WR, step_kernel
 from wecs_experiments.batch_sensors import EncoderArrays, encoder_kernel, encoder_need
+from wecs_experiments.kernel_cache import refresh
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -221,3 +222,6 @@ def run_periods(k: int, k_end: int, sensors_due: bool, slopes_ready: bool, noise
         sensors_due = True
         k += 1
     return DONE, k, sensors_due, 0
+
+
+refresh(__name__)

@@ -19,6 +19,7 @@ from numba import njit
 from numpy.typing import NDArray
 
 from wecs_experiments import metrics as mt
+from wecs_experiments.kernel_cache import refresh
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -193,3 +194,6 @@ def add_kernel(ma: MetricsArrays, k: int, ref: RefSample, x: Array, y: Array,
             tv[j] += abs(u[0, j] - u_prev[0, j]) + abs(u[1, j] - u_prev[1, j])
         u_prev[0, j] = u[0, j]
         u_prev[1, j] = u[1, j]
+
+
+refresh(__name__)

@@ -14,6 +14,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
+from wecs_experiments.kernel_cache import refresh
 from wecs_service.control.observer import ObserverConfig
 from wecs_service.control.observer_kernel import (
     C_INV_2B2,
@@ -96,3 +97,6 @@ class BatchRBF:
         _update_kernel(np.ascontiguousarray(z.T), np.ascontiguousarray(s, dtype=float), dt,
                        np.ascontiguousarray(active), self.c, self.w, self.n, self.added,
                        self.merged, self.h, self.d2, self.cfg)
+
+
+refresh(__name__)

@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 from vehicle_sim import roadway as rw
 from vehicle_sim.params import PlantParams
 from vehicle_sim.plant import ORIFICE_LINEAR_DP
+from wecs_experiments.kernel_cache import refresh
 from wecs_service.scenario import PlantScales
 
 Array = NDArray[np.float64]
@@ -242,3 +243,6 @@ def roadway_forward_m(duration_s: float) -> float:
 def robot_params(scales: Sequence[PlantScales], nominal: PlantParams | None = None) -> RobotParams:
     """Per-robot constants for ``scales`` (nominal: ``PlantParams()``)."""
     return RobotParams.from_scales(nominal if nominal is not None else PlantParams(), scales)
+
+
+refresh(__name__)

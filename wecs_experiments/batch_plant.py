@@ -79,6 +79,7 @@ from wecs_experiments.batch_params import (
     RobotParams,
     window_slopes,
 )
+from wecs_experiments.kernel_cache import refresh
 from wecs_service.scenario import DisturbanceSpec
 
 Array = NDArray[np.float64]
@@ -456,3 +457,6 @@ class BatchPlant:
     def yaw_rate(self) -> Array:
         """True yaw rate ω_z, rad/s (N,)."""
         return self.truth[T_WZ]
+
+
+refresh(__name__)

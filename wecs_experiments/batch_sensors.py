@@ -32,6 +32,7 @@ from vehicle_sim.sensors import (
     MT_TIMEOUT_S,
     TIMER_RESOLUTION_S,
 )
+from wecs_experiments.kernel_cache import refresh
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -312,3 +313,6 @@ class BatchEncoder:
         encoder_kernel(self.arrays, t_prev, np.ascontiguousarray(theta_prev, dtype=float), t,
                        theta)
         return self.speed.copy()
+
+
+refresh(__name__)

@@ -19,10 +19,9 @@ Distances are compared squared (d² > δ_add², d² < ω₁², the nearest unit 
 smallest d²) where the paper compares distances: the same decisions but when two
 distances are within ~1e-16 of each other or of a threshold.
 
-numba's on-disk cache (``cache=True``) is keyed on the file that holds a compiled
-function, not on the files of the functions it calls: a kernel elsewhere that calls these
-(``wecs_experiments.batch_control``) keeps its cached machine code after an edit here
-until its own file changes — delete ``__pycache__/*.nb[ic]`` after editing this file.
+These functions read nothing from other files, so numba's on-disk cache (``cache=True``,
+keyed on the file that holds a function) stays valid; the batch kernels that call them
+are dropped from the cache when this file changes (``wecs_experiments.kernel_cache``).
 """
 
 from __future__ import annotations
