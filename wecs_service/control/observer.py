@@ -26,8 +26,11 @@ weight is also projected onto |w| ≤ ``max_weight``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
+import numba
 import numpy as np
 
 from wecs_service.control.observer_kernel import (
@@ -38,6 +41,19 @@ from wecs_service.control.observer_kernel import (
     update_column,
 )
 from wecs_service.control.observer_kernel import load as load_kernels
+
+
+def _compiled(kernel: Any, *args: Any) -> Callable[..., Any]:
+    """The machine code of numba ``kernel`` for the types of ``args``, callable directly.
+
+    Calling a numba dispatcher types every argument and selects an overload on each call
+    (≈ 0.4 µs of the ≈ 1 µs of an :func:`estimate_column` call). An observer always
+    passes the same types (its own arrays, Python ints and floats), so it resolves the
+    overload once, here, and calls its entry point: the same compiled function, which
+    still unboxes (and checks) every argument.
+    """
+    kernel(*args)  # compiled, or loaded from numba's cache, for these types
+    return kernel.overloads[tuple(numba.typeof(a) for a in args)].entry_point
 
 
 @dataclass(frozen=True)
@@ -99,8 +115,19 @@ class RBFObserver:
         self._w = np.zeros((1, cap))
         self._n = 1
         self._z = np.zeros((1, dim))  # the input of the last estimate, as an array
+        # ... written through a flat view: an item of a memoryview is set ≈ 5× faster
+        # than one of the array (no index tuple, no numpy scalar conversion)
+        self._z_flat = self._z.data.cast("B").cast("d")
         self._h = np.zeros((1, cap))  # h_j and ‖z − c_j‖² of the last estimate
         self._d2 = np.zeros((1, cap))
+        # the kernels, resolved for the argument types this observer passes (on a scratch
+        # column, so that the state set by reset() below is not touched)
+        scratch = (np.full((1, cap, dim), SENTINEL), np.zeros((1, cap)), np.zeros((1, cap)),
+                   np.zeros((1, cap)))
+        self._estimate_column: Callable[..., float] = _compiled(
+            estimate_column, *scratch, 0, 1, self._z, 0, self._inv_2b2)
+        self._update_column: Callable[..., tuple[int, int, int]] = _compiled(
+            update_column, *scratch, 0, 1, self._z, 0, 0.0, 1e-3, self._cfg)
         self._last: list[float] | None = None
         """The input (object) of the last :meth:`estimate`, whose h the update reuses."""
         self.added = 0
@@ -146,15 +173,15 @@ class RBFObserver:
         self._w[0, : self._n] = weights
 
     def _load(self, z: list[float]) -> None:
-        zz = self._z
+        flat = self._z_flat
         for i, value in enumerate(z):
-            zz[0, i] = value
+            flat[i] = value
 
     def activations(self, z: list[float]) -> list[float]:
         """h_j(z) for every unit (eq. 16)."""
         self._load(z)
-        estimate_column(self._c, self._w, self._h, self._d2, 0, self._n, self._z, 0,
-                        self._inv_2b2)
+        self._estimate_column(self._c, self._w, self._h, self._d2, 0, self._n, self._z, 0,
+                              self._inv_2b2)
         self._last = None
         return self._h[0, : self._n].tolist()
 
@@ -162,8 +189,8 @@ class RBFObserver:
         """F̂(z) = Ŵᵀ h(z) (eq. 20); remembers h(z) for the following :meth:`update`."""
         self._load(z)
         self._last = z
-        return float(estimate_column(self._c, self._w, self._h, self._d2, 0, self._n,
-                                     self._z, 0, self._inv_2b2))
+        return self._estimate_column(self._c, self._w, self._h, self._d2, 0, self._n,
+                                     self._z, 0, self._inv_2b2)
 
     def update(self, z: list[float], s: float, dt: float) -> None:
         """One period of learning: weights (eq. 38) at h(z), then structure (eq. 17–18).
@@ -175,9 +202,9 @@ class RBFObserver:
         if self._last is not z:
             self.estimate(z)
         self._last = None
-        self._n, added, merged = update_column(self._c, self._w, self._h, self._d2, 0,
-                                               self._n, self._z, 0, float(s), float(dt),
-                                               self._cfg)
+        self._n, added, merged = self._update_column(self._c, self._w, self._h, self._d2,
+                                                     0, self._n, self._z, 0, float(s),
+                                                     float(dt), self._cfg)
         self.added += added
         self.merged += merged
 
