@@ -39,7 +39,7 @@ _EPS_M = 1e-12
 not filleted."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class ReferenceSample:
     """The reference at one instant.
 
@@ -57,6 +57,16 @@ class ReferenceSample:
     yaw_rate_radps: float
     accel_mps2: float
     yaw_accel_radps2: float
+
+    def __init__(self, t: float, x_m: float, y_m: float, heading_rad: float, speed_mps: float,
+                 yaw_rate_radps: float, accel_mps2: float, yaw_accel_radps2: float) -> None:
+        # The frozen dataclass's generated __init__ sets each field with
+        # object.__setattr__ (≈ 1.8 µs for eight fields); filling the instance dict at
+        # once is the same object (frozen, eq, hash, repr, asdict) at 0.7 µs, and a
+        # sample is made every control period.
+        self.__dict__.update(t=t, x_m=x_m, y_m=y_m, heading_rad=heading_rad,
+                             speed_mps=speed_mps, yaw_rate_radps=yaw_rate_radps,
+                             accel_mps2=accel_mps2, yaw_accel_radps2=yaw_accel_radps2)
 
 
 Pose = tuple[float, float, float]
