@@ -52,7 +52,7 @@ from cantools.database.conversion import (
 
 from wecs_service.protocol.e2e import (
     COUNTER_MODULUS,
-    CRC8_TABLE,
+    CRC8_TABLE_TUPLE,
     CRC8_XOR_OUT,
     crc8_update,
     data_id_seed,
@@ -552,7 +552,7 @@ class Codec:
         counter: int | None = None
         if spec.protected:
             crc = spec.crc_seed
-            table = CRC8_TABLE
+            table = CRC8_TABLE_TUPLE
             for byte in data[1:]:  # crc8_update(), inlined: this runs ~1,200 times a second
                 crc = table[crc ^ byte]
             crc ^= CRC8_XOR_OUT
@@ -650,7 +650,7 @@ def _encode_plan(
         return None
     tail = (bits | counter << 8).to_bytes(spec.length, "little")[1:]
     crc = spec.crc_seed
-    table = CRC8_TABLE
+    table = CRC8_TABLE_TUPLE
     for byte in tail:  # crc8_update(), inlined
         crc = table[crc ^ byte]
     return bytes((crc ^ CRC8_XOR_OUT,)) + tail

@@ -47,11 +47,14 @@ def _make_table(poly: int) -> bytes:
 
 CRC8_TABLE: Final = _make_table(CRC8_POLY)
 """Lookup table: ``CRC8_TABLE[crc ^ byte]`` is the register after feeding ``byte``."""
+CRC8_TABLE_TUPLE: Final = tuple(CRC8_TABLE)
+""":data:`CRC8_TABLE` as a tuple of ints, for the per-frame loops: CPython 3.11 specialises
+indexing a tuple by an int (``BINARY_SUBSCR_TUPLE_INT``) but not indexing ``bytes``."""
 
 
 def crc8_update(crc: int, data: Iterable[int]) -> int:
     """Feed ``data`` into a CRC-8 SAE J1850 register ``crc`` (no final XOR) and return it."""
-    table = CRC8_TABLE
+    table = CRC8_TABLE_TUPLE
     for byte in data:
         crc = table[crc ^ byte]
     return crc
