@@ -142,30 +142,32 @@ class SlidingModeLaw:
         ref_rate: ẏ_ref; z: normalised observer inputs (needed with an observer).
         """
         k = self.gains
+        k1, g = k.k1, self.g
         trial = self.integral + e * dt
-        s = e + k.k1 * trial
-        f_hat = 0.0
+        s = e + k1 * trial
         obs = self.observer
-        if obs is not None:
-            if z is None:
-                raise ValueError("SMC-SO needs observer inputs z")
+        if obs is None:
+            f_hat = 0.0
+        elif z is None:
+            raise ValueError("SMC-SO needs observer inputs z")
+        else:
             f_hat = obs.estimate(z)
-        u = (ref_rate - f0 - f_hat - k.k1 * e - (k.k2 + k.k3) * s
-             - k.eps * sat(s / k.boundary)) / self.g
+        u = (ref_rate - f0 - f_hat - k1 * e - (k.k2 + k.k3) * s
+             - k.eps * sat(s / k.boundary)) / g
         lim = self.limit
-        if abs(u) > lim and (u > 0) == (-e * self.g > 0):
+        saturated = abs(u) > lim
+        if saturated and (u > 0) == (-e * g > 0):
             # saturated and the error keeps pushing: freeze ∫e (anti-windup)
-            s = e + k.k1 * self.integral
+            s = e + k1 * self.integral
         else:
             self.integral = trial
         self.s = s
-        if obs is not None and z is not None:
-            # the observer would wind up as well: while the output is saturated in the
-            # direction s drives F̂, the weights are held (same rule as for ∫e)
-            if not (abs(u) > lim and (u > 0) == (-s * self.g > 0)):
-                obs.update(z, s, dt)
+        # the observer would wind up as well: while the output is saturated in the
+        # direction s drives F̂, the weights are held (same rule as for ∫e)
+        if obs is not None and z is not None and not (saturated and (u > 0) == (-s * g > 0)):
+            obs.update(z, s, dt)
         self.f_hat = f_hat
         if not math.isfinite(u):
             u = 0.0
-        self.output = clamp(u, lim)
-        return self.output
+        self.output = u = clamp(u, lim)
+        return u

@@ -202,9 +202,9 @@ class RBFObserver:
         if self._last is not z:
             self.estimate(z)
         self._last = None
+        # (s, dt: the entry point converts them to float64 as float() would)
         self._n, added, merged = self._update_column(self._c, self._w, self._h, self._d2,
-                                                     0, self._n, self._z, 0, float(s),
-                                                     float(dt), self._cfg)
+                                                     0, self._n, self._z, 0, s, dt, self._cfg)
         self.added += added
         self.merged += merged
 

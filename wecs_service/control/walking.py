@@ -155,32 +155,35 @@ class WalkingController:
         """One control period: valve commands (u_left, u_right) in V."""
         nom = self.nominal
         d = self.diag
-        v_l, v_r = expected_track_speeds(ref.speed_mps, ref.yaw_rate_radps, nom.icr_spacing)
+        # the fields at once (a NamedTuple's attributes are descriptor calls)
+        omega_l, omega_r, heading_meas, yaw_rate, p_l, p_r = m
+        yaw_rate_ref = ref.yaw_rate_radps
+        v_l, v_r = expected_track_speeds(ref.speed_mps, yaw_rate_ref, nom.icr_spacing)
         ff_l, ff_r = nom.motor_speed(v_l), nom.motor_speed(v_r)
         acc = nom.motor_speed(ref.accel_mps2)
-        heading = self.heading_filter.update(m.heading, m.yaw_rate, dt)
+        heading = self.heading_filter.update(heading_meas, yaw_rate, dt)
         e_phi = wrap_angle(heading - ref.heading_rad)
         if self._pid is not None:
             pid_l, pid_r, pid_h = self._pid
             delta = pid_h.step(e_phi, dt)
             w_ref_l, w_ref_r = ff_l - delta, ff_r + delta
-            u_l = pid_l.step(m.omega_left - w_ref_l, dt)
-            u_r = pid_r.step(m.omega_right - w_ref_r, dt)
+            u_l = pid_l.step(omega_l - w_ref_l, dt)
+            u_r = pid_r.step(omega_r - w_ref_r, dt)
         else:
             assert self._smc is not None
             smc_l, smc_r, smc_h = self._smc
             sh = HEADING_INPUT_SCALE
-            z_h = [e_phi / sh[0], ref.yaw_rate_radps / sh[1],
-                   (m.pressure_right - m.pressure_left) / sh[2]]
+            z_h = [e_phi / sh[0], yaw_rate_ref / sh[1], (p_r - p_l) / sh[2]]
             delta = smc_h.step(e_phi, 0.0, 0.0, dt, z_h)
             w_ref_l, w_ref_r = ff_l - delta, ff_r + delta
-            u_l = self._speed_step(smc_l, m.omega_left, w_ref_l, m.pressure_left, acc, dt)
-            u_r = self._speed_step(smc_r, m.omega_right, w_ref_r, m.pressure_right, acc, dt)
+            u_l = self._speed_step(smc_l, omega_l, w_ref_l, p_l, acc, dt)
+            u_r = self._speed_step(smc_r, omega_r, w_ref_r, p_r, acc, dt)
             d.s_left, d.s_right, d.s_heading = smc_l.s, smc_r.s, smc_h.s
             d.f_hat_left, d.f_hat_right, d.f_hat_heading = smc_l.f_hat, smc_r.f_hat, smc_h.f_hat
-            d.neurons_left = smc_l.observer.n_neurons if smc_l.observer else 0
-            d.neurons_right = smc_r.observer.n_neurons if smc_r.observer else 0
-            d.neurons_heading = smc_h.observer.n_neurons if smc_h.observer else 0
+            obs_l, obs_r, obs_h = smc_l.observer, smc_r.observer, smc_h.observer
+            d.neurons_left = obs_l.n_neurons if obs_l else 0
+            d.neurons_right = obs_r.n_neurons if obs_r else 0
+            d.neurons_heading = obs_h.n_neurons if obs_h else 0
         d.omega_ref_left, d.omega_ref_right = w_ref_l, w_ref_r
         d.delta = delta
         d.heading_error = e_phi
