@@ -39,7 +39,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
-from typing import TYPE_CHECKING, Final, NamedTuple, cast
+from typing import TYPE_CHECKING, Any, Final, NamedTuple, cast
 
 import cantools
 from cantools.database.can import Database, Message, Signal
@@ -81,6 +81,10 @@ _new_tuple: Final = tuple.__new__
 """``_new_tuple(DecodedFrame, (name, arbitration_id, signals, counter))`` is
 ``DecodedFrame(name, arbitration_id, signals, counter)`` without the named tuple's Python-level
 ``__new__`` (0.1 µs less per frame on CPython 3.11)."""
+
+_int_from_bytes: Final = int.from_bytes
+"""``int.from_bytes``, looked up once: the lookup on the ``int`` type is ≈ 500 CPU
+instructions per frame (about a tenth of the plan's decode)."""
 
 _MAX_STANDARD_ID: Final = 0x7FF
 _RANGE_TOLERANCE: Final = 1e-6
@@ -162,9 +166,12 @@ class _Plan:
     plan does not cover (see :func:`_make_plan`) still goes through cantools.
     """
 
-    decode_fields: tuple[_DecodeField, ...]
-    encode_fields: tuple[_EncodeField, ...]
-    """Both in DBC signal order, without ``Crc``/``Counter``."""
+    decode_fields: tuple[tuple[Any, ...], ...]
+    encode_fields: tuple[tuple[Any, ...], ...]
+    """The :class:`_DecodeField` / :class:`_EncodeField` of each signal, in DBC signal
+    order, without ``Crc``/``Counter``, each as a plain tuple of the same items: the
+    per-frame loops unpack them, and CPython 3.11 unpacks an exact tuple in one
+    specialised step but a named tuple through the iterator protocol."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -339,7 +346,7 @@ def _make_plan(message: Message, checks: list[_Check]) -> _Plan | None:
                 check.low, check.high,
             )
         )
-    return _Plan(tuple(decode_fields), tuple(encode_fields))
+    return _Plan(tuple(tuple(f) for f in decode_fields), tuple(tuple(f) for f in encode_fields))
 
 
 class Codec:
@@ -566,7 +573,7 @@ class Codec:
         if plan is not None:
             # cantools' decode of little-endian integer signals, without bitstruct: one int,
             # then per signal a shift, a mask, two's complement and ``raw * scale + offset``.
-            bits = int.from_bytes(data, "little")
+            bits = _int_from_bytes(data, "little")
             if spec.protected:
                 counter = (bits >> 8) & 0xF
             decoded: dict[str, int | float] = {}

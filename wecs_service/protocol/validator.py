@@ -82,6 +82,9 @@ class FrameValidator:
         self.max_delta_counter = max_delta_counter
         self._keys = dict(counter_key_signals)
         self._monitors: dict[tuple[str, int | float | None], CounterMonitor] = {}
+        self._single: dict[str, CounterMonitor] = {}
+        """The monitors of the single-sender messages (not in ``counter_key_signals``) by
+        name: ``_monitors[(name, None)]`` without building the key tuple per frame."""
         self.stats: dict[str, MessageStats] = {name: MessageStats() for name in codec.names}
         """Statistics per message name."""
         self.unknown = MessageStats()
@@ -92,6 +95,8 @@ class FrameValidator:
         monitor = self._monitors.get((name, key))
         if monitor is None:
             monitor = self._monitors[(name, key)] = CounterMonitor(self.max_delta_counter)
+            if key is None and name not in self._keys:
+                self._single[name] = monitor
         return monitor
 
     def resync(self, name: str | None = None) -> None:
@@ -117,22 +122,24 @@ class FrameValidator:
         return self._account(self.codec.decode(arbitration_id, data))
 
     def _account(self, result: DecodedFrame | Rejection) -> DecodedFrame | Rejection:
-        name = result.name
-        stats = self.unknown if name is None else self.stats[name]
-        stats.received += 1
         if isinstance(result, Rejection):
+            name = result.name
+            stats = self.unknown if name is None else self.stats[name]
+            stats.received += 1
             if result.counter is not None and name is not None and name not in self._keys:
                 # A CRC-valid frame with a bad value is still part of its sender's sequence:
                 # follow it, so that the next good frame is not also lost as a jump.
                 self.monitor(name).check(result.counter)
             stats.reject(result.reason)
             return result
-        name, counter = result.name, result.counter  # a DecodedFrame: name is a str
+        name, _, signals, counter = result  # a DecodedFrame: name is a str
+        stats = self.stats[name]
+        stats.received += 1
         if counter is not None:
-            key_signal = self._keys.get(name)
-            key = None if key_signal is None else result.signals.get(key_signal)
-            monitor = self._monitors.get((name, key))
-            if monitor is None:
+            monitor = self._single.get(name)
+            if monitor is None:  # a multi-sender message, or the first frame of this one
+                key_signal = self._keys.get(name)
+                key = None if key_signal is None else signals.get(key_signal)
                 monitor = self.monitor(name, key)
             lost_before = monitor.lost
             status = monitor.check(counter)
