@@ -187,7 +187,9 @@ class RBFObserver:
 
     def estimate(self, z: list[float]) -> float:
         """F̂(z) = Ŵᵀ h(z) (eq. 20); remembers h(z) for the following :meth:`update`."""
-        self._load(z)
+        flat = self._z_flat  # self._load(z), inlined: this runs three times a period
+        for i, value in enumerate(z):
+            flat[i] = value
         self._last = z
         return self._estimate_column(self._c, self._w, self._h, self._d2, 0, self._n,
                                      self._z, 0, self._inv_2b2)

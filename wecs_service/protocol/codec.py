@@ -643,7 +643,7 @@ def _encode_plan(
             if to_raw == _TO_RAW_LINEAR:
                 raw = round((value - offset) / scale)
             elif to_raw == _TO_RAW_IDENTITY:
-                raw = round(value)
+                raw = value if type(value) is int else round(value)  # round(int) is itself
             else:
                 raw = cast("int", convert(value))
             if not raw_min <= raw <= raw_max:
