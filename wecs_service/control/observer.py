@@ -47,7 +47,7 @@ def _compiled(kernel: Any, *args: Any) -> Callable[..., Any]:
     """The machine code of numba ``kernel`` for the types of ``args``, callable directly.
 
     Calling a numba dispatcher types every argument and selects an overload on each call
-    (≈ 0.4 µs of the ≈ 1 µs of an :func:`estimate_column` call). An observer always
+    (≈ 40 % of the cost of an :func:`estimate_column` call). An observer always
     passes the same types (its own arrays, Python ints and floats), so it resolves the
     overload once, here, and calls its entry point: the same compiled function, which
     still unboxes (and checks) every argument.
@@ -115,8 +115,8 @@ class RBFObserver:
         self._w = np.zeros((1, cap))
         self._n = 1
         self._z = np.zeros((1, dim))  # the input of the last estimate, as an array
-        # ... written through a flat view: an item of a memoryview is set ≈ 5× faster
-        # than one of the array (no index tuple, no numpy scalar conversion)
+        # ... written through a flat view: loading z this way takes half the time of
+        # setting the array's items (no index tuple, no numpy scalar conversion)
         self._z_flat = self._z.data.cast("B").cast("d")
         self._h = np.zeros((1, cap))  # h_j and ‖z − c_j‖² of the last estimate
         self._d2 = np.zeros((1, cap))

@@ -83,8 +83,8 @@ _new_tuple: Final = tuple.__new__
 ``__new__`` (0.1 µs less per frame on CPython 3.11)."""
 
 _int_from_bytes: Final = int.from_bytes
-"""``int.from_bytes``, looked up once: the lookup on the ``int`` type is ≈ 500 CPU
-instructions per frame (about a tenth of the plan's decode)."""
+"""``int.from_bytes``, looked up once: the method lookup on the ``int`` type is ≈ 500 CPU
+instructions per frame (≈ 3 % of a frame's decode, callgrind, CPython 3.11)."""
 
 _MAX_STANDARD_ID: Final = 0x7FF
 _RANGE_TOLERANCE: Final = 1e-6
