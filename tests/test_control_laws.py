@@ -3,7 +3,9 @@ controller — against closed-form answers on the reduced model ω̇ = f₀(ω) 
 
 from __future__ import annotations
 
+import copy
 import math
+import pickle
 import random
 from typing import cast
 
@@ -284,6 +286,25 @@ def test_no_unit_for_a_near_sample_or_a_small_error() -> None:
     assert obs.centres[0][0] == pytest.approx(2e-4 * 0.3, rel=1e-12)
     obs.update([2.0, 0.0, 0.0], 0.005, 0.0)  # far, but |s| < add_error
     assert obs.n_neurons == 1
+
+
+def test_observer_copies_and_pickles_learn_on_identically() -> None:
+    """An observer (its kernels' entry points and input view are rebuilt, not copied)
+    survives deepcopy and pickle: the copies go on exactly as the original."""
+    obs = RBFObserver(_cfg())
+    for i in range(5):
+        obs.update([0.8 * i, 0.1, -0.2], 0.4, DT)
+    copies = [obs, copy.deepcopy(obs), pickle.loads(pickle.dumps(obs))]
+    runs = []
+    for o in copies:
+        run = []
+        for i in range(20):
+            z = [0.3 * i, -0.1, 0.05 * i]
+            run.append(o.estimate(z))
+            o.update(z, 0.2 - 0.03 * i, DT)
+        runs.append((run, o.centres, o.weights, o.added, o.merged))
+    assert runs[0] == runs[1] == runs[2]
+    assert copies[1]._z_flat.obj is copies[1]._z  # the copy writes its own input array
 
 
 def test_never_more_than_max_neurons() -> None:

@@ -115,24 +115,44 @@ class RBFObserver:
         self._w = np.zeros((1, cap))
         self._n = 1
         self._z = np.zeros((1, dim))  # the input of the last estimate, as an array
-        # ... written through a flat view: loading z this way takes half the time of
-        # setting the array's items (no index tuple, no numpy scalar conversion)
-        self._z_flat = self._z.data.cast("B").cast("d")
         self._h = np.zeros((1, cap))  # h_j and ‖z − c_j‖² of the last estimate
         self._d2 = np.zeros((1, cap))
+        self._bind()
+        self._last: list[float] | None = None
+        """The input (object) of the last :meth:`estimate`, whose h the update reuses."""
+        self.added = 0
+        self.merged = 0
+        self.reset()
+
+    _DERIVED = ("_z_flat", "_estimate_column", "_update_column")
+    """Attributes :meth:`_bind` derives from the others (not pickled or copied)."""
+
+    def _bind(self) -> None:
+        """The flat view of the input array and the kernels' entry points."""
+        cap, dim = self.config.max_neurons, self.config.n_inputs
+        # z is written through a flat view: loading it this way takes half the time of
+        # setting the array's items (no index tuple, no numpy scalar conversion)
+        self._z_flat = self._z.data.cast("B").cast("d")
         # the kernels, resolved for the argument types this observer passes (on a scratch
-        # column, so that the state set by reset() below is not touched)
+        # column, so that the observer's state is not touched)
         scratch = (np.full((1, cap, dim), SENTINEL), np.zeros((1, cap)), np.zeros((1, cap)),
                    np.zeros((1, cap)))
         self._estimate_column: Callable[..., float] = _compiled(
             estimate_column, *scratch, 0, 1, self._z, 0, self._inv_2b2)
         self._update_column: Callable[..., tuple[int, int, int]] = _compiled(
             update_column, *scratch, 0, 1, self._z, 0, 0.0, 1e-3, self._cfg)
-        self._last: list[float] | None = None
-        """The input (object) of the last :meth:`estimate`, whose h the update reuses."""
-        self.added = 0
-        self.merged = 0
-        self.reset()
+
+    def __getstate__(self) -> dict[str, Any]:
+        """The state to pickle or copy: everything but what :meth:`_bind` derives (a
+        memoryview and compiled entry points cannot be pickled)."""
+        state = self.__dict__.copy()
+        for name in self._DERIVED:
+            del state[name]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._bind()
 
     def reset(self) -> None:
         """Back to one unit at the initial centre with weight 0 (F̂ = 0)."""
