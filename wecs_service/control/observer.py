@@ -26,8 +26,11 @@ weight is also projected onto |w| ≤ ``max_weight``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
+import numba
 import numpy as np
 
 from wecs_service.control.observer_kernel import (
@@ -38,6 +41,19 @@ from wecs_service.control.observer_kernel import (
     update_column,
 )
 from wecs_service.control.observer_kernel import load as load_kernels
+
+
+def _compiled(kernel: Any, *args: Any) -> Callable[..., Any]:
+    """The machine code of numba ``kernel`` for the types of ``args``, callable directly.
+
+    Calling a numba dispatcher types every argument and selects an overload on each call
+    (≈ 40 % of the cost of an :func:`estimate_column` call). An observer always
+    passes the same types (its own arrays, Python ints and floats), so it resolves the
+    overload once, here, and calls its entry point: the same compiled function, which
+    still unboxes (and checks) every argument.
+    """
+    kernel(*args)  # compiled, or loaded from numba's cache, for these types
+    return kernel.overloads[tuple(numba.typeof(a) for a in args)].entry_point
 
 
 @dataclass(frozen=True)
@@ -101,11 +117,42 @@ class RBFObserver:
         self._z = np.zeros((1, dim))  # the input of the last estimate, as an array
         self._h = np.zeros((1, cap))  # h_j and ‖z − c_j‖² of the last estimate
         self._d2 = np.zeros((1, cap))
+        self._bind()
         self._last: list[float] | None = None
         """The input (object) of the last :meth:`estimate`, whose h the update reuses."""
         self.added = 0
         self.merged = 0
         self.reset()
+
+    _DERIVED = ("_z_flat", "_estimate_column", "_update_column")
+    """Attributes :meth:`_bind` derives from the others (not pickled or copied)."""
+
+    def _bind(self) -> None:
+        """The flat view of the input array and the kernels' entry points."""
+        cap, dim = self.config.max_neurons, self.config.n_inputs
+        # z is written through a flat view: loading it this way takes half the time of
+        # setting the array's items (no index tuple, no numpy scalar conversion)
+        self._z_flat = self._z.data.cast("B").cast("d")
+        # the kernels, resolved for the argument types this observer passes (on a scratch
+        # column, so that the observer's state is not touched)
+        scratch = (np.full((1, cap, dim), SENTINEL), np.zeros((1, cap)), np.zeros((1, cap)),
+                   np.zeros((1, cap)))
+        self._estimate_column: Callable[..., float] = _compiled(
+            estimate_column, *scratch, 0, 1, self._z, 0, self._inv_2b2)
+        self._update_column: Callable[..., tuple[int, int, int]] = _compiled(
+            update_column, *scratch, 0, 1, self._z, 0, 0.0, 1e-3, self._cfg)
+
+    def __getstate__(self) -> dict[str, Any]:
+        """The state to pickle or copy: everything but what :meth:`_bind` derives (a
+        memoryview and compiled entry points cannot be pickled)."""
+        state = self.__dict__.copy()
+        for name in self._DERIVED:
+            del state[name]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._bind()
 
     def reset(self) -> None:
         """Back to one unit at the initial centre with weight 0 (F̂ = 0)."""
@@ -146,24 +193,26 @@ class RBFObserver:
         self._w[0, : self._n] = weights
 
     def _load(self, z: list[float]) -> None:
-        zz = self._z
+        flat = self._z_flat
         for i, value in enumerate(z):
-            zz[0, i] = value
+            flat[i] = value
 
     def activations(self, z: list[float]) -> list[float]:
         """h_j(z) for every unit (eq. 16)."""
         self._load(z)
-        estimate_column(self._c, self._w, self._h, self._d2, 0, self._n, self._z, 0,
-                        self._inv_2b2)
+        self._estimate_column(self._c, self._w, self._h, self._d2, 0, self._n, self._z, 0,
+                              self._inv_2b2)
         self._last = None
         return self._h[0, : self._n].tolist()
 
     def estimate(self, z: list[float]) -> float:
         """F̂(z) = Ŵᵀ h(z) (eq. 20); remembers h(z) for the following :meth:`update`."""
-        self._load(z)
+        flat = self._z_flat  # self._load(z), inlined: this runs three times a period
+        for i, value in enumerate(z):
+            flat[i] = value
         self._last = z
-        return float(estimate_column(self._c, self._w, self._h, self._d2, 0, self._n,
-                                     self._z, 0, self._inv_2b2))
+        return self._estimate_column(self._c, self._w, self._h, self._d2, 0, self._n,
+                                     self._z, 0, self._inv_2b2)
 
     def update(self, z: list[float], s: float, dt: float) -> None:
         """One period of learning: weights (eq. 38) at h(z), then structure (eq. 17–18).
@@ -175,9 +224,9 @@ class RBFObserver:
         if self._last is not z:
             self.estimate(z)
         self._last = None
-        self._n, added, merged = update_column(self._c, self._w, self._h, self._d2, 0,
-                                               self._n, self._z, 0, float(s), float(dt),
-                                               self._cfg)
+        # (s, dt: the entry point converts them to float64 as float() would)
+        self._n, added, merged = self._update_column(self._c, self._w, self._h, self._d2,
+                                                     0, self._n, self._z, 0, s, dt, self._cfg)
         self.added += added
         self.merged += merged
 

@@ -39,7 +39,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
-from typing import TYPE_CHECKING, Final, NamedTuple, cast
+from typing import TYPE_CHECKING, Any, Final, NamedTuple, cast
 
 import cantools
 from cantools.database.can import Database, Message, Signal
@@ -52,7 +52,7 @@ from cantools.database.conversion import (
 
 from wecs_service.protocol.e2e import (
     COUNTER_MODULUS,
-    CRC8_TABLE,
+    CRC8_TABLE_TUPLE,
     CRC8_XOR_OUT,
     crc8_update,
     data_id_seed,
@@ -81,6 +81,10 @@ _new_tuple: Final = tuple.__new__
 """``_new_tuple(DecodedFrame, (name, arbitration_id, signals, counter))`` is
 ``DecodedFrame(name, arbitration_id, signals, counter)`` without the named tuple's Python-level
 ``__new__`` (0.1 µs less per frame on CPython 3.11)."""
+
+_int_from_bytes: Final = int.from_bytes
+"""``int.from_bytes``, looked up once: the method lookup on the ``int`` type is ≈ 500 CPU
+instructions per frame (≈ 3 % of a frame's decode, callgrind, CPython 3.11)."""
 
 _MAX_STANDARD_ID: Final = 0x7FF
 _RANGE_TOLERANCE: Final = 1e-6
@@ -162,9 +166,12 @@ class _Plan:
     plan does not cover (see :func:`_make_plan`) still goes through cantools.
     """
 
-    decode_fields: tuple[_DecodeField, ...]
-    encode_fields: tuple[_EncodeField, ...]
-    """Both in DBC signal order, without ``Crc``/``Counter``."""
+    decode_fields: tuple[tuple[Any, ...], ...]
+    encode_fields: tuple[tuple[Any, ...], ...]
+    """The :class:`_DecodeField` / :class:`_EncodeField` of each signal, in DBC signal
+    order, without ``Crc``/``Counter``, each as a plain tuple of the same items: the
+    per-frame loops unpack them, and CPython 3.11 unpacks an exact tuple in one
+    specialised step but a named tuple through the iterator protocol."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -339,7 +346,7 @@ def _make_plan(message: Message, checks: list[_Check]) -> _Plan | None:
                 check.low, check.high,
             )
         )
-    return _Plan(tuple(decode_fields), tuple(encode_fields))
+    return _Plan(tuple(tuple(f) for f in decode_fields), tuple(tuple(f) for f in encode_fields))
 
 
 class Codec:
@@ -552,7 +559,7 @@ class Codec:
         counter: int | None = None
         if spec.protected:
             crc = spec.crc_seed
-            table = CRC8_TABLE
+            table = CRC8_TABLE_TUPLE
             for byte in data[1:]:  # crc8_update(), inlined: this runs ~1,200 times a second
                 crc = table[crc ^ byte]
             crc ^= CRC8_XOR_OUT
@@ -566,7 +573,7 @@ class Codec:
         if plan is not None:
             # cantools' decode of little-endian integer signals, without bitstruct: one int,
             # then per signal a shift, a mask, two's complement and ``raw * scale + offset``.
-            bits = int.from_bytes(data, "little")
+            bits = _int_from_bytes(data, "little")
             if spec.protected:
                 counter = (bits >> 8) & 0xF
             decoded: dict[str, int | float] = {}
@@ -636,7 +643,7 @@ def _encode_plan(
             if to_raw == _TO_RAW_LINEAR:
                 raw = round((value - offset) / scale)
             elif to_raw == _TO_RAW_IDENTITY:
-                raw = round(value)
+                raw = value if type(value) is int else round(value)  # round(int) is itself
             else:
                 raw = cast("int", convert(value))
             if not raw_min <= raw <= raw_max:
@@ -650,7 +657,7 @@ def _encode_plan(
         return None
     tail = (bits | counter << 8).to_bytes(spec.length, "little")[1:]
     crc = spec.crc_seed
-    table = CRC8_TABLE
+    table = CRC8_TABLE_TUPLE
     for byte in tail:  # crc8_update(), inlined
         crc = table[crc ^ byte]
     return bytes((crc ^ CRC8_XOR_OUT,)) + tail
