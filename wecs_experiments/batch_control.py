@@ -32,7 +32,7 @@ Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def wrap(a: float) -> float:
     """``wecs_service.angles.wrap_angle``: a (rad) wrapped to (−π, π]."""
     return a - TWO_PI * np.ceil((a - math.pi) / TWO_PI)

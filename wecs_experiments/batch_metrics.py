@@ -106,7 +106,7 @@ class StreamingMetrics:
         return {key: out[key] for key in METRIC_KEYS}
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _nanmax(a: float, b: float) -> float:
     """``np.maximum(a, b)``: NaN if either is NaN."""
     if a != a or b != b:

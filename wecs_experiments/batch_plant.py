@@ -106,7 +106,7 @@ TRIG_REFRESH = 64
 TANH_ONE = 19.5
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def tanh(x: float) -> float:
     """math.tanh, bit for bit, without the libm call where the result is ±1.0."""
     if x > TANH_ONE:
@@ -116,7 +116,7 @@ def tanh(x: float) -> float:
     return math.tanh(x)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def track_motion(vl: float, vr: float, c: Array, ci: int, slip_gain: float,
                  inv_ground_spacing: float) -> tuple[float, float, float, float, float]:
     """``Plant._track_motion``: resistances F_res_L, F_res_R (N) and body v_x, v_y (m/s),
@@ -156,7 +156,7 @@ def track_motion(vl: float, vr: float, c: Array, ci: int, slip_gain: float,
     return fres_l, fres_r, 0.5 * (vgl + vgr), -wz_g * x0, wz_g
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def orifice_flow(x: float, pres: float, ps: float, rated_flow: float,
                  linear_root: float) -> float:
     """q = K_u·x·sqrt((P_s − sgn(x)·p)/P_s), m³/s, linear below ORIFICE_LINEAR_DP."""
@@ -170,7 +170,7 @@ def orifice_flow(x: float, pres: float, ps: float, rated_flow: float,
     return rated_flow * x * root
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def relief_flow(pres: float) -> float:
     """Flow through the relief valve (both directions) above cracking, m³/s."""
     excess = abs(pres) - RELIEF_PRESSURE
@@ -179,7 +179,7 @@ def relief_flow(pres: float) -> float:
     return math.copysign(RELIEF_GAIN * excess, pres)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def rhs(xl: float, xr: float, vxl: float, vxr: float, pl: float, pr: float, wl: float,
         wr: float, ul: float, ur: float, ext_l: float, ext_r: float, fres_l: float,
         fres_r: float, c: Array, ci: int) -> tuple[float, float, float, float, float, float,
@@ -206,7 +206,7 @@ def rhs(xl: float, xr: float, vxl: float, vxr: float, pl: float, pr: float, wl: 
     return vxl, vxr, dvxl, dvxr, dpl, dpr, a * tau_l + b * tau_r, b * tau_l + a * tau_r
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _turn(vx: float, vy: float, delta: float) -> tuple[float, float]:
     """(v_x, v_y) turned by δ (the stage's heading change in the period's frame)."""
     if abs(delta) <= SMALL_ANGLE_RAD:
@@ -217,7 +217,7 @@ def _turn(vx: float, vy: float, delta: float) -> tuple[float, float]:
     return vx * cd - vy * sd, vx * sd + vy * cd
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _rotate1(c: float, s: float, delta: float) -> tuple[float, float]:
     """cos and sin of (φ + δ) from c = cos φ, s = sin φ (series for |δ| ≤ 1e-3)."""
     if abs(delta) > 1e-3:
@@ -229,7 +229,7 @@ def _rotate1(c: float, s: float, delta: float) -> tuple[float, float]:
     return c * cd - s * sd, s * cd + c * sd
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _clip1(v: float) -> float:
     return 1.0 if v > 1.0 else (-1.0 if v < -1.0 else v)
 

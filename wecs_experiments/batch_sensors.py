@@ -47,7 +47,7 @@ EDGE_CAPACITY = 64
 MAX_COUNTS_PER_PERIOD = 256
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _twist(mt: IntArray) -> None:
     """The Mersenne Twister's state update (MT19937, as CPython's ``_randommodule.c``:
     the three index ranges written out, no modulo)."""
@@ -61,7 +61,7 @@ def _twist(mt: IntArray) -> None:
         mt[kk] = v
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _genrand(mt: IntArray, pos: IntArray, j: int) -> int:
     """Next 32-bit word of stream j (``genrand_uint32``); state words held in int64."""
     p = pos[j]
@@ -77,7 +77,7 @@ def _genrand(mt: IntArray, pos: IntArray, j: int) -> int:
     return y
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _random(mt: IntArray, pos: IntArray, j: int) -> float:
     """``random.random()``: 53 bits from two words, (a·2²⁶ + b)/2⁵³."""
     a = _genrand(mt, pos, j) >> 5

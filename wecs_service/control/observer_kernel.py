@@ -59,7 +59,7 @@ def config_vector(cfg: ObserverConfig) -> Array:
 # The per-column functions take the whole arrays and the column index j (a view per
 # column would cost two atomic reference-count updates each, more than the arithmetic).
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def estimate_column(c: Array, w: Array, h: Array, d2: Array, j: int, n: int, z: Array,
                     zj: int, inv_2b2: float) -> float:
     """F̂(z) = Σ_u w_u h_u (eq. 20), h_u = exp(−‖z − c_u‖²/(2b²)) (eq. 16), over the n
@@ -78,7 +78,7 @@ def estimate_column(c: Array, w: Array, h: Array, d2: Array, j: int, n: int, z: 
     return f_hat
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def update_column(c: Array, w: Array, h: Array, d2: Array, j: int, n: int, z: Array,
                   zj: int, s: float, dt: float, cfg: Array) -> tuple[int, int, int]:
     """One period of learning of column j (``RBFObserver.update``) at the h, d2 of
@@ -130,7 +130,7 @@ def update_column(c: Array, w: Array, h: Array, d2: Array, j: int, n: int, z: Ar
     return n, 0, 0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def merge_units(c: Array, w: Array, j: int, n: int, p: int, q: int) -> None:
     """Units p, q (of n) of column j → one at their midpoint with the summed weight
     (eq. 18), appended after the others (kept in order); the freed slot gets the
