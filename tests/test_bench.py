@@ -56,7 +56,13 @@ def test_tiny_run_prints_one_json_object_with_every_key(capsys: pytest.CaptureFi
         assert field in machine, field
     assert machine["os_cpu_count"] >= 1
     assert result["config"]["reps"] == 1 and result["config"]["cycles"] == 40
-    assert {"control_cycle", "realtime", "solve_ivp", "bus_load"} <= result["details"].keys()
+    assert {"control_cycle", "realtime", "timer_wakeup", "solve_ivp",
+            "bus_load"} <= result["details"].keys()
+    probe = result["details"]["timer_wakeup"]
+    assert probe["wakeups"] == 600  # --latency-s 0.6 at 1 ms
+    assert 0.0 <= probe["p50_us"] <= probe["p99_us"] == result["timer_wakeup_us_p99"]
+    assert probe["p99_us"] <= probe["p999_us"] <= probe["max_us"]
+    assert 0.0 <= result["timer_late_ratio"] <= 1.0
     assert result["details"]["solve_ivp"]["rk45_rtol"] > 0
     assert result["targets"]["batch_robot_seconds_per_s"]["target"] == ">= 2000"
     batch = result["details"]["batch"]

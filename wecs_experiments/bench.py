@@ -48,6 +48,9 @@ TARGETS: dict[str, tuple[str, float | None, str, str]] = {
     "loop_latency_us_p50": ("", None, "µs", "MotorSpeeds sent → ValveCommand on the bus"),
     "loop_latency_us_p99": ("<=", 300.0, "µs", "MotorSpeeds sent → ValveCommand on the bus"),
     "deadline_miss_ratio": ("<", 0.001, "", "service cycles starting > 0.5 ms late"),
+    "timer_wakeup_us_p99": ("", None, "µs", "a thread that only sleeps to 1 ms slots: "
+                            "lateness (the machine's floor)"),
+    "timer_late_ratio": ("", None, "", "its wake-ups > 0.5 ms late"),
     "lockstep_rtf_direct": (">=", 20.0, "sim s / wall s", "run_direct, step, SMC-SO"),
     "lockstep_rtf_can": (">=", 10.0, "sim s / wall s", "run_via_can, step, SMC-SO"),
     "batch_robot_seconds_per_s": (">=", 2000.0, "robot s / wall s",
@@ -191,12 +194,18 @@ def run(config: BenchConfig, only: Sequence[str] = KEYS,
         p50, p99 = cases.control_cycle(config.reps, config.cycles)
         values["control_cycle_us_p50"], values["control_cycle_us_p99"] = p50.value, p99.value
         details["control_cycle"] = p50.details
+    cpu = None if config.cpu < 0 else config.cpu
+    if want & {"timer_wakeup_us_p99", "timer_late_ratio"}:
+        say(f"timer wake-ups, no work: {config.latency_s:g} s")
+        p99, late = cases.timer_wakeup(config.latency_s, config.rt_priority or None, cpu)
+        values["timer_wakeup_us_p99"], values["timer_late_ratio"] = p99.value, late.value
+        details["timer_wakeup"] = p99.details
     if want & {"loop_latency_us_p50", "loop_latency_us_p99", "deadline_miss_ratio"}:
         say(f"real-time loop on a virtual bus: {config.latency_s:g} s")
         rt = cases.realtime_loop(config.latency_s, config.reps, config.phase_us,
                                  config.switch_interval_s, config.spin_us,
                                  config.step_offset_us, config.rt_priority or None,
-                                 config.cycle_trigger, None if config.cpu < 0 else config.cpu)
+                                 config.cycle_trigger, cpu)
         values["loop_latency_us_p50"] = cases.median(rt.p50_us)
         values["loop_latency_us_p99"] = cases.median(rt.p99_us)
         values["deadline_miss_ratio"] = cases.median(rt.miss_ratio)

@@ -15,6 +15,8 @@ the wall figures but hardly the CPU ones).
 - :func:`realtime_loop` — :class:`~wecs_service.daemon.runtime.ServiceRuntime` and
   :class:`~vehicle_sim.node_runtime.NodeRuntime` in real time on one python-can
   ``virtual`` channel (in-process, so both share one interpreter and its GIL).
+- :func:`timer_wakeup` — the machine's own floor under those figures: a thread that only
+  sleeps to 1 ms slots, under the real-time run's scheduling policy and CPU.
 - :func:`lockstep_rtf` — simulated s per wall s of ``run_direct`` / ``run_via_can``.
 - :func:`batch_rate` — robot-seconds per wall second of ``wecs_experiments.batch``.
 - :func:`solve_ivp_comparison` — the plant's fixed-step RK4 against SciPy's RK45.
@@ -51,6 +53,7 @@ from wecs_service.control.walking import Measurement, WalkingController
 from wecs_service.daemon.clock import MonotonicClock
 from wecs_service.daemon.config import ServiceConfig
 from wecs_service.daemon.core import ServiceCore
+from wecs_service.daemon.realtime import set_realtime
 from wecs_service.daemon.runtime import ServiceRuntime
 from wecs_service.daemon.virtual_bus import LightVirtualBus
 from wecs_service.protocol import DecodedFrame, FrameValidator, TxCounter, bus_load, default_codec
@@ -254,6 +257,49 @@ class RealtimeResult:
     p99_us: list[float]
     miss_ratio: list[float]
     details: dict[str, Any]
+
+
+#: A wake-up (or cycle start) this late after its slot is a deadline miss, s.
+LATE_S = 5e-4
+
+
+def timer_wakeup(duration_s: float, rt_priority: int | None = None,
+                 cpu: int | None = None) -> tuple[Figure, Figure]:
+    """p99 lateness (µs) and the share of wake-ups later than :data:`LATE_S` of a thread
+    that does nothing but sleep to the next 1 ms slot (``time.sleep`` to an absolute
+    grid, as a clock-paced ``ServiceRuntime``), for ``duration_s``, under ``SCHED_FIFO``
+    ``rt_priority`` if given and pinned to ``cpu`` if given — the real-time run's
+    configuration. No work, no GIL contention: what the operating system and the
+    machine under it add to every real-time figure (``cyclictest`` measures the same in
+    C). A slot already past when the thread wakes counts late too, as a control cycle
+    would be."""
+    lateness: list[float] = []
+    policy: dict[str, Any] = {}
+
+    def probe() -> None:
+        if cpu is not None:
+            os.sched_setaffinity(0, {cpu})
+        policy["sched_fifo"] = bool(rt_priority) and set_realtime(int(rt_priority or 0),
+                                                                  "timer probe")
+        period = CONTROL_PERIOD_S
+        t0 = time.perf_counter()
+        for k in range(1, round(duration_s / period) + 1):
+            slot = t0 + k * period
+            wait = slot - time.perf_counter()
+            if wait > 0.0:
+                time.sleep(wait)
+            lateness.append(time.perf_counter() - slot)
+
+    thread = threading.Thread(target=probe, name="timer-probe")
+    thread.start()
+    thread.join()
+    us = [x * 1e6 for x in lateness]
+    late = sum(1 for x in lateness if x > LATE_S) / len(lateness) if lateness else math.nan
+    details = {"wakeups": len(us), "p50_us": percentile(us, 50), "p99_us": percentile(us, 99),
+               "p999_us": percentile(us, 99.9), "max_us": max(us, default=math.nan),
+               "late_ratio": late, "duration_s": duration_s, "cpu": cpu,
+               "rt_priority": rt_priority, **policy}
+    return Figure(details["p99_us"], details), Figure(late, details)
 
 
 def realtime_loop(duration_s: float, windows: int, phase_us: float = 100.0,
