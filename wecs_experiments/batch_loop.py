@@ -156,6 +156,7 @@ def _sample_sensors(p: PlantArrays, sn: Sensors, r: int, t_prev: float, t: float
 
 @njit(cache=True, nogil=True)
 def _record(rec: Record, k: int, sc: Schedule, p: PlantArrays, out: Outputs) -> None:
+    """Trace row k of the recorded columns (``Trace.field_names()`` order)."""
     cols = rec.cols
     for i in range(cols.shape[0]):
         c = cols[i]
