@@ -7,14 +7,13 @@ import copy
 import math
 import pickle
 import random
-from typing import cast
 
 import numpy as np
 import pytest
 
 from vehicle_sim.params import PlantParams
 from wecs_service.control.laws import PIDGains, PIDLaw, SlidingModeLaw, SMCGains, sat
-from wecs_service.control.nominal import MachineParams, NominalModel
+from wecs_service.control.nominal import NominalModel
 from wecs_service.control.observer import ObserverConfig, RBFObserver
 from wecs_service.control.walking import (
     CONTROLLERS,
@@ -29,9 +28,7 @@ from wecs_service.control.walking import (
 from wecs_service.reference import ReferenceSample
 
 DT = 1e-3
-# cast: mypy rejects a frozen PlantParams for the MachineParams protocol, whose members
-# are declared as settable attributes (reported to the lead; see nominal.py).
-NOMINAL = NominalModel.from_params(cast(MachineParams, PlantParams()))
+NOMINAL = NominalModel.from_params(PlantParams())
 TUNED = {"speed": PIDGains(kp=2.0, ki=1.0, kd=0.0), "heading": PIDGains(kp=3.0, ki=0.5, kd=0.0)}
 
 

@@ -1,8 +1,8 @@
-"""Parameters of the walking electrohydraulic system and the tracked chassis.
+"""Parameters of the simulated vehicle: the machine's (``wecs_service.machine``) and the
+scenario's scaling of them into the true plant.
 
-Defaults are the paper's Table 1 where it gives a value and DESIGN.md §4's completions
-where it does not; every assumption is stated next to its field. SI units throughout
-(m, kg, s, Pa, rad), except where a name says otherwise.
+The derived quantities below (modal inertias, hydraulic natural frequency and damping)
+are the simulator's and the analysis' (docs/model.md); the controller needs none of them.
 """
 
 from __future__ import annotations
@@ -10,107 +10,16 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
+from wecs_service.machine import G, MachineParams
 from wecs_service.scenario import PlantScales
 
-#: Standard gravity, m/s².
-G = 9.81
+__all__ = ["G", "PlantParams", "common_mode_inertia", "steering_mode_inertia",
+           "hydraulic_natural_frequency", "hydraulic_damping_ratio"]
 
 
 @dataclass(frozen=True)
-class PlantParams:
-    """Physical parameters of the simulated vehicle (one set for both sides)."""
-
-    # --- hydraulic motor (paper Table 1) -----------------------------------------------
-    #: motor displacement D_m, m³/rad (Table 1)
-    motor_displacement: float = 1.6e-4
-    #: motor + reducer inertia J_m, kg·m² (Table 1; the vehicle's inertia is added
-    #: separately through the reducer and track, DESIGN §4 item 4)
-    motor_inertia: float = 1.28
-    #: viscous damping B_m, N·m·s/rad (Table 1)
-    viscous_damping: float = 0.353
-    #: torsional stiffness G_m, N·m/rad. Table 1 gives 1.2, but a travel motor turns
-    #: without bound, so G_m·θ would grow without limit: the plant uses 0 (DESIGN §4).
-    torsional_stiffness: float = 0.0
-    #: effective bulk modulus β_e, Pa (Table 1)
-    bulk_modulus: float = 1.7e9
-    #: oil density ρ, kg/m³ (Table 1; enters only through the rated-flow sizing)
-    oil_density: float = 900.0
-    #: total (motor) volume V_t, m³ — assumption (DESIGN §4)
-    total_volume: float = 2e-3
-    #: total leakage coefficient C_m, m³/(s·Pa) — assumption (DESIGN §4)
-    leakage: float = 1e-11
-    #: flow-pressure gain K_c of the linearised valve, m³/(s·Pa). Table 1 writes
-    #: 4.6e-5 m³/(s·MPa) = 4.6e-11 m³/(s·Pa) (DESIGN §4 item 2). Used only by the
-    #: controllers' nominal model: the nonlinear orifice law already contains it.
-    flow_pressure_gain: float = 4.6e-11
-
-    # --- proportional valve -------------------------------------------------------------
-    #: rated flow at full spool stroke with the whole supply pressure across the valve
-    #: (no load), m³/s. Table 1's K_q carries a pressure-coefficient unit (DESIGN §4
-    #: item 2), so the flow gain is sized from a rated flow instead: 60 L/min, which
-    #: gives the no-load top speed of ≈ 0.35 m/s.
-    rated_flow: float = 60.0 / 60_000.0
-    #: supply pressure P_s, Pa (assumption)
-    supply_pressure: float = 20e6
-    #: spool natural frequency ω_v, rad/s (assumption: 20 Hz)
-    valve_natural_freq: float = 2.0 * math.pi * 20.0
-    #: spool damping ratio ζ_v (assumption)
-    valve_damping: float = 0.8
-    #: full-scale valve command, V (±10 V = full stroke; DESIGN §4 item 7)
-    command_full_scale_v: float = 10.0
-
-    # --- reducer and track ---------------------------------------------------------------
-    #: reduction ratio n_m (eq. 13) — assumption
-    reduction_ratio: float = 5.0
-    #: reducer efficiency η — assumption
-    reducer_efficiency: float = 0.9
-    #: sprocket pitch radius r, m (eq. 14) — assumption
-    sprocket_radius: float = 0.28
-
-    # --- chassis --------------------------------------------------------------------------
-    #: mass M, kg — assumption (15 t)
-    mass: float = 15_000.0
-    #: yaw inertia I_z, kg·m² — assumption
-    yaw_inertia: float = 5e4
-    #: track gauge B (centre to centre), m — assumption
-    track_gauge: float = 1.6
-    #: track contact length L, m — assumption
-    contact_length: float = 2.4
-    #: rolling resistance coefficient f (Wong) — assumption
-    rolling_coeff: float = 0.06
-    #: peak lateral resistance coefficient μ_max (Wong) — assumption
-    lateral_coeff_max: float = 0.5
-    #: ICR expansion factor χ (Martínez et al. 2005): y_L,R = ±χB/2 — assumption
-    icr_expansion: float = 1.2
-    #: longitudinal track slip per unit traction, slip = k·F/(W/2). The Janosi–Hanamoto
-    #: shear law τ/τ_max = 1 − (K/(iL))(1 − e^(−iL/K)) is ≈ iL/(2K) at small slip i, so
-    #: i = (2K/L)·F/(μ·W/2); with a shear-deformation modulus K ≈ 1.2 cm (hard rock floor),
-    #: L = 2.4 m and μ = 0.5 that is k = 2K/(μL) = 0.02 — assumption
-    slip_per_traction: float = 0.02
-
-    # --- numerics -------------------------------------------------------------------------
-    #: speed below which the Coulomb-like resistances are smoothed (tanh), m/s
-    smoothing_speed: float = 2e-3
-
-    @property
-    def weight(self) -> float:
-        """Vehicle weight W = M·g, N."""
-        return self.mass * G
-
-    @property
-    def icr_spacing(self) -> float:
-        """Distance between the tracks' instantaneous centres, y_L − y_R = χ·B, m."""
-        return self.icr_expansion * self.track_gauge
-
-    @property
-    def track_per_motor(self) -> float:
-        """Track speed per motor speed r/n_m, m/rad (eq. 13–14)."""
-        return self.sprocket_radius / self.reduction_ratio
-
-    @property
-    def hydraulic_gain(self) -> float:
-        """Pressure stiffness 4β_e/V_t of eq. 6, Pa/m³."""
-        return 4.0 * self.bulk_modulus / self.total_volume
+class PlantParams(MachineParams):
+    """The simulated vehicle's parameters: a :class:`MachineParams` that can be scaled."""
 
     def scaled(self, scales: PlantScales) -> PlantParams:
         """The true plant: nominal × the scenario's scales (controllers keep nominal)."""

@@ -18,36 +18,8 @@ The controller sees only this model; the simulated vehicle runs the full one.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
 
-
-class MachineParams(Protocol):
-    """What the nominal model reads from a machine parameter set (vehicle_sim.params)."""
-
-    @property
-    def motor_displacement(self) -> float: ...
-    @property
-    def motor_inertia(self) -> float: ...
-    @property
-    def viscous_damping(self) -> float: ...
-    @property
-    def leakage(self) -> float: ...
-    @property
-    def flow_pressure_gain(self) -> float: ...
-    @property
-    def rated_flow(self) -> float: ...
-    @property
-    def command_full_scale_v(self) -> float: ...
-    @property
-    def reducer_efficiency(self) -> float: ...
-    @property
-    def mass(self) -> float: ...
-
-    @property
-    def track_per_motor(self) -> float: ...
-
-    @property
-    def icr_spacing(self) -> float: ...
+from wecs_service.machine import MachineParams
 
 
 @dataclass(frozen=True)

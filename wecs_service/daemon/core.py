@@ -79,12 +79,11 @@ import logging
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from typing import Any, Final, NamedTuple, cast
+from typing import Any, Final, NamedTuple
 
 import can
 
-from vehicle_sim.params import PlantParams
-from wecs_service.control.nominal import MachineParams, NominalModel
+from wecs_service.control.nominal import NominalModel
 from wecs_service.control.observer_kernel import load as load_observer_kernels
 from wecs_service.control.walking import CONTROLLERS, Measurement, WalkingController
 from wecs_service.daemon.config import ServiceConfig
@@ -95,6 +94,7 @@ from wecs_service.daemon.monitors import (
     TrackingMonitor,
     limit_faults,
 )
+from wecs_service.machine import MachineParams
 from wecs_service.protocol import (
     ESTOP_FAULT,
     Codec,
@@ -196,9 +196,8 @@ class ServiceCore:
         """The reference of the current (or last) run: :attr:`reference`, anchored at the
         machine's pose for a START that is not the first on this scenario."""
         self._at_path_start = True
-        # cast: PlantParams is frozen, MachineParams declares plain (settable) attributes
-        plant = PlantParams()
-        self.nominal = NominalModel.from_params(cast(MachineParams, plant))
+        plant = MachineParams()
+        self.nominal = NominalModel.from_params(plant)
         c = config
         self.e2e = E2EMonitor(c.e2e_error_count, c.e2e_window_s)
         self.tracking = TrackingMonitor(plant.track_per_motor, c.cross_track_limit_m,
