@@ -13,7 +13,9 @@ Covered: a 3 s plant run with a varying command, step load and slip change (stat
 and every ``Truth`` field); a 2 s run with the spool end stops hit and a stuck spool; the
 full-length lockstep runs of ``step`` and ``curve`` with SMC-SO and the tuned PID (every
 metric and column sums of the trace, which also exercise the sensor models and their
-noise); 3 s of ``step`` with SMC-SO through CAN.
+noise); 3 s of ``step`` with SMC-SO through CAN. The closed-loop runs are in the paper's
+structure (``[control] path_following = false``): the goldens predate the path-following
+mode, which is the default since issue 11 and is tested in tests/test_guidance.py.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from wecs_experiments.can_runner import run_via_can
 from wecs_experiments.metrics import compute_metrics
 from wecs_experiments.runner import run_direct
 from wecs_experiments.trace import Trace
-from wecs_service.scenario import DisturbanceSpec, load_scenario
+from wecs_service.scenario import ControlSpec, DisturbanceSpec, Scenario, load_scenario
 
 REL = 1e-9
 ABS = 1e-15
@@ -296,9 +298,14 @@ def test_plant_end_stops_and_stuck_spool_match_golden() -> None:
     assert _close(truth.pitch_rad, STUCK_2S_PITCH)
 
 
+def _paper(name: str) -> Scenario:
+    """A built-in scenario in the paper's structure."""
+    return dataclasses.replace(load_scenario(name), control=ControlSpec(path_following=False))
+
+
 @pytest.mark.parametrize(("scenario", "controller"), list(RUNS))
 def test_run_direct_full_duration_matches_golden(scenario: str, controller: str) -> None:
-    sc = load_scenario(scenario)
+    sc = _paper(scenario)
     trace = run_direct(sc, controller)
     golden = RUNS[(scenario, controller)]
     _assert_all_close(compute_metrics(trace, sc.reference.start_time_s), golden["metrics"],
@@ -307,7 +314,7 @@ def test_run_direct_full_duration_matches_golden(scenario: str, controller: str)
 
 
 def test_run_via_can_matches_golden() -> None:
-    sc = load_scenario("step")
+    sc = _paper("step")
     trace = run_via_can(sc, "smc-so", duration_s=3.0)
     _assert_all_close(compute_metrics(trace, sc.reference.start_time_s),
                       VIA_CAN_STEP_3S["metrics"], "metrics")

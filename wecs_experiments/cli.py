@@ -54,6 +54,9 @@ from wecs_experiments.report import (
     atomic_write_text,
     render_index,
     render_report,
+    render_suite,
+    suite_dict,
+    suite_table,
     text_table,
     write_results,
 )
@@ -61,7 +64,15 @@ from wecs_experiments.runner import CONTROL_PERIOD_S, run_direct
 from wecs_experiments.trace import Trace
 from wecs_service.control import walking
 from wecs_service.control.laws import PIDGains
-from wecs_service.scenario import Scenario, ScenarioError, builtin_scenarios, load_scenario
+from wecs_service.reference import Reference
+from wecs_service.scenario import (
+    ControlSpec,
+    Scenario,
+    ScenarioError,
+    builtin_scenarios,
+    load_scenario,
+    suite_scenarios,
+)
 
 PROG = "wecs-experiment"
 EXIT_USAGE = 2
@@ -164,6 +175,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--via-can", action="store_true",
                    help="run the real service core and vehicle node over a python-can "
                         "'virtual' bus in lockstep instead of calling them directly")
+    p.add_argument("--paper-structure", action="store_true",
+                   help="the paper's structure: heading loop only, the reference sampled in "
+                        "time, no supervisor (the scenarios' [control] path_following off)")
+    p.add_argument("--suite", action="store_true",
+                   help="run every scenario of the roadway suite (wecs_service/scenarios/"
+                        "suite/) with every controller; writes DIR/suite.md and suite.json")
     p.add_argument("--no-figures", action="store_true", help="do not write the PNG figures")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument("--tune", choices=("pid",),
@@ -204,13 +221,20 @@ def slug(name: str) -> str:
 
 
 def _load_scenarios(args: argparse.Namespace) -> tuple[Scenario, ...]:
-    sources: list[str] = args.scenario or builtin_scenarios()
+    if getattr(args, "suite", False):
+        if args.scenario:
+            raise UsageError("--suite runs the suite's scenarios; leave out --scenario")
+        sources: list[str] = suite_scenarios()
+    else:
+        sources = args.scenario or builtin_scenarios()
     scenarios = []
     for source in sources:
         try:
             s = load_scenario(source)
         except ScenarioError as exc:
             raise UsageError(str(exc)) from exc
+        if getattr(args, "paper_structure", False):
+            s = dataclasses.replace(s, control=ControlSpec(path_following=False))
         if args.seed is not None:
             s = dataclasses.replace(s, seed=args.seed)
         if args.duration is not None:
@@ -335,7 +359,8 @@ def run_scenario(scenario: Scenario, controllers: Sequence[str],
             bar.set_postfix_str(name, refresh=False)
             trace = runner(scenario, name, tuned=tuned, progress=_period_counter(bar))
             traces[name] = trace
-            metrics[name] = compute_metrics(trace, scenario.reference.start_time_s)
+            metrics[name] = compute_metrics(trace, scenario.reference.start_time_s,
+                                            Reference.from_spec(scenario.reference))
     return traces, metrics
 
 
@@ -375,6 +400,13 @@ def _compare(p: Plan, args: argparse.Namespace, command: str) -> int:
     if len(p.scenarios) > 1:
         written.append(atomic_write_text(p.out / "report.md",
                                          render_index(entries, command=command)))
+    if args.suite:
+        results = {e.name: e.metrics_by_controller for e in entries}
+        written.append(atomic_write_text(p.out / "suite.md",
+                                         render_suite(results, command=command)))
+        written.append(atomic_write_text(
+            p.out / "suite.json", json.dumps(suite_dict(results), indent=2) + "\n"))
+        print("\n" + "\n".join(suite_table(results)))
     print("\nwritten:")
     for path in written:
         print(f"  {path}")

@@ -17,6 +17,20 @@ to the end of the run. With ``dx = x − x_ref``, ``dy = y − y_ref`` (inertial
   by 2 (so it is per valve), V/s.
 * ``settling_time_s``: see :func:`settling_time`.
 * ``stable``: see :func:`is_stable`.
+
+With the path (:func:`compute_metrics`'s ``path``), the path metrics (docs/guidance.md):
+
+* ``mae_path_distance_mm``, ``max_path_distance_mm``: mean and largest |d| of the signed
+  distance d from the true position to the closest point of the path (+ left), mm —
+  the deviation from the path, free of any lag along it;
+* ``path_completed``: a path with an end (waypoints) was reached: the closest point came
+  within :data:`ARRIVAL_TOLERANCE_M` of the end; an endless path was followed to the
+  run's end (|d| stayed below :data:`STABLE_MAX_LATERAL_M`);
+* ``completion_lag_s``: arrival time minus the time the reference's schedule reaches
+  the end (``nan`` if not reached); for an endless path, the distance the machine is
+  behind the schedule at the run's end divided by the scheduled speed;
+* ``speed_limited_share``: share of the evaluated samples in which the supervisor held
+  the walking speed down (speed scale below ``LIMITED_BELOW``).
 """
 
 from __future__ import annotations
@@ -27,6 +41,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wecs_experiments.trace import Trace
+from wecs_service.control.guidance import LIMITED_BELOW, path_distances, path_table
+from wecs_service.reference import Reference
 
 SETTLING_BAND = 0.05
 """Half-width of the settling band, as a fraction of the speed reference (±5 %)."""
@@ -44,6 +60,9 @@ STABLE_MAX_HEADING_RAD = 0.3
 STABLE_MAX_OMEGA_RADPS = 20.0
 """A run is unstable if a motor speed ever reaches this magnitude, rad/s (the no-load
 maximum walking speed 0.35 m/s is ≈ 6.3 rad/s at the motor)."""
+
+ARRIVAL_TOLERANCE_M = 0.05
+"""The end of a path counts as reached when the closest point is this near it, m."""
 
 FloatArray = NDArray[np.float64]
 
@@ -87,14 +106,18 @@ def settling_time(trace: Trace, step_time_s: float,
     return float(t[judged[k]] - step_time_s)
 
 
-def is_stable(trace: Trace) -> bool:
+def is_stable(trace: Trace, path_distance_m: FloatArray | None = None) -> bool:
     """Whether the run stayed sane over the whole run: every trace array finite, the
-    cross-track error below :data:`STABLE_MAX_LATERAL_M`, the heading error below
+    cross-track error (the distance to the path where ``path_distance_m`` is given, m)
+    below :data:`STABLE_MAX_LATERAL_M`, the heading error below
     :data:`STABLE_MAX_HEADING_RAD` and both motor speeds below
     :data:`STABLE_MAX_OMEGA_RADPS` in magnitude."""
     if not all(np.all(np.isfinite(getattr(trace, name))) for name in Trace.field_names()):
         return False
-    _, e_d = track_errors(trace.x - trace.x_ref, trace.y - trace.y_ref, trace.heading_ref)
+    if path_distance_m is not None:
+        e_d = path_distance_m
+    else:
+        _, e_d = track_errors(trace.x - trace.x_ref, trace.y - trace.y_ref, trace.heading_ref)
     return bool(
         np.max(np.abs(e_d), initial=0.0) < STABLE_MAX_LATERAL_M
         and np.max(np.abs(trace.heading - trace.heading_ref), initial=0.0)
@@ -124,9 +147,39 @@ def _stats(prefix: str, err: FloatArray, unit: str, scale: float = 1.0) -> dict[
     }
 
 
-def compute_metrics(trace: Trace, step_time_s: float) -> dict[str, float | bool]:
+def path_metrics(trace: Trace, path: Reference, step_time_s: float
+                 ) -> tuple[dict[str, float | bool], FloatArray]:
+    """The path metrics of the module docstring (samples from ``step_time_s``, s) and the
+    signed distance to the path of every sample, m."""
+    d, s = path_distances(path_table(path.segments), np.ascontiguousarray(trace.x),
+                          np.ascontiguousarray(trace.y))
+    m = trace.t >= step_time_s
+    a = np.abs(d[m])
+    out: dict[str, float | bool] = {
+        "mae_path_distance_mm": float(np.mean(a)) * 1e3,
+        "max_path_distance_mm": float(np.max(a)) * 1e3,
+    }
+    length = path.path_length_m
+    if math.isfinite(length):
+        arrived = np.flatnonzero(s >= length - ARRIVAL_TOLERANCE_M)
+        out["path_completed"] = bool(arrived.size)
+        out["completion_lag_s"] = (float(trace.t[arrived[0]]) - path.end_time_s
+                                   if arrived.size else math.nan)
+    else:
+        out["path_completed"] = bool(np.max(np.abs(d)) < STABLE_MAX_LATERAL_M)
+        t_end = float(trace.t[-1])
+        behind = path.speed_mps * max(0.0, t_end - path.start_time_s) - float(s[-1])
+        out["completion_lag_s"] = behind / path.speed_mps
+    out["speed_limited_share"] = float(np.mean(trace.speed_scale[m] < LIMITED_BELOW))
+    return out, d
+
+
+def compute_metrics(trace: Trace, step_time_s: float,
+                    path: Reference | None = None) -> dict[str, float | bool]:
     """All metrics of one run (see the module docstring), evaluated from ``step_time_s``
-    (s) to the end. Raises ``ValueError`` if no sample has ``t >= step_time_s``."""
+    (s) to the end; with ``path`` (the scenario's reference as written) the path
+    metrics too, and ``stable`` judged on the distance to the path. Raises
+    ``ValueError`` if no sample has ``t >= step_time_s``."""
     m = trace.t >= step_time_s
     if not np.any(m):
         raise ValueError(f"no samples at or after step_time_s={step_time_s!r}")
@@ -146,5 +199,10 @@ def compute_metrics(trace: Trace, step_time_s: float) -> dict[str, float | bool]
     span = float(t[-1] - t[0])
     tv = float(np.sum(np.abs(np.diff(trace.u_left[m]))) + np.sum(np.abs(np.diff(trace.u_right[m]))))
     out["control_tv_per_s"] = tv / span / 2.0 if span > 0.0 else math.nan
-    out["stable"] = is_stable(trace)
+    if path is None:
+        out["stable"] = is_stable(trace)
+        return out
+    extra, distance = path_metrics(trace, path, step_time_s)
+    out |= extra
+    out["stable"] = is_stable(trace, distance)
     return out

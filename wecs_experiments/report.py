@@ -72,6 +72,23 @@ TABLE_COLUMNS = (
     ("max_lateral_mm", "max cross-track", "mm"),
     ("rmse_speed_radps", "RMSE motor speed", "rad/s"),
     ("control_tv_per_s", "control TV", "V/s"),
+    ("mae_path_distance_mm", "MAE path distance", "mm"),
+    ("max_path_distance_mm", "max path distance", "mm"),
+    ("path_completed", "path completed", ""),
+    ("completion_lag_s", "completion lag", "s"),
+    ("speed_limited_share", "speed limited", "share"),
+    ("stable", "stable", ""),
+)
+
+#: Columns of the suite table (``wecs-experiment --suite``): (metric key, header, unit).
+SUITE_COLUMNS = (
+    ("mae_path_distance_mm", "MAE path", "mm"),
+    ("max_path_distance_mm", "max path", "mm"),
+    ("path_completed", "completed", ""),
+    ("completion_lag_s", "lag", "s"),
+    ("speed_limited_share", "limited", "share"),
+    ("mae_heading_rad", "MAE heading", "rad"),
+    ("control_tv_per_s", "TV", "V/s"),
     ("stable", "stable", ""),
 )
 
@@ -270,7 +287,8 @@ def metrics_table(metrics_by_controller: Mapping[str, Metrics]) -> list[str]:
 def text_table(metrics_by_controller: Mapping[str, Metrics]) -> str:
     """A plain-text table of the key metrics for the terminal (no trailing newline)."""
     cols = [("settling_time_s", "settling s"), ("mae_x_mm", "|X| mm"), ("mae_y_mm", "|Y| mm"),
-            ("mae_heading_rad", "|heading| rad"), ("max_lateral_mm", "max cross mm"),
+            ("mae_heading_rad", "|heading| rad"), ("mae_path_distance_mm", "|path| mm"),
+            ("max_path_distance_mm", "max path mm"), ("speed_limited_share", "limited"),
             ("control_tv_per_s", "TV V/s"), ("stable", "stable")]
     rows = [["controller"] + [h for _, h in cols]]
     rows += [[name] + [format_number(metrics_by_controller[name].get(k)) for k, _ in cols]
@@ -445,3 +463,33 @@ def render_index(entries: Sequence[IndexEntry], *, command: str) -> str:
               "`wecs_experiments/metrics.py`; results per scenario in "
               "`<scenario>/results.json`.", ""]
     return "\n".join(lines)
+
+
+def suite_table(results: Mapping[str, Mapping[str, Metrics]]) -> list[str]:
+    """The suite table (one row per scenario × controller) as Markdown lines;
+    ``results``: {scenario: {controller: metrics}}."""
+    header = ["scenario", "controller"] + [f"{h} {u}".strip() for _, h, u in SUITE_COLUMNS]
+    rows = []
+    for scenario, per in results.items():
+        for name in _ordered_controllers(per):
+            rows.append([scenario, f"`{name}`"] + [format_number(per[name].get(k))
+                                                   for k, _, _ in SUITE_COLUMNS])
+    return _table(header, rows)
+
+
+def render_suite(results: Mapping[str, Mapping[str, Metrics]], *, command: str) -> str:
+    """``suite.md``: the suite table with the command that produced it."""
+    lines = ["# Roadway suite", "", f"Command: `{command}`", "",
+             "Path distance: the true position's distance to the closest point of the path "
+             "(docs/guidance.md); limited: the share of the run the supervisor held the "
+             "speed down; lag: arrival minus the reference's schedule.", ""]
+    lines += suite_table(results)
+    return "\n".join(lines) + "\n"
+
+
+def suite_dict(results: Mapping[str, Mapping[str, Metrics]]) -> dict[str, object]:
+    """``suite.json``: {"scenarios": {scenario: {controller: {metric: value}}}} (NaN as
+    null)."""
+    return {"scenarios": {sc: {name: {k: _json_value(v) for k, v in per[name].items()}
+                               for name in _ordered_controllers(per)}
+                          for sc, per in results.items()}}

@@ -34,19 +34,29 @@ def run_direct(
     tuned: dict[str, PIDGains] | None = None,
     progress: ProgressFn | None = None,
     progress_every: int = 500,
+    paper_structure: bool | None = None,
 ) -> Trace:
     """Run one controller on one scenario; return the trace at the control rate.
 
     ``progress`` is called with the number of control periods done since the last call.
     The controller always keeps the *nominal* model; the vehicle uses the scenario's
-    plant scales.
+    plant scales. ``paper_structure`` (default: ``not scenario.control.path_following``)
+    runs the paper's structure: heading loop only, reference sampled in time; otherwise
+    the controller follows the path with the supervisor (docs/guidance.md), and the
+    trace's reference is the one it followed.
     """
     duration = scenario.duration_s if duration_s is None else duration_s
     scenario = replace(scenario, duration_s=duration)
     vehicle = Vehicle(scenario)
-    nominal = NominalModel.from_params(PlantParams())
-    ctrl = WalkingController(controller, nominal, tuned=tuned)
+    machine = PlantParams()
+    nominal = NominalModel.from_params(machine)
+    ctrl = WalkingController(controller, nominal, tuned=tuned, machine=machine)
     ref = Reference.from_spec(scenario.reference)
+    if paper_structure is None:
+        paper_structure = not scenario.control.path_following
+    follow = not paper_structure
+    if follow:
+        ctrl.follow(ref)
     dt = CONTROL_PERIOD_S
     n = round(duration / dt)
     rows: list[tuple[float, ...]] = []  # one per period, in Trace.field_names() order
@@ -56,8 +66,13 @@ def run_direct(
     pressures = (0.0, 0.0)
     for k in range(n):
         t = k * dt
-        r = ref.sample(t)
-        u_l, u_r = ctrl.step(meas, r, dt)
+        if follow:
+            u_l, u_r = ctrl.step_path(meas, t, dt)
+            r = ctrl.path_sample
+            assert r is not None
+        else:
+            r = ref.sample(t)
+            u_l, u_r = ctrl.step(meas, r, dt)
         record(trace_row(t, vehicle.pose(), r, ctrl.diag, u_l, u_r))
         sample = vehicle.step(u_l, u_r, dt)
         if sample.attitude is not None:

@@ -51,6 +51,8 @@ class Trace:
     neurons_left: Array
     neurons_right: Array
     neurons_heading: Array
+    #: the supervisor's walking-speed scale λ (1: not limited; docs/guidance.md)
+    speed_scale: Array
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -86,5 +88,5 @@ def trace_row(t: float, pose: Pose, ref: ReferenceSample, diag: Diagnostics,
         pose.speed_mps, ref.speed_mps, pose.omega_left, pose.omega_right,
         diag.omega_ref_left, diag.omega_ref_right, u_left, u_right,
         diag.f_hat_left, diag.f_hat_right, diag.f_hat_heading,
-        diag.neurons_left, diag.neurons_right, diag.neurons_heading,
+        diag.neurons_left, diag.neurons_right, diag.neurons_heading, diag.speed_scale,
     )

@@ -155,6 +155,19 @@ class MonteCarloSpec:
 
 
 @dataclass(frozen=True)
+class ControlSpec:
+    """How the controller walks the reference (docs/guidance.md).
+
+    path_following: True (default): the path loop on the dead-reckoned pose and the
+        steering-priority supervisor, the reference advancing along the path at the
+        speed actually commanded; False: the paper's structure (heading loop only, the
+        reference sampled in time, no supervisor).
+    """
+
+    path_following: bool = True
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A complete scenario (see module docstring)."""
 
@@ -167,6 +180,7 @@ class Scenario:
     sensors: SensorSpec = field(default_factory=SensorSpec)
     faults: FaultSpec = field(default_factory=FaultSpec)
     montecarlo: MonteCarloSpec = field(default_factory=MonteCarloSpec)
+    control: ControlSpec = field(default_factory=ControlSpec)
 
 
 # ---------------------------------------------------------------------------------------
@@ -184,6 +198,7 @@ TABLES: dict[str, type[Any]] = {
     "sensors": SensorSpec,
     "faults": FaultSpec,
     "montecarlo": MonteCarloSpec,
+    "control": ControlSpec,
 }
 
 MAX_SPEED_MPS = 0.35
@@ -313,6 +328,10 @@ def _convert(value: object, tp: Any, key: str, origin: str) -> Any:
         if not math.isfinite(value):
             raise _fail(origin, f"{key} must be finite, got {value!r}")
         return float(value)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise _fail(origin, f"{key} must be a boolean, got {_toml_type(value)}")
+        return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise _fail(origin, f"{key} must be an integer, got {_toml_type(value)}")
@@ -431,6 +450,13 @@ def builtin_scenarios() -> list[str]:
     return sorted(
         p.name.removesuffix(".toml") for p in _scenario_dir().iterdir() if p.name.endswith(".toml")
     )
+
+
+def suite_scenarios() -> list[str]:
+    """Paths of the roadway suite's scenarios (``wecs_service/scenarios/suite/*.toml``),
+    sorted by file name."""
+    suite = _scenario_dir() / "suite"
+    return sorted(str(p) for p in suite.iterdir() if p.name.endswith(".toml"))
 
 
 def _parse_bytes(raw: bytes, origin: str) -> Scenario:

@@ -24,11 +24,27 @@ from dataclasses import dataclass
 from importlib import resources
 from typing import NamedTuple, Protocol
 
+import numpy as np
+
 from wecs_service.angles import wrap_angle
+from wecs_service.control.guidance import (
+    G_LAMBDA,
+    G_S,
+    G_V,
+    LIMITED_BELOW,
+    N_GUIDANCE_STATES,
+    guide_heading,
+    guide_speed,
+    machine_constants,
+    path_pose,
+    path_table,
+    reset_state,
+)
 from wecs_service.control.laws import PIDGains, PIDLaw, SlidingModeLaw, SMCGains
 from wecs_service.control.nominal import NominalModel
 from wecs_service.control.observer import ObserverConfig, RBFObserver
-from wecs_service.reference import expected_track_speeds
+from wecs_service.machine import MachineParams
+from wecs_service.reference import Reference, ReferenceSample, expected_track_speeds
 
 __all__ = ["CONTROLLERS", "Measurement", "WalkingController", "wrap_angle"]
 
@@ -107,12 +123,17 @@ class Diagnostics:
     neurons_left: int = 0
     neurons_right: int = 0
     neurons_heading: int = 0
+    #: the supervisor's speed scale λ (1 in the paper's structure and when not limited)
+    speed_scale: float = 1.0
 
 
 class WalkingController:
     """Left/right speed loops and the heading loop, one of the four laws in each."""
 
-    def __init__(self, name: str, nominal: NominalModel, tuned: dict[str, PIDGains] | None = None):
+    def __init__(self, name: str, nominal: NominalModel, tuned: dict[str, PIDGains] | None = None,
+                 machine: MachineParams | None = None):
+        """``machine``: the parameters the path-following mode's supervisor reads (valve
+        capacity, look-ahead); default :class:`~wecs_service.machine.MachineParams`."""
         if name not in CONTROLLERS:
             raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")
         self.name = name
@@ -143,6 +164,16 @@ class WalkingController:
                 SlidingModeLaw(PAPER_SMC_HEADING, nominal.g_heading, DELTA_LIMIT,
                                obs(HEADING_OBSERVER)),
             )
+        self._heading_law: PIDLaw | SlidingModeLaw = (
+            self._pid[2] if self._pid is not None else self._smc[2])  # type: ignore[index]
+        self._machine = machine_constants(machine if machine is not None else MachineParams())
+        self.guidance = np.zeros(N_GUIDANCE_STATES)
+        """The path-following state (:mod:`wecs_service.control.guidance`, ``G_*``)."""
+        self._path: np.ndarray | None = None
+        self._path_speed = 0.0
+        self._path_start_s = 0.0
+        self.path_sample: ReferenceSample | None = None
+        """The reference followed in the last :meth:`step_path` (None before)."""
 
     def reset(self) -> None:
         """Clear every integrator and observer (used on stop/reset)."""
@@ -152,9 +183,10 @@ class WalkingController:
         self.heading_filter = HeadingFilter(HEADING_FILTER_S)
 
     def step(self, m: Measurement, ref: ReferenceLike, dt: float) -> tuple[float, float]:
-        """One control period: valve commands (u_left, u_right) in V."""
+        """One control period of the paper's structure (heading loop only, Δ bounded by
+        :data:`DELTA_LIMIT`, the reference sampled in time): valve commands (u_left,
+        u_right) in V."""
         nom = self.nominal
-        d = self.diag
         # the fields at once (a NamedTuple's attributes are descriptor calls)
         omega_l, omega_r, heading_meas, yaw_rate, p_l, p_r = m
         yaw_rate_ref = ref.yaw_rate_radps
@@ -163,19 +195,82 @@ class WalkingController:
         acc = nom.motor_speed(ref.accel_mps2)
         heading = self.heading_filter.update(heading_meas, yaw_rate, dt)
         e_phi = wrap_angle(heading - ref.heading_rad)
+        delta = self._heading_step(e_phi, yaw_rate_ref, p_l, p_r, dt)
+        return self._speed_steps(omega_l, omega_r, ff_l - delta, ff_r + delta, p_l, p_r,
+                                 acc, dt)
+
+    def follow(self, reference: Reference) -> None:
+        """Walk ``reference``'s path in path-following mode (:meth:`step_path`), from its
+        start pose: the path parameter, the dead-reckoned position and the supervisor
+        start afresh (the laws keep their state; :meth:`reset` clears those)."""
+        self._path = path_table(reference.segments)
+        self._path_speed = reference.speed_mps
+        self._path_start_s = reference.start_time_s
+        x0, y0, _ = reference.start_pose
+        reset_state(self.guidance, x0, y0)
+        self.path_sample = self._sample_path(0.0)
+
+    def step_path(self, m: Measurement, t: float, dt: float) -> tuple[float, float]:
+        """One control period with path following and the steering-priority supervisor
+        (:mod:`wecs_service.control.guidance`) at run time ``t`` (s) of the path given to
+        :meth:`follow`: valve commands (u_left, u_right) in V. :attr:`path_sample` is
+        then the reference actually followed (the path at the advanced parameter)."""
+        if self._path is None:
+            raise RuntimeError("step_path needs a path: call follow(reference) first")
+        omega_l, omega_r, heading_meas, yaw_rate, p_l, p_r = m
+        heading = self.heading_filter.update(heading_meas, yaw_rate, dt)
+        g, path, c = self.guidance, self._path, self._machine
+        href, yaw_ff, dmax = guide_heading(g, path, c, omega_l, omega_r, heading, p_l, p_r,
+                                           dt)
+        self._heading_law.limit = dmax
+        delta = self._heading_step(wrap_angle(heading - href), yaw_ff, p_l, p_r, dt)
+        v_des = self._path_speed if t >= self._path_start_s else 0.0
+        ff_l, ff_r = guide_speed(g, path, c, v_des, delta, dt)
+        self.path_sample = self._sample_path(t)
+        self.diag.speed_scale = g[G_LAMBDA]
+        return self._speed_steps(omega_l, omega_r, ff_l - delta, ff_r + delta, p_l, p_r,
+                                 0.0, dt)
+
+    def _sample_path(self, t: float) -> ReferenceSample:
+        """The reference the path-following mode follows at ``t``: the path at the
+        guidance's parameter s, walked at the commanded speed."""
+        g, path = self.guidance, self._path
+        assert path is not None
+        x, y, h, k = path_pose(path, g[G_S])
+        v = g[G_V]
+        return ReferenceSample(t, x, y, h, v, v * k, 0.0, 0.0)
+
+    @property
+    def speed_limited(self) -> bool:
+        """Whether the supervisor holds the walking speed below the path's (path mode)."""
+        return bool(self.guidance[G_LAMBDA] < LIMITED_BELOW)
+
+    def _heading_step(self, e_phi: float, yaw_rate_ref: float, p_l: float, p_r: float,
+                      dt: float) -> float:
+        """The heading law: differential motor speed Δ (rad/s) for the heading error."""
         if self._pid is not None:
-            pid_l, pid_r, pid_h = self._pid
-            delta = pid_h.step(e_phi, dt)
-            w_ref_l, w_ref_r = ff_l - delta, ff_r + delta
+            delta = self._pid[2].step(e_phi, dt)
+        else:
+            assert self._smc is not None
+            sh = HEADING_INPUT_SCALE
+            z_h = [e_phi / sh[0], yaw_rate_ref / sh[1], (p_r - p_l) / sh[2]]
+            delta = self._smc[2].step(e_phi, 0.0, 0.0, dt, z_h)
+        d = self.diag
+        d.delta = delta
+        d.heading_error = e_phi
+        return delta
+
+    def _speed_steps(self, omega_l: float, omega_r: float, w_ref_l: float, w_ref_r: float,
+                     p_l: float, p_r: float, acc: float, dt: float) -> tuple[float, float]:
+        """The two motor-speed laws: valve commands (V) for the speed references (rad/s)."""
+        d = self.diag
+        if self._pid is not None:
+            pid_l, pid_r, _ = self._pid
             u_l = pid_l.step(omega_l - w_ref_l, dt)
             u_r = pid_r.step(omega_r - w_ref_r, dt)
         else:
             assert self._smc is not None
             smc_l, smc_r, smc_h = self._smc
-            sh = HEADING_INPUT_SCALE
-            z_h = [e_phi / sh[0], yaw_rate_ref / sh[1], (p_r - p_l) / sh[2]]
-            delta = smc_h.step(e_phi, 0.0, 0.0, dt, z_h)
-            w_ref_l, w_ref_r = ff_l - delta, ff_r + delta
             u_l = self._speed_step(smc_l, omega_l, w_ref_l, p_l, acc, dt)
             u_r = self._speed_step(smc_r, omega_r, w_ref_r, p_r, acc, dt)
             d.s_left, d.s_right, d.s_heading = smc_l.s, smc_r.s, smc_h.s
@@ -185,8 +280,6 @@ class WalkingController:
             d.neurons_right = obs_r.n_neurons if obs_r else 0
             d.neurons_heading = obs_h.n_neurons if obs_h else 0
         d.omega_ref_left, d.omega_ref_right = w_ref_l, w_ref_r
-        d.delta = delta
-        d.heading_error = e_phi
         return u_l, u_r
 
     def _speed_step(

@@ -1,0 +1,354 @@
+"""Walking at the machine's limits: the path loop and the steering-priority supervisor.
+
+Pure, compiled (numba) functions over an explicit state vector, so that one robot
+(:class:`~wecs_service.control.walking.WalkingController`) and the batch simulator's
+columns (``wecs_experiments.batch_control``) run the same code. docs/guidance.md gives
+the derivations; in short, one control period in path-following mode is
+
+1. :func:`guide_heading` — dead reckoning of the position from the measured motor speeds
+   and the filtered heading (what the machine has: encoders and a heading sensor), the
+   closest point of the path (parameter ``s_p``), the signed cross-track error
+   ``e_y`` (+ left) and the heading reference of the path loop
+
+       φ_ref = φ_path(s_p) − atan(e_y / L),
+
+   a look-ahead law: on ``φ = φ_ref`` the cross-track error obeys
+   ``ė_y = −v·(e_y/L)/sqrt(1 + (e_y/L)²)``, an exponential decay over the distance
+   ``L`` for small offsets and an approach at 45° at most for large ones. ``L`` is the
+   track contact length (docs/guidance.md: a correction then asks a curvature of about
+   ``e_y/L²``, far inside the machine's envelope). It also returns the bound on the
+   heading loop's differential motor speed Δ: all that the valves can give at the
+   measured load pressures, less the speed loops' reserve (steering has priority).
+2. the heading law of the controller (PID, SMC or SMC-SO, unchanged) gives Δ;
+3. :func:`guide_speed` — the supervisor: the largest speed scale λ ∈ [0, 1] such that
+   both motors' demands ``λ·ω̄_L − Δ`` and ``λ·ω̄_R + Δ`` fit in the valves' flow
+   capacity at the measured load pressures (orifice law with the supply pressure and
+   the motor leakage, the model of the plausibility monitor), less the reserve. λ scales
+   the feed-forward of both tracks alike, so the path's curvature is kept; Δ is kept
+   whole. λ falls at once and recovers at :data:`RECOVERY_PER_S`. The reference's path
+   parameter then advances at the speed actually commanded, λ·v.
+
+When nothing saturates, λ = 1 and the supervisor does nothing.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from wecs_service.machine import MachineParams
+
+Array = NDArray[np.float64]
+
+#: Share of each valve's flow capacity kept free for the motor-speed loops (their
+#: authority to hold the speed against load changes). docs/guidance.md: the capacity
+#: estimate's error is about 6 % of the rated flow from a ±30 % leakage mismatch at full
+#: load pressure, plus 3–4 % from the roadway's pressure ripple (±1 MPa at 10 MPa of
+#: load under the sqrt law); 10 % covers both.
+SPEED_LOOP_RESERVE = 0.05
+#: Fastest recovery of the speed scale λ once a limit lifts, 1/s (a full recovery in
+#: 1 s, several times the speed loops' settling time of 0.15–0.2 s, so the machine
+#: follows the recovering reference without a new saturation).
+RECOVERY_PER_S = 1.0
+#: Time constant of the load-pressure filter the capacities are computed from, s. The
+#: supervisor sizes the walk for the steady load (grade, track resistance, steering
+#: resistance in a turn), not for the pressure peaks of an acceleration or of a speed
+#: loop's transient, which last the speed loops' settling time (0.15–0.2 s) and are
+#: what their reserve is for; a turn's steering resistance builds up within the heading
+#: loop's response (≈ 0.5 s), so 0.5 s follows it.
+PRESSURE_FILTER_S = 0.5
+#: λ below this counts as "speed limited" (telemetry, events, metrics).
+LIMITED_BELOW = 0.999
+
+# path table columns: one row per segment (wecs_service.reference.Segment)
+P_S0, P_LEN, P_X0, P_Y0, P_H0, P_K = range(6)
+N_PATH_COLUMNS = 6
+
+# guidance state vector (float64), one per robot
+(
+    G_S,  # path parameter of the reference, advancing at the commanded speed, m
+    G_SP,  # path parameter of the closest point to the dead-reckoned position, m
+    G_X,  # dead-reckoned position, m
+    G_Y,
+    G_LAMBDA,  # speed scale λ of the supervisor
+    G_V,  # commanded walking speed λ·v, m/s
+    G_EY,  # cross-track error of the dead-reckoned position, m (+ left)
+    G_HREF,  # heading reference of the path loop, rad
+    G_KAPPA,  # path curvature at the closest point, 1/m
+    G_DMAX,  # bound on Δ of this period, rad/s
+    G_CAP_L,  # forward speed capacity of the left / right motor this period, rad/s
+    G_CAP_R,
+    G_P_L,  # load pressures filtered over PRESSURE_FILTER_S, Pa
+    G_P_R,
+    G_DELTA,  # the heading loop's Δ filtered over PRESSURE_FILTER_S, rad/s
+) = range(15)
+N_GUIDANCE_STATES = 15
+
+# machine constants vector (float64), from :func:`machine_constants`
+(
+    M_RATED_FLOW,  # Q_rated, m³/s
+    M_SUPPLY,  # P_s, Pa
+    M_LEAK,  # C_m, m³/(s·Pa)
+    M_DM,  # D_m, m³/rad
+    M_K,  # track speed per motor speed r/n_m, m/rad
+    M_ICR,  # χB, m
+    M_LOOKAHEAD,  # L of the path loop, m
+) = range(7)
+N_MACHINE_CONSTANTS = 7
+
+
+def machine_constants(machine: MachineParams) -> Array:
+    """The constants the guidance functions read, from the machine's parameters."""
+    c = np.zeros(N_MACHINE_CONSTANTS)
+    c[M_RATED_FLOW] = machine.rated_flow
+    c[M_SUPPLY] = machine.supply_pressure
+    c[M_LEAK] = machine.leakage
+    c[M_DM] = machine.motor_displacement
+    c[M_K] = machine.track_per_motor
+    c[M_ICR] = machine.icr_spacing
+    c[M_LOOKAHEAD] = machine.contact_length
+    return c
+
+
+def path_table(segments: object) -> Array:
+    """The path table (one row per segment: s0, length, x0, y0, heading0, curvature) of
+    a sequence of :class:`wecs_service.reference.Segment`."""
+    rows = [(g.s0_m, g.length_m, g.x0_m, g.y0_m, g.heading0_rad, g.curvature_1pm)
+            for g in segments]  # type: ignore[attr-defined]
+    return np.ascontiguousarray(np.array(rows, dtype=np.float64).reshape(-1, N_PATH_COLUMNS))
+
+
+@njit(cache=True, inline="always")
+def speed_capacity(c: Array, pressure_pa: float, forward: bool) -> float:
+    """Steady motor speed the valve gives at full stroke, rad/s (≥ 0).
+
+    Orifice law at full stroke with the supply pressure, ``q = Q_rated·sqrt((P_s ∓ p)/P_s)``
+    (``−`` driving forward against the load pressure p, ``+`` backward), less the motor
+    leakage ``C_m·p`` (which the valve must supply too), divided by D_m.
+    """
+    ps = c[M_SUPPLY]
+    p = pressure_pa if forward else -pressure_pa
+    dp = ps - p
+    root = math.sqrt(dp / ps) if dp > 0.0 else 0.0
+    q = c[M_RATED_FLOW] * root - c[M_LEAK] * p
+    return q / c[M_DM] if q > 0.0 else 0.0
+
+
+@njit(cache=True, inline="always")
+def path_pose(path: Array, s: float) -> tuple[float, float, float, float]:
+    """Pose (x m, y m, heading rad) and curvature (1/m) of the path at parameter s (m),
+    clamped to the path's ends (an endless last segment has length inf)."""
+    n = path.shape[0]
+    i = 0
+    while i + 1 < n and s >= path[i + 1, P_S0]:
+        i += 1
+    if s < 0.0:
+        s = 0.0
+    d = s - path[i, P_S0]
+    length = path[i, P_LEN]
+    if d > length:
+        d = length
+    k = path[i, P_K]
+    h0 = path[i, P_H0]
+    if k == 0.0:
+        return path[i, P_X0] + d * math.cos(h0), path[i, P_Y0] + d * math.sin(h0), h0, 0.0
+    half = 0.5 * k * d
+    chord = 2.0 * math.sin(half) / k
+    mid = h0 + half
+    return (path[i, P_X0] + chord * math.cos(mid), path[i, P_Y0] + chord * math.sin(mid),
+            h0 + 2.0 * half, k)
+
+
+@njit(cache=True, inline="always")
+def path_length(path: Array) -> float:
+    """Total length of the path, m (inf for an endless path)."""
+    n = path.shape[0]
+    return path[n - 1, P_S0] + path[n - 1, P_LEN]
+
+
+@njit(cache=True, inline="always")
+def project(path: Array, s: float, x: float, y: float) -> float:
+    """The path parameter of the point of the path closest to (x, y), found from s by
+    Newton steps along the tangent (the closest point moves a few mm per period, so
+    three steps settle it to rounding), clamped to [0, length]."""
+    total = path_length(path)
+    for _ in range(3):
+        px, py, h, k = path_pose(path, s)
+        along = math.cos(h) * (x - px) + math.sin(h) * (y - py)
+        cross = -math.sin(h) * (x - px) + math.cos(h) * (y - py)
+        # d(along)/ds = −(1 − κ·cross): the closest point moves faster on the inside
+        den = 1.0 - k * cross
+        step = along / den if den > 0.1 else along / 0.1
+        s += step
+        if s < 0.0:
+            s = 0.0
+        elif s > total:
+            s = total
+        if abs(step) < 1e-9:
+            break
+    return s
+
+
+@njit(cache=True, inline="always")
+def reset_state(g: Array, x0: float, y0: float) -> None:
+    """Start of a run at the path's start (x0, y0), m: s = s_p = 0, λ = 1."""
+    for i in range(N_GUIDANCE_STATES):
+        g[i] = 0.0
+    g[G_X] = x0
+    g[G_Y] = y0
+    g[G_LAMBDA] = 1.0
+
+
+@njit(cache=True, inline="always")
+def guide_heading(g: Array, path: Array, c: Array, omega_l: float, omega_r: float,
+                  heading: float, p_l_mpa: float, p_r_mpa: float,
+                  dt: float) -> tuple[float, float, float]:
+    """Step 1 of a period (module docstring): from the measured motor speeds (rad/s), the
+    filtered heading (rad) and load pressures (MPa), update the dead-reckoned position,
+    the closest point and the cross-track error; return the heading reference (rad), the
+    yaw-rate feed-forward of the path at the commanded speed (rad/s) and the bound on Δ
+    (rad/s)."""
+    v = 0.5 * c[M_K] * (omega_l + omega_r)
+    g[G_X] += v * math.cos(heading) * dt
+    g[G_Y] += v * math.sin(heading) * dt
+    sp = project(path, g[G_SP], g[G_X], g[G_Y])
+    g[G_SP] = sp
+    px, py, h, k = path_pose(path, sp)
+    ey = -math.sin(h) * (g[G_X] - px) + math.cos(h) * (g[G_Y] - py)
+    g[G_EY] = ey
+    g[G_KAPPA] = k
+    href = h - math.atan(ey / c[M_LOOKAHEAD])
+    g[G_HREF] = href
+    a = dt / (PRESSURE_FILTER_S + dt)
+    pf_l = g[G_P_L] + a * (p_l_mpa * 1e6 - g[G_P_L])
+    pf_r = g[G_P_R] + a * (p_r_mpa * 1e6 - g[G_P_R])
+    g[G_P_L] = pf_l
+    g[G_P_R] = pf_r
+    cap_l = speed_capacity(c, pf_l, True)
+    cap_r = speed_capacity(c, pf_r, True)
+    g[G_CAP_L] = cap_l
+    g[G_CAP_R] = cap_r
+    # steering priority: Δ may take all the capacity less the speed loops' reserve; the
+    # supervisor (guide_speed) then slows the walk until the tracks' demands fit
+    dmax = (1.0 - SPEED_LOOP_RESERVE) * (cap_l if cap_l < cap_r else cap_r)
+    g[G_DMAX] = dmax
+    return href, g[G_V] * k, dmax
+
+
+@njit(cache=True, inline="always")
+def _scale_bound(ff: float, delta: float, cap_fwd: float, cap_rev: float) -> float:
+    """Largest λ ≥ 0 with −cap_rev ≤ λ·ff + delta ≤ cap_fwd (1.0 when ff cannot break a
+    bound; 0.0 when even λ = 0 does not fit, which the bound on Δ prevents)."""
+    if ff > 0.0:
+        room = cap_fwd - delta
+        return room / ff if room > 0.0 else 0.0
+    if ff < 0.0:
+        room = cap_rev + delta
+        return room / -ff if room > 0.0 else 0.0
+    return math.inf
+
+
+@njit(cache=True, inline="always")
+def guide_speed(g: Array, path: Array, c: Array, v_des: float, delta: float,
+                dt: float) -> tuple[float, float]:
+    """Step 3 of a period: the supervisor's speed scale λ for the desired walking speed
+    v_des (m/s) and the heading loop's Δ (rad/s); advance the path parameter at λ·v_des
+    (stopping at the end of a finite path). Returns the motor-speed feed-forwards
+    (ω̄_L, ω̄_R) at the commanded speed, rad/s (Δ not included)."""
+    total = path_length(path)
+    if g[G_S] >= total:
+        v_des = 0.0
+    k = c[M_K]
+    kappa = g[G_KAPPA]
+    half = 0.5 * v_des * kappa * c[M_ICR]
+    ff_l = (v_des - half) / k
+    ff_r = (v_des + half) / k
+    r = 1.0 - SPEED_LOOP_RESERVE
+    rev_l = speed_capacity(c, g[G_P_L], False)
+    rev_r = speed_capacity(c, g[G_P_R], False)
+    # the steady part of Δ: its fast excursions are the speed loops' to carry (their
+    # reserve), and λ following them would feed back into the heading loop
+    df = g[G_DELTA] + dt / (PRESSURE_FILTER_S + dt) * (delta - g[G_DELTA])
+    g[G_DELTA] = df
+    lam_l = _scale_bound(ff_l, -df, r * g[G_CAP_L], r * rev_l)
+    lam_r = _scale_bound(ff_r, df, r * g[G_CAP_R], r * rev_r)
+    target = lam_l if lam_l < lam_r else lam_r
+    if target > 1.0:
+        target = 1.0
+    lam = g[G_LAMBDA]
+    if target < lam:
+        lam = target
+    else:
+        up = lam + RECOVERY_PER_S * dt
+        lam = up if up < target else target
+    g[G_LAMBDA] = lam
+    v = lam * v_des
+    g[G_V] = v
+    s = g[G_S] + v * dt
+    g[G_S] = s if s < total else total
+    return lam * ff_l, lam * ff_r
+
+
+@njit(cache=True, inline="always")
+def _endpoint(x: float, y: float, ex: float, ey: float, h: float) -> tuple[float, float]:
+    """Distance (m) from (x, y) to a path end (ex, ey) of tangent heading h, and its sign
+    (+1 left of the tangent, −1 right)."""
+    dx, dy = x - ex, y - ey
+    side = -math.sin(h) * dx + math.cos(h) * dy
+    return math.hypot(dx, dy), 1.0 if side >= 0.0 else -1.0
+
+
+@njit(cache=True)
+def path_distance(path: Array, x: float, y: float) -> tuple[float, float]:
+    """Signed distance (m, + left of the path's direction) from (x, y) to the closest
+    point of the path, and that point's path parameter (m): the exact closest point of
+    every segment (a line's foot point clamped to the segment, an arc's radial
+    projection clamped to its ends), the nearest of them."""
+    best, best_s = math.inf, 0.0
+    for i in range(path.shape[0]):
+        x0, y0, h0, k = path[i, P_X0], path[i, P_Y0], path[i, P_H0], path[i, P_K]
+        length, s0 = path[i, P_LEN], path[i, P_S0]
+        if k == 0.0:
+            c, s = math.cos(h0), math.sin(h0)
+            t = c * (x - x0) + s * (y - y0)
+            t = 0.0 if t < 0.0 else (length if t > length else t)
+            d, sign = _endpoint(x, y, x0 + t * c, y0 + t * s, h0)
+            d *= sign
+        else:
+            radius = 1.0 / abs(k)
+            xc, yc = x0 - math.sin(h0) / k, y0 + math.cos(h0) / k
+            # angle swept from the segment's start to the point, in the turn's direction
+            a = (math.atan2(y - yc, x - xc) - math.atan2(y0 - yc, x0 - xc)) * (1.0 if k > 0.0
+                                                                               else -1.0)
+            a = a % (2.0 * math.pi)
+            sweep = abs(k) * length
+            if a <= sweep:
+                t = a * radius
+                d = (radius - math.hypot(x - xc, y - yc)) * (1.0 if k > 0.0 else -1.0)
+            else:
+                # beyond the arc: the nearer of its two ends
+                ex, ey, eh, _ = path_pose(path, s0 + length)
+                d_end, sg_end = _endpoint(x, y, ex, ey, eh)
+                d_start, sg_start = _endpoint(x, y, x0, y0, h0)
+                if d_end < d_start:
+                    t, d = length, d_end * sg_end
+                else:
+                    t, d = 0.0, d_start * sg_start
+        if abs(d) < abs(best):
+            best, best_s = d, s0 + t
+    return best, best_s
+
+
+@njit(cache=True)
+def path_distances(path: Array, x: Array, y: Array) -> tuple[Array, Array]:
+    """:func:`path_distance` of every point (x[i], y[i]): signed distances (m) and path
+    parameters (m)."""
+    n = x.shape[0]
+    d = np.empty(n)
+    s = np.empty(n)
+    for i in range(n):
+        d[i], s[i] = path_distance(path, x[i], y[i])
+    return d, s
