@@ -37,6 +37,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from wecs_experiments import bench_cases as cases
+from wecs_experiments import bench_realtime
 from wecs_service.daemon.config import CYCLE_TRIGGERS
 
 PROG = "wecs-bench"
@@ -197,12 +198,12 @@ def run(config: BenchConfig, only: Sequence[str] = KEYS,
     cpu = None if config.cpu < 0 else config.cpu
     if want & {"timer_wakeup_us_p99", "timer_late_ratio"}:
         say(f"timer wake-ups, no work: {config.latency_s:g} s")
-        p99, late = cases.timer_wakeup(config.latency_s, config.rt_priority or None, cpu)
+        p99, late = bench_realtime.timer_wakeup(config.latency_s, config.rt_priority or None, cpu)
         values["timer_wakeup_us_p99"], values["timer_late_ratio"] = p99.value, late.value
         details["timer_wakeup"] = p99.details
     if want & {"loop_latency_us_p50", "loop_latency_us_p99", "deadline_miss_ratio"}:
         say(f"real-time loop on a virtual bus: {config.latency_s:g} s")
-        rt = cases.realtime_loop(config.latency_s, config.reps, config.phase_us,
+        rt = bench_realtime.realtime_loop(config.latency_s, config.reps, config.phase_us,
                                  config.switch_interval_s, config.spin_us,
                                  config.step_offset_us, config.rt_priority or None,
                                  config.cycle_trigger, cpu)

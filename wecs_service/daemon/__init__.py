@@ -12,7 +12,8 @@ See ``docs/service.md``.
 
 from wecs_service.daemon.clock import Clock, ManualClock, MonotonicClock
 from wecs_service.daemon.config import ConfigError, ServiceConfig, load_config
-from wecs_service.daemon.core import CommandStats, CycleStats, ServiceCore, ValveOutput
+from wecs_service.daemon.core import ServiceCore
+from wecs_service.daemon.output import CommandStats, CycleStats, ValveOutput
 from wecs_service.daemon.runtime import FrameRecorder, ServiceRuntime
 
 __all__ = [

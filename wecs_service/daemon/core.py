@@ -24,52 +24,25 @@ For telemetry and remote control (``docs/telemetry.md``): ``telemetry_sample()``
 cycle's :class:`~wecs_service.telemetry.schema.CycleSample`), ``on_event`` (called with
 every state and fault change) and ``operator_command(name, value, t)``.
 
-State machine (see ``docs/service.md``)::
+What it does, in ``docs/service.md`` (states, watchdogs, configuration) and
+``docs/faults.md`` (every fault detector, its reaction and recovery):
 
-    INIT --MotorSpeeds and Attitude fresh--> READY --START / autostart--> RUNNING
-    RUNNING --STOP--> READY;  READY/RUNNING --watchdog, detector, non-finite output--> FAULT
-    any --EStop Active=1--> ESTOP;  FAULT/ESTOP --RESET, cause gone--> INIT (--> READY ...)
-
+- The state machine is the table :data:`~wecs_service.daemon.states.TRANSITIONS`
+  (state × event → next state, action): every command, EStop, fault and the per-cycle
+  events (sensors fresh, autostart) are looked up there; the core does what it says.
 - Received frames go through :class:`~wecs_service.protocol.FrameValidator` (CRC, counter,
   DLC, ranges); rejected ones are counted there and never used. Commands and EStop act in
   :meth:`on_frame` at once, so the very next :meth:`cycle` reflects them.
-- Watchdogs (READY and RUNNING): the last valid MotorSpeeds older than ``speed_timeout_s``,
-  Attitude older than ``attitude_timeout_s``, or LoadPressures older than
-  ``pressure_timeout_s`` (counted from READY entry while none has arrived) → FAULT with the
-  matching ``*_TIMEOUT`` bit, neutral in that same cycle. "Older than" is strict:
-  ``t − t_rx > timeout`` (with 1 ns slack against float rounding).
-- Fault detectors (:mod:`wecs_service.daemon.monitors`, table in ``docs/faults.md``), in
-  READY and RUNNING: E2E error rate per message (``E2E_ERROR``), speed / pressure / tilt
-  limits of the latest valid frames, CYCLE_OVERRUN after ``late_cycles_fault`` late
-  cycles in a row and BUS_ERROR (latched) after ``send_fail_cycles_fault`` cycles in a row
-  with a failed send (both reported by the runtime); in RUNNING also TRACKING_LIMIT
-  (dead-reckoned pose against the reference) and SENSOR_PLAUSIBILITY (frozen speed, speed
-  disagreeing with the spool command). Each latches its bit and enters FAULT: neutral in
-  that same cycle, an event on ``on_event``.
-- RESET in FAULT/ESTOP succeeds only if the cause is gone at that moment: every EStop
-  source released it (a frame with Active=0) or sent no Active=1 frame for
-  ``estop_release_s``, the sensor of every latched ``*_TIMEOUT`` bit is fresh again, a
-  latched limit's latest value is within its limit again, the E2E error count of every
-  message is back within its threshold, the last cycle was on time (CYCLE_OVERRUN) and
-  its frames were sent (BUS_ERROR). TRACKING_LIMIT and SENSOR_PLAUSIBILITY cannot be
-  re-checked without moving: RESET clears them (the next START walks the path anchored
-  where the machine stands, see below). Otherwise RESET is rejected (counted, logged) and
-  the state stays latched.
-- START only from READY; STOP only from RUNNING (a no-op in READY); SELECT_CONTROLLER only
-  when not RUNNING. Rejected commands are counted in ``command_stats``.
-- autostart issues one START the first time READY is reached, never again after a STOP or
-  a RESET: restarting a 15 t machine after a fault stays an operator decision.
-- Where a run's path begins: the first START after power-on or after a scenario is
-  selected walks the scenario's path as written (the machine is taken to stand at its
-  start, e.g. the origin with heading 0). Every later START (after a STOP, a fault or an
-  E-stop mid-path) walks the same path anchored (:meth:`Reference.anchored`) at the pose
-  the machine has then: the dead-reckoned position (:class:`TrackingMonitor`) and the
-  measured heading — so it carries on from where it stands instead of steering back to
-  the path's origin. ``run_reference`` is the reference of the current run.
+- Watchdogs (in the supervised states READY and RUNNING): the last valid MotorSpeeds,
+  Attitude or LoadPressures older than its ``*_timeout_s`` (strictly: ``t − t_rx >
+  timeout``, with 1 ns slack against float rounding; LoadPressures counted from READY entry
+  while none has arrived) → FAULT with the matching ``*_TIMEOUT`` bit, neutral in that same
+  cycle. The fault detectors (:mod:`wecs_service.daemon.monitors`) likewise; RESET clears
+  the latched bits only once their cause is gone (:meth:`ServiceCore._reset_blocker`).
 - Outside RUNNING the ValveCommand is NEUTRAL with both spools 0, every cycle. In RUNNING
   the controller output (V) is scaled to spool fractions (u / u_max), clamped to ±1 and
-  rate-limited to ``spool_rate_per_s · cycle_period_s`` per cycle; leaving RUNNING goes to
-  0 at once and resets the controller. The reference time is ``t − t_start``, with
+  rate-limited to ``spool_rate_per_s · cycle_period_s`` per cycle
+  (:func:`~wecs_service.daemon.output.limit_spool`); the reference time is ``t − t_start``,
   ``t_start`` the time RUNNING was entered.
 """
 
@@ -78,8 +51,8 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
-from typing import Any, Final, NamedTuple
+from dataclasses import asdict
+from typing import Any, Final
 
 import can
 
@@ -92,7 +65,23 @@ from wecs_service.daemon.monitors import (
     PlausibilityMonitor,
     StreakCounter,
     TrackingMonitor,
-    limit_faults,
+)
+from wecs_service.daemon.output import (
+    NEUTRAL,
+    CommandStats,
+    CycleStats,
+    ValveOutput,
+    limit_spool,
+)
+from wecs_service.daemon.sensors import SENSOR_MESSAGES, SLACK_S, TIMEOUT_FAULTS, SensorInputs
+from wecs_service.daemon.states import (
+    COMMAND_EVENTS,
+    TRANSITIONS,
+    Action,
+    Event,
+    Transition,
+    fault_names,
+    states_where,
 )
 from wecs_service.machine import MachineParams
 from wecs_service.protocol import (
@@ -117,57 +106,14 @@ log = logging.getLogger(__name__)
 
 CONTROLLER_IDS: Final[dict[str, ControllerId]] = dict(zip(CONTROLLERS, ControllerId, strict=True))
 """Controller name → ``ControllerId`` on the bus."""
-SENSOR_MESSAGES: Final = ("MotorSpeeds", "Attitude", "LoadPressures")
-TIMEOUT_FAULTS: Final = {"MotorSpeeds": Fault.SPEED_TIMEOUT, "Attitude": Fault.ATTITUDE_TIMEOUT,
-                         "LoadPressures": Fault.PRESSURE_TIMEOUT}
-_TIMEOUT_FIELDS: Final = {"MotorSpeeds": "speed_timeout_s", "Attitude": "attitude_timeout_s",
-                          "LoadPressures": "pressure_timeout_s"}
-_SLACK_S: Final = 1e-9
-"""Slack on time comparisons, s (against the rounding of ``k * 1e-3``)."""
+_FRESH_CHECKED: Final = states_where(Event.SENSORS_FRESH)
+"""The states in which the core checks each cycle whether the sensors are fresh."""
+_AUTOSTART_CHECKED: Final = states_where(Event.AUTOSTART)
+SUPERVISED: Final = states_where(Event.FAULT)
+"""The states in which the watchdogs run (READY, RUNNING: where a fault trips)."""
 
-
-@dataclass
-class CycleStats:
-    """Control-cycle counts; ``count`` by the core, the rest by the real-time runtime.
-
-    count: cycles run. late: cycles started more than ``late_threshold_s`` after their slot.
-    overruns: cycles that ended after the next slot began. skipped: slots skipped to get
-    back on the grid after an overrun. send_errors: ``bus.send`` failures (retried next
-    cycle). max_lateness_s: largest start delay, s. max_exec_s: longest cycle, s.
-    longest_late_streak: most late cycles in a row (by the core, from
-    ``report_cycle_timing``). bus_reopens: bus reopen attempts (runtime).
-    """
-
-    count: int = 0
-    late: int = 0
-    overruns: int = 0
-    skipped: int = 0
-    send_errors: int = 0
-    max_lateness_s: float = 0.0
-    max_exec_s: float = 0.0
-    longest_late_streak: int = 0
-    bus_reopens: int = 0
-
-
-class ValveOutput(NamedTuple):
-    """The valve command of one cycle: mode and spools (fractions of full stroke, −1..1).
-    (A NamedTuple: one is built every cycle, a frozen dataclass costs 3× as much.)"""
-
-    mode: ValveMode = ValveMode.NEUTRAL
-    left: float = 0.0
-    right: float = 0.0
-
-
-NEUTRAL: Final = ValveOutput()
-
-
-@dataclass
-class CommandStats:
-    """ServiceControl commands acted on and refused; ``last_rejection`` says why."""
-
-    accepted: int = 0
-    rejected: int = 0
-    last_rejection: str = ""
+__all__ = ["CONTROLLER_IDS", "NEUTRAL", "SENSOR_MESSAGES", "TIMEOUT_FAULTS", "CommandStats",
+           "CycleStats", "ServiceCore", "ValveOutput", "fault_names"]
 
 
 class ServiceCore:
@@ -183,7 +129,7 @@ class ServiceCore:
         and :class:`~wecs_service.scenario.ScenarioError` for a bad scenario.
         """
         self.config = config
-        self._fresh_within = {name: self._timeout(name) + _SLACK_S for name in _TIMEOUT_FIELDS}
+        self.sensors = SensorInputs(config)
         # the compiled observer rules, loaded now whatever the controller: a later switch
         # to SMC-SO must not compile (or load numba's cache) inside a control cycle
         load_observer_kernels()
@@ -215,11 +161,8 @@ class ServiceCore:
         self._state = ServiceState.INIT
         self._faults = Fault.NONE
         self._bus_error = False
-        self._latest: dict[str, tuple[float, dict[str, int | float]]] = {}
-        self._over: dict[str, Fault] = {}
-        """The limit bits each message's latest valid frame violates."""
+        self._latest = self.sensors.latest  # the same dict, read on the hot path
         self._estop: dict[int, float] = {}
-        self._ready_since = -math.inf
         self._run_start = 0.0
         self._autostarted = False
         self._last_t: float | None = None
@@ -261,8 +204,7 @@ class ServiceCore:
 
     def age(self, name: str, t: float) -> float:
         """Time since the last valid ``name`` frame at ``t``, s (``inf`` if none yet)."""
-        latest = self._latest.get(name)
-        return math.inf if latest is None else t - latest[0]
+        return self.sensors.age(name, t)
 
     # -- input -------------------------------------------------------------------------
 
@@ -285,7 +227,7 @@ class ServiceCore:
         failed cycles in a row latch BUS_ERROR and enter FAULT (in READY/RUNNING).
         """
         self._bus_error = not ok
-        if self.failed_sends.update(not ok) and self._supervising():
+        if self.failed_sends.update(not ok):
             self._fault(Fault.BUS_ERROR, t,
                         f"bus: {self.failed_sends.streak} cycles in a row with a failed send")
 
@@ -297,25 +239,32 @@ class ServiceCore:
         """
         tripped = self.late_cycles.update(late)
         self.cycle_stats.longest_late_streak = self.late_cycles.longest
-        if tripped and self._supervising():
+        if tripped:
             self._fault(Fault.CYCLE_OVERRUN, t,
                         f"clock: {self.late_cycles.streak} late cycles in a row")
 
-    def _supervising(self) -> bool:
-        return self._state in (ServiceState.READY, ServiceState.RUNNING)
+    def _event(self, event: Event, t: float, cause: str, bits: Fault = Fault.NONE) -> Transition:
+        """Do what :data:`TRANSITIONS` says for ``event`` in the current state: latch ``bits``
+        (:attr:`Action.LATCH`) and enter the next state. Returns the table's entry."""
+        tr = TRANSITIONS[(self._state, event)]
+        if tr.action is Action.LATCH:
+            self._latch(bits, t, cause)
+        if tr.target is not None:
+            self._enter(tr.target, t, cause)
+        return tr
 
     def _fault(self, bits: Fault, t: float, cause: str) -> None:
-        """Latch ``bits`` and enter FAULT (ESTOP stays ESTOP); valves neutral at once."""
-        log.warning("fault: %s", cause)
-        self._latch(bits, t, cause)
-        if self._state is not ServiceState.ESTOP:
-            self._enter(ServiceState.FAULT, t, cause)
+        """A fault detector tripped with ``bits``: in READY/RUNNING latch them and enter FAULT
+        (valves neutral at once); elsewhere the table ignores it."""
+        if TRANSITIONS[(self._state, Event.FAULT)].action is Action.LATCH:
+            log.warning("fault: %s", cause)
+        self._event(Event.FAULT, t, cause, bits)
 
     def _accept(self, result: Any, t: float) -> None:
         rejected = isinstance(result, Rejection)
         name = result.name
         if name in self._protected and self.e2e.frame(
-                name, t, result.reason if rejected else None) and self._supervising():
+                name, t, result.reason if rejected else None):
             self._fault(Fault.E2E_ERROR, t, f"E2E: {self.e2e.recent(name, t)} {name} "
                         f"frames rejected within {self.config.e2e_window_s} s")
         if rejected:
@@ -323,12 +272,7 @@ class ServiceCore:
             return
         signals = result.signals
         if name in SENSOR_MESSAGES:
-            self._latest[name] = (t, signals)
-            c = self.config  # checked once per frame here, not in every cycle
-            self._over[name] = limit_faults(name, signals,
-                                            speed_limit_radps=c.speed_limit_radps,
-                                            pressure_limit_mpa=c.pressure_limit_mpa,
-                                            tilt_limit_rad=c.tilt_limit_rad)
+            self.sensors.store(name, signals, t)
         elif name == "EStop":
             self._on_estop(int(signals["Source"]), int(signals["Active"]) == 1, t)
         elif name == "ServiceControl":
@@ -340,46 +284,33 @@ class ServiceCore:
             return
         self._estop[source] = t
         cause = f"EStop from {EStopSource(source).name}"
-        self._latch(ESTOP_FAULT[EStopSource(source)], t, cause)
         if self._state is not ServiceState.ESTOP:
             log.warning("emergency stop from %s", EStopSource(source).name)
-            self._enter(ServiceState.ESTOP, t, cause)
+        self._event(Event.ESTOP, t, cause, ESTOP_FAULT[EStopSource(source)])
 
     def _on_command(self, command: int, controller: int, t: float, origin: str = "CAN") -> str:
         """Act on one ServiceControl command; return why it was refused ("" if accepted)."""
         cmd = ServiceCommand(command)
         cause = f"{cmd.name} ({origin})"
-        state = self._state
-        why = ""
-        if cmd is ServiceCommand.START:
-            if state is ServiceState.READY:
-                self._enter(ServiceState.RUNNING, t, cause)
-            elif state is not ServiceState.RUNNING:
-                why = f"START refused in {state.name}"
-        elif cmd is ServiceCommand.STOP:
-            if state is ServiceState.RUNNING:
-                self._enter(ServiceState.READY, t, cause)
-            elif state is not ServiceState.READY:
-                why = f"STOP ignored in {state.name}"
-        elif cmd is ServiceCommand.RESET:
-            if state in (ServiceState.FAULT, ServiceState.ESTOP):
-                why = self._reset_blocker(t)
-                if not why:
-                    self._emit_faults(self._faults, Fault.NONE, t, cause)
-                    self._faults = Fault.NONE
-                    self._estop.clear()
-                    self.validator.resync()
-                    self._enter(ServiceState.INIT, t, cause)
-        elif cmd is ServiceCommand.SELECT_CONTROLLER:
+        tr = TRANSITIONS[(self._state, COMMAND_EVENTS[cmd])]
+        why = tr.reason(self._state)
+        if tr.action is Action.CLEAR:
+            why = self._reset_blocker(t)
+            if not why:
+                self._emit_faults(self._faults, Fault.NONE, t, cause)
+                self._faults = Fault.NONE
+                self._estop.clear()
+                self.validator.resync()
+        elif tr.action is Action.SELECT:
             name = CONTROLLERS[ControllerId(controller)]
-            if state is ServiceState.RUNNING:
-                why = "SELECT_CONTROLLER refused while RUNNING"
-            elif name != self.controller.name:
+            if name != self.controller.name:
                 try:
                     self.controller = self._build_controller(name)
                     log.info("controller %s selected", name)
                 except ValueError as exc:
                     why = str(exc)
+        if not why and tr.target is not None:
+            self._enter(tr.target, t, cause)
         if why:
             self.command_stats.rejected += 1
             self.command_stats.last_rejection = why
@@ -408,8 +339,9 @@ class ServiceCore:
             return self._on_command(int(ServiceCommand.SELECT_CONTROLLER),
                                     int(CONTROLLER_IDS[value]), t, "remote")
         if name == "scenario":
-            if self._state is ServiceState.RUNNING:
-                return "scenario change refused while RUNNING"
+            tr = TRANSITIONS[(self._state, Event.SELECT_SCENARIO)]
+            if tr.action is not Action.SELECT:
+                return tr.reason(self._state)
             try:
                 scenario = load_scenario(str(value))
                 reference = Reference.from_spec(scenario.reference)
@@ -442,13 +374,13 @@ class ServiceCore:
     def _reset_blocker(self, t: float) -> str:
         """Why a RESET cannot clear the latched state at ``t`` (empty if it can)."""
         for source, t_last in self._estop.items():
-            if t - t_last < self.config.estop_release_s - _SLACK_S:
+            if t - t_last < self.config.estop_release_s - SLACK_S:
                 return f"EStop still active from {EStopSource(source).name}"
-        for name, bit in TIMEOUT_FAULTS.items():
-            if self._faults & bit and self.age(name, t) > self._timeout(name) + _SLACK_S:
-                return f"{name} not fresh"
-        if self._faults & self._limits():
-            return f"{fault_names(self._faults & self._limits())} still beyond its limit"
+        stale = self.sensors.stale(self._faults, t)
+        if stale:
+            return f"{stale} not fresh"
+        if self._faults & self.sensors.limits():
+            return f"{fault_names(self._faults & self.sensors.limits())} still beyond its limit"
         if self._faults & Fault.E2E_ERROR and not self.e2e.quiet(t):
             return "E2E errors still above their threshold"
         if self._faults & Fault.CYCLE_OVERRUN and self.late_cycles.streak:
@@ -456,14 +388,6 @@ class ServiceCore:
         if self._faults & Fault.BUS_ERROR and self.failed_sends.streak:
             return "CAN sends still failing"
         return ""
-
-    def _limits(self) -> Fault:
-        """Limit bits that the latest valid sensor frames violate (found on arrival)."""
-        over = Fault.NONE
-        for bit in self._over.values():
-            if bit:  # Flag arithmetic is slow (µs): none at all in a healthy cycle
-                over |= bit
-        return over
 
     # -- the control cycle -------------------------------------------------------------
 
@@ -475,54 +399,32 @@ class ServiceCore:
         if not 0.0 < dt <= 10.0 * period:
             dt = period
         self._last_t = t
-        if self._state in (ServiceState.READY, ServiceState.RUNNING):
-            lost = self._timeouts(t)
+        if self._state in SUPERVISED:
+            lost = self.sensors.timeouts(t)
             if lost:
-                cause = f"watchdog: {lost.name or int(lost)}"
-                self._latch(lost, t, cause)
                 for name, bit in TIMEOUT_FAULTS.items():
                     if lost & bit:
                         self.validator.resync(name)
                 log.warning("watchdog: %s", lost.name or int(lost))
-                self._enter(ServiceState.FAULT, t, cause)
-            over = self._limits() if self._supervising() else Fault.NONE
+                self._event(Event.FAULT, t, f"watchdog: {lost.name or int(lost)}", lost)
+            over = self.sensors.limits()
             if over and over & ~self._faults:
                 self._fault(over, t, f"limit: {fault_names(over)}")
-        if (self._state is ServiceState.INIT and self._fresh("MotorSpeeds", t)
-                and self._fresh("Attitude", t)):
-            self._enter(ServiceState.READY, t, "sensors fresh")
-        if self._state is ServiceState.READY and self.config.autostart and not self._autostarted:
-            self._enter(ServiceState.RUNNING, t, "autostart")
+        if (self._state in _FRESH_CHECKED and self.sensors.fresh("MotorSpeeds", t)
+                and self.sensors.fresh("Attitude", t)):
+            self._event(Event.SENSORS_FRESH, t, "sensors fresh")
+        if (self.config.autostart and not self._autostarted
+                and self._state in _AUTOSTART_CHECKED):
+            self._event(Event.AUTOSTART, t, "autostart")
         self._output = self._control(t, dt) if self._state is ServiceState.RUNNING else NEUTRAL
         frames = [self._valve_message(self._output, t)]
-        if self._next_status is None or t >= self._next_status - _SLACK_S:
+        if self._next_status is None or t >= self._next_status - SLACK_S:
             base = t if self._next_status is None else self._next_status
             self._next_status = base + self.config.status_period_s
             if self._next_status <= t:
                 self._next_status = t + self.config.status_period_s
             frames.append(self.status_message(t))
         return frames
-
-    def _timeout(self, name: str) -> float:
-        return float(getattr(self.config, _TIMEOUT_FIELDS[name]))
-
-    def _fresh(self, name: str, t: float) -> bool:
-        """``age(name, t) <= timeout + slack``, with the bound taken once (:attr:`config`
-        is immutable)."""
-        latest = self._latest.get(name)
-        return latest is not None and t - latest[0] <= self._fresh_within[name]
-
-    def _timeouts(self, t: float) -> Fault:
-        lost = Fault.NONE
-        for name in ("MotorSpeeds", "Attitude"):
-            if not self._fresh(name, t):
-                lost |= TIMEOUT_FAULTS[name]
-        pressure_age = self.age("LoadPressures", t)
-        if math.isinf(pressure_age):  # none yet: the watchdog runs from READY entry
-            pressure_age = t - self._ready_since
-        if pressure_age > self.config.pressure_timeout_s + _SLACK_S:
-            lost |= Fault.PRESSURE_TIMEOUT
-        return lost
 
     def _control(self, t: float, dt: float) -> ValveOutput:
         speeds = self._latest["MotorSpeeds"][1]
@@ -541,15 +443,14 @@ class ServiceCore:
             log.exception("controller %s raised", self.controller.name)
             u_left = u_right = math.nan
         if not (math.isfinite(u_left) and math.isfinite(u_right)):
-            self._latch(Fault.CONTROL_NONFINITE, t, "controller output not finite")
             log.warning("controller output not finite: %r, %r", u_left, u_right)
-            self._enter(ServiceState.FAULT, t, "controller output not finite")
+            self._event(Event.FAULT, t, "controller output not finite", Fault.CONTROL_NONFINITE)
             return NEUTRAL
         step = self.config.spool_rate_per_s * self.config.cycle_period_s
         u_max = self.nominal.u_max
         prev = self._output
-        out = ValveOutput(ValveMode.ACTIVE, _limit(u_left / u_max, prev.left, step),
-                          _limit(u_right / u_max, prev.right, step))
+        out = ValveOutput(ValveMode.ACTIVE, limit_spool(u_left / u_max, prev.left, step),
+                          limit_spool(u_right / u_max, prev.right, step))
         ref, spools = self._ref, (out.left, out.right)
         if self.tracking.update(m.omega_left, m.omega_right, m.heading, dt,
                                 ref.x_m, ref.y_m, ref.heading_rad):
@@ -570,7 +471,7 @@ class ServiceCore:
             return
         self._state = state
         if state is ServiceState.READY:
-            self._ready_since = t
+            self.sensors.ready_since = t
         if state is ServiceState.RUNNING:
             self._autostarted = True
             self._run_start = t
@@ -588,7 +489,15 @@ class ServiceCore:
     # -- output ------------------------------------------------------------------------
 
     def _anchor_reference(self) -> Reference:
-        """The reference of a run about to start (see the module docstring)."""
+        """The reference of a run about to start.
+
+        The first START after power-on or after a scenario is selected walks the scenario's
+        path as written (the machine is taken to stand at its start, e.g. the origin with
+        heading 0). Every later START (after a STOP, a fault or an E-stop mid-path) walks the
+        same path anchored (:meth:`Reference.anchored`) at the pose the machine has then:
+        the dead-reckoned position (:class:`TrackingMonitor`) and the measured heading, so it
+        carries on from where it stands instead of steering back to the path's origin.
+        """
         if self._at_path_start:
             self._at_path_start = False
             return self.reference
@@ -628,7 +537,7 @@ class ServiceCore:
 
     def shutdown(self, t: float) -> list[can.Message]:
         """Leave service: back to INIT (controller reset); return [neutral command, status]."""
-        self._enter(ServiceState.INIT, t, "shutdown")
+        self._event(Event.SHUTDOWN, t, "shutdown")
         return [self.neutral_command(t), self.status_message(t)]
 
     def snapshot(self, t: float | None = None) -> dict[str, Any]:
@@ -674,20 +583,3 @@ class ServiceCore:
         except (OSError, KeyError, ValueError) as exc:
             raise ValueError(f"controller {name!r} cannot be built: {exc}") from exc
 
-
-def fault_names(faults: Fault) -> str:
-    """Names of the bits set in ``faults``, joined by ``|`` ("" for none)."""
-    return "|".join(bit.name or "" for bit in Fault if bit in faults)
-
-
-def _limit(target: float, previous: float, step: float) -> float:
-    """``target`` clamped to ±1, moved from ``previous`` by at most ``step`` (fractions).
-
-    ``min(1, max(−1, previous + min(step, max(−step, clamp(target) − previous))))``,
-    written with comparisons (a builtin call per bound costs more than the arithmetic).
-    """
-    target = 1.0 if target > 1.0 else (-1.0 if target < -1.0 else target)
-    move = target - previous
-    move = step if move > step else (-step if move < -step else move)
-    out = previous + move
-    return 1.0 if out > 1.0 else (-1.0 if out < -1.0 else out)

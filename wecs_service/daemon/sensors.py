@@ -1,0 +1,94 @@
+"""The service's view of its sensors: :class:`SensorInputs`.
+
+The latest valid frame of each sensor message (MotorSpeeds, Attitude, LoadPressures), its
+age, the watchdogs on them and the limit bits each latest frame violates (checked once on
+arrival, not in every cycle). Pure: the caller passes the time ``t`` (s). The watchdog and
+limit rules are in ``docs/service.md`` ("Watchdogs and limits") and ``docs/faults.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Final
+
+from wecs_service.daemon.config import ServiceConfig
+from wecs_service.daemon.monitors import limit_faults
+from wecs_service.protocol import Fault
+
+SENSOR_MESSAGES: Final = ("MotorSpeeds", "Attitude", "LoadPressures")
+TIMEOUT_FAULTS: Final = {"MotorSpeeds": Fault.SPEED_TIMEOUT, "Attitude": Fault.ATTITUDE_TIMEOUT,
+                         "LoadPressures": Fault.PRESSURE_TIMEOUT}
+TIMEOUT_FIELDS: Final = {"MotorSpeeds": "speed_timeout_s", "Attitude": "attitude_timeout_s",
+                         "LoadPressures": "pressure_timeout_s"}
+"""Sensor message → the :class:`ServiceConfig` field of its watchdog time."""
+SLACK_S: Final = 1e-9
+"""Slack on time comparisons, s (against the rounding of ``k * 1e-3``)."""
+
+Signals = dict[str, int | float]
+
+
+class SensorInputs:
+    """Latest valid sensor frames, their watchdogs and limit checks."""
+
+    def __init__(self, config: ServiceConfig) -> None:
+        self.config = config
+        self.latest: dict[str, tuple[float, Signals]] = {}
+        """Message name → (reception time s, decoded signals) of its latest valid frame."""
+        self.over: dict[str, Fault] = {}
+        """The limit bits each message's latest valid frame violates."""
+        self.ready_since = -math.inf
+        """When READY was last entered, s (the LoadPressures watchdog counts from it while
+        none has arrived)."""
+        self._fresh_within = {name: self.timeout(name) + SLACK_S for name in TIMEOUT_FIELDS}
+
+    def timeout(self, name: str) -> float:
+        """The watchdog time of sensor message ``name``, s."""
+        return float(getattr(self.config, TIMEOUT_FIELDS[name]))
+
+    def store(self, name: str, signals: Signals, t: float) -> None:
+        """Keep the valid frame ``name`` received at ``t`` s and check its limits."""
+        self.latest[name] = (t, signals)
+        c = self.config
+        self.over[name] = limit_faults(name, signals, speed_limit_radps=c.speed_limit_radps,
+                                       pressure_limit_mpa=c.pressure_limit_mpa,
+                                       tilt_limit_rad=c.tilt_limit_rad)
+
+    def age(self, name: str, t: float) -> float:
+        """Time since the last valid ``name`` frame at ``t``, s (``inf`` if none yet)."""
+        latest = self.latest.get(name)
+        return math.inf if latest is None else t - latest[0]
+
+    def fresh(self, name: str, t: float) -> bool:
+        """``age(name, t) <= timeout + slack``, with the bound taken once (the config is
+        immutable)."""
+        latest = self.latest.get(name)
+        return latest is not None and t - latest[0] <= self._fresh_within[name]
+
+    def timeouts(self, t: float) -> Fault:
+        """The ``*_TIMEOUT`` bits of the sensors whose watchdog has expired at ``t``."""
+        lost = Fault.NONE
+        for name in ("MotorSpeeds", "Attitude"):
+            if not self.fresh(name, t):
+                lost |= TIMEOUT_FAULTS[name]
+        pressure_age = self.age("LoadPressures", t)
+        if math.isinf(pressure_age):  # none yet: the watchdog runs from READY entry
+            pressure_age = t - self.ready_since
+        if pressure_age > self.config.pressure_timeout_s + SLACK_S:
+            lost |= Fault.PRESSURE_TIMEOUT
+        return lost
+
+    def stale(self, latched: Fault, t: float) -> str:
+        """The first sensor whose ``*_TIMEOUT`` bit is in ``latched`` and is still not
+        fresh at ``t`` ("" if none)."""
+        for name, bit in TIMEOUT_FAULTS.items():
+            if latched & bit and self.age(name, t) > self.timeout(name) + SLACK_S:
+                return name
+        return ""
+
+    def limits(self) -> Fault:
+        """Limit bits that the latest valid sensor frames violate (found on arrival)."""
+        over = Fault.NONE
+        for bit in self.over.values():
+            if bit:  # no Flag arithmetic at all in a healthy cycle: it costs more than a test
+                over |= bit
+        return over
