@@ -22,6 +22,7 @@ import numpy as np
 from dashboard.buffers import FloatArray, decimate
 from dashboard.model import RobotModel
 from wecs_experiments.metrics import track_errors
+from wecs_service.control.guidance import LIMITED_BELOW
 
 NO_ROBOT: Final = "(waiting for robots)"
 STATE_COLOURS: Final = {"RUNNING": "#2f9e44", "READY": "#1c7ed6", "FAULT": "#e03131",
@@ -136,7 +137,22 @@ def _state_html(robot: RobotModel, stale: bool) -> str:
             f'style="background:{colour};color:white;font-weight:800;padding:4px 12px;'
             f'border-radius:6px;font-size:1.15em">{html.escape(state)}</span>'
             f'<span style="margin-left:0.8em;font-size:0.85em">faults: '
-            f'<span id="wecs-faults">{fault_text}</span></span></div>')
+            f'<span id="wecs-faults">{fault_text}</span></span>'
+            f'{_limit_html(robot, stale)}</div>')
+
+
+def _limit_html(robot: RobotModel, stale: bool) -> str:
+    """``speed limited (valve)`` while the latest sample's speed scale says the supervisor
+    holds the walking speed down (docs/guidance.md); nothing otherwise."""
+    last = robot.state.last()
+    if last is None or stale:
+        return ""
+    scale = float(robot.state.column(last[None, :], "speed_scale")[0])
+    if not (math.isfinite(scale) and scale < LIMITED_BELOW):
+        return ""
+    return (f'<span id="wecs-speed-limited" style="margin-left:0.8em;background:#f08c00;'
+            f'color:white;font-weight:700;padding:2px 8px;border-radius:6px;font-size:0.85em"'
+            f'>speed limited (valve) ×{scale:.2f}</span>')
 
 
 def _pose_html(pose: tuple[float, float, float, str] | None) -> str:

@@ -17,7 +17,7 @@ import pytest
 from wecs_experiments.metrics import compute_metrics
 from wecs_experiments.runner import run_direct
 from wecs_service.control.walking import CONTROLLERS
-from wecs_service.scenario import load_scenario
+from wecs_service.scenario import ControlSpec, load_scenario
 
 #: shortened durations, s: the step run still sees the step load at 10 s
 DURATIONS = {"step": 12.0, "curve": 10.0}
@@ -47,7 +47,9 @@ BOUNDS: dict[tuple[str, str], dict[str, float | None]] = {
 @cache
 def _metrics(scenario_name: str, controller: str) -> dict[str, float | bool]:
     sc = load_scenario(scenario_name)
-    sc = replace(sc, duration_s=DURATIONS[scenario_name])
+    # the paper's comparison: the paper's structure (path following is tests/test_guidance.py's)
+    sc = replace(sc, duration_s=DURATIONS[scenario_name],
+                 control=ControlSpec(path_following=False))
     trace = run_direct(sc, controller)
     return compute_metrics(trace, sc.reference.start_time_s)
 

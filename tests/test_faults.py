@@ -64,6 +64,8 @@ class Loop:
         self.valves: list[dict[str, float]] = []
         if u is not None:
             self.core.controller.step = lambda m, ref, dt: u  # type: ignore[method-assign]
+            self.core.controller.step_path = (  # type: ignore[method-assign]
+                lambda m, t, dt: u)
 
     @property
     def t(self) -> float:

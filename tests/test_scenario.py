@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 
 from wecs_service.scenario import (
     TABLES,
+    ControlSpec,
     DisturbanceSpec,
     PlantScales,
     ReferenceSpec,
@@ -53,6 +54,8 @@ slip_scale = 1.1
 [sensors]
 speed_noise_std_radps = 0.03
 heading_noise_std_rad = 0.002
+[control]
+path_following = false
 """
 
 FULL_EXPECTED = Scenario(
@@ -66,10 +69,13 @@ FULL_EXPECTED = Scenario(
     plant=PlantScales(mass_scale=1.2, bulk_modulus_scale=0.8, leakage_scale=2.0,
                       viscous_damping_scale=0.5, slip_scale=1.1),
     sensors=SensorSpec(speed_noise_std_radps=0.03, heading_noise_std_rad=0.002),
+    control=ControlSpec(path_following=False),
 )
 
 
 def _toml_value(v: object) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
     if isinstance(v, str):
         return f'"{v}"'
     if isinstance(v, tuple):
@@ -153,6 +159,12 @@ def test_round_trip_full(tmp_path: pathlib.Path) -> None:
     assert load_scenario(_write(tmp_path, text)) == FULL_EXPECTED
     assert load_scenario(str(_write(tmp_path, dump_scenario(load_scenario("curve")), "c.toml"))) \
         == load_scenario("curve")
+
+
+def test_path_following_is_a_boolean(tmp_path: pathlib.Path) -> None:
+    assert load_scenario(_write(tmp_path, "")).control.path_following is True
+    msg = _error(tmp_path, "[control]\npath_following = 1\n")
+    assert msg.endswith("control.path_following must be a boolean, got integer")
 
 
 def test_empty_file_gives_defaults(tmp_path: pathlib.Path) -> None:

@@ -135,8 +135,9 @@ def running_rig(u: tuple[float, float] | None = None, **config: Any) -> Rig:
 
 
 def fix_controller(core: ServiceCore, u: tuple[float, float]) -> None:
-    """Make the controller output ``u`` (V) from now on."""
+    """Make the controller output ``u`` (V) from now on (in either structure)."""
     core.controller.step = lambda m, ref, dt: u  # type: ignore[method-assign]
+    core.controller.step_path = lambda m, t, dt: u  # type: ignore[method-assign]
 
 
 # -- state machine ---------------------------------------------------------------------
@@ -283,6 +284,7 @@ def test_controller_exception_faults() -> None:
         raise ZeroDivisionError("bug")
 
     rig.core.controller.step = boom  # type: ignore[method-assign,assignment]
+    rig.core.controller.step_path = boom  # type: ignore[method-assign,assignment]
     assert is_neutral(rig.step())
     assert rig.core.state is S.FAULT and rig.core.faults == Fault.CONTROL_NONFINITE
 

@@ -98,7 +98,8 @@ def run_via_can(
     core = ServiceCore(base.replace(controller=controller, autostart=True,
                                     cycle_period_s=CONTROL_PERIOD_S), scenario=scenario)
     if tuned is not None:
-        core.controller = WalkingController(controller, core.nominal, tuned=tuned)
+        core.controller = WalkingController(controller, core.nominal, tuned=tuned,
+                                            machine=core.machine)
     node = VehicleNode(scenario, period_s=CONTROL_PERIOD_S)
     ref = Reference.from_spec(scenario.reference)
     dt = CONTROL_PERIOD_S
@@ -120,7 +121,10 @@ def run_via_can(
             for msg in _drain(vehicle_bus):
                 node.on_frame(msg.arbitration_id, msg.data, t)
             spool_l, spool_r = node.spools(t)
-            record(trace_row(t, node.pose(), ref.sample(t), core.controller.diag,
+            followed = core.reference_sample
+            record(trace_row(t, node.pose(), followed if followed is not None and
+                             scenario.control.path_following else ref.sample(t),
+                             core.controller.diag,
                              spool_l * SPOOL_VOLTS, spool_r * SPOOL_VOLTS))
             outgoing = node.step(t)
             if progress is not None and (k + 1) % progress_every == 0:

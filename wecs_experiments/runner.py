@@ -34,16 +34,15 @@ def run_direct(
     tuned: dict[str, PIDGains] | None = None,
     progress: ProgressFn | None = None,
     progress_every: int = 500,
-    paper_structure: bool | None = None,
 ) -> Trace:
     """Run one controller on one scenario; return the trace at the control rate.
 
     ``progress`` is called with the number of control periods done since the last call.
     The controller always keeps the *nominal* model; the vehicle uses the scenario's
-    plant scales. ``paper_structure`` (default: ``not scenario.control.path_following``)
-    runs the paper's structure: heading loop only, reference sampled in time; otherwise
-    the controller follows the path with the supervisor (docs/guidance.md), and the
-    trace's reference is the one it followed.
+    plant scales. ``scenario.control.path_following`` false runs the paper's structure
+    (heading loop only, the reference sampled in time); true, the controller follows the
+    path with the supervisor (docs/guidance.md), and the trace's reference is the one it
+    followed.
     """
     duration = scenario.duration_s if duration_s is None else duration_s
     scenario = replace(scenario, duration_s=duration)
@@ -52,9 +51,7 @@ def run_direct(
     nominal = NominalModel.from_params(machine)
     ctrl = WalkingController(controller, nominal, tuned=tuned, machine=machine)
     ref = Reference.from_spec(scenario.reference)
-    if paper_structure is None:
-        paper_structure = not scenario.control.path_following
-    follow = not paper_structure
+    follow = scenario.control.path_following
     if follow:
         ctrl.follow(ref)
     dt = CONTROL_PERIOD_S

@@ -104,6 +104,9 @@ from wecs_service.telemetry.schema import CycleSample, ServiceEvent
 
 log = logging.getLogger(__name__)
 
+SPEED_LIMITED: Final = "speed limited (valve)"
+"""The ``limit`` event's state while the supervisor holds the walking speed down."""
+
 CONTROLLER_IDS: Final[dict[str, ControllerId]] = dict(zip(CONTROLLERS, ControllerId, strict=True))
 """Controller name → ``ControllerId`` on the bus."""
 _FRESH_CHECKED: Final = states_where(Event.SENSORS_FRESH)
@@ -143,6 +146,8 @@ class ServiceCore:
         machine's pose for a START that is not the first on this scenario."""
         self._at_path_start = True
         plant = MachineParams()
+        self.machine = plant
+        """The machine's parameters the controller's model, monitors and supervisor use."""
         self.nominal = NominalModel.from_params(plant)
         c = config
         self.e2e = E2EMonitor(c.e2e_error_count, c.e2e_window_s)
@@ -159,6 +164,7 @@ class ServiceCore:
         self.command_stats = CommandStats()
         self.cycle_stats = CycleStats()
         self._state = ServiceState.INIT
+        self._speed_limited = False
         self._faults = Fault.NONE
         self._bus_error = False
         self._latest = self.sensors.latest  # the same dict, read on the hot path
@@ -363,6 +369,21 @@ class ServiceCore:
         if old != new:
             self._emit(ServiceEvent(t, "fault", fault_names(old), fault_names(new), cause))
 
+    @property
+    def reference_sample(self) -> ReferenceSample | None:
+        """The reference of the last RUNNING cycle (in path-following mode the one the
+        controller followed); None before the first."""
+        return self._ref
+
+    def _emit_limit(self, t: float) -> None:
+        """The event of the supervisor starting or ending a speed limit (docs/guidance.md)."""
+        new = SPEED_LIMITED if self._speed_limited else "free"
+        old = "free" if self._speed_limited else SPEED_LIMITED
+        scale = self.controller.diag.speed_scale
+        log.info("walking speed %s at t=%.3f s (scale %.3f)", new, t, scale)
+        self._emit(ServiceEvent(t, "limit", old, new,
+                                f"speed scale {scale:.3f} (valve capacity)"))
+
     def _emit(self, event: ServiceEvent) -> None:
         if self.on_event is not None:
             try:
@@ -436,9 +457,17 @@ class ServiceCore:
             pressure_left=float(pressures.get("LeftPressure", 0.0)),
             pressure_right=float(pressures.get("RightPressure", 0.0)),
         )
-        self._ref = self.run_reference.sample(t - self._run_start)
+        ctrl = self.controller
         try:
-            u_left, u_right = self.controller.step(m, self._ref, dt)
+            if self.scenario.control.path_following:
+                u_left, u_right = ctrl.step_path(m, t - self._run_start, dt)
+                self._ref = ctrl.path_sample
+                if ctrl.speed_limited is not self._speed_limited:
+                    self._speed_limited = not self._speed_limited
+                    self._emit_limit(t)
+            else:
+                self._ref = self.run_reference.sample(t - self._run_start)
+                u_left, u_right = ctrl.step(m, self._ref, dt)
         except Exception:  # a controller bug must stop the machine, not the service
             log.exception("controller %s raised", self.controller.name)
             u_left = u_right = math.nan
@@ -452,6 +481,7 @@ class ServiceCore:
         out = ValveOutput(ValveMode.ACTIVE, limit_spool(u_left / u_max, prev.left, step),
                           limit_spool(u_right / u_max, prev.right, step))
         ref, spools = self._ref, (out.left, out.right)
+        assert ref is not None
         if self.tracking.update(m.omega_left, m.omega_right, m.heading, dt,
                                 ref.x_m, ref.y_m, ref.heading_rad):
             e = self.tracking.last
@@ -481,6 +511,11 @@ class ServiceCore:
             self.plausibility.reset()
         if old is ServiceState.RUNNING or state is ServiceState.RUNNING:
             self.controller.reset()
+            if self._speed_limited:
+                self._speed_limited = False
+                self._emit_limit(t)
+        if state is ServiceState.RUNNING and self.scenario.control.path_following:
+            self.controller.follow(self.run_reference)
         if state is not ServiceState.RUNNING:
             self._output = NEUTRAL
         log.info("%s -> %s at t=%.3f s", old.name, state.name, t)
@@ -575,11 +610,12 @@ class ServiceCore:
             ref.heading_rad if ref else nan, out.left, out.right,
             d.s_left, d.s_right, d.s_heading, d.f_hat_left, d.f_hat_right, d.f_hat_heading,
             d.neurons_left, d.neurons_right, d.neurons_heading,
-            ref.x_m if ref else nan, ref.y_m if ref else nan, ref.speed_mps if ref else nan))
+            ref.x_m if ref else nan, ref.y_m if ref else nan, ref.speed_mps if ref else nan,
+            d.speed_scale))
 
     def _build_controller(self, name: str) -> WalkingController:
         try:
-            return WalkingController(name, self.nominal)
+            return WalkingController(name, self.nominal, machine=self.machine)
         except (OSError, KeyError, ValueError) as exc:
             raise ValueError(f"controller {name!r} cannot be built: {exc}") from exc
 

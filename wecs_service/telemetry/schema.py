@@ -47,7 +47,9 @@ class CycleSample(NamedTuple):
     the speed loops, rad for the heading loop). f_hat_*: observer estimates F̂ (rad/s²
     speed loops; heading loop in its own units). neurons_*: observer neuron counts.
     x_ref, y_ref: reference position, m; speed_ref: reference walking speed, m/s.
-    NaN where not defined (no sensor frame yet, no reference before the first START).
+    speed_scale: the supervisor's walking-speed scale λ (1: not limited, below 0.999:
+    "speed limited (valve)", docs/guidance.md). NaN where not defined (no sensor frame
+    yet, no reference before the first START).
     """
 
     t: float
@@ -71,6 +73,7 @@ class CycleSample(NamedTuple):
     x_ref: float
     y_ref: float
     speed_ref: float
+    speed_scale: float
 
 
 STATE_COLUMNS: Final[tuple[str, ...]] = CycleSample._fields
@@ -103,9 +106,11 @@ TRUTH_COLUMNS: Final[tuple[str, ...]] = TruthSample._fields
 class ServiceEvent(NamedTuple):
     """A state change, a fault change or an operator command (payload of ``events``).
 
-    t: service run time, s. kind: ``state`` | ``fault`` | ``command``. old/new: the
-    ``"from"``/``"to"`` fields (state names; fault names joined by ``|``; for commands the
-    origin ``remote`` and the command text). cause: why (free text, never a secret).
+    t: service run time, s. kind: ``state`` | ``fault`` | ``command`` | ``limit``. old/new:
+    the ``"from"``/``"to"`` fields (state names; fault names joined by ``|``; for commands
+    the origin ``remote`` and the command text; for ``limit``: ``free`` and
+    ``speed limited (valve)``, the supervisor holding the walking speed down or not).
+    cause: why (free text, never a secret).
     """
 
     t: float
