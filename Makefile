@@ -18,9 +18,10 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/wecs-demo
 
-# The paper's comparison on the built-in scenarios (step, curve), in simulated time.
+# The paper's comparison on the built-in scenarios (step, curve), in simulated time, in
+# the paper's structure (heading loop only; docs/guidance.md).
 experiment: $(STAMP)
-	$(BIN)/wecs-experiment --out out
+	$(BIN)/wecs-experiment --paper-structure --out out
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -10,6 +10,7 @@ platform whose numpy ``tanh``/``exp`` round differently from this one still pass
 from __future__ import annotations
 
 import math
+import pathlib
 import random
 from dataclasses import replace
 
@@ -29,7 +30,13 @@ from wecs_experiments.metrics import compute_metrics
 from wecs_experiments.runner import run_direct
 from wecs_service.angles import wrap_angle
 from wecs_service.control.laws import PIDGains, PIDLaw, SlidingModeLaw, SMCGains
-from wecs_service.scenario import DisturbanceSpec, PlantScales, load_scenario
+from wecs_service.scenario import (
+    ControlSpec,
+    DisturbanceSpec,
+    PlantScales,
+    load_scenario,
+    suite_scenarios,
+)
 
 TOL = 1e-6
 SCALES = [PlantScales(), PlantScales(1.3, 0.7, 1.2, 0.8, 1.3),
@@ -37,28 +44,37 @@ SCALES = [PlantScales(), PlantScales(1.3, 0.7, 1.2, 0.8, 1.3),
 SEEDS = [1, 11, 23]
 FIELDS = ("x", "y", "heading", "speed", "omega_left", "omega_right", "omega_ref_left",
           "omega_ref_right", "u_left", "u_right", "f_hat_left", "f_hat_right",
-          "f_hat_heading", "neurons_left", "neurons_right", "neurons_heading")
+          "f_hat_heading", "neurons_left", "neurons_right", "neurons_heading", "x_ref",
+          "y_ref", "heading_ref", "speed_ref", "speed_scale")
+SUITE = {pathlib.Path(p).stem: p for p in suite_scenarios()}
 
 
-@pytest.mark.parametrize(("scenario", "controller"),
-                         [("step", "smc-so"), ("curve", "smc-so"), ("curve", "pid-tuned")])
-def test_agrees_with_run_direct(scenario: str, controller: str) -> None:
-    """Robot by robot, 3 s: every trace field and every metric as the scalar run."""
-    sc = load_scenario(scenario)
-    res = run_batch(sc, controller, 3, scales=SCALES, seeds=SEEDS, duration_s=3.0,
+@pytest.mark.parametrize(("scenario", "controller", "follow"),
+                         [("step", "smc-so", False), ("curve", "smc-so", False),
+                          ("curve", "smc-so", True), ("curve", "pid-tuned", True),
+                          ("arc-right-3m", "smc-so", True), ("arc-right-3m", "pid", True),
+                          ("arc-right-8m-fast", "smc", True)])
+def test_agrees_with_run_direct(scenario: str, controller: str, follow: bool) -> None:
+    """Robot by robot, 3 s: every trace field and every metric as the scalar run, in the
+    paper's structure and in path following (the suite's arcs: the supervisor limits)."""
+    sc = load_scenario(SUITE.get(scenario, scenario))
+    sc = replace(sc, control=ControlSpec(path_following=follow))
+    duration = 6.0 if scenario in SUITE else 3.0  # the suite's arcs begin after a run-in
+    res = run_batch(sc, controller, 3, scales=SCALES, seeds=SEEDS, duration_s=duration,
                     record=[0, 1, 2])
     for i in range(3):
         ref = run_direct(replace(sc, plant=SCALES[i], seed=SEEDS[i]), controller,
-                         duration_s=3.0)
+                         duration_s=duration)
         got = res.traces[(controller, i)]
-        assert len(got) == len(ref) == 3000
+        assert len(got) == len(ref) == round(duration * 1000)
         for name in FIELDS:
             np.testing.assert_allclose(getattr(got, name), getattr(ref, name), rtol=0,
                                        atol=TOL, err_msg=name)
         want = compute_metrics(ref, sc.reference.start_time_s)
         have = res.robot_metrics(controller, i)
         assert have["stable"] == want["stable"]
-        assert have["settling_time_s"] == pytest.approx(want["settling_time_s"], abs=1e-12)
+        assert have["settling_time_s"] == pytest.approx(want["settling_time_s"], abs=1e-12,
+                                                        nan_ok=True)
         for key, value in want.items():
             if key not in ("stable", "settling_time_s"):
                 assert have[key] == pytest.approx(value, rel=1e-9, abs=1e-12), key

@@ -212,15 +212,17 @@ class _Loop:
         self.plant = BatchPlant(nominal, robot_params(scales, nominal), road, robot,
                                 scenario.disturbance, self.dt)
         self.nominal = NominalModel.from_params(nominal)
-        self.ctrls = [BatchWalking(name, self.nominal, self.r, self.dt, tuned)
+        ref = Reference.from_spec(scenario.reference)
+        path = ref if scenario.control.path_following else None
+        self.ctrls = [BatchWalking(name, self.nominal, self.r, self.dt, tuned, path=path,
+                                   machine=nominal)
                       for name in controllers]
         self.encoder = BatchEncoder(2 * self.n)
         self.streams = GaussStreams([s + SENSOR_SEED_OFFSET for s in seeds])
-        ref = Reference.from_spec(scenario.reference)
         self.refs = [ref.sample(k * self.dt) for k in range(self.steps)]
         self.t = np.array([r.t for r in self.refs])
-        self.metrics = StreamingMetrics(self.t, np.array([r.speed_mps for r in self.refs]),
-                                        scenario.reference.start_time_s, self.n)
+        self.v_des = np.where(self.t >= ref.start_time_s, ref.speed_mps, 0.0)
+        self.metrics = StreamingMetrics(self.t, scenario.reference.start_time_s, self.n)
         sens = scenario.sensors
         self.sn = sens.speed_noise_std_radps
         self.hn = sens.heading_noise_std_rad
@@ -247,7 +249,7 @@ class _Loop:
             np.array([r.yaw_rate_radps for r in refs]), np.array([r.x_m for r in refs]),
             np.array([r.y_m for r in refs]), np.array([float(np.cos(h)) for h in heading]),
             np.array([float(np.sin(h)) for h in heading]),
-            np.array([r.speed_mps for r in refs]))
+            np.array([r.speed_mps for r in refs]), self.v_des)
 
     def _noise(self, sensors: Sensors) -> Sensors:
         """The next block of every robot's sensor noise (shape (ticks, …, R)) in
@@ -277,7 +279,8 @@ class _Loop:
             np.zeros((2, n)), np.zeros(n), np.zeros(n), np.zeros((2, n)), np.zeros(2 * n),
             np.zeros(2 * n), enc.arrays, np.zeros((0, 0, 0)), empty, empty,
             np.zeros((0, 0, 0)), self.block, self.att_every, self.pres_every))
-        out = Outputs(np.zeros((2, n)), np.zeros((2, n)), np.zeros((3, n)), np.zeros((3, n)))
+        out = Outputs(np.zeros((2, n)), np.zeros((2, n)), np.zeros((3, n)), np.zeros((3, n)),
+                      np.zeros((4, n)), np.ones(n))
         ctrls = tuple(c.arrays for c in self.ctrls)
         rec = Record(self.rec_cols, self.rec)
         speed_scale = np.array(wk.SPEED_INPUT_SCALE, dtype=float)

@@ -23,10 +23,24 @@ from wecs_experiments.batch_observer import C_INV_2B2, BatchRBF, estimate_column
 from wecs_experiments.kernel_cache import refresh
 from wecs_service.angles import TWO_PI
 from wecs_service.control import walking as wk
+from wecs_service.control.guidance import (
+    G_LAMBDA,
+    G_S,
+    G_V,
+    N_GUIDANCE_STATES,
+    N_PATH_COLUMNS,
+    guide_heading,
+    guide_speed,
+    machine_constants,
+    path_pose,
+    path_table,
+    reset_state,
+)
 from wecs_service.control.laws import PIDGains, SMCGains
 from wecs_service.control.nominal import NominalModel
 from wecs_service.control.observer import ObserverConfig
-from wecs_service.reference import expected_track_speeds
+from wecs_service.machine import MachineParams
+from wecs_service.reference import Reference, expected_track_speeds
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -49,7 +63,7 @@ class PIDArrays(NamedTuple):
     e_filt: Array
     started: IntArray  #: (1,): 0 before the first step
     out: Array  #: the last outputs
-    limit: float
+    limit: Array  #: output bound per column (the heading law's follows the valves)
 
 
 @njit(cache=True, nogil=True)
@@ -59,8 +73,8 @@ def pid_kernel(p: PIDArrays, e: Array, dt: float) -> None:
     u clamped to ±limit as Python's ``max(-lim, min(lim, u))`` (NaN → +lim)."""
     first = p.started[0] == 0
     p.started[0] = 1
-    lim = p.limit
     for j in range(e.shape[0]):
+        lim = p.limit[j]
         ej = e[j]
         ef_old = ej if first else p.e_filt[j]
         alpha = dt / (p.tf[j] + dt)
@@ -90,7 +104,7 @@ class BatchPID:
             np.array([g.kd for g in gains], dtype=float),
             np.array([g.derivative_filter_s for g in gains], dtype=float),
             np.zeros(m), np.zeros(m), np.zeros(1, dtype=np.int64), np.zeros(m),
-            float(limit))
+            np.full(m, float(limit)))
 
     def step(self, e: Array, dt: float) -> Array:
         """One period: output (M,) for errors e (M,)."""
@@ -105,7 +119,7 @@ class SMCArrays(NamedTuple):
 
     gains: Array  #: k₁, k₂ + k₃, ε, Φ
     g: float  #: input gain of the nominal model
-    limit: float
+    limit: Array  #: output bound per column
     integral: Array
     s: Array  #: sliding variable of the last step
     f_hat: Array  #: observer estimate of the last step (0 without observer)
@@ -128,10 +142,11 @@ def smc_kernel(p: SMCArrays, e: Array, f0: Array, ref_rate: float, dt: float,
     z (M, dim): its normalised inputs): u = (ẏ_ref − f₀ − F̂ − k₁e − (k₂ + k₃)s −
     ε sat(s/Φ))/g, s = e + k₁∫e (eq. 21–37)."""
     k1, k23, eps, boundary = p.gains[0], p.gains[1], p.gains[2], p.gains[3]
-    g, lim, obs = p.g, p.limit, p.with_observer
+    g, obs = p.g, p.with_observer
     c, w, n, h, d2 = p.c, p.w, p.n, p.h, p.d2
     inv_2b2 = p.cfg[C_INV_2B2]
     for j in range(e.shape[0]):
+        lim = p.limit[j]
         ej = e[j]
         trial = p.integral[j] + ej * dt
         s = ej + k1 * trial
@@ -169,7 +184,7 @@ class BatchSMC:
         o = observer if observer is not None else BatchRBF(ObserverConfig(max_neurons=1), 1)
         self.arrays = SMCArrays(
             np.array([gains.k1, gains.k2 + gains.k3, gains.eps, gains.boundary]), float(g),
-            float(limit), np.zeros(columns), np.zeros(columns), np.zeros(columns),
+            np.full(columns, float(limit)), np.zeros(columns), np.zeros(columns), np.zeros(columns),
             np.zeros(columns), observer is not None, o.c, o.w, o.n, o.added, o.merged, o.h,
             o.d2, o.cfg)
 
@@ -209,29 +224,39 @@ class ControllerArrays(NamedTuple):
     z: Array  #: speed observer inputs (2r, 3)
     e_phi: Array  #: heading errors (r,)
     z_h: Array  #: heading observer inputs (r, 3)
+    # path following (``WalkingController.step_path``; zero-row placeholders when off)
+    follow: bool
+    guidance: Array  #: the guidance state of each robot (r, N_GUIDANCE_STATES)
+    path: Array  #: the path table (segments, 6)
+    machine: Array  #: the guidance's machine constants
+    yaw_ff: Array  #: the path loop's yaw-rate feed-forward per robot, rad/s (r,)
 
 
 class Setpoint(NamedTuple):
     """What the walking cascade takes from the reference at one period (same for every
-    robot): motor-speed feed-forwards and acceleration (rad/s, rad/s²), heading (rad)
-    and yaw rate (rad/s)."""
+    robot): motor-speed feed-forwards and acceleration (rad/s, rad/s²), heading (rad),
+    yaw rate (rad/s), and the desired walking speed of path following (m/s)."""
 
     ff_l: float
     ff_r: float
     acc: float
     heading: float
     yaw_rate: float
+    v_des: float
 
 
 @njit(cache=True, nogil=True)
 def walking_kernel(ca: ControllerArrays, off: int, sp: Setpoint, omega: Array,
                    heading: Array, yaw_rate: Array, pressure: Array, dt: float,
                    drift: float, speed_scale: Array, heading_scale: Array, u: Array,
-                   omega_ref: Array, f_hat: Array, neurons: Array) -> None:
+                   omega_ref: Array, f_hat: Array, neurons: Array, ref: Array,
+                   scale: Array) -> None:
     """One period of the controller on the robots in columns off … off + r − 1 of the
     measurements omega (2, N) rad/s, heading, yaw_rate (N,) rad, rad/s, pressure (2, N)
     MPa: valve commands into u (2, N), V, and the diagnostics omega_ref (2, N), f_hat and
-    neurons (3, N) (``WalkingController.step``; drift: the nominal model's a)."""
+    neurons (3, N) (``WalkingController.step``, or ``step_path`` with ``ca.follow``;
+    drift: the nominal model's a). With ``ca.follow`` also the reference followed, into
+    ref (4, N) (x m, y m, heading rad, speed m/s), and the speed scale into scale (N,)."""
     r = ca.hf_value.shape[0]
     # heading filter (HeadingFilter.update): the first sample as it is
     first = ca.hf_started[0] == 0
@@ -244,8 +269,22 @@ def walking_kernel(ca: ControllerArrays, off: int, sp: Setpoint, omega: Array,
             v = ca.hf_value[i] + yaw_rate[off + i] * dt
             v += ca.hf_gain * wrap(hd - v)
         ca.hf_value[i] = v
-        ca.e_phi[i] = wrap(v - sp.heading)
-    # heading loop → Δ (rad/s), bounded by DELTA_LIMIT
+        if ca.follow:
+            # the path loop's heading reference and the bound on Δ (guidance.py)
+            href, yaw_ff, dmax = guide_heading(
+                ca.guidance[i], ca.path, ca.machine, omega[0, off + i], omega[1, off + i],
+                v, pressure[0, off + i], pressure[1, off + i], dt)
+            ca.e_phi[i] = wrap(v - href)
+            ca.yaw_ff[i] = yaw_ff
+            if ca.kind == KIND_PID:
+                ca.pid_heading.limit[i] = dmax
+            else:
+                ca.smc_heading.limit[i] = dmax
+        else:
+            ca.e_phi[i] = wrap(v - sp.heading)
+            ca.yaw_ff[i] = sp.yaw_rate
+    # heading loop → Δ (rad/s), bounded by DELTA_LIMIT (the paper's structure) or by the
+    # valves (path following)
     if ca.kind == KIND_PID:
         pid_kernel(ca.pid_heading, ca.e_phi, dt)
         delta = ca.pid_heading.out
@@ -254,7 +293,7 @@ def walking_kernel(ca: ControllerArrays, off: int, sp: Setpoint, omega: Array,
         if sh.with_observer:
             for i in range(r):
                 ca.z_h[i, 0] = ca.e_phi[i] / heading_scale[0]
-                ca.z_h[i, 1] = sp.yaw_rate / heading_scale[1]
+                ca.z_h[i, 1] = ca.yaw_ff[i] / heading_scale[1]
                 ca.z_h[i, 2] = (pressure[1, off + i] - pressure[0, off + i]) / heading_scale[2]
         for i in range(r):
             ca.f0[i] = 0.0
@@ -262,8 +301,19 @@ def walking_kernel(ca: ControllerArrays, off: int, sp: Setpoint, omega: Array,
         delta = sh.u
     # speed references and errors (left columns first)
     for i in range(r):
-        wl = sp.ff_l - delta[i]
-        wr = sp.ff_r + delta[i]
+        if ca.follow:
+            gi = ca.guidance[i]
+            ff_l, ff_r = guide_speed(gi, ca.path, ca.machine, sp.v_des, delta[i], dt)
+            px, py, ph, pk = path_pose(ca.path, gi[G_S])
+            ref[0, off + i] = px
+            ref[1, off + i] = py
+            ref[2, off + i] = ph
+            ref[3, off + i] = gi[G_V]
+            scale[off + i] = gi[G_LAMBDA]
+        else:
+            ff_l, ff_r = sp.ff_l, sp.ff_r
+        wl = ff_l - delta[i]
+        wr = ff_r + delta[i]
         omega_ref[0, off + i] = wl
         omega_ref[1, off + i] = wr
         ca.e[i] = omega[0, off + i] - wl
@@ -282,7 +332,7 @@ def walking_kernel(ca: ControllerArrays, off: int, sp: Setpoint, omega: Array,
                     ca.z[j, 0] = om / speed_scale[0]
                     ca.z[j, 1] = omega_ref[side, off + i] / speed_scale[1]
                     ca.z[j, 2] = pressure[side, off + i] / speed_scale[2]
-        smc_kernel(ss, ca.e, ca.f0, sp.acc, dt, ca.z)
+        smc_kernel(ss, ca.e, ca.f0, 0.0 if ca.follow else sp.acc, dt, ca.z)
         out = ss.u
         for i in range(r):
             f_hat[0, off + i] = ss.f_hat[i]
@@ -302,7 +352,11 @@ class BatchWalking:
     arrays (:attr:`arrays`) that :func:`walking_kernel` steps."""
 
     def __init__(self, name: str, nominal: NominalModel, n: int, dt: float,
-                 tuned: dict[str, PIDGains] | None = None) -> None:
+                 tuned: dict[str, PIDGains] | None = None,
+                 path: Reference | None = None, machine: MachineParams | None = None) -> None:
+        """``path``: follow it (path-following mode, ``WalkingController.step_path``)
+        with the guidance of ``machine`` (default ``MachineParams()``); None: the paper's
+        structure."""
         if name not in wk.CONTROLLERS:
             raise ValueError(f"unknown controller {name!r}; choose from "
                              f"{', '.join(wk.CONTROLLERS)}")
@@ -328,18 +382,31 @@ class BatchWalking:
                              BatchRBF(wk.HEADING_OBSERVER, n) if with_obs else None)
             smc_s = BatchSMC(wk.PAPER_SMC_SPEED, nominal.g, u_max, 2 * n,
                              BatchRBF(wk.SPEED_OBSERVER, 2 * n) if with_obs else None)
+        if path is not None:
+            table = path_table(path.segments)
+            guidance = np.zeros((n, N_GUIDANCE_STATES))
+            x0, y0, _ = path.start_pose
+            for i in range(n):
+                reset_state(guidance[i], x0, y0)
+        else:
+            table = np.zeros((1, N_PATH_COLUMNS))
+            guidance = np.zeros((0, N_GUIDANCE_STATES))
         self.arrays = ControllerArrays(
             kind, np.zeros(n), np.zeros(1, dtype=np.int64),
             min(1.0, dt / wk.HEADING_FILTER_S), pid_h.arrays, pid_s.arrays, smc_h.arrays,
             smc_s.arrays, np.zeros(2 * n), np.zeros(2 * n), np.zeros((2 * n, 3)),
-            np.zeros(n), np.zeros((n, 3)))
+            np.zeros(n), np.zeros((n, 3)), path is not None, guidance, table,
+            machine_constants(machine if machine is not None else MachineParams()),
+            np.zeros(n))
 
-    def setpoint(self, ref: wk.ReferenceLike) -> Setpoint:
-        """The reference sample as the cascade uses it (``WalkingController.step``)."""
+    def setpoint(self, ref: wk.ReferenceLike, v_des: float = 0.0) -> Setpoint:
+        """The reference sample as the cascade uses it (``WalkingController.step``), with
+        the desired walking speed of path following v_des (m/s)."""
         nom = self.nominal
         v_l, v_r = expected_track_speeds(ref.speed_mps, ref.yaw_rate_radps, nom.icr_spacing)
         return Setpoint(nom.motor_speed(v_l), nom.motor_speed(v_r),
-                        nom.motor_speed(ref.accel_mps2), ref.heading_rad, ref.yaw_rate_radps)
+                        nom.motor_speed(ref.accel_mps2), ref.heading_rad, ref.yaw_rate_radps,
+                        v_des)
 
 
 refresh(__name__)

@@ -79,6 +79,7 @@ class Schedule(NamedTuple):
     ref_cos: Array
     ref_sin: Array
     ref_speed: Array
+    v_des: Array  #: the desired walking speed of path following per period, m/s
 
 
 class Sensors(NamedTuple):
@@ -115,6 +116,8 @@ class Outputs(NamedTuple):
     omega_ref: Array  #: (2, N)
     f_hat: Array  #: (3, N)
     neurons: Array  #: (3, N)
+    ref: Array  #: the reference each column followed: x m, y m, heading rad, speed m/s (4, N)
+    scale: Array  #: the supervisor's speed scale λ (N,) (1 in the paper's structure)
 
 
 @njit(cache=True, nogil=True)
@@ -160,11 +163,11 @@ def _record(rec: Record, k: int, sc: Schedule, p: PlantArrays, out: Outputs) -> 
     cols = rec.cols
     for i in range(cols.shape[0]):
         c = cols[i]
-        vals = (sc.ref_t[k], p.pos[0, c], p.pos[1, c], p.s[PHI, c], sc.ref_x[k], sc.ref_y[k],
-                sc.heading[k], p.truth[T_VX, c], sc.ref_speed[k], p.s[WL, c], p.s[WR, c],
-                out.omega_ref[0, c], out.omega_ref[1, c], out.u[0, c], out.u[1, c],
-                out.f_hat[0, c], out.f_hat[1, c], out.f_hat[2, c], out.neurons[0, c],
-                out.neurons[1, c], out.neurons[2, c])
+        vals = (sc.ref_t[k], p.pos[0, c], p.pos[1, c], p.s[PHI, c], out.ref[0, c],
+                out.ref[1, c], out.ref[2, c], p.truth[T_VX, c], out.ref[3, c], p.s[WL, c],
+                p.s[WR, c], out.omega_ref[0, c], out.omega_ref[1, c], out.u[0, c],
+                out.u[1, c], out.f_hat[0, c], out.f_hat[1, c], out.f_hat[2, c],
+                out.neurons[0, c], out.neurons[1, c], out.neurons[2, c], out.scale[c])
         f = 0
         for v in vals:
             rec.rows[k, f, i] = v
@@ -206,15 +209,27 @@ def run_periods(k: int, k_end: int, sensors_due: bool, slopes_ready: bool, noise
                                  p.slope, p.outside):
                 return NEED_ROAD, k, False, 0
         slopes_ready = False
-        sp = Setpoint(sc.ff_l[k], sc.ff_r[k], sc.acc[k], sc.heading[k], sc.yaw_rate[k])
+        sp = Setpoint(sc.ff_l[k], sc.ff_r[k], sc.acc[k], sc.heading[k], sc.yaw_rate[k],
+                      sc.v_des[k])
+        any_follow = False
         for g in range(len(ctrls)):
-            walking_kernel(ctrls[g], g * r, sp, sn.omega, sn.heading, sn.yaw_rate,
+            ca = ctrls[g]
+            walking_kernel(ca, g * r, sp, sn.omega, sn.heading, sn.yaw_rate,
                            sn.pressure, dt, drift, speed_scale, heading_scale, out.u,
-                           out.omega_ref, out.f_hat, out.neurons)
+                           out.omega_ref, out.f_hat, out.neurons, out.ref, out.scale)
+            if ca.follow:
+                any_follow = True
+            else:
+                for j in range(g * r, (g + 1) * r):
+                    out.ref[0, j] = sc.ref_x[k]
+                    out.ref[1, j] = sc.ref_y[k]
+                    out.ref[2, j] = sc.heading[k]
+                    out.ref[3, j] = sc.ref_speed[k]
+                    out.scale[j] = 1.0
         add_kernel(ma, k, RefSample(sc.ref_x[k], sc.ref_y[k], sc.heading[k],
                                     sc.ref_speed[k], sc.ref_cos[k], sc.ref_sin[k]),
-                   p.pos[0], p.pos[1], p.s[PHI], p.truth[T_VX], p.s[WL:WR + 1],
-                   out.omega_ref, out.u, out.f_hat)
+                   out.ref if any_follow else out.ref[:, :0], p.pos[0], p.pos[1], p.s[PHI],
+                   p.truth[T_VX], p.s[WL:WR + 1], out.omega_ref, out.u, out.f_hat)
         if rec.cols.shape[0] > 0:
             _record(rec, k, sc, p, out)
         step_kernel(p.s, p.pos, p.trig, p.truth, out.u, p.table, sc.slipf[k],

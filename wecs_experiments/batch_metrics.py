@@ -42,7 +42,7 @@ class StreamingMetrics:
     reference at t[k]; :meth:`result` gives every metric as an array (N,).
     """
 
-    def __init__(self, t: Array, speed_ref: Array, step_time_s: float, n: int) -> None:
+    def __init__(self, t: Array, step_time_s: float, n: int) -> None:
         self.t = t
         self.step_time = step_time_s
         self.n = n
@@ -53,40 +53,35 @@ class StreamingMetrics:
         self.n_eval = int(self.evaluated.sum())
         # settling: the trailing window's first sample for every k (as metrics does)
         self.win_first = np.searchsorted(t, t - mt.SETTLING_WINDOW_S, side="right")
-        self.judged = np.flatnonzero(self.evaluated & (speed_ref != 0.0))
-        self._judged_pos = np.full(t.shape[0], -1)
-        self._judged_pos[self.judged] = np.arange(self.judged.size)
         span = int((np.arange(t.shape[0]) + 1 - self.win_first).max())
         self._ring = span + 2
         self.arrays = MetricsArrays(
-            self.win_first.astype(np.int64), self._judged_pos.astype(np.int64),
-            self.evaluated.copy(), self.first_eval, self._ring, np.zeros(n),
-            np.zeros((self._ring, n)), np.full(n, -1, dtype=np.int64), np.zeros((5, n)),
-            np.zeros((5, n)), np.zeros((5, n)), np.zeros((4, n)), np.zeros(n), np.zeros(n),
-            np.zeros((2, n)), np.zeros(n))
+            self.win_first.astype(np.int64), self.evaluated.copy(), self.first_eval,
+            self._ring, np.zeros(n), np.zeros((self._ring, n)),
+            np.full(n, -1, dtype=np.int64), np.full(n, -1, dtype=np.int64),
+            np.full(n, -1, dtype=np.int64), np.zeros((5, n)), np.zeros((5, n)),
+            np.zeros((5, n)), np.zeros((4, n)), np.zeros(n), np.zeros(n), np.zeros((2, n)),
+            np.zeros(n))
 
     def add(self, k: int, x: Array, y: Array, heading: Array, speed: Array, omega: Array,
             omega_ref: Array, u: Array, f_hat: Array, ref_x: float, ref_y: float,
             ref_heading: float, speed_ref: float) -> None:
         """Sample k: pose (m, m, rad), speed (m/s), ω and ω_ref (2, N) rad/s, u (2, N) V,
-        f_hat (3, N), and the reference pose and speed at t[k]."""
+        f_hat (3, N), and the reference pose and speed at t[k] (the same for every
+        column)."""
         add_kernel(self.arrays, k, RefSample(ref_x, ref_y, ref_heading, speed_ref,
                                              float(np.cos(ref_heading)),
                                              float(np.sin(ref_heading))),
-                   x, y, heading, speed, omega, omega_ref, u, f_hat)
+                   np.zeros((4, 0)), x, y, heading, speed, omega, omega_ref, u, f_hat)
 
     def result(self) -> dict[str, Array]:
         """Every metric of ``compute_metrics`` per robot (``stable`` as 0/1 floats)."""
         out: dict[str, Array] = {}
-        judged = self.judged
         ma = self.arrays
-        if judged.size == 0:
-            settle = np.full(self.n, math.nan)
-        else:
-            last = ma.last_out
-            k = np.where(last < 0, 0, np.minimum(last + 1, judged.size - 1))
-            settle = self.t[judged[k]] - self.step_time
-            settle[last == judged.size - 1] = math.nan
+        last_out, last_judged = ma.last_out, ma.last_judged
+        never = (last_judged < 0) | (last_out == last_judged)
+        settle = self.t[np.maximum(ma.settle, 0)] - self.step_time
+        settle[never] = math.nan
         out["settling_time_s"] = settle
         m = self.n_eval
         for i, (name, scale) in enumerate(_ERRORS):
@@ -118,13 +113,14 @@ class MetricsArrays(NamedTuple):
     """The running sums of :class:`StreamingMetrics` and its per-sample schedule."""
 
     win_first: IntArray  #: first sample of the trailing window ending at k
-    judged_pos: IntArray  #: position of k among the judged samples (−1: not judged)
     evaluated: NDArray[np.bool_]  #: k at or after the step
     first_eval: int
     ring: int  #: length of the ring of cumulative speed sums
     csum: Array
     csum_hist: Array
-    last_out: IntArray  #: last judged position outside the band
+    last_out: IntArray  #: per column: the last judged sample outside the band (−1: none)
+    settle: IntArray  #: the first judged sample after ``last_out`` (−1: none yet)
+    last_judged: IntArray  #: the last judged sample (−1: none)
     e_sum: Array  #: Σ|error| of x, y, heading, longitudinal, lateral (5, N)
     e_sq: Array
     e_max: Array
@@ -148,25 +144,38 @@ class RefSample(NamedTuple):
 
 
 @njit(cache=True, nogil=True)
-def add_kernel(ma: MetricsArrays, k: int, ref: RefSample, x: Array, y: Array,
+def add_kernel(ma: MetricsArrays, k: int, ref: RefSample, refs: Array, x: Array, y: Array,
                heading: Array, speed: Array, omega: Array, omega_ref: Array, u: Array,
                f_hat: Array) -> None:
-    """:meth:`StreamingMetrics.add` for every column (same operations, column by column)."""
-    ring, first, pos = ma.ring, ma.win_first[k], ma.judged_pos[k]
-    band = mt.SETTLING_BAND * abs(ref.speed)
+    """:meth:`StreamingMetrics.add` for every column (same operations, column by column).
+
+    ``refs`` (4, N): each column's own reference (x m, y m, heading rad, speed m/s — the
+    path-following mode's), or zero columns: ``ref`` for every column."""
+    ring, first = ma.ring, ma.win_first[k]
+    own = refs.shape[1] > 0
     speed_ref, ref_x, ref_y, ref_heading, c, s = (ref.speed, ref.x, ref.y, ref.heading,
                                                    ref.cos, ref.sin)
     evaluated, after_first = ma.evaluated[k], k > ma.first_eval
     csum, csum_hist, last_out = ma.csum, ma.csum_hist, ma.last_out
+    settle, last_judged = ma.settle, ma.last_judged
     e_sum, e_sq, e_max, all_max = ma.e_sum, ma.e_sq, ma.e_max, ma.all_max
     speed_sq, tv, u_prev, nan = ma.speed_sq, ma.tv, ma.u_prev, ma.nan
     for j in range(x.shape[0]):
+        if own:
+            ref_x, ref_y, ref_heading, speed_ref = refs[0, j], refs[1, j], refs[2, j], \
+                refs[3, j]
+            c, s = math.cos(ref_heading), math.sin(ref_heading)
         # trailing mean of the walking speed (cumulative sum, as metrics._trailing_mean)
         csum[j] += speed[j]
         csum_hist[(k + 1) % ring, j] = csum[j]
         mean = (csum[j] - csum_hist[first % ring, j]) / (k + 1 - first)
-        if pos >= 0 and not abs(mean - speed_ref) <= band:
-            last_out[j] = pos
+        if evaluated and speed_ref != 0.0:  # a judged sample (metrics.settling_time)
+            last_judged[j] = k
+            if not abs(mean - speed_ref) <= mt.SETTLING_BAND * abs(speed_ref):
+                last_out[j] = k
+                settle[j] = -1
+            elif settle[j] < 0:
+                settle[j] = k
         dx = x[j] - ref_x
         dy = y[j] - ref_y
         e_d = -s * dx + c * dy

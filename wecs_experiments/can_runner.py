@@ -44,6 +44,7 @@ rate limit, not about the bus.
 from __future__ import annotations
 
 import uuid
+from collections.abc import Callable
 from dataclasses import replace
 from typing import Final
 
@@ -59,6 +60,7 @@ from wecs_service.daemon.core import ServiceCore
 from wecs_service.daemon.virtual_bus import LightVirtualBus
 from wecs_service.reference import Reference
 from wecs_service.scenario import Scenario
+from wecs_service.telemetry.schema import ServiceEvent
 
 RATE_LIMIT_OFF: Final = 2.0 / CONTROL_PERIOD_S
 """Spool rate limit that never binds: a full −1 → +1 reversal in one cycle, strokes/s."""
@@ -81,6 +83,7 @@ def run_via_can(
     progress: ProgressFn | None = None,
     progress_every: int = 500,
     config: ServiceConfig | None = None,
+    on_event: Callable[[ServiceEvent], None] | None = None,
 ) -> Trace:
     """Run ``controller`` on ``scenario`` through the service core, CAN and the vehicle node.
 
@@ -89,8 +92,9 @@ def run_via_can(
     the received spool command × 10 V). ``config`` is the service configuration (default:
     the defaults with the rate limit off, :data:`RATE_LIMIT_OFF`); its controller is always
     ``controller``, autostart always on and the cycle period 1 ms. ``tuned`` gives the gains of
-    ``pid-tuned`` (otherwise the service loads its own). See the module docstring for the
-    agreement with ``run_direct``.
+    ``pid-tuned`` (otherwise the service loads its own). ``on_event`` receives the
+    service's events (state, fault, command and limit changes). See the module docstring
+    for the agreement with ``run_direct``.
     """
     duration = scenario.duration_s if duration_s is None else duration_s
     scenario = replace(scenario, duration_s=duration)
@@ -100,6 +104,7 @@ def run_via_can(
     if tuned is not None:
         core.controller = WalkingController(controller, core.nominal, tuned=tuned,
                                             machine=core.machine)
+    core.on_event = on_event
     node = VehicleNode(scenario, period_s=CONTROL_PERIOD_S)
     ref = Reference.from_spec(scenario.reference)
     dt = CONTROL_PERIOD_S

@@ -106,21 +106,23 @@ def settling_time(trace: Trace, step_time_s: float,
     return float(t[judged[k]] - step_time_s)
 
 
-def is_stable(trace: Trace, path_distance_m: FloatArray | None = None) -> bool:
+def is_stable(trace: Trace, path_error: tuple[FloatArray, FloatArray] | None = None) -> bool:
     """Whether the run stayed sane over the whole run: every trace array finite, the
-    cross-track error (the distance to the path where ``path_distance_m`` is given, m)
-    below :data:`STABLE_MAX_LATERAL_M`, the heading error below
+    cross-track error below :data:`STABLE_MAX_LATERAL_M`, the heading error below
     :data:`STABLE_MAX_HEADING_RAD` and both motor speeds below
-    :data:`STABLE_MAX_OMEGA_RADPS` in magnitude."""
+    :data:`STABLE_MAX_OMEGA_RADPS` in magnitude. ``path_error``: the distance to the path
+    (m) and the path's heading at the closest point (rad) of every sample, which then
+    replace the errors against the time-based reference."""
     if not all(np.all(np.isfinite(getattr(trace, name))) for name in Trace.field_names()):
         return False
-    if path_distance_m is not None:
-        e_d = path_distance_m
+    if path_error is not None:
+        e_d, heading_ref = path_error
     else:
         _, e_d = track_errors(trace.x - trace.x_ref, trace.y - trace.y_ref, trace.heading_ref)
+        heading_ref = trace.heading_ref
     return bool(
         np.max(np.abs(e_d), initial=0.0) < STABLE_MAX_LATERAL_M
-        and np.max(np.abs(trace.heading - trace.heading_ref), initial=0.0)
+        and np.max(np.abs(trace.heading - heading_ref), initial=0.0)
         < STABLE_MAX_HEADING_RAD
         and np.max(np.abs(trace.omega_left), initial=0.0) < STABLE_MAX_OMEGA_RADPS
         and np.max(np.abs(trace.omega_right), initial=0.0) < STABLE_MAX_OMEGA_RADPS
@@ -148,11 +150,12 @@ def _stats(prefix: str, err: FloatArray, unit: str, scale: float = 1.0) -> dict[
 
 
 def path_metrics(trace: Trace, path: Reference, step_time_s: float
-                 ) -> tuple[dict[str, float | bool], FloatArray]:
-    """The path metrics of the module docstring (samples from ``step_time_s``, s) and the
-    signed distance to the path of every sample, m."""
-    d, s = path_distances(path_table(path.segments), np.ascontiguousarray(trace.x),
-                          np.ascontiguousarray(trace.y))
+                 ) -> tuple[dict[str, float | bool], tuple[FloatArray, FloatArray]]:
+    """The path metrics of the module docstring (samples from ``step_time_s``, s), and of
+    every sample the signed distance to the path (m) and the path's heading at the
+    closest point (rad)."""
+    d, s, h = path_distances(path_table(path.segments), np.ascontiguousarray(trace.x),
+                             np.ascontiguousarray(trace.y))
     m = trace.t >= step_time_s
     a = np.abs(d[m])
     out: dict[str, float | bool] = {
@@ -171,7 +174,7 @@ def path_metrics(trace: Trace, path: Reference, step_time_s: float
         behind = path.speed_mps * max(0.0, t_end - path.start_time_s) - float(s[-1])
         out["completion_lag_s"] = behind / path.speed_mps
     out["speed_limited_share"] = float(np.mean(trace.speed_scale[m] < LIMITED_BELOW))
-    return out, d
+    return out, (d, h)
 
 
 def compute_metrics(trace: Trace, step_time_s: float,
@@ -202,7 +205,7 @@ def compute_metrics(trace: Trace, step_time_s: float,
     if path is None:
         out["stable"] = is_stable(trace)
         return out
-    extra, distance = path_metrics(trace, path, step_time_s)
+    extra, path_error = path_metrics(trace, path, step_time_s)
     out |= extra
-    out["stable"] = is_stable(trace, distance)
+    out["stable"] = is_stable(trace, path_error)
     return out

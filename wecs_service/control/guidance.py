@@ -343,12 +343,14 @@ def path_distance(path: Array, x: float, y: float) -> tuple[float, float]:
 
 
 @njit(cache=True)
-def path_distances(path: Array, x: Array, y: Array) -> tuple[Array, Array]:
-    """:func:`path_distance` of every point (x[i], y[i]): signed distances (m) and path
-    parameters (m)."""
+def path_distances(path: Array, x: Array, y: Array) -> tuple[Array, Array, Array]:
+    """:func:`path_distance` of every point (x[i], y[i]): signed distances (m), path
+    parameters (m) and the path's heading there (rad)."""
     n = x.shape[0]
     d = np.empty(n)
     s = np.empty(n)
+    h = np.empty(n)
     for i in range(n):
         d[i], s[i] = path_distance(path, x[i], y[i])
-    return d, s
+        h[i] = path_pose(path, s[i])[2]
+    return d, s, h

@@ -1,0 +1,284 @@
+"""Walking at the machine's limits (docs/guidance.md): the path loop, the steering-priority
+supervisor, the path-parameter reference and the path metrics.
+
+Reference values are closed forms: the orifice law at full stroke, the supervisor's
+largest speed scale for given capacities, the look-ahead law's exponential decay
+``e_y(x) = e_y(0)·exp(−x/L)`` (small offsets), and the distance to hand-made lines and
+arcs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import pathlib
+
+import numpy as np
+import pytest
+
+from vehicle_sim.params import PlantParams
+from vehicle_sim.vehicle import Vehicle
+from wecs_experiments.can_runner import run_via_can
+from wecs_experiments.metrics import compute_metrics
+from wecs_experiments.runner import run_direct
+from wecs_service.control import guidance as gd
+from wecs_service.control.nominal import NominalModel
+from wecs_service.control.walking import CONTROLLERS, Measurement, WalkingController
+from wecs_service.machine import MachineParams
+from wecs_service.reference import Reference
+from wecs_service.scenario import (
+    ControlSpec,
+    DisturbanceSpec,
+    ReferenceSpec,
+    Scenario,
+    load_scenario,
+    suite_scenarios,
+)
+from wecs_service.telemetry.schema import ServiceEvent
+
+MACHINE = MachineParams()
+C = gd.machine_constants(MACHINE)
+DT = 1e-3
+SUITE = {pathlib.Path(p).stem: p for p in suite_scenarios()}
+
+
+def _paper(sc: Scenario) -> Scenario:
+    return dataclasses.replace(sc, control=ControlSpec(path_following=False))
+
+
+# -- valve capacity and the supervisor ---------------------------------------------------
+
+
+def test_speed_capacity_is_the_orifice_law_with_leakage() -> None:
+    q, ps, cm, dm = (MACHINE.rated_flow, MACHINE.supply_pressure, MACHINE.leakage,
+                     MACHINE.motor_displacement)
+    assert gd.speed_capacity(C, 0.0, True) == pytest.approx(q / dm)  # 6.25 rad/s
+    assert q / dm == pytest.approx(6.25)
+    p = 10e6  # half the supply pressure against the motion
+    assert gd.speed_capacity(C, p, True) == pytest.approx(
+        (q * math.sqrt(0.5) - cm * p) / dm)  # 3.79 rad/s
+    assert gd.speed_capacity(C, p, False) == pytest.approx((q * math.sqrt(1.5) + cm * p) / dm)
+    assert gd.speed_capacity(C, ps, True) == 0.0
+
+
+def _state(cap_l: float, cap_r: float, kappa: float, lam: float = 1.0) -> np.ndarray:
+    g = np.zeros(gd.N_GUIDANCE_STATES)
+    gd.reset_state(g, 0.0, 0.0)
+    g[gd.G_CAP_L], g[gd.G_CAP_R], g[gd.G_KAPPA], g[gd.G_LAMBDA] = cap_l, cap_r, kappa, lam
+    return g
+
+
+STRAIGHT = gd.path_table(Reference.from_spec(ReferenceSpec(kind="straight")).segments)
+
+
+def test_supervisor_scales_a_saturated_demand_and_keeps_the_curvature() -> None:
+    """A right turn of 4 m at 0.3 m/s: the outer (left) track asks more than its valve
+    gives; λ is the closed-form largest scale that fits, and both tracks' speeds keep the
+    ratio of the path's curvature."""
+    kappa, v = -0.25, 0.3
+    k, icr, r = MACHINE.track_per_motor, MACHINE.icr_spacing, 1.0 - gd.SPEED_LOOP_RESERVE
+    ff_l, ff_r = (v - 0.5 * v * kappa * icr) / k, (v + 0.5 * v * kappa * icr) / k
+    cap_l = 0.8 * ff_l  # the outer valve gives 80 % of its demand at full stroke
+    g = _state(cap_l, 10.0, kappa)
+    w_l, w_r = gd.guide_speed(g, STRAIGHT, C, v, 0.0, DT)
+    lam = r * cap_l / ff_l
+    assert g[gd.G_LAMBDA] == pytest.approx(lam)
+    assert w_l == pytest.approx(lam * ff_l) and w_r == pytest.approx(lam * ff_r)
+    assert w_l / w_r == pytest.approx(ff_l / ff_r)  # the curvature is kept
+    assert g[gd.G_V] == pytest.approx(lam * v)
+    assert w_l <= r * cap_l + 1e-12
+
+
+def test_supervisor_keeps_the_steering_correction_whole() -> None:
+    """Δ is not scaled: the feed-forward yields room to it (steering priority)."""
+    g = _state(6.0, 6.0, 0.0)
+    delta = 1.0
+    g[gd.G_DELTA] = delta  # a steady correction (the supervisor sees Δ filtered)
+    w_l, w_r = gd.guide_speed(g, STRAIGHT, C, 0.35, delta, DT)
+    r = 1.0 - gd.SPEED_LOOP_RESERVE
+    assert w_r + delta == pytest.approx(r * 6.0, rel=1e-3)  # the right side at its bound
+    assert w_l == pytest.approx(w_r)
+
+
+def test_supervisor_does_nothing_when_the_demand_fits() -> None:
+    g = _state(6.25, 6.25, 1.0 / 12.0)
+    w_l, w_r = gd.guide_speed(g, STRAIGHT, C, 0.2, 0.05, DT)
+    assert g[gd.G_LAMBDA] == 1.0
+    k, icr = MACHINE.track_per_motor, MACHINE.icr_spacing
+    assert w_l == pytest.approx((0.2 - 0.1 / 12.0 * icr) / k)
+    assert w_r == pytest.approx((0.2 + 0.1 / 12.0 * icr) / k)
+
+
+def test_speed_scale_recovers_at_its_rate() -> None:
+    g = _state(6.25, 6.25, 0.0, lam=0.5)
+    for i in range(1, 101):
+        gd.guide_speed(g, STRAIGHT, C, 0.2, 0.0, DT)
+        assert g[gd.G_LAMBDA] == pytest.approx(0.5 + i * gd.RECOVERY_PER_S * DT)
+
+
+# -- the path-parameter reference --------------------------------------------------------
+
+
+def test_reference_advances_at_the_commanded_speed_and_stops_at_the_end() -> None:
+    path = gd.path_table(Reference.from_spec(
+        ReferenceSpec(kind="waypoints", waypoints=((0.0, 0.0), (1.0, 0.0)))).segments)
+    g = _state(6.25, 6.25, 0.0, lam=1.0)
+    g[gd.G_CAP_L] = 0.6 * 0.2 / MACHINE.track_per_motor  # λ settles below 1
+    for _ in range(1000):
+        gd.guide_speed(g, path, C, 0.2, 0.0, DT)
+    lam = (1.0 - gd.SPEED_LOOP_RESERVE) * 0.6
+    assert g[gd.G_LAMBDA] == pytest.approx(lam)
+    assert g[gd.G_S] == pytest.approx(1000 * DT * lam * 0.2)  # not 0.2 m/s × 1 s
+    for _ in range(20000):
+        gd.guide_speed(g, path, C, 0.2, 0.0, DT)
+    assert g[gd.G_S] == 1.0 and g[gd.G_V] == 0.0  # at the end of the path it stops
+
+
+def test_path_pose_matches_the_reference_geometry() -> None:
+    ref = Reference.from_spec(ReferenceSpec(kind="waypoints", radius_m=2.0,
+                                            waypoints=((0.0, 0.0), (4.0, 0.0), (4.0, 5.0))))
+    table = gd.path_table(ref.segments)
+    for s in np.linspace(0.0, ref.path_length_m, 37):
+        want = ref.sample(ref.start_time_s + s / ref.speed_mps)
+        x, y, h, _ = gd.path_pose(table, s)
+        assert (x, y, h) == pytest.approx((want.x_m, want.y_m, want.heading_rad), abs=1e-12)
+
+
+# -- the path loop -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("controller", ["smc-so", "pid-tuned"])
+def test_path_loop_drives_a_lateral_offset_back_over_the_look_ahead(controller: str) -> None:
+    """The dead-reckoned position starts 0.2 m left of a straight path: the cross-track
+    error decays as 0.2·exp(−x/L) over the distance x walked (L the contact length), and
+    the true machine moves right by as much."""
+    sc = Scenario(duration_s=30.0, disturbance=DisturbanceSpec(roughness=0.0),
+                  reference=ReferenceSpec(kind="straight", speed_mps=0.3, start_time_s=0.5))
+    vehicle, params = Vehicle(sc), PlantParams()
+    ctrl = WalkingController(controller, NominalModel.from_params(params), machine=params)
+    ctrl.follow(Reference.from_spec(sc.reference))
+    ctrl.guidance[gd.G_Y] = 0.2
+    meas, heading, yaw, pressures = Measurement(0.0, 0.0, 0.0, 0.0), 0.0, 0.0, (0.0, 0.0)
+    look_ahead = MACHINE.contact_length
+    checked = []
+    for k in range(30_000):
+        u = ctrl.step_path(meas, k * DT, DT)
+        x, ey = ctrl.guidance[gd.G_X], ctrl.guidance[gd.G_EY]
+        for n in (1, 3):
+            if n not in checked and x >= n * look_ahead:
+                checked.append(n)
+                assert ey == pytest.approx(0.2 * math.exp(-n), rel=0.15, abs=1e-3), n
+        s = vehicle.step(*u, DT)
+        if s.attitude is not None:
+            heading, yaw = s.attitude.heading, s.attitude.yaw_rate
+        if s.pressures_mpa is not None:
+            pressures = s.pressures_mpa
+        assert s.motor_speeds is not None
+        meas = Measurement(s.motor_speeds[0], s.motor_speeds[1], heading, yaw, *pressures)
+    assert checked == [1, 3]
+    x, ey = ctrl.guidance[gd.G_X], ctrl.guidance[gd.G_EY]
+    assert ey == pytest.approx(0.2 * math.exp(-x / look_ahead), rel=0.15, abs=1e-3)
+    # the true machine moved right by what the dead-reckoned one was corrected
+    assert vehicle.pose().y_m == pytest.approx(ey - 0.2, abs=3e-3)
+
+
+# -- the distance to the path ------------------------------------------------------------
+
+
+def test_distance_to_hand_made_geometry() -> None:
+    # 2 m along +X, then a left arc of radius 1 through 90°, then an endless line along +Y
+    ref = Reference.from_spec(ReferenceSpec(kind="arc", run_in_m=2.0, radius_m=1.0,
+                                            turn_angle_rad=math.pi / 2))
+    t = gd.path_table(ref.segments)
+    assert gd.path_distance(t, 1.0, 0.3) == pytest.approx((0.3, 1.0))  # left of the line
+    assert gd.path_distance(t, 1.0, -0.4) == pytest.approx((-0.4, 1.0))
+    # the arc's centre is (2, 1): a point at radius 0.5 inside the turn is 0.5 m left
+    d, s = gd.path_distance(t, 2.0 + 0.5 * math.sin(0.3), 1.0 - 0.5 * math.cos(0.3))
+    assert (d, s) == pytest.approx((0.5, 2.0 + 0.3))
+    d, s = gd.path_distance(t, 2.0 + 1.5 * math.sin(1.2), 1.0 - 1.5 * math.cos(1.2))
+    assert (d, s) == pytest.approx((-0.5, 2.0 + 1.2))
+    # on the final line (x = 3, from y = 1 on), 0.25 m right of it
+    assert gd.path_distance(t, 3.25, 4.0) == pytest.approx((-0.25, 2.0 + math.pi / 2 + 3.0))
+    # before the start: the distance to the start point
+    d, s = gd.path_distance(t, -3.0, -4.0)
+    assert (abs(d), s) == pytest.approx((5.0, 0.0))
+
+
+def test_path_metrics_on_a_hand_made_trace() -> None:
+    """A machine that walks the path 0.1 m to its right all along: path distance 100 mm
+    whatever it lags, the time-based Y error counts the lag too."""
+    sc = load_scenario(SUITE["junction-90"])
+    ref = Reference.from_spec(sc.reference)
+    trace = run_direct(sc, "pid-tuned", duration_s=2.0)
+    table = gd.path_table(ref.segments)
+    n = len(trace)
+    s = np.linspace(0.0, 0.3, n)  # walks 0.3 m in 2 s, far behind the schedule
+    pts = np.array([gd.path_pose(table, v)[:3] for v in s])
+    trace.x = pts[:, 0] + 0.1 * np.sin(pts[:, 2])
+    trace.y = pts[:, 1] - 0.1 * np.cos(pts[:, 2])
+    trace.speed_scale = np.where(trace.t > 1.5, 0.5, 1.0)
+    m = compute_metrics(trace, sc.reference.start_time_s, ref)
+    assert m["mae_path_distance_mm"] == pytest.approx(100.0)
+    assert m["max_path_distance_mm"] == pytest.approx(100.0)
+    assert m["path_completed"] is False and math.isnan(float(m["completion_lag_s"]))
+    assert m["speed_limited_share"] == pytest.approx(np.mean(trace.t[trace.t >= 0.5] > 1.5))
+
+
+# -- the structure switch, through CAN, and the suite ---------------------------------------
+
+
+def test_saturating_arc_leaves_the_path_in_the_paper_structure_only() -> None:
+    """An 8 m right arc at 0.35 m/s: the outer valve cannot give the speed. Heading-only
+    loops with the reference running away leave the path; with the supervisor and the
+    path loop the machine stays on it, slowed."""
+    sc = load_scenario(SUITE["arc-right-8m-fast"])
+    sc = dataclasses.replace(sc, duration_s=20.0)
+    ref = Reference.from_spec(sc.reference)
+    for controller in CONTROLLERS:
+        paper = compute_metrics(run_direct(_paper(sc), controller), 0.5, ref)
+        follow = compute_metrics(run_direct(sc, controller), 0.5, ref)
+        assert paper["max_path_distance_mm"] > 300.0, controller
+        assert follow["max_path_distance_mm"] < 100.0 and follow["stable"], controller
+        assert 0.5 < follow["speed_limited_share"] <= 1.0, controller
+        assert paper["speed_limited_share"] == 0.0
+
+
+@pytest.mark.parametrize("name", ["step", "curve"])
+def test_builtin_scenarios_are_not_limited(name: str) -> None:
+    sc = load_scenario(name)
+    m = compute_metrics(run_direct(sc, "smc-so"), sc.reference.start_time_s,
+                        Reference.from_spec(sc.reference))
+    assert m["speed_limited_share"] == 0.0
+    assert m["max_path_distance_mm"] < 5.0
+
+
+def test_service_reports_the_limit_through_can() -> None:
+    """Through the service core and the bus: the followed reference slows, the
+    ``limit`` event says ``speed limited (valve)`` and the telemetry carries λ."""
+    sc = dataclasses.replace(load_scenario(SUITE["arc-right-8m-fast"]), duration_s=8.0)
+    events: list[ServiceEvent] = []
+    trace = run_via_can(sc, "smc-so", on_event=events.append)
+    limits = [e for e in events if e.kind == "limit"]
+    assert limits and limits[0].new == "speed limited (valve)" and limits[0].old == "free"
+    assert float(np.min(trace.speed_scale)) < 0.9
+    direct = run_direct(sc, "smc-so")
+    assert float(np.max(np.hypot(trace.x - direct.x, trace.y - direct.y))) < 1e-3
+
+
+#: Shortened suite (CI): each scenario's first seconds with every controller.
+SHORT_S = 15.0
+
+
+@pytest.mark.parametrize("name", sorted(SUITE))
+def test_suite_shortened(name: str) -> None:
+    """Every controller stable and within 0.5 m of the path, SMC-SO within 100 mm (max)
+    and 20 mm (mean): the bounds of docs/guidance.md, on the first 15 s of each suite
+    scenario."""
+    sc = dataclasses.replace(load_scenario(SUITE[name]), duration_s=SHORT_S)
+    ref = Reference.from_spec(sc.reference)
+    for controller in CONTROLLERS:
+        m = compute_metrics(run_direct(sc, controller), sc.reference.start_time_s, ref)
+        assert m["stable"] and m["max_path_distance_mm"] < 500.0, (controller, m)
+        if controller == "smc-so":
+            assert m["max_path_distance_mm"] <= 100.0, m
+            assert m["mae_path_distance_mm"] <= 20.0, m
