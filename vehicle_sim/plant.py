@@ -55,6 +55,7 @@ from vehicle_sim.plant_kernel import ORIFICE_LINEAR_DP as ORIFICE_LINEAR_DP
 from vehicle_sim.plant_kernel import RELIEF_GAIN as RELIEF_GAIN
 from vehicle_sim.plant_kernel import RELIEF_PRESSURE as RELIEF_PRESSURE
 from vehicle_sim.roadway import Roadway, slip_factor, step_load_torque
+from wecs_service.machine import track_normal_loads, track_rolling_resistances
 from wecs_service.scenario import DisturbanceSpec
 
 # indices into the state vector
@@ -172,9 +173,18 @@ class Plant:
         c[kernel.LEAK] = p.leakage
         c[kernel.BM] = p.viscous_damping
         # resistances
-        c[kernel.WEIGHT] = w
         c[kernel.HALF_W] = self._half_w
-        c[kernel.ROLL] = p.rolling_coeff * 0.5 * w  # f·(W/2)
+        # the floor (docs/model.md "Cross slope"): normal loads N_L,R (load transfer),
+        # rolling resistances f_L,R·N_L,R; f·(W/2) and W/2 each on a level, even floor
+        dist = self.disturbance
+        theta = dist.cross_slope_rad
+        n_l, n_r = track_normal_loads(p, theta)
+        c[kernel.ROLL_L], c[kernel.ROLL_R] = track_rolling_resistances(
+            p, theta, dist.resistance_asymmetry)
+        c[kernel.LOAD_L], c[kernel.LOAD_R] = n_l, n_r
+        c[kernel.WEIGHT] = n_l + n_r  # W cos θ, the steering resistance's load (= W level)
+        c[kernel.TAN_CROSS] = math.tan(theta)
+        self._tan_cross = c[kernel.TAN_CROSS]
         c[kernel.EPS] = p.smoothing_speed
         c[kernel.TWO_EPS] = 2.0 * p.smoothing_speed
         c[kernel.ICR_SPACING] = spacing
@@ -190,6 +200,7 @@ class Plant:
         p = self.p
         self._slip = factor
         self._c[kernel.SLIP_GAIN] = p.slip_per_traction * factor  # k_s
+        self._c[kernel.CREEP] = self._c[kernel.SLIP_GAIN] * self._c[kernel.TAN_CROSS]
         # χB of the ground speeds
         self._c[kernel.GROUND_SPACING] = (1.0 + (p.icr_expansion - 1.0) * factor) * p.track_gauge
 
@@ -286,7 +297,8 @@ class Plant:
             (road.height(0, sl + half_l) - road.height(0, sl - half_l))
             + (road.height(1, sr + half_l) - road.height(1, sr - half_l))
         ) / self._length
-        roll = (road.height(1, sr) - road.height(0, sl)) / self._gauge
+        # the cross slope θ (+ = left side higher) rolls the chassis the other way
+        roll = (road.height(1, sr) - road.height(0, sl)) / self._gauge - self._tan_cross
         return math.atan(pitch), math.atan(roll)
 
     def pose(self) -> Pose:

@@ -46,7 +46,7 @@ ORIFICE_LINEAR_DP = 0.2e6
     MINV_B,  # b, 1/(kg·m²)
     WEIGHT,  # W, N
     HALF_W,  # W/2, N
-    ROLL,  # f·(W/2), N
+    ROLL_L,  # R_L = f_L·N_L, rolling resistance of the left track, N
     EPS,  # smoothing speed of sgn(V), m/s
     TWO_EPS,  # 2·EPS, m/s
     ICR_SPACING,  # χ B of the motor-speed kinematics, m
@@ -57,8 +57,13 @@ ORIFICE_LINEAR_DP = 0.2e6
     HALF_L,  # L/2, m
     SLIP_GAIN,  # k_s of the period (slip factor applied)
     GROUND_SPACING,  # χB of the ground speeds (slip factor applied), m
-) = range(26)
-N_CONSTANTS = 26
+    ROLL_R,  # R_R = f_R·N_R, N
+    LOAD_L,  # N_L, normal load on the left track (W/2 on a level floor), N
+    LOAD_R,  # N_R, N
+    TAN_CROSS,  # tan θ of the cross slope (+ = the left side higher)
+    CREEP,  # k_s·tan θ, the cross slope's lateral creep per forward speed (slip applied)
+) = range(31)
+N_CONSTANTS = 31
 
 N_STATES = 13
 
@@ -108,9 +113,9 @@ def track_motion(c: np.ndarray, vl: float,
     w = c[WEIGHT]
     vx = 0.5 * (vl + vr)
     wz = (vr - vl) / c[ICR_SPACING]
-    # rolling resistance, Wong: R_i = f (W/2) sgn(V_i), sgn smoothed near standstill
-    roll_l = c[ROLL] * tanh(vl / eps)
-    roll_r = c[ROLL] * tanh(vr / eps)
+    # rolling resistance, Wong: R_i = f_i N_i sgn(V_i), sgn smoothed near standstill
+    roll_l = c[ROLL_L] * tanh(vl / eps)
+    roll_r = c[ROLL_R] * tanh(vr / eps)
     # lateral coefficient, Wong: μ_t = μ_max/(0.925 + 0.15 R/B), R = |v_x/ω_z|,
     # written as μ_max|ω_z|/(0.925|ω_z| + 0.15|v_x|/B) so it is finite going straight
     awz = abs(wz)
@@ -126,17 +131,35 @@ def track_motion(c: np.ndarray, vl: float,
     steer = m_r / c[GAUGE]  # (F_R − F_L)·B/2 = M_r  →  ±M_r/B per track
     fres_l = roll_l - steer
     fres_r = roll_r + steer
-    # ground speeds with the longitudinal slip k_s·F/(W/2), bounded to ±0.3
-    half_w = c[HALF_W]
-    slip = c[SLIP_GAIN]
-    slip_l = slip * fres_l / half_w
-    slip_r = slip * fres_r / half_w
+    vgx, vgy, wz_g = ground_motion(vl, vr, fres_l, fres_r, x0, c[SLIP_GAIN], c[LOAD_L],
+                                   c[LOAD_R], c[GROUND_SPACING], c[CREEP])
+    return fres_l, fres_r, vgx, vgy, wz_g
+
+
+@njit(cache=True, inline="always")
+def ground_motion(vl: float, vr: float, fres_l: float, fres_r: float, x0: float,
+                  slip_gain: float, load_l: float, load_r: float, ground_spacing: float,
+                  creep: float) -> tuple[float, float, float]:
+    """Body velocity over the ground v_x, v_y (m/s), ω_z (rad/s) from the track speeds
+    V_L, V_R (m/s) and the tracks' forces F_res (N): the one implementation for the
+    single plant (:func:`track_motion`) and the batch (``wecs_experiments.batch_plant``).
+
+    - longitudinal slip of each track, Janosi–Hanamoto linearised: V_i·(1 − k_s F_i/N_i)
+      on the track's own normal load N_i (``load_l``, ``load_r``: W/2 each on a level
+      floor), bounded to ±0.3;
+    - ICR kinematics of the ground speeds, ω_z = (V_gR − V_gL)/(χB) (``ground_spacing``);
+    - side slip: −ω_z·x_0 of the turning-centre shift x_0 (Wong), plus the cross slope's
+      lateral creep −k_s·tan θ·|v_x| (``creep`` = k_s·tan θ; docs/model.md "Cross slope").
+    """
+    slip_l = slip_gain * fres_l / load_l
+    slip_r = slip_gain * fres_r / load_r
     slip_l = 0.3 if slip_l > 0.3 else (-0.3 if slip_l < -0.3 else slip_l)
     slip_r = 0.3 if slip_r > 0.3 else (-0.3 if slip_r < -0.3 else slip_r)
     vgl = vl * (1.0 - slip_l)
     vgr = vr * (1.0 - slip_r)
-    wz_g = (vgr - vgl) / c[GROUND_SPACING]
-    return fres_l, fres_r, 0.5 * (vgl + vgr), -wz_g * x0, wz_g
+    wz_g = (vgr - vgl) / ground_spacing
+    vgx = 0.5 * (vgl + vgr)
+    return vgx, -wz_g * x0 - creep * abs(vgx), wz_g
 
 
 @njit(cache=True)

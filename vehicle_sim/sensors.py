@@ -6,7 +6,8 @@
   resolution is fine at walking speed where a plain count per 1 ms (0.77 rad/s per count)
   would be useless. Plus optional white noise.
 - Attitude: heading, yaw rate, pitch, roll sampled at 200 Hz with white noise (the
-  heading wrapped to (−π, π] as a real sensor reports it).
+  heading wrapped to (−π, π] as a real sensor reports it); the yaw rate (gyro) carries a
+  constant bias if the scenario sets one (``[sensors] yaw_rate_bias_radps``).
 - Load pressures: sampled at 100 Hz, 0.01 MPa resolution, small white noise.
 """
 
@@ -94,10 +95,14 @@ class AttitudeReading(NamedTuple):
 class SensorSuite:
     """All sensors of one vehicle, with their own seeded noise."""
 
-    def __init__(self, seed: int, speed_noise: float = 0.0, heading_noise: float = 0.0) -> None:
+    def __init__(self, seed: int, speed_noise: float = 0.0, heading_noise: float = 0.0,
+                 yaw_rate_bias: float = 0.0) -> None:
+        """Noise standard deviations in rad/s (speeds) and rad (heading); ``yaw_rate_bias``:
+        the gyro's constant bias, rad/s, added to every yaw-rate sample."""
         self._rng = random.Random(seed)
         self.speed_noise = speed_noise
         self.heading_noise = heading_noise
+        self.yaw_rate_bias = yaw_rate_bias
         self.encoders = (EncoderMT(), EncoderMT())
 
     def motor_speeds(
@@ -120,7 +125,7 @@ class SensorSuite:
         h = wrap_angle(h)
         return AttitudeReading(
             heading=h,
-            yaw_rate=yaw_rate + g(0.0, YAW_RATE_NOISE),
+            yaw_rate=yaw_rate + g(0.0, YAW_RATE_NOISE) + self.yaw_rate_bias,
             pitch=pitch + g(0.0, TILT_NOISE),
             roll=roll + g(0.0, TILT_NOISE),
         )

@@ -39,6 +39,7 @@ class Vehicle:
             seed=scenario.seed + 7919,
             speed_noise=scenario.sensors.speed_noise_std_radps,
             heading_noise=scenario.sensors.heading_noise_std_rad,
+            yaw_rate_bias=scenario.sensors.yaw_rate_bias_radps,
         )
         self._tick = 0
         self._theta = (0.0, 0.0)

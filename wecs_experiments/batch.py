@@ -209,8 +209,9 @@ class _Loop:
         robot = np.tile(np.arange(self.r), self.g)
         road = BatchRoadway(scenario.disturbance.roughness, seeds,
                             roadway_forward_m(scenario.duration_s))
-        self.plant = BatchPlant(nominal, robot_params(scales, nominal), road, robot,
-                                scenario.disturbance, self.dt)
+        self.plant = BatchPlant(nominal, robot_params(scales, nominal, scenario.disturbance,
+                                                      scenario.sensors),
+                                road, robot, scenario.disturbance, self.dt)
         self.nominal = NominalModel.from_params(nominal)
         self.ctrls = [BatchWalking(name, self.nominal, self.r, self.dt, tuned)
                       for name in controllers]

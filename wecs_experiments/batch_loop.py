@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 
 from wecs_experiments.batch_control import ControllerArrays, Setpoint, walking_kernel, wrap
 from wecs_experiments.batch_metrics import MetricsArrays, RefSample, add_kernel
-from wecs_experiments.batch_params import K_K, window_slopes
+from wecs_experiments.batch_params import K_K, K_YAW_RATE_BIAS, window_slopes
 from wecs_experiments.batch_plant import PHI, PL, T_VX, T_WZ, TL, TR, WL, WR, step_kernel
 from wecs_experiments.batch_sensors import EncoderArrays, encoder_kernel, encoder_need
 from wecs_experiments.kernel_cache import refresh
@@ -145,7 +145,8 @@ def _sample_sensors(p: PlantArrays, sn: Sensors, r: int, t_prev: float, t: float
             if head:
                 phi = phi + sn.nz_head[a, j % r]
             sn.heading[j] = wrap(phi)
-            sn.yaw_rate[j] = p.truth[T_WZ, j] + sn.nz_yaw[a, j % r]
+            sn.yaw_rate[j] = (p.truth[T_WZ, j] + sn.nz_yaw[a, j % r]
+                              + p.table[j, K_YAW_RATE_BIAS])  # gyro bias
     if tick % sn.pres_every == 0:
         q = (row + 1) // sn.pres_every - 1
         for j in range(n):

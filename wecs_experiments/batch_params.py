@@ -24,7 +24,8 @@ from vehicle_sim import roadway as rw
 from vehicle_sim.params import PlantParams
 from vehicle_sim.plant import ORIFICE_LINEAR_DP
 from wecs_experiments.kernel_cache import refresh
-from wecs_service.scenario import PlantScales
+from wecs_service.machine import track_normal_loads, track_rolling_resistances
+from wecs_service.scenario import DisturbanceSpec, PlantScales, SensorSpec
 
 Array = NDArray[np.float64]
 
@@ -42,16 +43,23 @@ _PROFILE_STEP_M = rw.PROFILE_STEP_M
 #: Columns of the per-robot constant table (:func:`plant_constants`), each the named
 #: attribute ``vehicle_sim.plant.Plant._precompute`` derives from the robot's parameters.
 (K_WV2, K_VALVE_DAMP, K_SUPPLY, K_RATED_FLOW, K_LINEAR_ROOT, K_HG, K_DM, K_LEAK, K_BM,
- K_MINV_A, K_MINV_B, K_K, K_LOAD_PER_FORCE, K_WEIGHT, K_HALF_W, K_ROLL, K_EPS, K_TWO_EPS,
+ K_MINV_A, K_MINV_B, K_K, K_LOAD_PER_FORCE, K_WEIGHT, K_HALF_W, K_ROLL_L, K_EPS, K_TWO_EPS,
  K_ICR_SPACING, K_GAUGE, K_MU_MAX, K_MASS, K_LENGTH, K_HALF_L, K_SLIP_PER_TRACTION,
  K_ICR_EXPANSION, K_FULL_SCALE, K_INV_EPS, K_INV_ICR_SPACING, K_INV_GAUGE, K_INV_HALF_L,
- K_STEER_ARG, K_INV_HALF_W, K_STEER_MOMENT) = range(34)
-N_CONSTANTS = 34
+ K_STEER_ARG, K_STEER_MOMENT, K_ROLL_R, K_LOAD_L, K_LOAD_R, K_TAN_CROSS,
+ K_YAW_RATE_BIAS) = range(38)
+N_CONSTANTS = 38
 
 
-def plant_constants(p: PlantParams) -> Array:
+def plant_constants(p: PlantParams, world: DisturbanceSpec | None = None,
+                    sensors: SensorSpec | None = None) -> Array:
     """The constants of ``Plant._precompute`` for the parameters p, as one float64 vector
     (columns ``K_*``), with the scalar code's own arithmetic (bit-identical).
+
+    ``world``: the scenario's floor (cross slope and resistance asymmetry, docs/model.md
+    "Cross slope"; the normal loads and rolling resistances come from the same
+    ``wecs_service.machine`` functions as the single plant's); ``sensors``: the gyro bias
+    (``K_YAW_RATE_BIAS``, rad/s). None: a level, even floor and no bias.
 
     This vector is all a compiled per-robot right-hand side needs
     (:func:`wecs_experiments.batch_plant.rhs`); ``vehicle_sim.plant.Plant`` could hand the
@@ -66,6 +74,11 @@ def plant_constants(p: PlantParams) -> Array:
     m12 = k * k / eta * a_o
     det = m11 * m11 - m12 * m12
     w = p.weight
+    theta = world.cross_slope_rad if world is not None else 0.0
+    asym = world.resistance_asymmetry if world is not None else 0.0
+    n_l, n_r = track_normal_loads(p, theta)
+    roll_l, roll_r = track_rolling_resistances(p, theta, asym)
+    w_n = n_l + n_r  # W cos θ (= W on a level floor)
     out = np.empty(N_CONSTANTS)
     out[K_WV2] = p.valve_natural_freq * p.valve_natural_freq
     out[K_VALVE_DAMP] = 2.0 * p.valve_damping * p.valve_natural_freq
@@ -80,9 +93,14 @@ def plant_constants(p: PlantParams) -> Array:
     out[K_MINV_B] = -m12 / det
     out[K_K] = k
     out[K_LOAD_PER_FORCE] = k / eta
-    out[K_WEIGHT] = w
+    out[K_WEIGHT] = w_n
     out[K_HALF_W] = 0.5 * w
-    out[K_ROLL] = p.rolling_coeff * 0.5 * w
+    out[K_ROLL_L] = roll_l
+    out[K_ROLL_R] = roll_r
+    out[K_LOAD_L] = n_l
+    out[K_LOAD_R] = n_r
+    out[K_TAN_CROSS] = math.tan(theta)
+    out[K_YAW_RATE_BIAS] = sensors.yaw_rate_bias_radps if sensors is not None else 0.0
     out[K_EPS] = p.smoothing_speed
     out[K_TWO_EPS] = 2.0 * p.smoothing_speed
     out[K_ICR_SPACING] = spacing
@@ -100,8 +118,7 @@ def plant_constants(p: PlantParams) -> Array:
     out[K_INV_GAUGE] = 1.0 / p.track_gauge
     out[K_INV_HALF_L] = 1.0 / (0.5 * p.contact_length)
     out[K_STEER_ARG] = p.track_gauge / (2.0 * p.smoothing_speed)
-    out[K_INV_HALF_W] = 1.0 / (0.5 * w)
-    out[K_STEER_MOMENT] = w * p.contact_length / 4.0
+    out[K_STEER_MOMENT] = w_n * p.contact_length / 4.0
     return out
 
 
@@ -113,11 +130,14 @@ class RobotParams:
     table: Array
 
     @classmethod
-    def from_scales(cls, nominal: PlantParams, scales: Sequence[PlantScales]) -> RobotParams:
-        """Constants of every robot, computed with the scalar code's own ``scaled``."""
+    def from_scales(cls, nominal: PlantParams, scales: Sequence[PlantScales],
+                    world: DisturbanceSpec | None = None,
+                    sensors: SensorSpec | None = None) -> RobotParams:
+        """Constants of every robot, computed with the scalar code's own ``scaled``, on
+        the scenario's floor ``world`` and with its gyro bias (:func:`plant_constants`)."""
         table = np.empty((len(scales), N_CONSTANTS))
         for i, sc in enumerate(scales):
-            table[i] = plant_constants(nominal.scaled(sc))
+            table[i] = plant_constants(nominal.scaled(sc), world, sensors)
         return cls(table)
 
 
@@ -240,9 +260,13 @@ def roadway_forward_m(duration_s: float) -> float:
     return TRACK_SPEED_BOUND_MPS * duration_s + WINDOW_MARGIN_M
 
 
-def robot_params(scales: Sequence[PlantScales], nominal: PlantParams | None = None) -> RobotParams:
-    """Per-robot constants for ``scales`` (nominal: ``PlantParams()``)."""
-    return RobotParams.from_scales(nominal if nominal is not None else PlantParams(), scales)
+def robot_params(scales: Sequence[PlantScales], nominal: PlantParams | None = None,
+                 world: DisturbanceSpec | None = None,
+                 sensors: SensorSpec | None = None) -> RobotParams:
+    """Per-robot constants for ``scales`` (nominal: ``PlantParams()``) on the floor
+    ``world`` with the gyro bias of ``sensors`` (None: level, even, no bias)."""
+    return RobotParams.from_scales(nominal if nominal is not None else PlantParams(), scales,
+                                   world, sensors)
 
 
 refresh(__name__)

@@ -20,7 +20,10 @@ Departures from the scalar code, all at rounding level (``tests/test_batch.py`` 
 the end result):
 
 - In :func:`track_motion` the divisions by constants are multiplications by the inverse
-  (``K_INV_*``), and ``W·L/4`` is pre-multiplied; the divisions by states remain.
+  (``K_INV_*``), and ``W·L/4`` is pre-multiplied; the divisions by states remain. The
+  ground motion after the resistances (slip on each track's normal load, ICR kinematics,
+  side slip, the cross slope's creep) is not a copy: it is
+  :func:`vehicle_sim.plant_kernel.ground_motion`, compiled into both.
 - The world-frame kinematics use ``cos φ₀, sin φ₀`` of the period's start and the small
   rotation by δ = φ − φ₀ of every RK stage (series, |δ| ≤ ``SMALL_ANGLE_RAD``, else
   ``cos/sin``): the stages integrate the body velocity turned by δ (rows XI, ETA)
@@ -43,6 +46,7 @@ from numpy.typing import NDArray
 from vehicle_sim import roadway as rw
 from vehicle_sim.params import PlantParams
 from vehicle_sim.plant import ORIFICE_LINEAR_DP, RELIEF_GAIN, RELIEF_PRESSURE
+from vehicle_sim.plant_kernel import ground_motion
 from wecs_experiments.batch_params import (
     K_BM,
     K_DM,
@@ -55,23 +59,26 @@ from wecs_experiments.batch_params import (
     K_INV_EPS,
     K_INV_GAUGE,
     K_INV_HALF_L,
-    K_INV_HALF_W,
     K_INV_ICR_SPACING,
     K_K,
     K_LEAK,
     K_LENGTH,
     K_LINEAR_ROOT,
+    K_LOAD_L,
     K_LOAD_PER_FORCE,
+    K_LOAD_R,
     K_MASS,
     K_MINV_A,
     K_MINV_B,
     K_MU_MAX,
     K_RATED_FLOW,
-    K_ROLL,
+    K_ROLL_L,
+    K_ROLL_R,
     K_SLIP_PER_TRACTION,
     K_STEER_ARG,
     K_STEER_MOMENT,
     K_SUPPLY,
+    K_TAN_CROSS,
     K_VALVE_DAMP,
     K_WEIGHT,
     K_WV2,
@@ -118,18 +125,20 @@ def tanh(x: float) -> float:
 
 @njit(cache=True, inline="always")
 def track_motion(vl: float, vr: float, c: Array, ci: int, slip_gain: float,
-                 inv_ground_spacing: float) -> tuple[float, float, float, float, float]:
+                 ground_spacing: float) -> tuple[float, float, float, float, float]:
     """``Plant._track_motion``: resistances F_res_L, F_res_R (N) and body v_x, v_y (m/s),
     ω_z (rad/s) at track speeds V_L, V_R (m/s) (Wong; ICR kinematics, eq. 1–3).
 
     The scalar code's divisions by constants are multiplications by their inverses
-    (``K_INV_*``, rounding level); the two divisions by states remain.
+    (``K_INV_*``, rounding level); the two divisions by states remain. The ground motion
+    (slip, ICR kinematics, side slip and the cross slope's creep) is the single plant's
+    own compiled :func:`vehicle_sim.plant_kernel.ground_motion`.
     """
     vx = 0.5 * (vl + vr)
     wz = (vr - vl) * c[ci, K_INV_ICR_SPACING]
-    # rolling resistance, Wong: R_i = f (W/2) sgn(V_i), sgn smoothed near standstill
-    roll_l = c[ci, K_ROLL] * tanh(vl * c[ci, K_INV_EPS])
-    roll_r = c[ci, K_ROLL] * tanh(vr * c[ci, K_INV_EPS])
+    # rolling resistance, Wong: R_i = f_i N_i sgn(V_i), sgn smoothed near standstill
+    roll_l = c[ci, K_ROLL_L] * tanh(vl * c[ci, K_INV_EPS])
+    roll_r = c[ci, K_ROLL_R] * tanh(vr * c[ci, K_INV_EPS])
     # lateral coefficient μ_t = μ_max|ω_z|/(0.925|ω_z| + 0.15|v_x|/B) (Wong)
     awz = abs(wz)
     mu_t = c[ci, K_MU_MAX] * awz / (0.925 * awz + 0.15 * abs(vx) * c[ci, K_INV_GAUGE] + 1e-9)
@@ -145,15 +154,10 @@ def track_motion(vl: float, vr: float, c: Array, ci: int, slip_gain: float,
     steer = m_r * c[ci, K_INV_GAUGE]  # ±M_r/B per track
     fres_l = roll_l - steer
     fres_r = roll_r + steer
-    # ground speeds with the longitudinal slip k_s·F/(W/2), bounded to ±0.3
-    slip_l = slip_gain * fres_l * c[ci, K_INV_HALF_W]
-    slip_r = slip_gain * fres_r * c[ci, K_INV_HALF_W]
-    slip_l = 0.3 if slip_l > 0.3 else (-0.3 if slip_l < -0.3 else slip_l)
-    slip_r = 0.3 if slip_r > 0.3 else (-0.3 if slip_r < -0.3 else slip_r)
-    vgl = vl * (1.0 - slip_l)
-    vgr = vr * (1.0 - slip_r)
-    wz_g = (vgr - vgl) * inv_ground_spacing
-    return fres_l, fres_r, 0.5 * (vgl + vgr), -wz_g * x0, wz_g
+    vgx, vgy, wz_g = ground_motion(vl, vr, fres_l, fres_r, x0, slip_gain, c[ci, K_LOAD_L],
+                                   c[ci, K_LOAD_R], ground_spacing,
+                                   slip_gain * c[ci, K_TAN_CROSS])
+    return fres_l, fres_r, vgx, vgy, wz_g
 
 
 @njit(cache=True, inline="always")
@@ -245,7 +249,7 @@ def step_kernel(s: Array, pos: Array, trig: Array, truth: Array, u: Array, table
     h6 = h / 6.0
     for i in range(s.shape[1]):
         slip_gain = table[i, K_SLIP_PER_TRACTION] * slipf
-        gsp = 1.0 / ((1.0 + (table[i, K_ICR_EXPANSION] - 1.0) * slipf) * table[i, K_GAUGE])
+        gsp = (1.0 + (table[i, K_ICR_EXPANSION] - 1.0) * slipf) * table[i, K_GAUGE]
         fs = table[i, K_FULL_SCALE]
         k = table[i, K_K]
         ul = _clip1(u[0, i] / fs)
@@ -342,7 +346,7 @@ def _truth_kernel(s: Array, truth: Array, table: Array, slipf: float) -> None:
     """Truth (forces, body motion) of every column at its current state."""
     for i in range(s.shape[1]):
         slip_gain = table[i, K_SLIP_PER_TRACTION] * slipf
-        gsp = 1.0 / ((1.0 + (table[i, K_ICR_EXPANSION] - 1.0) * slipf) * table[i, K_GAUGE])
+        gsp = (1.0 + (table[i, K_ICR_EXPANSION] - 1.0) * slipf) * table[i, K_GAUGE]
         k = table[i, K_K]
         fl, fr, vx, vy, wz = track_motion(k * s[WL, i], k * s[WR, i], table, i, slip_gain, gsp)
         truth[T_FL, i], truth[T_FR, i], truth[T_VX, i] = fl, fr, vx

@@ -85,6 +85,12 @@ class MachineParams:
     rolling_coeff: float = 0.06
     #: peak lateral resistance coefficient μ_max (Wong) — assumption
     lateral_coeff_max: float = 0.5
+    #: height of the centre of gravity above the ground, m — assumption: the chassis and
+    #: the tracks (≈ 0.7 m high) carry the drill boom, mast and power pack, so for a 15 t
+    #: drilling robot the CoG sits ≈ 1.0 m up, above the centre of the contact patches.
+    #: It sets the lateral load transfer on a cross slope (:func:`track_normal_loads`);
+    #: the machine would tip at tan θ = B/(2h) = 0.8 (38°), far beyond a walkable slope.
+    cg_height: float = 1.0
     #: ICR expansion factor χ (Martínez et al. 2005): y_L,R = ±χB/2 — assumption
     icr_expansion: float = 1.2
     #: longitudinal track slip per unit traction, slip = k·F/(W/2). The Janosi–Hanamoto
@@ -116,3 +122,32 @@ class MachineParams:
     def hydraulic_gain(self) -> float:
         """Pressure stiffness 4β_e/V_t of eq. 6, Pa/m³."""
         return 4.0 * self.bulk_modulus / self.total_volume
+
+
+def track_normal_loads(m: MachineParams, cross_slope_rad: float = 0.0) -> tuple[float, float]:
+    """Normal loads N_L, N_R on the left and right track, N (docs/model.md "Cross slope").
+
+    The floor is tilted across the machine by θ = ``cross_slope_rad`` (+ = the left side
+    higher, so the right track is downhill). Moments about the downhill track's contact
+    line (the tracks' lateral forces act at the ground and have no arm):
+    N_up·B = W cos θ·B/2 − W sin θ·h, so N_L,R = W cos θ/2 ∓ W sin θ·h/B, with the
+    CoG ``cg_height`` h above the centre of the contact patches. On a level floor both
+    are W/2 exactly.
+    """
+    w = m.weight
+    half = 0.5 * w * math.cos(cross_slope_rad)
+    shift = w * math.sin(cross_slope_rad) * m.cg_height / m.track_gauge
+    return half - shift, half + shift
+
+
+def track_rolling_resistances(m: MachineParams, cross_slope_rad: float = 0.0,
+                              asymmetry: float = 0.0) -> tuple[float, float]:
+    """Rolling resistances R_L, R_R of the tracks walking forward, N (Wong: R_i = f_i N_i).
+
+    f_L = f·(1 + a), f_R = f·(1 − a) with a = ``asymmetry`` (|a| < 1; + = the left track
+    is the more resisted), on the normal loads of :func:`track_normal_loads`. With a = 0
+    and a level floor both are f·W/2 exactly (the plant's former constant).
+    """
+    n_l, n_r = track_normal_loads(m, cross_slope_rad)
+    f = m.rolling_coeff
+    return f * (1.0 + asymmetry) * n_l, f * (1.0 - asymmetry) * n_r

@@ -59,6 +59,13 @@ class DisturbanceSpec:
     load_side: which motor(s) the step load acts on.
     slip_change_time_s: when the track slip changes (``None``: never), s.
     slip_change_scale: factor on the slip parameters from that time on.
+    cross_slope_rad: the roadway's cross slope under the machine, rad (+ = the left side
+        higher: the right track is downhill; |θ| <= ``MAX_CROSS_SLOPE_RAD``). It moves
+        normal load to the downhill track and pushes the machine downhill
+        (docs/model.md "Cross slope").
+    resistance_asymmetry: a, the left/right difference of the tracks' rolling
+        resistance: f_L = f·(1 + a), f_R = f·(1 − a) (+ = the left track is the more
+        resisted; −1 < a < 1; 0 = equal).
     """
 
     roughness: float = 1.0
@@ -67,6 +74,8 @@ class DisturbanceSpec:
     load_side: Side = "both"
     slip_change_time_s: float | None = None
     slip_change_scale: float = 1.0
+    cross_slope_rad: float = 0.0
+    resistance_asymmetry: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -90,10 +99,13 @@ class SensorSpec:
 
     speed_noise_std_radps: white noise on each motor speed, rad/s (>= 0).
     heading_noise_std_rad: white noise on the heading, rad (>= 0).
+    yaw_rate_bias_radps: constant bias of the gyro, added to every yaw-rate sample, rad/s
+        (|b| <= ``MAX_YAW_RATE_BIAS_RADPS``; the heading channel stays unbiased).
     """
 
     speed_noise_std_radps: float = 0.0
     heading_noise_std_rad: float = 0.0
+    yaw_rate_bias_radps: float = 0.0
 
 
 SensorMessage = Literal["MotorSpeeds", "Attitude", "LoadPressures"]
@@ -213,6 +225,13 @@ MAX_SCALE = 10.0
 MAX_ROUGHNESS = 5.0
 """Largest roadway roughness scale accepted."""
 
+MAX_CROSS_SLOPE_RAD = 0.25
+"""Largest |cross slope| accepted, rad (14°): the lateral creep law of docs/model.md is
+linear in tan θ and holds while tan θ stays well below μ_max = 0.5."""
+
+MAX_YAW_RATE_BIAS_RADPS = 0.1
+"""Largest |gyro bias| accepted, rad/s (a broken gyro, far above any real one's)."""
+
 _REVERSAL_TOL_RAD = 1e-6
 """A waypoint corner turning by more than π − this is a reversal (no fillet possible)."""
 
@@ -287,6 +306,9 @@ RULES: dict[str, Rule] = {
     "disturbance.load_time_s": _non_negative,
     "disturbance.slip_change_time_s": _optional(_non_negative),
     "disturbance.slip_change_scale": _positive_scale,
+    "disturbance.cross_slope_rad": _interval(-MAX_CROSS_SLOPE_RAD, MAX_CROSS_SLOPE_RAD,
+                                             lo_open=False),
+    "disturbance.resistance_asymmetry": _interval(-1.0, 1.0, lo_open=True, hi_open=True),
     "plant.mass_scale": _positive_scale,
     "plant.bulk_modulus_scale": _positive_scale,
     "plant.leakage_scale": _positive_scale,
@@ -294,6 +316,8 @@ RULES: dict[str, Rule] = {
     "plant.slip_scale": _positive_scale,
     "sensors.speed_noise_std_radps": _non_negative,
     "sensors.heading_noise_std_rad": _non_negative,
+    "sensors.yaw_rate_bias_radps": _interval(-MAX_YAW_RATE_BIAS_RADPS, MAX_YAW_RATE_BIAS_RADPS,
+                                             lo_open=False),
     "faults.stop_time_s": _non_negative,
     "faults.crc_time_s": _non_negative,
     "faults.crc_every": _interval(1.0, None, lo_open=False),
