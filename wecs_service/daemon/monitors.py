@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from typing import Final, NamedTuple, Protocol
 
 from wecs_service.angles import wrap_angle
+from wecs_service.control.valve import orifice_flow
 from wecs_service.protocol import Fault, RejectReason
 
 E2E_REASONS: Final = frozenset({RejectReason.BAD_CRC, RejectReason.REPEATED_COUNTER,
@@ -199,12 +200,10 @@ def expected_speed(params: ValveParams, spool: float, pressure_mpa: float) -> fl
     ``q = Q_rated·x·sqrt((P_s − sgn(x)·p)/P_s)`` (0 once the load pressure reaches the
     supply), ``ω = q/D_m``; ``spool`` is the fraction of full stroke, ``pressure_mpa`` the
     load pressure in MPa. Leakage and compressibility are left out (a few % of the flow).
+    The law is :func:`wecs_service.control.valve.orifice_flow`, shared with the
+    speed–curvature envelope.
     """
-    ps = params.supply_pressure
-    p = pressure_mpa * 1e6
-    dp = ps - p if spool >= 0.0 else ps + p
-    root = math.sqrt(dp / ps) if dp > 0.0 else 0.0
-    return params.rated_flow * spool * root / params.motor_displacement
+    return orifice_flow(params, spool, pressure_mpa * 1e6) / params.motor_displacement
 
 
 @dataclass
