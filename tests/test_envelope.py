@@ -4,7 +4,10 @@ the same Wong relation as the plant, and the simulated machine at the envelope's
 
 from __future__ import annotations
 
+import logging
 import math
+import pathlib
+import uuid
 
 import numpy as np
 import pytest
@@ -216,3 +219,39 @@ def test_a_cross_slope_and_asymmetry_move_the_envelope() -> None:
     # the right (downhill, θ > 0) track carries more: a left turn loses speed
     assert max_speed(M, 0.125, cross_slope_rad=0.1) < max_speed(M, 0.125, cross_slope_rad=-0.1)
     assert np.isfinite(base)
+
+
+FAST_ARC = """name = "fast-arc"
+duration_s = 2.0
+[reference]
+kind = "arc"
+speed_mps = 0.3
+radius_m = -8.0
+turn_angle_rad = 1.2
+run_in_m = 2.0
+"""
+WARNING = ("scenario 'fast-arc': segment 1 (arc R = 8.00 m right, s = 2.00–11.60 m): "
+           "0.300 m/s is beyond the valves' flow at that load; drivable at most 0.213 m/s")
+
+
+def test_wecs_experiment_warns_once_per_undrivable_segment(tmp_path: pathlib.Path) -> None:
+    from wecs_experiments import cli
+
+    path = tmp_path / "fast.toml"
+    path.write_text(FAST_ARC)
+    plan = cli.plan(cli.build_parser().parse_args(
+        ["--scenario", str(path), "--scenario", "curve", "--out", str(tmp_path / "o")]))
+    assert [w for w in plan.warnings if "drivable" in w] == [WARNING]
+
+
+def test_wecs_service_logs_the_warning_when_the_scenario_is_selected(
+        tmp_path: pathlib.Path, caplog: pytest.LogCaptureFixture) -> None:
+    from wecs_service.daemon.cli import main
+
+    path = tmp_path / "fast.toml"
+    path.write_text(FAST_ARC)
+    with caplog.at_level(logging.WARNING, logger="wecs_service.daemon"):
+        assert main(["--interface", "virtual", "--channel", f"t-{uuid.uuid4()}",
+                     "--duration", "0.05", "--no-telemetry", "--scenario", str(path)]) == 0
+    lines = [r.getMessage() for r in caplog.records if "drivable" in r.getMessage()]
+    assert lines == [WARNING]

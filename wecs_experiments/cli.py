@@ -63,7 +63,9 @@ from wecs_experiments.report import (
 from wecs_experiments.runner import CONTROL_PERIOD_S, run_direct
 from wecs_experiments.trace import Trace
 from wecs_service.control import walking
+from wecs_service.control.envelope import scenario_warnings
 from wecs_service.control.laws import PIDGains
+from wecs_service.machine import MachineParams
 from wecs_service.reference import Reference
 from wecs_service.scenario import (
     ControlSpec,
@@ -286,7 +288,8 @@ def plan(args: argparse.Namespace) -> Plan:
     """Validate a parsed command line (loads every scenario, checks the controllers and the
     output path); raises :class:`UsageError`. Writes nothing."""
     scenarios = _load_scenarios(args)
-    warnings: list[str] = []
+    # paths faster than the valves allow (docs/model.md "Speed–curvature envelope")
+    warnings = [w for s in scenarios for w in scenario_warnings(MachineParams(), s)]
     controllers: tuple[str, ...] = args.controllers or walking.CONTROLLERS
     if args.tune is not None:
         controllers = ()  # tuning runs its own controllers

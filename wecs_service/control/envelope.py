@@ -32,14 +32,18 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from wecs_service.control.valve import orifice_flow, valve_speed_capacity
 from wecs_service.machine import MachineParams, track_normal_loads, track_rolling_resistances
 from wecs_service.reference import Reference, Segment, expected_track_speeds
 
+if TYPE_CHECKING:
+    from wecs_service.scenario import Scenario
+
 __all__ = ["SideDemand", "SteadyTurn", "SegmentLimit", "steady_turn", "max_speed",
-           "min_radius", "segment_limits", "segment_warnings", "orifice_flow",
-           "valve_speed_capacity"]
+           "min_radius", "segment_limits", "segment_warnings", "scenario_warnings",
+           "orifice_flow", "valve_speed_capacity"]
 
 #: Fixed-point iterations of the slip (step 3); the slip is ≤ 1 %, so each iteration
 #: gains ≈ 2 digits and 8 leave the track speeds exact to rounding.
@@ -253,3 +257,13 @@ def segment_warnings(machine: MachineParams, reference: Reference,
     limits = segment_limits(machine, reference.segments, reference.speed_mps,
                             cross_slope_rad, resistance_asymmetry)
     return [describe(limit) for limit in limits]
+
+
+def scenario_warnings(machine: MachineParams, scenario: Scenario) -> list[str]:
+    """:func:`segment_warnings` of a (validated) scenario's reference on its floor (cross
+    slope, resistance asymmetry), each line prefixed with the scenario's name: what
+    ``wecs-experiment`` and ``wecs-service`` print when a scenario is loaded."""
+    dist = scenario.disturbance
+    lines = segment_warnings(machine, Reference.from_spec(scenario.reference),
+                             dist.cross_slope_rad, dist.resistance_asymmetry)
+    return [f"scenario {scenario.name!r}: {line}" for line in lines]
