@@ -19,7 +19,8 @@ Equations (paper numbers, with DESIGN §4's corrections noted where they apply):
   as T_m = F_i·r/(n_m·η);
 - chassis dynamics, eq. 4–5, with the motion constrained by the tracks: the track forces
   accelerate the mass M and the yaw inertia I_z and overcome the rolling resistance
-  R_i = f·(W/2)·sgn(V_i), the steering resistance moment
+  R_i = f_i·N_i·sgn(V_i) (f·W/2 on a level, even floor; the cross slope and the
+  resistance asymmetry of docs/model.md change N_i and f_i), the steering resistance moment
   M_r = μ_t·(W·L/4)·(1 − (2x_0/L)²) with μ_t = μ_max/(0.925 + 0.15·R_turn/B) (Wong), and
   the roadway grade (W/2)·dh/ds under each track (``roadway``). The vehicle's inertia so
   reaches the motors through the reducer (DESIGN §4 item 4) as a 2×2 mass matrix;
@@ -29,7 +30,8 @@ Equations (paper numbers, with DESIGN §4's corrections noted where they apply):
   v_x = (V_R y_L − V_L y_R)/(y_L − y_R), ω_z = (V_R − V_L)/(y_L − y_R),
   v_y = −ω_z·x_0, the turning centre shifted by x_0 = F_c L/(2 μ_t W) under the
   centrifugal force F_c = M v_x ω_z. Track speeds on the ground carry the longitudinal
-  slip V_i·(1 − k_s·F_i/(W/2)).
+  slip V_i·(1 − k_s·F_i/N_i); a cross slope θ adds the lateral creep −k_s tan θ·|v_x|
+  (``plant_kernel.ground_motion``, docs/model.md "Cross slope").
 
 Integration: classic RK4 at a fixed sub-step (default 0.5 ms, two per 1 ms control
 period; the stiffest terms — the smoothed resistances at standstill, ≈ 700 1/s — give
