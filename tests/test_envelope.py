@@ -255,3 +255,15 @@ def test_wecs_service_logs_the_warning_when_the_scenario_is_selected(
                      "--duration", "0.05", "--no-telemetry", "--scenario", str(path)]) == 0
     lines = [r.getMessage() for r in caplog.records if "drivable" in r.getMessage()]
     assert lines == [WARNING]
+
+
+def test_the_supervisors_compiled_capacity_is_the_same_orifice_law() -> None:
+    """guidance.speed_capacity (compiled, in the control cycle) = valve_speed_capacity."""
+    from wecs_service.control.guidance import machine_constants, speed_capacity
+
+    c = machine_constants(M)
+    for p in (0.0, 1.725e6, 8.2e6, -4.8e6, 19.9e6):
+        assert speed_capacity(c, p, True) == pytest.approx(
+            max(0.0, valve_speed_capacity(M, p)), rel=1e-12, abs=1e-12)
+        assert speed_capacity(c, p, False) == pytest.approx(
+            max(0.0, -valve_speed_capacity(M, p, -1.0)), rel=1e-12, abs=1e-12)

@@ -26,6 +26,7 @@ from wecs_experiments.batch_plant import XL as B_XL
 from wecs_experiments.runner import run_direct
 from wecs_service.machine import G, track_normal_loads
 from wecs_service.scenario import (
+    ControlSpec,
     DisturbanceSpec,
     PlantScales,
     ScenarioError,
@@ -173,8 +174,10 @@ def test_batch_plant_open_loop_matches_scalar_plant_on_the_tilted_floor() -> Non
 
 
 def test_batch_agrees_with_run_direct_with_all_three_keys() -> None:
-    """As tests/test_batch.py: every trace field within 1e-6 of the single run."""
-    sc = load_scenario("curve")
+    """As tests/test_batch.py: every trace field within 1e-6 of the single run. In the
+    paper's structure (heading loop only), which the batch runs alike; what is tested here
+    is the plant and the sensors on the tilted, uneven floor with the biased gyro."""
+    sc = replace(load_scenario("curve"), control=ControlSpec(path_following=False))
     sc = replace(sc, disturbance=replace(sc.disturbance, cross_slope_rad=-0.1,
                                          resistance_asymmetry=0.25),
                  sensors=replace(sc.sensors, yaw_rate_bias_radps=0.004))
@@ -194,8 +197,8 @@ def test_batch_agrees_with_run_direct_with_all_three_keys() -> None:
                                        atol=1e-6, err_msg=name)
         refs.append(ref)
     # and the keys changed the run: the same robot on a level, even floor commands otherwise
-    level = run_direct(replace(load_scenario("curve"), plant=scales[0], seed=seeds[0]),
-                       "smc-so", duration_s=3.0)
+    level = run_direct(replace(load_scenario("curve"), plant=scales[0], seed=seeds[0],
+                               control=sc.control), "smc-so", duration_s=3.0)
     assert np.max(np.abs(np.asarray(refs[0].u_left) - np.asarray(level.u_left))) > 0.1
 
 
