@@ -134,6 +134,11 @@ class Plant:
         kernel.load()  # the compiled equations, ready before the first step
 
     # ------------------------------------------------------------------ parameters
+    def place(self, x_m: float, y_m: float, heading_rad: float) -> None:
+        """Put the machine at pose (x m, y m, heading rad) in the roadway frame (before
+        the first step: the pose feeds back into nothing but the heading sensor)."""
+        self.state[X], self.state[Y], self.state[PHI] = x_m, y_m, heading_rad
+
     def _precompute(self) -> None:
         """Constants of the equations, computed once from the parameters.
 

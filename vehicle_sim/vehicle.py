@@ -11,6 +11,7 @@ from typing import NamedTuple
 from vehicle_sim.params import PlantParams
 from vehicle_sim.plant import PHI, PL, PR, TL, TR, Plant, Pose, Truth
 from vehicle_sim.sensors import AttitudeReading, SensorSuite
+from wecs_service.reference import Reference
 from wecs_service.scenario import Scenario
 
 #: Sample periods of the sensor messages, s (they set the CAN cycle times too).
@@ -35,6 +36,9 @@ class Vehicle:
         nominal = params if params is not None else PlantParams()
         self.params = nominal.scaled(scenario.plant)
         self.plant = Plant(self.params, scenario.disturbance, seed=scenario.seed)
+        # the machine stands where its path begins, heading along it (a waypoint path
+        # may start anywhere); the built-ins start at the origin, heading 0
+        self.plant.place(*Reference.from_spec(scenario.reference).start_pose)
         self.sensors = SensorSuite(
             seed=scenario.seed + 7919,
             speed_noise=scenario.sensors.speed_noise_std_radps,

@@ -214,6 +214,7 @@ class _Loop:
                                 road, robot, scenario.disturbance, self.dt)
         self.nominal = NominalModel.from_params(nominal)
         ref = Reference.from_spec(scenario.reference)
+        self.plant.place(*ref.start_pose)  # as Vehicle: where the path begins
         path = ref if scenario.control.path_following else None
         self.ctrls = [BatchWalking(name, self.nominal, self.r, self.dt, tuned, path=path,
                                    machine=nominal)

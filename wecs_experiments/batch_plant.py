@@ -405,6 +405,12 @@ class BatchPlant:
         self._periods = 0
         _truth_kernel(self.s, self.truth, self.table, self._slipf)
 
+    def place(self, x_m: float, y_m: float, heading_rad: float) -> None:
+        """Put every machine at pose (x m, y m, heading rad) (``Plant.place``)."""
+        self.pos[0], self.pos[1] = x_m, y_m
+        self.s[PHI] = heading_rad
+        self.trig[0], self.trig[1] = math.cos(heading_rad), math.sin(heading_rad)
+
     def schedule(self, periods: int) -> PlantSchedule:
         """The time-dependent inputs of the next ``periods`` periods (nothing changes)."""
         t, slipf_prev, dt = self.t, self._slipf, self.dt

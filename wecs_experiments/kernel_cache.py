@@ -28,6 +28,7 @@ SOURCES = (
     "wecs_service/angles.py",
     "wecs_service/control/observer_kernel.py",
     "wecs_service/control/guidance.py",
+    "wecs_service/control/valve.py",
     *sorted(str(p.relative_to(_ROOT)) for p in (_ROOT / "vehicle_sim").glob("*.py")),
 )
 

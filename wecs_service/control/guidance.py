@@ -39,6 +39,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
+from wecs_service.control.valve import orifice_root_kernel
 from wecs_service.machine import MachineParams
 
 Array = NDArray[np.float64]
@@ -123,17 +124,15 @@ def path_table(segments: object) -> Array:
 
 @njit(cache=True, inline="always")
 def speed_capacity(c: Array, pressure_pa: float, forward: bool) -> float:
-    """Steady motor speed the valve gives at full stroke, rad/s (≥ 0).
-
-    Orifice law at full stroke with the supply pressure, ``q = Q_rated·sqrt((P_s ∓ p)/P_s)``
-    (``−`` driving forward against the load pressure p, ``+`` backward), less the motor
-    leakage ``C_m·p`` (which the valve must supply too), divided by D_m.
-    """
-    ps = c[M_SUPPLY]
-    p = pressure_pa if forward else -pressure_pa
-    dp = ps - p
-    root = math.sqrt(dp / ps) if dp > 0.0 else 0.0
-    q = c[M_RATED_FLOW] * root - c[M_LEAK] * p
+    """Steady motor speed the valve gives at full stroke, rad/s (≥ 0): the orifice law at
+    the supply pressure (:func:`wecs_service.control.valve.orifice_root`, the law of the
+    plausibility monitor and the envelope), ``q = Q_rated·sqrt((P_s ∓ p)/P_s)`` (``−``
+    driving forward against the load pressure p, ``+`` backward), less the motor leakage
+    ``C_m·p`` that the valve must supply too, divided by D_m
+    (:func:`~wecs_service.control.valve.valve_speed_capacity`'s magnitude, ≥ 0)."""
+    spool = 1.0 if forward else -1.0
+    q = spool * (c[M_RATED_FLOW] * spool * orifice_root_kernel(c[M_SUPPLY], pressure_pa, spool)
+                 - c[M_LEAK] * pressure_pa)
     return q / c[M_DM] if q > 0.0 else 0.0
 
 

@@ -19,6 +19,8 @@ from __future__ import annotations
 import math
 from typing import Protocol
 
+from numba import njit
+
 
 class OrificeValve(Protocol):
     """What the orifice law reads of the machine (``wecs_service.machine.MachineParams``)."""
@@ -45,10 +47,20 @@ def orifice_flow(valve: OrificeValve, spool: float, pressure_pa: float) -> float
     ``spool``: x, fraction of full stroke (+ = forward); ``pressure_pa``: the motor's
     load pressure p, Pa (+ = loaded walking forward).
     """
-    ps = valve.supply_pressure
-    dp = ps - pressure_pa if spool >= 0.0 else ps + pressure_pa
-    root = math.sqrt(dp / ps) if dp > 0.0 else 0.0
-    return valve.rated_flow * spool * root
+    return valve.rated_flow * spool * orifice_root(valve.supply_pressure, pressure_pa, spool)
+
+
+def orifice_root(supply_pa: float, pressure_pa: float, spool: float) -> float:
+    """The orifice law's pressure factor ``sqrt((P_s − sgn(x)·p)/P_s)`` (0 once the load
+    pressure has reached the supply in the spool's direction); compiled as
+    :data:`orifice_root_kernel` for the control cycle's kernels."""
+    dp = supply_pa - pressure_pa if spool >= 0.0 else supply_pa + pressure_pa
+    return math.sqrt(dp / supply_pa) if dp > 0.0 else 0.0
+
+
+orifice_root_kernel = njit(cache=True, inline="always")(orifice_root)
+""":func:`orifice_root` compiled (numba), for the guidance's supervisor
+(:func:`wecs_service.control.guidance.speed_capacity`): one law for both."""
 
 
 def valve_speed_capacity(machine: ValveMotor, pressure_pa: float, spool: float = 1.0) -> float:
