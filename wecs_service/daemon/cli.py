@@ -32,13 +32,11 @@ from typing import Any, NoReturn
 
 import can
 
-from wecs_service.control.envelope import scenario_warnings
 from wecs_service.control.walking import CONTROLLERS
 from wecs_service.daemon.config import CYCLE_TRIGGERS, ConfigError, ServiceConfig, load_config
 from wecs_service.daemon.core import ServiceCore
 from wecs_service.daemon.record import RecordError, Recording
 from wecs_service.daemon.runtime import ServiceRuntime
-from wecs_service.machine import MachineParams
 from wecs_service.scenario import ScenarioError
 from wecs_service.telemetry.zconfig import (
     ZenohConfigError,
@@ -139,8 +137,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         config = load_config(_cli_values(args), config_file=args.config)
         core = ServiceCore(config)
-        for line in scenario_warnings(MachineParams(), core.scenario):  # too fast a path
-            log.warning("%s", line)
         telemetry = _telemetry_setup(config)
     except (ConfigError, ScenarioError, ZenohConfigError, ValueError) as exc:
         return fail(str(exc))

@@ -56,6 +56,7 @@ from typing import Any, Final
 
 import can
 
+from wecs_service.control.envelope import scenario_warnings
 from wecs_service.control.nominal import NominalModel
 from wecs_service.control.observer_kernel import load as load_observer_kernels
 from wecs_service.control.walking import CONTROLLERS, Measurement, WalkingController
@@ -149,6 +150,7 @@ class ServiceCore:
         self.machine = plant
         """The machine's parameters the controller's model, monitors and supervisor use."""
         self.nominal = NominalModel.from_params(plant)
+        self._warn_infeasible()
         c = config
         self.e2e = E2EMonitor(c.e2e_error_count, c.e2e_window_s)
         self.tracking = TrackingMonitor(plant.track_per_motor, c.cross_track_limit_m,
@@ -356,6 +358,7 @@ class ServiceCore:
             self.scenario, self.reference = scenario, reference
             self._at_path_start = True
             log.info("scenario %s selected", scenario.name)
+            self._warn_infeasible()
             return ""
         return f"unknown command {name!r}"
 
@@ -368,6 +371,12 @@ class ServiceCore:
     def _emit_faults(self, old: Fault, new: Fault, t: float, cause: str) -> None:
         if old != new:
             self._emit(ServiceEvent(t, "fault", fault_names(old), fault_names(new), cause))
+
+    def _warn_infeasible(self) -> None:
+        """One warning line per path segment of the scenario faster than the machine can
+        drive at its curvature (the speed–curvature envelope, docs/model.md)."""
+        for line in scenario_warnings(self.machine, self.scenario):
+            log.warning("%s", line)
 
     @property
     def reference_sample(self) -> ReferenceSample | None:
