@@ -8,9 +8,10 @@ Prints ``ready`` on stdout once the bus is open and captures every frame until S
 or ``--max-duration``; then (so that decoding does not load the machine during the run)
 writes one JSON line per frame: ``t`` (the socket's receive timestamp, s),
 ``id``, ``name``, ``signals`` (decoded with cantools and the DBC, physical values),
-``counter`` and ``crc_ok``. The E2E CRC is recomputed here from the DBC's ``E2EDataID``
-attribute with a CRC-8 SAE J1850 written for this check (not the project's codec), so the
-test cross-checks the protocol implementation.
+``counter`` and ``crc_ok``. The E2E CRC is checked here from the DBC's ``E2EDataID``
+attribute by the ``autosar-e2e`` package's AUTOSAR E2E Profile 1 check (not the project's
+codec), so the test cross-checks the protocol implementation. ``ServiceStatus``'s one-bit
+fault signals are also given as the ``Faults`` word (signal at frame bit 8 + k = word bit k).
 """
 
 from __future__ import annotations
@@ -25,18 +26,9 @@ from types import FrameType
 
 import can
 import cantools
+import e2e.p01
 
 DBC = Path(__file__).resolve().parent.parent / "wecs_service" / "wecs.dbc"
-
-
-def crc8_j1850(data: bytes) -> int:
-    """CRC-8 SAE J1850: poly 0x1D, init 0xFF, xor-out 0xFF, MSB first (bitwise)."""
-    crc = 0xFF
-    for byte in data:
-        crc ^= byte
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
-    return crc ^ 0xFF
 
 
 def main() -> int:
@@ -76,10 +68,14 @@ def main() -> int:
                 record["name"] = message.name
                 signals = dict(message.decode(data, decode_choices=False, scaling=True))
                 if frame_id in data_ids:  # protected: Crc over the data ID + bytes 1..DLC-1
-                    did = data_ids[frame_id]
-                    crc = crc8_j1850(bytes((did & 0xFF, did >> 8)) + data[1:])
-                    record["crc_ok"] = crc == signals.pop("Crc")
+                    record["crc_ok"] = e2e.p01.e2e_p01_check(
+                        bytearray(data), data_ids[frame_id],
+                        data_id_mode=e2e.p01.E2E_P01_DATAID_BOTH)
+                    signals.pop("Crc")
                     record["counter"] = signals.pop("Counter")
+                if message.name == "ServiceStatus":
+                    signals["Faults"] = sum(int(signals[s.name]) << (s.start - 8)
+                                            for s in message.signals if s.start >= 8)
                 record["signals"] = signals
             except Exception as exc:  # noqa: BLE001 -- record undecodable frames too
                 record["error"] = repr(exc)

@@ -301,13 +301,13 @@ def _encode_cases(
             values = _in_range_values(signal)
             strategies[signal_name] = values | _odd_values(signal) if odd else values
         signals: st.SearchStrategy[dict[str, Any]] = st.fixed_dictionaries(strategies)
-        counters: st.SearchStrategy[Any] = st.integers(0, 15)
+        counters: st.SearchStrategy[Any] = st.integers(0, 14)  # the Profile 1 counter
         if odd:
             # a missing or an extra signal, or a bad counter
             signals = signals | signals.map(lambda d: dict(list(d.items())[1:])) | signals.map(
                 lambda d: {**d, "Counter": 1}
             )
-            counters = counters | st.sampled_from([None, -1, 16, 3.0, True, "1"])
+            counters = counters | st.sampled_from([None, -1, 15, 16, 3.0, True, "1"])
         return st.tuples(st.just(name), signals, counters)
 
     return st.sampled_from(fast.names).flatmap(for_message)

@@ -44,7 +44,7 @@ import pytest
 
 from vehicle_sim.params import PlantParams
 from wecs_service.daemon.config import ServiceConfig
-from wecs_service.protocol import Fault, ServiceState, ValveMode
+from wecs_service.protocol import COUNTER_MODULUS, Fault, ServiceState, ValveMode
 
 GROUP = "239.74.163.2"
 BIN = Path(sys.executable).parent
@@ -226,13 +226,13 @@ def check_recording(records: list[dict[str, Any]]) -> None:
     t_first, t_last = sensors[0]["t"], sensors[-1]["t"]
     assert t_last - t_first > RUN_S - 1.0
 
-    # E2E: every CRC valid; counters +1 mod 16 (a lost UDP datagram may break one step)
+    # E2E: every CRC valid; counters +1 mod 15 (a lost UDP datagram may break one step)
     for name, frames in by.items():
         if name == "ServiceStatus":
             continue
         assert all(f["crc_ok"] for f in frames), name
         counters = [f["counter"] for f in frames]
-        steps = [(b - a) % 16 for a, b in zip(counters, counters[1:], strict=False)]
+        steps = [(b - a) % COUNTER_MODULUS for a, b in zip(counters, counters[1:], strict=False)]
         assert sum(s != 1 for s in steps) <= max(1, len(steps) // 1000), (name, steps[:50])
 
     # rates in the steady part of the run
@@ -287,7 +287,7 @@ def _synthetic(neutral_after_s: float, crc_ok: bool = True) -> list[dict[str, An
         if protected:
             r["crc_ok"] = crc_ok
             r["counter"] = counters.get(name, 0)
-            counters[name] = (r["counter"] + 1) % 16
+            counters[name] = (r["counter"] + 1) % COUNTER_MODULUS
         records.append(r)
 
     for k in range(5300):

@@ -26,6 +26,7 @@ from wecs_service.daemon.monitors import (
     limit_faults,
 )
 from wecs_service.protocol import (
+    COUNTER_MODULUS,
     DecodedFrame,
     Fault,
     FrameValidator,
@@ -79,7 +80,7 @@ class Loop:
         """A valid frame of ``name`` carrying ``signals``, next counter (or ``counter``)."""
         if counter is None:
             counter = self.counters.get(name, 0)
-            self.counters[name] = (counter + 1) % 16
+            self.counters[name] = (counter + 1) % COUNTER_MODULUS
         return CODEC.frame_id(name), CODEC.encode(name, signals, counter)
 
     def deliver(self, frame: tuple[int, bytes]) -> None:
@@ -193,6 +194,37 @@ def test_isolated_bad_frames_are_dropped_and_counted_only() -> None:
     assert dirty.core.stats["MotorSpeeds"].rejected[RejectReason.BAD_CRC] == 25
 
 
+@pytest.mark.parametrize("max_delta", [None, 1])
+def test_one_lost_frame_does_not_reject_the_next_valid_one(max_delta: int | None) -> None:
+    """One MotorSpeeds frame lost on the bus: with the default max_delta_counter (2) the
+    next frame is accepted and used (OK_SOME_LOST, 1 lost, nothing rejected), every
+    1 ms; with max_delta_counter = 1 (the old behaviour) it is rejected as WRONG_SEQUENCE."""
+    config: dict[str, Any] = {} if max_delta is None else {"max_delta_counter": max_delta}
+    loop = Loop((3.0, 3.0), **NO_PLAUSIBILITY, **config).start()
+    loop.step(10)
+    stats = loop.core.stats["MotorSpeeds"]
+    assert stats.rejected_total == 0 and stats.lost == 0
+    for k in range(5):  # five single losses, 20 ms apart
+        loop.counters["MotorSpeeds"] = (loop.counters["MotorSpeeds"] + 1) % COUNTER_MODULUS
+        loop.speeds = (5.0 + 0.25 * (k + 1), 5.0)
+        loop.step()
+        used = loop.core.snapshot()["sensors"]["MotorSpeeds"]["LeftSpeed"]
+        if max_delta is None:
+            assert used == loop.speeds[0]  # the frame after the loss is the one in use
+        else:
+            assert used == 5.0 + 0.25 * k  # rejected: the previous reading is kept
+        loop.step(19)
+    e2e = stats.e2e_counts()
+    if max_delta is None:
+        assert stats.rejected_total == 0 and stats.lost == 5
+        assert e2e["ok_some_lost"] == 5 and e2e["wrong_sequence"] == 0
+    else:
+        assert stats.rejected == {RejectReason.COUNTER_JUMP: 5} and stats.lost == 0
+        assert e2e["ok_some_lost"] == 0 and e2e["wrong_sequence"] == 5
+    assert e2e["ok"] == stats.accepted - e2e["ok_some_lost"] and e2e["error"] == 0
+    assert loop.core.state is S.RUNNING  # 5 in 100 ms is not above e2e_error_count
+
+
 def _bad_frames(loop: Loop, kind: str) -> list[tuple[int, bytes]]:
     """One bad MotorSpeeds frame of ``kind`` (sent after the cycle's good one)."""
     if kind == "crc":
@@ -202,7 +234,7 @@ def _bad_frames(loop: Loop, kind: str) -> list[tuple[int, bytes]]:
         for bit in range(16, 24):
             frame = _corrupt(frame, bit)
         return [frame]
-    last = (loop.counters["MotorSpeeds"] - 1) % 16
+    last = (loop.counters["MotorSpeeds"] - 1) % COUNTER_MODULUS
     if kind == "repeated":
         return [loop.frame("MotorSpeeds", counter=last, LeftSpeed=5.0, RightSpeed=5.0)]
     if kind == "dlc":
@@ -233,14 +265,16 @@ def test_bad_frame_rate_above_threshold_is_e2e_error(kind: str) -> None:
 
 
 def test_jumping_counter_stream_is_e2e_error() -> None:
-    """A sender whose counter advances by 2 (every other frame lost) is rejected frame
-    after frame (COUNTER_JUMP); the 6th rejection within 100 ms latches E2E_ERROR."""
+    """A sender whose counter advances by 3 (two frames lost each time, beyond the default
+    max_delta_counter 2) is rejected frame after frame (COUNTER_JUMP, WRONG_SEQUENCE); the
+    6th rejection within 100 ms latches E2E_ERROR."""
     loop = Loop((3.0, 3.0), **NO_PLAUSIBILITY).start()
     loop.step(10)
     loop.sending = False
     fault_at = None
     for k in range(20):
-        loop.counters["MotorSpeeds"] = (loop.counters["MotorSpeeds"] + 1) % 16  # skip one
+        skip_two = (loop.counters["MotorSpeeds"] + 2) % COUNTER_MODULUS
+        loop.counters["MotorSpeeds"] = skip_two
         loop.deliver(loop.frame("MotorSpeeds", LeftSpeed=5.0, RightSpeed=5.0))
         if loop.ms % 5 == 0:
             loop.deliver(loop.encode("Attitude", loop.attitude))
@@ -284,7 +318,7 @@ def test_out_of_range_stream_is_dropped_and_caught_by_the_watchdog() -> None:
     cycles = 0
     while loop.core.state is S.RUNNING:
         counter = loop.counters["MotorSpeeds"]
-        loop.counters["MotorSpeeds"] = (counter + 1) % 16
+        loop.counters["MotorSpeeds"] = (counter + 1) % COUNTER_MODULUS
         raw = CODEC.message("MotorSpeeds").encode(
             {"LeftSpeed": 31.0, "RightSpeed": 0.0, "Counter": counter, "Crc": 0}, strict=False)
         loop.deliver((fid, _with_crc("MotorSpeeds", raw)))

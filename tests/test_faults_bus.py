@@ -21,7 +21,7 @@ from can.interfaces.virtual import VirtualBus
 
 from wecs_service.daemon import ManualClock, ServiceConfig, ServiceCore, ServiceRuntime
 from wecs_service.daemon.clock import Clock
-from wecs_service.protocol import Fault, ServiceState, default_codec
+from wecs_service.protocol import COUNTER_MODULUS, Fault, ServiceState, default_codec
 
 CODEC = default_codec()
 
@@ -65,7 +65,7 @@ class Vehicle:
 
     def _send(self, name: str, **signals: float) -> None:
         counter = self.counters.get(name, 0)
-        self.counters[name] = (counter + 1) % 16
+        self.counters[name] = (counter + 1) % COUNTER_MODULUS
         self.bus.send(can.Message(arbitration_id=CODEC.frame_id(name), is_extended_id=False,
                                   data=CODEC.encode(name, signals, counter)))
 

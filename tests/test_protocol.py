@@ -14,13 +14,17 @@ from hypothesis import strategies as st
 
 import wecs_service
 from wecs_service.protocol import (
+    COUNTER_MODULUS,
     CRC8_CHECK,
     DBC_PATH,
+    DEFAULT_MAX_DELTA_COUNTER,
+    FAULT_SIGNALS,
     Codec,
     ControllerId,
     CounterMonitor,
     CounterStatus,
     DecodedFrame,
+    E2EState,
     EStopSource,
     Fault,
     FrameEncodeError,
@@ -35,6 +39,8 @@ from wecs_service.protocol import (
     bus_load,
     crc8_sae_j1850,
     default_codec,
+    fault_signals,
+    faults_of,
     format_bus_load,
     frame_crc,
     worst_case_frame_bits,
@@ -48,14 +54,15 @@ def codec() -> Codec:
     return default_codec()
 
 
-def crc8_bitwise(data: bytes) -> int:
-    """Reference CRC-8 SAE J1850, bit by bit (independent of the table-driven one)."""
-    crc = 0xFF
+def crc8_bitwise(data: bytes, init: int = 0xFF, xor_out: int = 0xFF) -> int:
+    """Reference CRC-8 SAE J1850, bit by bit (independent of the table-driven one); the
+    catalogue's init/xor-out 0xFF by default, E2E Profile 1's frame CRC with 0x00/0x00."""
+    crc = init
     for byte in data:
         crc ^= byte
         for _ in range(8):
             crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
-    return crc ^ 0xFF
+    return crc ^ xor_out
 
 
 def with_crc(codec: Codec, name: str, data: bytes) -> bytes:
@@ -93,7 +100,9 @@ def test_crc8_table_matches_bitwise(data: bytes) -> None:
 
 @given(st.integers(0, 0xFFFF), st.binary(min_size=1, max_size=8))
 def test_frame_crc_covers_data_id_low_high_then_payload(data_id: int, data: bytes) -> None:
-    expected = crc8_bitwise(bytes((data_id & 0xFF, data_id >> 8)) + data[1:])
+    """E2E Profile 1: start value 0x00, no final XOR (tests/test_e2e_profile1.py checks
+    the frames against the AUTOSAR oracle)."""
+    expected = crc8_bitwise(bytes((data_id & 0xFF, data_id >> 8)) + data[1:], 0x00, 0x00)
     assert frame_crc(data_id, data) == expected
 
 
@@ -189,7 +198,8 @@ def test_required_resolutions_and_ranges(codec: Codec) -> None:
     for name in ("LeftPressure", "RightPressure"):
         s = sig("LoadPressures", name)
         assert s.is_signed and s.scale <= 0.01 and s.minimum <= -35 and s.maximum >= 35
-    assert sig("ServiceStatus", "Faults").length == 16
+    faults = [s for s in codec.message("ServiceStatus").signals if s.start >= 8]
+    assert len(faults) == 16 and all(s.length == 1 for s in faults)  # the 16-bit word
 
 
 @pytest.mark.parametrize(
@@ -210,20 +220,46 @@ def test_enums_match_value_tables(
     assert {int(k): str(v) for k, v in choices.items()} == {e.value: e.name for e in enum_type}
 
 
-def test_fault_bits_match_dbc_comment(codec: Codec) -> None:
-    comment = codec.message("ServiceStatus").get_signal_by_name("Faults").comment or ""
-    for fault in Fault:
-        if fault is Fault.NONE:
-            continue
+def test_fault_bits_are_named_one_bit_signals_of_the_dbc(codec: Codec) -> None:
+    """Each Fault bit k is the one-bit signal FAULT_SIGNALS[fault] at frame bit 8 + k, value
+    table 0 OK / 1 <fault name>, its comment naming the bit; nothing else from bit 8 on."""
+    message = codec.message("ServiceStatus")
+    assert len(FAULT_SIGNALS) == 16
+    for fault, name in FAULT_SIGNALS.items():
         bit = fault.value.bit_length() - 1
-        assert f"bit {bit} {fault.name}" in comment
+        signal = message.get_signal_by_name(name)
+        assert (signal.start, signal.length, signal.byte_order, signal.is_signed) == (
+            8 + bit, 1, "little_endian", False)
+        choices: Any = signal.choices
+        assert {int(k): str(v) for k, v in choices.items()} == {0: "OK", 1: fault.name}
+        assert f"bit {bit}, {fault.name}" in (signal.comment or "")
+    assert {s.name for s in message.signals if s.start >= 8} == set(FAULT_SIGNALS.values())
+
+
+def test_cantools_decodes_a_faults_frame_to_named_bits(codec: Codec) -> None:
+    """cantools alone (the DBC, value tables decoded) names the active faults of a frame;
+    the codec's fast path decodes the same bits, and faults_of gives the word back."""
+    db = cantools.database.load_file(str(DBC_PATH), strict=True)
+    word = Fault.SPEED_TIMEOUT | Fault.E2E_ERROR | Fault.ESTOP_OPERATOR | Fault.SENSOR_PLAUSIBILITY
+    data = bytes((0x13,)) + int(word).to_bytes(2, "little")  # FAULT(3) | PID_TUNED(1) << 4
+    named = db.decode_message("ServiceStatus", data)
+    active = {str(v) for k, v in named.items() if k in FAULT_SIGNALS.values() and str(v) != "OK"}
+    assert active == {"SPEED_TIMEOUT", "E2E_ERROR", "ESTOP_OPERATOR", "SENSOR_PLAUSIBILITY"}
+    assert str(named["State"]) == "FAULT"
+    assert codec.uses_fast_path("ServiceStatus")
+    fast = codec.decode(codec.frame_id("ServiceStatus"), data)
+    assert isinstance(fast, DecodedFrame)
+    assert fast.signals == db.decode_message("ServiceStatus", data, decode_choices=False)
+    assert faults_of(fast.signals) == word
+    assert codec.encode("ServiceStatus", {"State": 3, "Controller": 1,
+                                          **fault_signals(word)}) == data
 
 
 def test_loading_a_dbc_that_breaks_the_e2e_layout_fails(tmp_path: Path) -> None:
     text = (
         DBC_PATH.read_text()
         .replace(
-            ' SG_ Counter : 8|4@1+ (1,0) [0|15] "" WECS_Vehicle\n SG_ Mode',
+            ' SG_ Counter : 8|4@1+ (1,0) [0|14] "" WECS_Vehicle\n SG_ Mode',
             ' SG_ Counter : 14|2@1+ (1,0) [0|3] "" WECS_Vehicle\n SG_ Mode',
         )
         .replace("SG_ Mode : 12|2@1+", "SG_ Mode : 8|2@1+")
@@ -237,23 +273,26 @@ def test_loading_a_dbc_that_breaks_the_e2e_layout_fails(tmp_path: Path) -> None:
 # -- golden bytes ---------------------------------------------------------------------------
 
 # Hand-computed: raw = round(value / scale) in two's complement, little-endian, packed from the
-# start bits of the DBC; byte 0 = CRC-8 SAE J1850 over (data ID low, data ID high, bytes 1..).
+# start bits of the DBC; byte 0 = the E2E Profile 1 CRC (CRC-8 SAE J1850, start 0x00, no final
+# XOR) over (data ID low, data ID high, bytes 1..). The CRC bytes changed with the move to
+# Profile 1 (they were the catalogue CRC's, init/xor-out 0xFF); every one of them equals the
+# autosar-e2e oracle's ``e2e_p01_protect`` of the same bytes (tests/test_e2e_profile1.py).
 GOLDEN: list[tuple[str, dict[str, float], int | None, bytes]] = [
     # byte 1 = Counter 5 | Active 1 << 4 | Source OPERATOR(3) << 5 = 0x75
-    ("EStop", {"Active": 1, "Source": EStopSource.OPERATOR}, 5, bytes.fromhex("e975")),
+    ("EStop", {"Active": 1, "Source": EStopSource.OPERATOR}, 5, bytes.fromhex("1875")),
     # byte 1 = Counter 7 | Mode 1 << 4; LeftSpool 0.5 -> 5000 = 0x1388; -0.25 -> -2500 = 0xF63C
     (
         "ValveCommand",
         {"Mode": ValveMode.ACTIVE, "LeftSpool": 0.5, "RightSpool": -0.25},
         7,
-        bytes.fromhex("64 17 8813 3cf6"),
+        bytes.fromhex("6e 17 8813 3cf6"),
     ),
     # 1.234 rad/s -> 1234 = 0x04D2; -0.5 rad/s -> -500 = 0xFE0C
     (
         "MotorSpeeds",
         {"LeftSpeed": 1.234, "RightSpeed": -0.5},
         3,
-        bytes.fromhex("d3 03 d204 0cfe"),
+        bytes.fromhex("d9 03 d204 0cfe"),
     ),
     # Heading 3.1416 -> 31416 = 0x7AB8 at bit 12; YawRate 0.2 -> 2000 = 0x7D0 at bit 28;
     # Pitch 0.01 -> 20 at bit 42; Roll -0.02 -> -40 = 0x7D8 (11 bit) at bit 53:
@@ -263,21 +302,21 @@ GOLDEN: list[tuple[str, dict[str, float], int | None, bytes]] = [
         "Attitude",
         {"Heading": 3.1416, "YawRate": 0.2, "Pitch": 0.01, "Roll": -0.02},
         9,
-        bytes.fromhex("a3 89 ab 07 7d 50 00 fb"),
+        bytes.fromhex("df 89 ab 07 7d 50 00 fb"),
     ),
     # 12.34 MPa -> 1234 = 0x04D2; -3.5 MPa -> -350 = 0xFEA2
     (
         "LoadPressures",
         {"LeftPressure": 12.34, "RightPressure": -3.5},
-        15,
-        bytes.fromhex("91 0f d204 a2fe"),
+        14,
+        bytes.fromhex("f1 0e d204 a2fe"),
     ),
     # byte 1 = Counter 0 | SELECT_CONTROLLER(4) << 4; byte 2 = SMC_SO(3)
     (
         "ServiceControl",
         {"Command": ServiceCommand.SELECT_CONTROLLER, "Controller": ControllerId.SMC_SO},
         0,
-        bytes.fromhex("0f 40 03"),
+        bytes.fromhex("56 40 03"),
     ),
     # no E2E: byte 0 = RUNNING(2) | SMC(2) << 4; Faults = bit 0 | bit 10 = 0x0401
     (
@@ -285,7 +324,7 @@ GOLDEN: list[tuple[str, dict[str, float], int | None, bytes]] = [
         {
             "State": ServiceState.RUNNING,
             "Controller": ControllerId.SMC,
-            "Faults": Fault.SPEED_TIMEOUT | Fault.ESTOP_HOST,
+            **fault_signals(Fault.SPEED_TIMEOUT | Fault.ESTOP_HOST),
         },
         None,
         bytes.fromhex("22 0104"),
@@ -302,7 +341,8 @@ def test_golden_bytes(
     if counter is not None:
         data_id = EXPECTED_DATA_IDS[name]
         assert data_id is not None
-        assert expected[0] == crc8_bitwise(bytes((data_id & 0xFF, data_id >> 8)) + expected[1:])
+        assert expected[0] == crc8_bitwise(bytes((data_id & 0xFF, data_id >> 8)) + expected[1:],
+                                           0x00, 0x00)
     result = codec.decode(EXPECTED_IDS[name], expected)
     assert isinstance(result, DecodedFrame)
     assert result.name == name and result.counter == counter
@@ -340,7 +380,7 @@ def _message_strategy() -> st.SearchStrategy[tuple[str, dict[str, float], int]]:
         values = st.fixed_dictionaries(
             {s: _value_strategy(message.get_signal_by_name(s)) for s in codec.signal_names(name)}
         )
-        return st.tuples(st.just(name), values, st.integers(0, 15))
+        return st.tuples(st.just(name), values, st.integers(0, COUNTER_MODULUS - 1))
 
     return st.sampled_from(codec.names).flatmap(for_message)
 
@@ -424,6 +464,9 @@ def test_decode_accepts_random_payload_with_right_crc_iff_in_range(
     data = draw.draw(st.binary(min_size=message.length, max_size=message.length))
     if codec.is_protected(name):
         data = with_crc(codec, name, data)
+        if data[1] & 0x0F == 15:  # not a Profile 1 counter: rejected before the values
+            assert _reason(codec.decode(arbitration_id, data)) is RejectReason.BAD_COUNTER
+            return
     raw = message.decode(data, decode_choices=False)
     in_range = all(
         s.minimum - 1e-9 <= raw[s.name] <= s.maximum + 1e-9
@@ -535,7 +578,10 @@ def test_reject_bad_frame_types(codec: Codec) -> None:
 
 
 def test_reject_repeated_and_jumping_counter(codec: Codec) -> None:
+    """Default max_delta_counter 2: one lost frame is OK_SOME_LOST (accepted), two lost are
+    WRONG_SEQUENCE (rejected, resynced); each frame is counted in its E2E state."""
     rx = FrameValidator(codec)
+    assert rx.max_delta_counter == DEFAULT_MAX_DELTA_COUNTER == 2
 
     def frame(counter: int) -> bytes:
         return codec.encode("MotorSpeeds", {"LeftSpeed": 0.5, "RightSpeed": 0.5}, counter)
@@ -543,11 +589,36 @@ def test_reject_repeated_and_jumping_counter(codec: Codec) -> None:
     assert isinstance(rx.validate(0x110, frame(3)), DecodedFrame)
     assert _reason(rx.validate(0x110, frame(3))) is RejectReason.REPEATED_COUNTER
     assert isinstance(rx.validate(0x110, frame(4)), DecodedFrame)
-    assert _reason(rx.validate(0x110, frame(6))) is RejectReason.COUNTER_JUMP
-    assert isinstance(rx.validate(0x110, frame(7)), DecodedFrame)  # resynced on 6
+    assert isinstance(rx.validate(0x110, frame(6)), DecodedFrame)  # 5 lost: the next is used
+    assert _reason(rx.validate(0x110, frame(9))) is RejectReason.COUNTER_JUMP  # 7, 8 lost
+    assert isinstance(rx.validate(0x110, frame(10)), DecodedFrame)  # resynced on 9
     stats = rx.stats["MotorSpeeds"]
-    assert (stats.received, stats.accepted, stats.rejected_total) == (5, 3, 2)
+    assert (stats.received, stats.accepted, stats.rejected_total, stats.lost) == (6, 4, 2, 1)
     assert stats.rejected == {RejectReason.REPEATED_COUNTER: 1, RejectReason.COUNTER_JUMP: 1}
+    assert stats.e2e_counts() == {"ok": 3, "ok_some_lost": 1, "repeated": 1,
+                                  "wrong_sequence": 1, "error": 0}
+    strict = FrameValidator(codec, max_delta_counter=1)
+    assert isinstance(strict.validate(0x110, frame(0)), DecodedFrame)
+    assert _reason(strict.validate(0x110, frame(2))) is RejectReason.COUNTER_JUMP
+
+
+def test_counter_15_and_crc_errors_count_as_e2e_error(codec: Codec) -> None:
+    """A CRC-valid frame with counter 15 (never sent in Profile 1) is BAD_COUNTER, an E2E
+    ERROR like a bad CRC or DLC; the sequence goes on from the last good counter."""
+    rx = FrameValidator(codec)
+    assert isinstance(rx.validate(0x110, raw_frame(codec, "MotorSpeeds", {}, 14)), DecodedFrame)
+    fifteen = raw_frame(codec, "MotorSpeeds", {}, 15)
+    assert _reason(codec.decode(0x110, fifteen)) is RejectReason.BAD_COUNTER
+    assert _reason(rx.validate(0x110, fifteen)) is RejectReason.BAD_COUNTER
+    bad_crc = bytes((fifteen[0] ^ 1,)) + fifteen[1:]
+    assert _reason(rx.validate(0x110, bad_crc)) is RejectReason.BAD_CRC
+    assert _reason(rx.validate(0x110, fifteen[:-1])) is RejectReason.BAD_DLC
+    assert isinstance(rx.validate(0x110, raw_frame(codec, "MotorSpeeds", {}, 0)), DecodedFrame)
+    stats = rx.stats["MotorSpeeds"]
+    assert stats.e2e_counts() == {"ok": 2, "ok_some_lost": 0, "repeated": 0,
+                                  "wrong_sequence": 0, "error": 3}
+    assert stats.as_dict()["e2e_error"] == 3 and stats.as_dict()["rejected_bad_counter"] == 1
+    assert rx.stats["ServiceStatus"].e2e == {} and "ServiceStatus" not in rx.protected
 
 
 def test_every_reason_is_exercised() -> None:
@@ -557,6 +628,7 @@ def test_every_reason_is_exercised() -> None:
         RejectReason.BAD_FRAME,
         RejectReason.BAD_DLC,
         RejectReason.BAD_CRC,
+        RejectReason.BAD_COUNTER,
         RejectReason.OUT_OF_RANGE,
         RejectReason.NOT_FINITE,
         RejectReason.REPEATED_COUNTER,
@@ -607,40 +679,52 @@ def test_encode_message_builds_classic_can_message(codec: Codec) -> None:
 
 
 def test_counter_monitor_default_semantics() -> None:
+    """Profile 1 counter 0..14 (delta mod 15), default max_delta 2."""
     monitor = CounterMonitor()
-    assert monitor.check(14) is CounterStatus.INITIAL  # first frame accepted
-    assert monitor.check(15) is CounterStatus.OK
-    assert monitor.check(0) is CounterStatus.OK  # wrap 15 -> 0
+    assert monitor.max_delta == 2
+    assert monitor.check(13) is CounterStatus.INITIAL  # first frame accepted
+    assert monitor.check(14) is CounterStatus.OK
+    assert monitor.check(0) is CounterStatus.OK  # wrap 14 -> 0
     assert monitor.check(0) is CounterStatus.REPEATED
     assert monitor.last == 0
-    assert monitor.check(2) is CounterStatus.JUMP  # one lost frame is a jump at max_delta 1
-    assert monitor.check(3) is CounterStatus.OK  # resynced on 2
-    assert monitor.check(2) is CounterStatus.JUMP  # going back is a jump of 15
+    assert monitor.check(2) is CounterStatus.OK_SOME_LOST  # one lost frame: accepted
+    assert monitor.lost == 1
+    assert monitor.check(5) is CounterStatus.WRONG_SEQUENCE  # two lost: rejected
+    assert monitor.check(6) is CounterStatus.OK  # resynced on 5
+    assert monitor.check(5) is CounterStatus.WRONG_SEQUENCE  # going back is a jump of 14
+    assert monitor.check(14) is CounterStatus.WRONG_SEQUENCE  # 5 -> 14: delta 9
+    assert monitor.check(1) is CounterStatus.OK_SOME_LOST  # 14 -> 1 over the wrap: delta 2
     monitor.resync()
     assert monitor.check(9) is CounterStatus.INITIAL
-    assert monitor.lost == 0
-    assert CounterStatus.INITIAL.accepted and CounterStatus.OK.accepted
-    assert not CounterStatus.REPEATED.accepted and not CounterStatus.JUMP.accepted
+    assert monitor.lost == 2
+    assert all(s.accepted for s in (CounterStatus.INITIAL, CounterStatus.OK,
+                                    CounterStatus.OK_SOME_LOST))
+    assert not CounterStatus.REPEATED.accepted and not CounterStatus.WRONG_SEQUENCE.accepted
+    assert CounterStatus.INITIAL.state is E2EState.OK
+    assert CounterStatus.WRONG_SEQUENCE.state is E2EState.WRONG_SEQUENCE
 
 
 def test_counter_monitor_max_delta_counts_lost_frames() -> None:
     monitor = CounterMonitor(max_delta=3)
     assert monitor.check(0) is CounterStatus.INITIAL
-    assert monitor.check(3) is CounterStatus.OK  # two lost
+    assert monitor.check(3) is CounterStatus.OK_SOME_LOST  # two lost
     assert monitor.check(4) is CounterStatus.OK
-    assert monitor.check(8) is CounterStatus.JUMP
+    assert monitor.check(8) is CounterStatus.WRONG_SEQUENCE
     assert monitor.lost == 2
+    one = CounterMonitor(max_delta=1)
+    assert one.check(0) is CounterStatus.INITIAL
+    assert one.check(2) is CounterStatus.WRONG_SEQUENCE
 
 
-@pytest.mark.parametrize("max_delta", [0, 16, -1])
+@pytest.mark.parametrize("max_delta", [0, 15, 16, -1])
 def test_counter_monitor_rejects_bad_configuration(max_delta: int) -> None:
     with pytest.raises(ValueError):
         CounterMonitor(max_delta)
     with pytest.raises(ValueError):
-        CounterMonitor().check(16)
+        CounterMonitor().check(15)
 
 
-@given(st.integers(0, 15), st.integers(1, 200))
+@given(st.integers(0, COUNTER_MODULUS - 1), st.integers(1, 200))
 def test_consecutive_counters_are_always_accepted(start: int, count: int) -> None:
     tx = TxCounter(start)
     monitor = CounterMonitor()
@@ -649,8 +733,10 @@ def test_consecutive_counters_are_always_accepted(start: int, count: int) -> Non
 
 
 def test_tx_counter_wraps() -> None:
-    tx = TxCounter(14)
-    assert [tx.next() for _ in range(4)] == [14, 15, 0, 1]
+    tx = TxCounter(13)
+    assert [tx.next() for _ in range(4)] == [13, 14, 0, 1]
+    with pytest.raises(ValueError):
+        TxCounter(15)
 
 
 # -- validator ------------------------------------------------------------------------------

@@ -28,6 +28,7 @@ from wecs_service.daemon import (
 )
 from wecs_service.daemon.cli import main
 from wecs_service.protocol import (
+    COUNTER_MODULUS,
     DecodedFrame,
     FrameValidator,
     ServiceState,
@@ -54,7 +55,7 @@ class FakeVehicle:
 
     def encode(self, name: str, **signals: float) -> tuple[int, bytes]:
         counter = self.counters.get(name, 0)
-        self.counters[name] = (counter + 1) % 16
+        self.counters[name] = (counter + 1) % COUNTER_MODULUS
         return CODEC.frame_id(name), CODEC.encode(name, signals, counter)
 
     def speeds(self) -> tuple[int, bytes]:

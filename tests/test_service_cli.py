@@ -9,7 +9,7 @@ from typing import Any
 import can
 import pytest
 
-from wecs_service.daemon import ConfigError, ServiceConfig, load_config
+from wecs_service.daemon import ConfigError, ServiceConfig, ServiceCore, load_config
 from wecs_service.daemon import cli as cli_module
 from wecs_service.daemon.cli import build_parser, main
 from wecs_service.daemon.config import parse_env_value
@@ -133,6 +133,8 @@ def test_bad_value_one_line_exit_2(
         ("controller = 'mpc'\n", "controller: unknown controller 'mpc'"),
         ("scenario = 'missing.toml'\n", "scenario: missing.toml: file not found"),
         ("this is = not toml\n", "invalid TOML"),
+        ("max_delta_counter = 15\n", "max_delta_counter: must be 1..14"),
+        ("max_delta_counter = 1.5\n", "max_delta_counter: must be an integer"),
     ],
 )
 def test_bad_config_file_one_line_exit_2(
@@ -156,6 +158,7 @@ def test_bad_config_file_one_line_exit_2(
         ("WECS_BITRATE", "1M", "WECS_BITRATE: must be an integer"),
         ("WECS_AUTOSTART", "maybe", "WECS_AUTOSTART: must be a boolean"),
         ("WECS_ATTITUDE_TIMEOUT_S", "0", "WECS_ATTITUDE_TIMEOUT_S: must be > 0"),
+        ("WECS_MAX_DELTA_COUNTER", "0", "WECS_MAX_DELTA_COUNTER: must be >= 1"),
     ],
 )
 def test_bad_environment_one_line_exit_2(
@@ -193,6 +196,16 @@ def test_precedence_cli_over_env_over_file_over_defaults(tmp_path: Path) -> None
     assert config.robot_id == "env" and config.autostart is False  # env over file
     assert config.scenario == "curve" and config.speed_timeout_s == 0.03  # file
     assert config.attitude_timeout_s == 0.05 and config.bitrate is None  # defaults
+
+
+def test_max_delta_counter_reaches_the_validator(tmp_path: Path) -> None:
+    """Default 2; the file's value, overridden by the environment, is the core's."""
+    assert ServiceCore(ServiceConfig()).validator.max_delta_counter == 2
+    path = tmp_path / "wecs.toml"
+    path.write_text("max_delta_counter = 4\n")
+    assert ServiceCore(load_config({}, {}, path)).validator.max_delta_counter == 4
+    config = load_config({}, {"WECS_MAX_DELTA_COUNTER": "1"}, path)
+    assert ServiceCore(config).validator.max_delta_counter == 1
 
 
 def test_config_file_from_environment(tmp_path: Path) -> None:

@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from wecs_service.control.walking import Diagnostics
 from wecs_service.daemon import ManualClock, ServiceConfig, ServiceCore
 from wecs_service.protocol import (
+    COUNTER_MODULUS,
     ControllerId,
     DecodedFrame,
     EStopSource,
@@ -24,6 +25,7 @@ from wecs_service.protocol import (
     ServiceState,
     ValveMode,
     default_codec,
+    faults_of,
     frame_crc,
 )
 
@@ -40,7 +42,7 @@ class FakeVehicle:
 
     def encode(self, name: str, key: Any = None, **signals: float) -> tuple[int, bytes]:
         counter = self.counters.get((name, key), 0)
-        self.counters[(name, key)] = (counter + 1) % 16
+        self.counters[(name, key)] = (counter + 1) % COUNTER_MODULUS
         frame = (CODEC.frame_id(name), CODEC.encode(name, signals, counter))
         self.last[name] = frame
         return frame
@@ -230,7 +232,7 @@ def test_watchdog_faults_in_the_first_cycle_past_the_timeout(
     assert rig.core.faults == bit
     assert rig.statuses  # periodic status carries the fault
     rig.step(100)
-    assert rig.statuses[-1]["State"] == S.FAULT and rig.statuses[-1]["Faults"] == bit
+    assert rig.statuses[-1]["State"] == S.FAULT and faults_of(rig.statuses[-1]) == bit
 
 
 def test_pressure_watchdog_runs_from_ready_if_none_ever_arrived() -> None:
@@ -400,7 +402,7 @@ def test_jumping_counter_frame_is_dropped() -> None:
     fid = CODEC.frame_id("MotorSpeeds")
     counter = rig.vehicle.counters[("MotorSpeeds", None)]
     rig.deliver((fid, CODEC.encode("MotorSpeeds", {"LeftSpeed": 29.0, "RightSpeed": 29.0},
-                                   (counter + 5) % 16)))
+                                   (counter + 5) % COUNTER_MODULUS)))
     rig.step(3)
     stats = rig.core.stats["MotorSpeeds"]
     assert stats.rejected[RejectReason.COUNTER_JUMP] >= 1

@@ -25,6 +25,7 @@ from vehicle_sim.node import VALVE_TIMEOUT_S, VehicleNode
 from vehicle_sim.sensors import AttitudeReading
 from vehicle_sim.vehicle import SensorSample
 from wecs_service.protocol import (
+    COUNTER_MODULUS,
     DecodedFrame,
     EStopSource,
     FrameValidator,
@@ -106,7 +107,7 @@ def test_periods_counters_and_crc_over_100ms() -> None:
         assert stamps == pytest.approx([period_ms * 1e-3 * (i + 1) for i in range(len(got))])
         assert all(t == pytest.approx(m.timestamp) for t, m in got)  # sent when sampled
         counters = [decoded(m).counter for _, m in got]
-        assert counters == [i % 16 for i in range(len(got))]
+        assert counters == [i % COUNTER_MODULUS for i in range(len(got))]
         for _, m in got:
             assert isinstance(rx.validate_message(m), DecodedFrame)  # CRC and sequence valid
             assert not m.is_extended_id and m.dlc == CODEC.message(name).length
@@ -256,7 +257,7 @@ def test_fault_freeze_keeps_counters() -> None:
     before = {f.signals["LeftSpeed"] for f in speeds[5:29]}
     after = {f.signals["LeftSpeed"] for f in speeds[29:]}
     assert len(before) > 5 and len(after) == 1
-    assert [f.counter for f in speeds] == [i % 16 for i in range(500)]
+    assert [f.counter for f in speeds] == [i % COUNTER_MODULUS for i in range(500)]
     assert node.truth().omega_left != pytest.approx(after.pop(), abs=0.1)  # truth moves on
 
 

@@ -28,7 +28,7 @@ from vehicle_sim.params import PlantParams
 from vehicle_sim.truth_publisher import TruthPublisher, common_mode_inertia
 from wecs_service.daemon import ServiceConfig, ServiceCore, ServiceRuntime
 from wecs_service.daemon.cli import main as service_main
-from wecs_service.protocol import default_codec
+from wecs_service.protocol import COUNTER_MODULUS, default_codec
 from wecs_service.scenario import load_scenario
 from wecs_service.telemetry import schema
 from wecs_service.telemetry.commands import RemotePolicy, wire_service
@@ -105,7 +105,7 @@ class TestVehicle(threading.Thread):
 
     def send(self, name: str, **signals: float) -> None:
         counter = self.counters.get(name, 0)
-        self.counters[name] = (counter + 1) % 16
+        self.counters[name] = (counter + 1) % COUNTER_MODULUS
         self.bus.send(can.Message(arbitration_id=CODEC.frame_id(name),
                                   data=CODEC.encode(name, signals, counter),
                                   is_extended_id=False))
@@ -471,3 +471,30 @@ def test_wecs_sim_cli_flags() -> None:
     assert args.telemetry and args.robot_id == "r7"
     assert _conf(config_from_args(args), "connect/endpoints") == ["tcp/127.0.0.1:7"]
     assert not build_parser().parse_args(["--no-telemetry"]).telemetry
+
+
+def test_status_counts_e2e_states_per_protected_message() -> None:
+    """The status ``frames`` carry, per E2E-protected message, the frames by check state
+    (one lost MotorSpeeds frame is OK_SOME_LOST, a repeated one REPEATED, a cut one ERROR);
+    the schema accepts it and refuses an entry with a state missing."""
+    codec = default_codec()
+    core = ServiceCore(ServiceConfig(robot_id="e2e-1"))
+    fid = codec.frame_id("MotorSpeeds")
+    zero = {"LeftSpeed": 0.0, "RightSpeed": 0.0}
+    for t, counter in enumerate((0, 1, 3, 3, 4)):  # 2 lost, 3 repeated
+        core.on_frame(fid, codec.encode("MotorSpeeds", zero, counter), t * 1e-3)
+    core.on_frame(fid, codec.encode("MotorSpeeds", zero, 5)[:-1], 0.005)  # DLC 5
+    pub = TelemetryPublisher("e2e-1", make_config())
+    for k in range(pub.status_every):
+        core.cycle(k * 1e-3)
+        pub.on_cycle(core, k * 1e-3, 1e-4)
+    status = pub.status_message()
+    assert schema.validate("status", status) == []
+    frames = status["frames"]
+    assert frames["MotorSpeeds"]["e2e"] == {"ok": 3, "ok_some_lost": 1, "repeated": 1,
+                                            "wrong_sequence": 0, "error": 1}
+    assert frames["MotorSpeeds"]["received"] == 6 and frames["MotorSpeeds"]["invalid"] == 2
+    assert "e2e" not in frames["ServiceStatus"] and "e2e" not in frames["unknown"]
+    assert set(frames["Attitude"]["e2e"]) == set(schema.E2E_STATES)
+    del frames["MotorSpeeds"]["e2e"]["error"]
+    assert schema.validate("status", status) != []

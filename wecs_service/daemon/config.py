@@ -97,6 +97,9 @@ class ServiceConfig:
     within ``e2e_window_s`` → E2E_ERROR (latched FAULT); single bad frames are dropped."""
     e2e_window_s: float = 0.1
     """Sliding window of the E2E error count, s."""
+    max_delta_counter: int = 2
+    """Largest accepted E2E counter step, 1..14 (``docs/protocol.md``): 2 accepts a frame
+    after one lost frame (OK_SOME_LOST); a larger step is WRONG_SEQUENCE (rejected)."""
     speed_limit_radps: float = 10.0
     """|motor speed| above this → SPEED_LIMIT, rad/s (the valve's flow allows ≈ 6.3 rad/s
     unloaded and 8.8 rad/s overrun at full stroke)."""
@@ -156,13 +159,14 @@ FIELD_TYPES: Final[dict[str, type]] = {
     "telemetry": bool, "zenoh_connect": str, "zenoh_listen": str, "zenoh_config": str,
     "allow_remote_control": bool, "remote_token_file": str,
     "late_cycles_fault": int, "send_fail_cycles_fault": int, "e2e_error_count": int,
+    "max_delta_counter": int,
 }
 """Type of each non-float field; every other field is a float (times and rates)."""
 OPTIONAL_FIELDS: Final = frozenset({"interface", "channel", "bitrate", "log_can", "rt_priority",
                                     "zenoh_connect", "zenoh_listen", "zenoh_config",
                                     "remote_token_file"})
 COUNT_FIELDS: Final = {"late_cycles_fault": 1, "send_fail_cycles_fault": 1,
-                       "e2e_error_count": 0}
+                       "e2e_error_count": 0, "max_delta_counter": 1}
 """Integer count fields → their smallest allowed value."""
 FIELD_NAMES: Final = tuple(f.name for f in fields(ServiceConfig))
 
@@ -193,6 +197,8 @@ def check_field(name: str, value: Any) -> str | None:
         return f"must be >= {COUNT_FIELDS[name]}, got {value!r}"
     if name == "rt_priority" and isinstance(value, int) and not 1 <= value <= 99:
         return f"must be 1..99, got {value!r}"
+    if name == "max_delta_counter" and isinstance(value, int) and value > 14:
+        return f"must be 1..14 (the E2E counter counts 0..14), got {value!r}"
     if name == "cycle_trigger" and value not in CYCLE_TRIGGERS:
         return f"unknown cycle trigger {value!r} (choose from {', '.join(CYCLE_TRIGGERS)})"
     if name == "controller" and value not in CONTROLLERS:

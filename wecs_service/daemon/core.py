@@ -96,6 +96,7 @@ from wecs_service.daemon.monitors import (
 )
 from wecs_service.machine import MachineParams
 from wecs_service.protocol import (
+    COUNTER_MODULUS,
     ESTOP_FAULT,
     Codec,
     ControllerId,
@@ -108,6 +109,7 @@ from wecs_service.protocol import (
     ServiceState,
     ValveMode,
     default_codec,
+    fault_signals,
 )
 from wecs_service.reference import Reference, ReferenceSample
 from wecs_service.scenario import Scenario, load_scenario
@@ -188,7 +190,7 @@ class ServiceCore:
         # to SMC-SO must not compile (or load numba's cache) inside a control cycle
         load_observer_kernels()
         self.codec = codec if codec is not None else default_codec()
-        self.validator = FrameValidator(self.codec)
+        self.validator = FrameValidator(self.codec, config.max_delta_counter)
         self.scenario = scenario if scenario is not None else load_scenario(config.scenario)
         self.reference = Reference.from_spec(self.scenario.reference)
         """The scenario's reference, as written (the path from the scenario's start pose)."""
@@ -599,7 +601,7 @@ class ServiceCore:
 
     def _valve_message(self, out: ValveOutput, t: float) -> can.Message:
         signals = {"Mode": int(out.mode), "LeftSpool": out.left, "RightSpool": out.right}
-        counter, self._tx_counter = self._tx_counter, (self._tx_counter + 1) % 16
+        counter, self._tx_counter = self._tx_counter, (self._tx_counter + 1) % COUNTER_MODULUS
         return self.codec.encode_message("ValveCommand", signals, counter, t)
 
     def send_failed(self, msg: can.Message) -> None:
@@ -612,12 +614,13 @@ class ServiceCore:
         if msg.arbitration_id != self._valve_id:
             return
         decoded = self.codec.decode_message(msg)
-        if decoded.counter is not None and decoded.counter == (self._tx_counter - 1) % 16:
+        last = (self._tx_counter - 1) % COUNTER_MODULUS
+        if decoded.counter is not None and decoded.counter == last:
             self._tx_counter = decoded.counter
 
     def status_message(self, t: float) -> can.Message:
         """A ServiceStatus frame of the current state, controller and faults."""
-        signals = {"State": int(self._state), "Faults": int(self.faults),
+        signals = {"State": int(self._state), **fault_signals(self.faults),
                    "Controller": int(CONTROLLER_IDS[self.controller.name])}
         return self.codec.encode_message("ServiceStatus", signals, None, t)
 

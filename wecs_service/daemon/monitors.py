@@ -30,7 +30,8 @@ from wecs_service.angles import wrap_angle
 from wecs_service.protocol import Fault, RejectReason
 
 E2E_REASONS: Final = frozenset({RejectReason.BAD_CRC, RejectReason.REPEATED_COUNTER,
-                                RejectReason.COUNTER_JUMP, RejectReason.BAD_DLC})
+                                RejectReason.COUNTER_JUMP, RejectReason.BAD_DLC,
+                                RejectReason.BAD_COUNTER})
 """Rejections that count for ``E2E_ERROR``: the frame's protection failed (CRC, counter) or
 it cannot be checked (wrong DLC). Out-of-range and non-finite values of a frame whose CRC
 was valid are dropped and counted by the validator but not here: that is the sender's
@@ -75,7 +76,7 @@ class E2EMonitor:
         is missing from the sequence) and is not counted again. True if the rate is too high.
         """
         unseen = name in self._unseen
-        if reason in (RejectReason.BAD_CRC, RejectReason.BAD_DLC):
+        if reason in (RejectReason.BAD_CRC, RejectReason.BAD_DLC, RejectReason.BAD_COUNTER):
             self._unseen.add(name)
         else:
             self._unseen.discard(name)

@@ -11,7 +11,7 @@ Pure code, no bus I/O. Typical use::
     rx = FrameValidator(codec)
     frame = rx.validate(codec.frame_id("ValveCommand"), data)   # DecodedFrame | Rejection
 
-See ``docs/protocol.md`` for the message table and the E2E rules.
+See ``docs/protocol.md`` for the message table and the E2E rules (AUTOSAR E2E Profile 1).
 """
 
 from wecs_service.protocol.busload import (
@@ -23,21 +23,27 @@ from wecs_service.protocol.busload import (
 )
 from wecs_service.protocol.codec import DBC_PATH, Codec, default_codec
 from wecs_service.protocol.e2e import (
+    COUNTER_MODULUS,
     CRC8_CHECK,
+    DEFAULT_MAX_DELTA_COUNTER,
     CounterMonitor,
     CounterStatus,
+    E2EState,
     TxCounter,
     crc8_sae_j1850,
     frame_crc,
 )
 from wecs_service.protocol.enums import (
     ESTOP_FAULT,
+    FAULT_SIGNALS,
     ControllerId,
     EStopSource,
     Fault,
     ServiceCommand,
     ServiceState,
     ValveMode,
+    fault_signals,
+    faults_of,
 )
 from wecs_service.protocol.frames import (
     DecodedFrame,
@@ -50,15 +56,19 @@ from wecs_service.protocol.frames import (
 from wecs_service.protocol.validator import FrameValidator, MessageStats
 
 __all__ = [
+    "COUNTER_MODULUS",
     "CRC8_CHECK",
     "DBC_PATH",
+    "DEFAULT_MAX_DELTA_COUNTER",
     "ESTOP_FAULT",
+    "FAULT_SIGNALS",
     "BusLoad",
     "Codec",
     "ControllerId",
     "CounterMonitor",
     "CounterStatus",
     "DecodedFrame",
+    "E2EState",
     "EStopSource",
     "Fault",
     "FrameEncodeError",
@@ -76,6 +86,8 @@ __all__ = [
     "bus_load",
     "crc8_sae_j1850",
     "default_codec",
+    "fault_signals",
+    "faults_of",
     "format_bus_load",
     "frame_crc",
     "worst_case_frame_bits",

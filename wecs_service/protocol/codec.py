@@ -51,9 +51,10 @@ from cantools.database.conversion import (
 )
 
 from wecs_service.protocol.e2e import (
+    COUNTER_INVALID,
     COUNTER_MODULUS,
     CRC8_TABLE_TUPLE,
-    CRC8_XOR_OUT,
+    P01_CRC_XOR_OUT,
     crc8_update,
     data_id_seed,
 )
@@ -436,7 +437,8 @@ class Codec:
         a float; pass other numpy scalars through ``float()``), enums as numbers or
         value-table names. The range check is cantools' strict one (DBC [min, max], slack of
         1e-6 scale steps), precomputed; NaN and infinities are rejected.
-        ``counter`` (0..15) is required for protected messages and ignored otherwise.
+        ``counter`` (0..14, the Profile 1 counter) is required for protected messages and
+        ignored otherwise.
         Raises :class:`FrameEncodeError` on any problem.
         """
         spec = self._by_name.get(name)
@@ -467,7 +469,8 @@ class Codec:
                 )
         if spec.protected:
             if type(counter) is not int or not 0 <= counter < COUNTER_MODULUS:
-                raise FrameEncodeError(f"{name}: counter must be an int 0..15, got {counter!r}")
+                raise FrameEncodeError(
+                    f"{name}: counter must be an int 0..{COUNTER_MODULUS - 1}, got {counter!r}")
             data[COUNTER_SIGNAL] = counter
             data[CRC_SIGNAL] = 0
         try:
@@ -478,7 +481,7 @@ class Codec:
         if not spec.protected:
             return payload
         tail = payload[1:]
-        return bytes((crc8_update(spec.crc_seed, tail) ^ CRC8_XOR_OUT,)) + tail
+        return bytes((crc8_update(spec.crc_seed, tail) ^ P01_CRC_XOR_OUT,)) + tail
 
     def encode_message(
         self,
@@ -505,8 +508,9 @@ class Codec:
     ) -> DecodedFrame | Rejection:
         """Decode and check one classic frame; never raises.
 
-        Checks, in order: known identifier, DLC, CRC (protected messages), finite values,
-        DBC ranges and value tables. The counter sequence is *not* checked here.
+        Checks, in order: known identifier, DLC, CRC and counter value (protected messages:
+        15 is not a Profile 1 counter), finite values, DBC ranges and value tables. The
+        counter sequence is *not* checked here.
         """
         try:
             return self._decode(arbitration_id, data)
@@ -562,13 +566,18 @@ class Codec:
             table = CRC8_TABLE_TUPLE
             for byte in data[1:]:  # crc8_update(), inlined: this runs ~1,200 times a second
                 crc = table[crc ^ byte]
-            crc ^= CRC8_XOR_OUT
+            crc ^= P01_CRC_XOR_OUT
             if crc != data[0]:
                 return Rejection(
                     RejectReason.BAD_CRC,
                     arbitration_id,
                     spec.name,
                     f"CRC 0x{data[0]:02X}, expected 0x{crc:02X}",
+                )
+            if data[1] & 0x0F == COUNTER_INVALID:
+                return Rejection(
+                    RejectReason.BAD_COUNTER, arbitration_id, spec.name,
+                    "counter 15 (E2E Profile 1 counts 0..14)",
                 )
         if plan is not None:
             # cantools' decode of little-endian integer signals, without bitstruct: one int,
@@ -660,7 +669,7 @@ def _encode_plan(
     table = CRC8_TABLE_TUPLE
     for byte in tail:  # crc8_update(), inlined
         crc = table[crc ^ byte]
-    return bytes((crc ^ CRC8_XOR_OUT,)) + tail
+    return bytes((crc ^ P01_CRC_XOR_OUT,)) + tail
 
 
 @cache

@@ -2,7 +2,8 @@
 
 The DBC is the contract; these enums mirror it so that code reads
 ``frame.signals["Mode"] == ValveMode.ACTIVE`` instead of a bare number. The tests check that
-every enum here matches its ``VAL_`` table (and :class:`Fault` the ``Faults`` comment) exactly.
+every enum here matches its ``VAL_`` table exactly, and :class:`Fault` the one-bit fault signals
+of ``ServiceStatus`` (:data:`FAULT_SIGNALS`: bit, signal name, value table ``0 "OK" 1 NAME``).
 Decoded enum signals are plain ``int``: an ``IntEnum`` compares equal to them.
 """
 
@@ -56,7 +57,8 @@ class ServiceCommand(enum.IntEnum):
 
 
 class Fault(enum.IntFlag):
-    """Bits of ``ServiceStatus.Faults`` (1 = active); documented in the DBC comment."""
+    """Bits of the ``ServiceStatus`` Faults word (1 = active): bit k is the frame's bit 8 + k,
+    the one-bit DBC signal :data:`FAULT_SIGNALS` ``[fault]``."""
 
     NONE = 0
     SPEED_TIMEOUT = 1 << 0
@@ -101,3 +103,28 @@ ESTOP_FAULT: dict[EStopSource, Fault] = {
     EStopSource.OPERATOR: Fault.ESTOP_OPERATOR,
 }
 """The fault bit that reports an emergency stop from each source."""
+
+
+def _signal_name(fault_name: str) -> str:
+    return "".join(w if w == "E2E" else w.capitalize() for w in fault_name.split("_"))
+
+
+FAULT_SIGNALS: dict[Fault, str] = {
+    fault: _signal_name(fault.name or "") for fault in Fault if fault is not Fault.NONE}
+"""The one-bit ``ServiceStatus`` signal of each fault bit (``SPEED_TIMEOUT`` →
+``SpeedTimeout``, ``E2E_ERROR`` → ``E2EError``); its DBC value table is ``0 "OK"``,
+``1 "<fault name>"``, so CAN tools show the fault by name."""
+
+
+def fault_signals(faults: int) -> dict[str, int]:
+    """The one-bit signal values (0/1) of the Faults word ``faults``, for encoding."""
+    return {name: 1 if faults & fault else 0 for fault, name in FAULT_SIGNALS.items()}
+
+
+def faults_of(signals: dict[str, int | float]) -> Fault:
+    """The Faults word of a decoded ``ServiceStatus`` (its one-bit signals)."""
+    word = Fault.NONE
+    for fault, name in FAULT_SIGNALS.items():
+        if signals[name]:
+            word |= fault
+    return word

@@ -29,10 +29,13 @@ class RejectReason(enum.Enum):
     """A value lies outside its DBC [min, max] or is not in its value table."""
     NOT_FINITE = "not_finite"
     """A value is NaN or infinite (only possible for float signals)."""
+    BAD_COUNTER = "bad_counter"
+    """CRC valid but counter 15, which E2E Profile 1 never sends (it counts 0..14)."""
     REPEATED_COUNTER = "repeated_counter"
     """The counter did not advance (stale or duplicated frame)."""
     COUNTER_JUMP = "counter_jump"
-    """The counter advanced by more than allowed (frames lost); the monitor resynced."""
+    """The counter advanced by more than ``max_delta_counter`` (WRONG_SEQUENCE); the
+    monitor resynced."""
     DECODE_ERROR = "decode_error"
     """The payload could not be decoded at all (unexpected input type or cantools error)."""
 

@@ -3,8 +3,11 @@
 :class:`FrameValidator` is what a node's receive path calls for every frame: it decodes through
 the :class:`~wecs_service.protocol.codec.Codec`, checks the E2E counter sequence with a
 :class:`~wecs_service.protocol.e2e.CounterMonitor` per sender, and counts everything in a
-:class:`MessageStats` per message. It never raises and does no I/O or timing (reception
-timeouts belong to the node's watchdog, which may call :meth:`FrameValidator.resync`).
+:class:`MessageStats` per message, with the E2E check state of each frame of a protected
+message (:class:`~wecs_service.protocol.e2e.E2EState`: OK, OK_SOME_LOST, REPEATED,
+WRONG_SEQUENCE, ERROR; ``docs/protocol.md``). It never raises and does no I/O or timing
+(reception timeouts belong to the node's watchdog, which may call
+:meth:`FrameValidator.resync`).
 
 ``EStop`` may be sent by every node, each with its own counter: its sequence is followed per
 value of its ``Source`` signal (``counter_key_signals``).
@@ -17,7 +20,16 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Final
 
 from wecs_service.protocol.codec import Codec
-from wecs_service.protocol.e2e import _INITIAL, _OK, _REPEATED, CounterMonitor
+from wecs_service.protocol.e2e import (
+    _INITIAL,
+    _OK,
+    _OK_SOME_LOST,
+    _REPEATED,
+    _STATE_OF,
+    DEFAULT_MAX_DELTA_COUNTER,
+    CounterMonitor,
+    E2EState,
+)
 from wecs_service.protocol.frames import DecodedFrame, Rejection, RejectReason
 
 if TYPE_CHECKING:
@@ -25,6 +37,11 @@ if TYPE_CHECKING:
 
 DEFAULT_COUNTER_KEYS: Final[Mapping[str, str]] = {"EStop": "Source"}
 """Messages with several senders → the signal telling the senders apart."""
+E2E_ERROR_REASONS: Final = frozenset({RejectReason.BAD_DLC, RejectReason.BAD_CRC,
+                                      RejectReason.BAD_COUNTER, RejectReason.DECODE_ERROR})
+"""Rejections of a protected message's frame counted as :attr:`E2EState.ERROR` (its
+sequence cannot be checked)."""
+_ERROR: Final = E2EState.ERROR
 
 
 @dataclass(slots=True)
@@ -39,6 +56,9 @@ class MessageStats:
     """Frames inferred lost from accepted counter steps larger than 1."""
     rejected: dict[RejectReason, int] = field(default_factory=dict)
     """Rejected frames by reason."""
+    e2e: dict[E2EState, int] = field(default_factory=dict)
+    """Frames by E2E check state (protected messages only; a CRC-valid frame of a
+    multi-sender message rejected for its values is not sequence-checked, not counted)."""
 
     @property
     def rejected_total(self) -> int:
@@ -49,16 +69,27 @@ class MessageStats:
         """Count one frame rejected for ``reason``."""
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
 
+    def count_e2e(self, state: E2EState) -> None:
+        """Count one frame in E2E check state ``state``."""
+        self.e2e[state] = self.e2e.get(state, 0) + 1
+
+    def e2e_counts(self) -> dict[str, int]:
+        """``{"ok", "ok_some_lost", "repeated", "wrong_sequence", "error"}`` counts."""
+        return {state.value: self.e2e.get(state, 0) for state in E2EState}
+
     def reset(self) -> None:
         """Zero every count."""
         self.received = self.accepted = self.lost = 0
         self.rejected.clear()
+        self.e2e.clear()
 
     def as_dict(self) -> dict[str, int]:
         """Flat ``{"received", "accepted", "lost", "rejected_<reason>"...}`` for telemetry."""
         out = {"received": self.received, "accepted": self.accepted, "lost": self.lost}
         for reason in RejectReason:
             out[f"rejected_{reason.value}"] = self.rejected.get(reason, 0)
+        for state in E2EState:
+            out[f"e2e_{state.value}"] = self.e2e.get(state, 0)
         return out
 
 
@@ -68,12 +99,12 @@ class FrameValidator:
     def __init__(
         self,
         codec: Codec,
-        max_delta_counter: int = 1,
+        max_delta_counter: int = DEFAULT_MAX_DELTA_COUNTER,
         counter_key_signals: Mapping[str, str] = DEFAULT_COUNTER_KEYS,
     ) -> None:
         """Check frames of ``codec``'s DBC.
 
-        ``max_delta_counter`` (1..15) is the largest accepted counter step (see
+        ``max_delta_counter`` (1..14) is the largest accepted counter step (see
         :class:`CounterMonitor`); ``counter_key_signals`` names, per multi-sender message, the
         signal whose value identifies the sender.
         """
@@ -87,6 +118,9 @@ class FrameValidator:
         name: ``_monitors[(name, None)]`` without building the key tuple per frame."""
         self.stats: dict[str, MessageStats] = {name: MessageStats() for name in codec.names}
         """Statistics per message name."""
+        self.protected: frozenset[str] = frozenset(
+            name for name in codec.names if codec.data_id(name) is not None)
+        """The E2E-protected messages (their :attr:`MessageStats.e2e` is counted)."""
         self.unknown = MessageStats()
         """Statistics of frames with unknown identifiers or of the wrong frame type."""
 
@@ -126,10 +160,14 @@ class FrameValidator:
             name = result.name
             stats = self.unknown if name is None else self.stats[name]
             stats.received += 1
-            if result.counter is not None and name is not None and name not in self._keys:
-                # A CRC-valid frame with a bad value is still part of its sender's sequence:
-                # follow it, so that the next good frame is not also lost as a jump.
-                self.monitor(name).check(result.counter)
+            counter = result.counter
+            if name is not None and name in self.protected:
+                if result.reason in E2E_ERROR_REASONS:
+                    stats.count_e2e(_ERROR)
+                elif counter is not None and name not in self._keys:
+                    # A CRC-valid frame with a bad value is still part of its sender's
+                    # sequence: follow it, so that the next good frame is not also lost.
+                    stats.count_e2e(_STATE_OF[self.monitor(name).check(counter)])
             stats.reject(result.reason)
             return result
         name, _, signals, counter = result  # a DecodedFrame: name is a str
@@ -143,9 +181,10 @@ class FrameValidator:
                 monitor = self.monitor(name, key)
             lost_before = monitor.lost
             status = monitor.check(counter)
+            stats.count_e2e(_STATE_OF[status])
             # not status.accepted, with e2e's module-level aliases (an Enum class attribute
             # costs ~0.1 µs per access; this runs for every received frame)
-            if status is not _OK and status is not _INITIAL:
+            if status is not _OK and status is not _INITIAL and status is not _OK_SOME_LOST:
                 reason = (
                     RejectReason.REPEATED_COUNTER
                     if status is _REPEATED

@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any, Final, Generic, NamedTuple, TypeVar
 
 import zenoh
 
-from wecs_service.protocol import Fault
+from wecs_service.protocol import Fault, MessageStats
 from wecs_service.telemetry import schema
 from wecs_service.telemetry.schema import CycleSample, ServiceEvent
 from wecs_service.telemetry.zconfig import describe
@@ -249,7 +249,16 @@ class StatusSnap(NamedTuple):
     cycles: int
     late: int
     overruns: int
-    frames: dict[str, dict[str, int]]
+    frames: dict[str, dict[str, Any]]
+
+
+def _frame_counts(stats: MessageStats, protected: bool) -> dict[str, Any]:
+    """One ``frames`` entry of the status: received, invalid and, for an E2E-protected
+    message, the frames by E2E check state (``docs/telemetry.md``)."""
+    entry: dict[str, Any] = {"received": stats.received, "invalid": stats.rejected_total}
+    if protected:
+        entry["e2e"] = stats.e2e_counts()
+    return entry
 
 
 class TelemetryPublisher(SessionWorker):
@@ -299,10 +308,11 @@ class TelemetryPublisher(SessionWorker):
         if self._k >= self.status_every:
             self._k = 0
             stats = core.cycle_stats
+            protected = core.validator.protected
             self._snap = StatusSnap(  # fault names are looked up later (Flag ops are slow)
                 t, core.state.name, int(core.faults), core.controller_name,
                 core.scenario.name, stats.count, stats.late, stats.overruns,
-                {name: {"received": s.received, "invalid": s.rejected_total}
+                {name: _frame_counts(s, name in protected)
                  for name, s in core.stats.items()})
 
     def push_event(self, event: ServiceEvent) -> None:

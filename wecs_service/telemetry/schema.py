@@ -198,9 +198,19 @@ def _int(value: Any) -> bool:
     return isinstance(value, int) and not isinstance(value, bool) and value >= 0
 
 
+E2E_STATES: Final = ("ok", "ok_some_lost", "repeated", "wrong_sequence", "error")
+"""Keys of a ``frames`` entry's ``e2e`` counts (the E2E check states, docs/protocol.md)."""
+
+
+def _e2e_counts(value: Any) -> bool:
+    return isinstance(value, Mapping) and set(value) == set(E2E_STATES) and all(
+        _int(v) for v in value.values())
+
+
 def _frames(value: Any) -> bool:
     return isinstance(value, Mapping) and all(
         isinstance(v, Mapping) and _int(v.get("received")) and _int(v.get("invalid"))
+        and ("e2e" not in v or _e2e_counts(v["e2e"]))
         for v in value.values())
 
 
