@@ -23,20 +23,17 @@ Timing tolerance: the neutral command may come up to :data:`JITTER_S` (25 ms) la
 the nominal watchdog + 1 cycle; rates are checked to ±30 %. A run in which a process was
 stalled for longer than the watchdog before the kill says nothing about the code and is
 repeated, up to :data:`ATTEMPTS` runs; the last run is always checked. About 5 s per run.
-The test skips only if ``ip netns add`` fails (not root / no permission).
+The namespace is the ``netns`` fixture of ``tests/conftest.py`` (needs root).
 """
 
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
 import time
-import uuid
 import warnings
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -66,32 +63,6 @@ ATTEMPTS = 4
 """Runs tried when the machine stalled the processes before the kill (see the test)."""
 RATE_TOL = 0.30
 SPEED_REF = 0.2 / PlantParams().track_per_motor  # motor speed of 0.2 m/s, rad/s (≈ 3.57)
-
-
-def _ip(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=10)
-
-
-@pytest.fixture
-def netns() -> Iterator[str]:
-    """A fresh network namespace with only ``lo``, multicast-enabled; deleted afterwards."""
-    name = f"wecs-xp-{os.getpid()}-{uuid.uuid4().hex[:6]}"
-    try:
-        made = _ip("netns", "add", name)
-    except (OSError, subprocess.SubprocessError) as exc:
-        pytest.skip(f"ip netns add failed: {exc}")
-    if made.returncode != 0:
-        pytest.skip(f"ip netns add failed (needs root / CAP_SYS_ADMIN): {made.stderr.strip()}")
-    try:
-        for cmd in (["link", "set", "lo", "up"], ["link", "set", "lo", "multicast", "on"],
-                    ["route", "add", "224.0.0.0/4", "dev", "lo"]):
-            done = _ip("netns", "exec", name, "ip", *cmd)
-            assert done.returncode == 0, f"ip {' '.join(cmd)}: {done.stderr}"
-        links = _ip("netns", "exec", name, "ip", "-o", "link").stdout.splitlines()
-        assert len(links) == 1 and ": lo:" in links[0], links  # nothing but lo
-        yield name
-    finally:
-        _ip("netns", "delete", name)
 
 
 def _spawn(ns: str, argv: list[str], log: Path, *, pipe: bool = False,

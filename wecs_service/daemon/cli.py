@@ -11,8 +11,9 @@ Examples (see ``docs/service.md``)::
 
 Telemetry (``docs/telemetry.md``) is on by default: a zenoh client of tcp/127.0.0.1:7447
 (the session is retried in the background while nobody listens; control never waits).
-``--record DIR`` writes ``DIR/can.log`` and ``DIR/telemetry.jsonl``, readable after a crash
-(``docs/recording.md``; it does not need zenoh).
+``--record DIR`` (or ``record_dir``) writes each run into a new directory ``DIR/<start time,
+UTC>/``: the CAN log and the telemetry in rotating parts, readable after a crash, never
+overwritten by a restart (``docs/recording.md``; it does not need zenoh).
 
 Exit status: 0 after a clean stop (SIGINT/SIGTERM or ``--duration``), 2 for a bad argument
 or configuration (one line on stderr, nothing started), 1 if the bus cannot be opened or
@@ -84,9 +85,10 @@ def build_parser() -> argparse.ArgumentParser:
     run = p.add_argument_group("run")
     run.add_argument("--log-can", metavar="FILE",
                      help="record all frames received and sent (.asc, .blf, .log, .csv, ...)")
-    run.add_argument("--record", metavar="DIR",
-                     help="record CAN traffic (DIR/can.log) and telemetry "
-                     "(DIR/telemetry.jsonl), flushed every 0.5 s, readable after a crash")
+    run.add_argument("--record", metavar="DIR", dest="record_dir",
+                     help="flight recorder: each start records CAN traffic and telemetry "
+                     "into a new DIR/<UTC start time>/ (rotating parts, flushed every 0.5 s, "
+                     "readable after a crash); config key record_dir")
     run.add_argument("--config", metavar="FILE.toml", help="TOML file of service settings")
     run.add_argument("--duration", type=_positive_float, metavar="S",
                      help="stop after S seconds (default: run until SIGINT/SIGTERM)")
@@ -111,7 +113,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _cli_values(args: argparse.Namespace) -> dict[str, Any]:
     keys = ("interface", "channel", "bitrate", "controller", "scenario", "autostart",
-            "robot_id", "log_can", "rt_priority", "cycle_trigger", "telemetry", "zenoh_config",
+            "robot_id", "log_can", "record_dir", "rt_priority", "cycle_trigger", "telemetry",
+            "zenoh_config",
             "allow_remote_control", "remote_token_file")
     values = {key: getattr(args, key) for key in keys}
     for key in ("zenoh_connect", "zenoh_listen"):
@@ -147,14 +150,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         except (ValueError, OSError) as exc:
             return fail(f"log_can: {exc}")
     recording = None
-    if args.record is not None:
+    if config.record_dir is not None:
         try:
-            recording = Recording.create(args.record, config.robot_id, config.channel)
+            recording = Recording.create(config.record_dir, config.robot_id, config.channel,
+                                         file_mb=config.record_file_mb,
+                                         total_mb=config.record_total_mb)
         except RecordError as exc:
             for writer in writers:
                 writer.stop()
             return fail(str(exc))
         writers.append(recording.can_writer)
+        log.info("recording to %s", recording.directory)
     try:
         bus = can.Bus(**config.bus_kwargs())
     except Exception as exc:  # noqa: BLE001 - any backend failure is "cannot open"

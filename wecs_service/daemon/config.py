@@ -60,7 +60,16 @@ class ServiceConfig:
     autostart: bool = False
     """START by itself the first time READY is reached (not again after STOP or RESET)."""
     log_can: str | None = None
-    """Record every frame received and sent to this file (.asc, .blf, .log, .csv, ...)."""
+    """Record every frame received and sent to this file (.asc, .blf, .log, .csv, ...);
+    one file, overwritten at each start: for development (the robot uses ``record_dir``)."""
+    record_dir: str | None = None
+    """Flight recorder (``--record``): each start writes a new run directory here, named by
+    its start time (UTC), CAN and telemetry in rotating parts (``docs/recording.md``)."""
+    record_file_mb: float = 64.0
+    """A record part is closed and the next one begun once it holds this much, MB."""
+    record_total_mb: float = 4096.0
+    """All record parts under ``record_dir`` together are kept within this, MB (oldest
+    parts deleted first; at least 2 × ``record_file_mb``)."""
     robot_id: str = "wecs-1"
     """Name of this robot, for telemetry."""
     cycle_period_s: float = 0.001
@@ -154,7 +163,7 @@ class ServiceConfig:
 
 FIELD_TYPES: Final[dict[str, type]] = {
     "interface": str, "channel": str, "bitrate": int, "controller": str, "scenario": str,
-    "autostart": bool, "log_can": str, "robot_id": str, "rt_priority": int,
+    "autostart": bool, "log_can": str, "record_dir": str, "robot_id": str, "rt_priority": int,
     "cycle_trigger": str,
     "telemetry": bool, "zenoh_connect": str, "zenoh_listen": str, "zenoh_config": str,
     "allow_remote_control": bool, "remote_token_file": str,
@@ -162,7 +171,8 @@ FIELD_TYPES: Final[dict[str, type]] = {
     "max_delta_counter": int,
 }
 """Type of each non-float field; every other field is a float (times and rates)."""
-OPTIONAL_FIELDS: Final = frozenset({"interface", "channel", "bitrate", "log_can", "rt_priority",
+OPTIONAL_FIELDS: Final = frozenset({"interface", "channel", "bitrate", "log_can", "record_dir",
+                                    "rt_priority",
                                     "zenoh_connect", "zenoh_listen", "zenoh_config",
                                     "remote_token_file"})
 COUNT_FIELDS: Final = {"late_cycles_fault": 1, "send_fail_cycles_fault": 1,
@@ -209,8 +219,8 @@ def check_field(name: str, value: Any) -> str | None:
         valid = sorted(can.VALID_INTERFACES)
         if value not in valid:
             return f"unknown python-can interface {value!r} (choose from {', '.join(valid)})"
-    if name in ("channel", "scenario", "robot_id", "log_can", "interface", "zenoh_config",
-                "remote_token_file") and not value:
+    if name in ("channel", "scenario", "robot_id", "log_can", "record_dir", "interface",
+                "zenoh_config", "remote_token_file") and not value:
         return "must not be empty"
     if name == "robot_id":
         from wecs_service.telemetry.schema import valid_robot_id

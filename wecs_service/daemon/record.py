@@ -1,23 +1,37 @@
-"""``--record DIR``: a recording of the CAN traffic and the telemetry that survives a crash.
+"""The service's flight recorder (``record_dir`` / ``--record DIR``): CAN traffic and
+telemetry in files that survive a crash and a restart (``docs/recording.md``).
 
-Two files in ``DIR`` (``docs/recording.md``):
+Each start of the service makes a **new run directory** under the record directory, named
+by its start time in UTC (``20261221T120305Z``; a second start within the same second gets
+``20261221T120305Z-001``, …): names sort in start order, a restart never fails because an
+earlier record exists and never overwrites one (the directory is made with ``mkdir``, each
+file opened with ``O_EXCL``). A run directory holds two series of **parts**:
 
-- ``can.log`` — every frame the service receives (``R``) and sends (``T``), python-can's
-  ``candump -L`` text format (:class:`can.CanutilsLogWriter`), absolute wall-clock
-  timestamps, s. Written by the runtime's :class:`~wecs_service.daemon.runtime.FrameRecorder`
-  thread, which flushes every 0.5 s;
-- ``telemetry.jsonl`` — one JSON object per line, ``{"key": KEY, "recorded_at": WALL_S,
-  "payload": PAYLOAD}``: the same payloads the zenoh publisher puts on ``KEY`` (state
-  batches, status, events; ``docs/telemetry.md``), written by a thread of
+- ``can-0000.log``, ``can-0001.log``, … — every frame the service receives (``R``) and
+  sends (``T``), python-can's ``candump -L`` text format (:class:`can.CanutilsLogWriter`),
+  absolute wall-clock timestamps, s. Written by the runtime's
+  :class:`~wecs_service.daemon.runtime.FrameRecorder` thread, which flushes every 0.5 s;
+- ``telemetry-0000.jsonl``, … — one JSON object per line, ``{"key": KEY, "recorded_at":
+  WALL_S, "payload": PAYLOAD}``: the same payloads the zenoh publisher puts on ``KEY``
+  (state batches, status, events; ``docs/telemetry.md``), written by a thread of
   :class:`TelemetryRecorder` (its own bounded queues, drops counted) and flushed at least
   every :data:`FLUSH_PERIOD_S`. It does not need zenoh (``--no-telemetry`` still records).
 
-Both files go through a :class:`LineFile`: text is held in memory and written to the file
-only as whole lines, one ``os.write`` per flush, so a process killed (SIGKILL) at any point
-leaves files of complete lines, up to the last flush (≤ 1 s before the kill). The readers
-(:func:`read_can`, :func:`read_telemetry`) also ignore a last line without its newline.
-Nothing here runs on the control thread except :meth:`TelemetryRecorder.on_cycle` and
-``push_event`` (a ``deque.append`` each).
+**Rotation and cap.** A part is closed and the next one opened at the first flush after it
+reached ``record_file_mb`` (:class:`RotatingLineFile`, the line-file equivalent of
+python-can's ``SizedRotatingLogger``); after each rotation and at each start, whole parts
+are deleted, oldest first (by run, then part number), while all parts under the record
+directory together exceed ``record_total_mb`` (:class:`RecordBudget`; the parts being
+written are never deleted). Nothing but run directories and parts of this naming is
+touched.
+
+Every part goes through a :class:`LineFile`: text is held in memory and written to the
+file only as whole lines, one ``os.write`` per flush, so a process killed (SIGKILL) at any
+point leaves parts of complete lines, up to the last flush (≤ 1 s before the kill). The
+readers (:func:`read_can`, :func:`read_telemetry`: a part or a whole run directory;
+:func:`list_runs`) also ignore a last line without its newline. Nothing here runs on the
+control thread except :meth:`TelemetryRecorder.on_cycle` and ``push_event`` (a
+``deque.append`` each).
 """
 
 from __future__ import annotations
@@ -26,9 +40,12 @@ import io
 import json
 import logging
 import os
+import re
+import shutil
 import threading
 import time
 from collections.abc import Callable, Iterable
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final, TextIO, cast
 
@@ -45,10 +62,25 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-CAN_FILE: Final = "can.log"
-"""The CAN record's file name in the record directory."""
-TELEMETRY_FILE: Final = "telemetry.jsonl"
-"""The telemetry record's file name in the record directory."""
+CAN_PART: Final = "can-{:04d}.log"
+"""The CAN record's part file names in a run directory (part 0, 1, …)."""
+TELEMETRY_PART: Final = "telemetry-{:04d}.jsonl"
+"""The telemetry record's part file names in a run directory."""
+CAN_FILE: Final = CAN_PART.format(0)
+"""The first CAN part of a run (the whole CAN record of a run shorter than one part)."""
+TELEMETRY_FILE: Final = TELEMETRY_PART.format(0)
+"""The first telemetry part of a run."""
+RUN_TIME_FORMAT: Final = "%Y%m%dT%H%M%SZ"
+"""``strftime`` format of a run directory's name: its start time, UTC (sorts by time)."""
+MAX_SAME_SECOND: Final = 999
+"""Run directories one second can hold (``…Z``, ``…Z-001`` … ``…Z-999``)."""
+FILE_MB_DEFAULT: Final = 64.0
+"""Default part size (``record_file_mb``), MB (10⁶ bytes): ~8 min of CAN at 8 MB/min."""
+TOTAL_MB_DEFAULT: Final = 4096.0
+"""Default cap on all parts under the record directory (``record_total_mb``), MB:
+≈ 2.7 h of running at the ≈ 1.5 GB/h the two records take (docs/recording.md)."""
+_RUN_NAME: Final = re.compile(r"^\d{8}T\d{6}Z(-\d{3})?$")
+_PART_NAME: Final = re.compile(r"^(can|telemetry)-(\d{4,})\.(log|jsonl)$")
 BATCH_PERIOD_S: Final = 0.1
 """Telemetry record batch period, s (10 state lines per second, same layout as zenoh's)."""
 FLUSH_PERIOD_S: Final = 0.5
@@ -68,10 +100,11 @@ class LineFile(io.TextIOBase):
     """
 
     def __init__(self, path: Path) -> None:
-        """Create (truncate) ``path``; raises ``OSError``."""
+        """Create ``path``, which must not exist (never overwritten); raises ``OSError``
+        (``FileExistsError`` if it exists)."""
         super().__init__()
         self.path = path
-        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
         self._parts: list[str] = []
         self._size = 0
 
@@ -118,14 +151,203 @@ class LineFile(io.TextIOBase):
             super().close()
 
 
-def can_writer(path: Path, channel: str | None = None) -> can.Listener:
-    """A python-can ``candump -L`` writer of ``path`` through a :class:`LineFile`.
+def run_name(now: datetime) -> str:
+    """The run directory name of a start at ``now`` (aware or UTC), e.g. ``20261221T120305Z``."""
+    if now.tzinfo is not None:
+        now = now.astimezone(UTC)
+    return now.strftime(RUN_TIME_FORMAT)
+
+
+def new_run_dir(record_dir: Path, now: datetime | None = None) -> Path:
+    """Make and return a new run directory in ``record_dir`` named by ``now`` (default: the
+    current UTC time); ``…Z-001``, ``…Z-002``, … if that second is taken. Raises ``OSError``
+    (and :class:`RecordError` when a second holds :data:`MAX_SAME_SECOND` runs already)."""
+    base = run_name(datetime.now(UTC) if now is None else now)
+    for k in range(MAX_SAME_SECOND + 1):
+        path = record_dir / (base if k == 0 else f"{base}-{k:03d}")
+        try:
+            path.mkdir()
+        except FileExistsError:
+            continue
+        return path
+    raise RecordError(f"record_dir {record_dir}: {MAX_SAME_SECOND + 1} runs started in "
+                      f"the second {base}")
+
+
+def list_runs(record_dir: str | os.PathLike[str]) -> list[Path]:
+    """The run directories in ``record_dir``, oldest first (their names sort by start)."""
+    root = Path(record_dir)
+    if not root.is_dir():
+        return []
+    return sorted(p for p in root.iterdir() if p.is_dir() and _RUN_NAME.match(p.name))
+
+
+def _part_key(path: Path) -> tuple[int, str]:
+    match = _PART_NAME.match(path.name)
+    return (int(match.group(2)) if match else -1, path.name)
+
+
+def parts(run_dir: str | os.PathLike[str], kind: str) -> list[Path]:
+    """The ``kind`` (``"can"`` or ``"telemetry"``) part files of a run directory, in order."""
+    found = [p for p in Path(run_dir).iterdir()
+             if (m := _PART_NAME.match(p.name)) is not None and m.group(1) == kind]
+    return sorted(found, key=_part_key)
+
+
+class RecordBudget:
+    """The cap on the bytes of all parts under one record directory (thread-safe).
+
+    :meth:`enforce` deletes whole parts, oldest first (run directories by name, then part
+    number), while the total exceeds ``total_bytes``; parts registered as open (being
+    written) are kept, as is every file that is not a part of a run directory. A run
+    directory left empty is removed, unless it is one being written.
+    """
+
+    def __init__(self, record_dir: Path, total_bytes: float) -> None:
+        """Cap the parts under ``record_dir`` at ``total_bytes`` (> 0)."""
+        self.record_dir = record_dir
+        self.total_bytes = total_bytes
+        self.deleted: list[Path] = []
+        """Every part deleted so far (for logs and tests)."""
+        self._open: set[Path] = set()
+        self._live_dirs: set[Path] = set()
+        self._lock = threading.Lock()
+
+    def opened(self, path: Path) -> None:
+        """``path`` is being written: never delete it (nor its directory)."""
+        with self._lock:
+            self._open.add(path)
+            self._live_dirs.add(path.parent)
+
+    def closed(self, path: Path) -> None:
+        """``path`` is complete: it may be deleted when the cap needs it."""
+        with self._lock:
+            self._open.discard(path)
+
+    def enforce(self) -> list[Path]:
+        """Delete the oldest parts until the total fits the cap; return those deleted."""
+        with self._lock:
+            runs = list_runs(self.record_dir)
+            files: list[tuple[Path, int]] = []
+            for run in runs:
+                for path in sorted((p for p in run.iterdir() if _PART_NAME.match(p.name)),
+                                   key=_part_key):
+                    try:
+                        files.append((path, path.stat().st_size))
+                    except OSError:
+                        continue
+            total = sum(size for _, size in files)
+            gone: list[Path] = []
+            for path, size in files:
+                if total <= self.total_bytes:
+                    break
+                if path in self._open:
+                    continue
+                try:
+                    path.unlink()
+                except OSError as exc:
+                    log.warning("record: cannot delete %s: %s", path, exc)
+                    continue
+                total -= size
+                gone.append(path)
+            for run in {p.parent for p in gone} - self._live_dirs:
+                try:
+                    run.rmdir()  # only if empty
+                except OSError:
+                    pass
+            self.deleted += gone
+        if gone:
+            log.info("record: %d old part(s) deleted to stay within %.0f MB (oldest %s)",
+                     len(gone), self.total_bytes / 1e6, gone[0])
+        return gone
+
+
+class RotatingLineFile(io.TextIOBase):
+    """A :class:`LineFile` that moves on to the next part (``pattern.format(n)``) at the
+    first :meth:`flush` after the current part reached ``max_bytes``; each finished part
+    is handed to the ``budget`` (which may delete old ones). One writer thread."""
+
+    def __init__(self, directory: Path, pattern: str, max_bytes: float,
+                 budget: RecordBudget | None = None) -> None:
+        """Open part 0 of ``directory/pattern`` (must not exist); raises ``OSError``."""
+        super().__init__()
+        self.directory = directory
+        self.pattern = pattern
+        self.max_bytes = max_bytes
+        self.budget = budget
+        self.part = 0
+        """Number of the part being written."""
+        self.written = 0
+        """Bytes written to the earlier parts of this series."""
+        self._file = LineFile(directory / pattern.format(0))
+        if budget is not None:
+            budget.opened(self._file.path)
+
+    @property
+    def path(self) -> Path:
+        """The part being written."""
+        return self._file.path
+
+    def writable(self) -> bool:
+        """True (write-only)."""
+        return True
+
+    def write(self, text: str) -> int:
+        """Hold ``text`` for the current part until the next flush."""
+        if self.closed:
+            raise ValueError("write to a closed RotatingLineFile")
+        return self._file.write(text)
+
+    def tell(self) -> int:
+        """Bytes written to the current part."""
+        return self._file.tell()
+
+    def flush(self) -> None:
+        """Write the complete lines held; rotate if the part reached ``max_bytes``."""
+        if self.closed:
+            return
+        self._file.flush()
+        if self._file.tell() >= self.max_bytes:
+            self._rotate()
+
+    def _rotate(self) -> None:
+        try:
+            nxt = LineFile(self.directory / self.pattern.format(self.part + 1))
+        except OSError as exc:  # keep writing the full part; try again at the next flush
+            log.warning("record: cannot start part %d of %s: %s", self.part + 1,
+                        self.directory / self.pattern, exc)
+            return
+        old, self._file = self._file, nxt
+        self.part += 1
+        self.written += old.tell()
+        old.close()  # holds no partial line: flushed just before
+        if self.budget is not None:
+            self.budget.opened(nxt.path)
+            self.budget.closed(old.path)
+            self.budget.enforce()
+
+    def close(self) -> None:
+        """Write everything held and close the current part."""
+        if self.closed:
+            return
+        try:
+            self._file.close()
+        finally:
+            if self.budget is not None:
+                self.budget.closed(self._file.path)
+            super().close()
+
+
+def can_writer(out: Path | io.TextIOBase, channel: str | None = None) -> can.Listener:
+    """A python-can ``candump -L`` writer of ``out``: a new file (through a
+    :class:`LineFile`) or an open line file such as a :class:`RotatingLineFile`.
 
     ``channel``: the name written for frames that carry none (the frames the service
     sends), e.g. the bus channel; ``vcan0`` if None or not one word.
     """
     name = channel if channel and len(channel.split()) == 1 else "vcan0"
-    return can.CanutilsLogWriter(cast(TextIO, LineFile(path)), channel=name)
+    file = LineFile(out) if isinstance(out, Path) else out
+    return can.CanutilsLogWriter(cast(TextIO, file), channel=name)
 
 
 class TelemetryRecorder(TelemetryPublisher):
@@ -137,20 +359,22 @@ class TelemetryRecorder(TelemetryPublisher):
     every ``flush_period_s``. No zenoh session is ever opened.
     """
 
-    def __init__(self, robot_id: str, path: Path, *, batch_period_s: float = BATCH_PERIOD_S,
+    def __init__(self, robot_id: str, out: Path | LineFile | RotatingLineFile, *,
+                 batch_period_s: float = BATCH_PERIOD_S,
                  flush_period_s: float = FLUSH_PERIOD_S, max_samples: int = 8192,
                  max_events: int = 1024, remote_control: bool = False) -> None:
-        """Record for ``robot_id`` into ``path`` (created now; raises ``OSError``)."""
+        """Record for ``robot_id`` into ``out``: a new file (created now, raises
+        ``OSError``) or an open line file (e.g. a :class:`RotatingLineFile`)."""
         super().__init__(robot_id, make_config(), max_samples=max_samples,
                          max_events=max_events, batch_period_s=batch_period_s,
                          remote_control=remote_control)
-        self.path = path
+        self._file = LineFile(out) if isinstance(out, Path) else out
+        self.path = self._file.path
         self.flush_period_s = flush_period_s
         self.lines = 0
         """Lines written."""
         self.write_errors = 0
         """Payloads that could not be encoded or written (counted in ``unsent`` too)."""
-        self._file = LineFile(path)
         self._sink = cast(zenoh.Session, object())  # work() needs a "session"; put ignores it
         self._halt = threading.Event()
         self._done = False
@@ -254,51 +478,62 @@ def tee_event(*sinks: Callable[[ServiceEvent], None] | None,
 
 
 class Recording:
-    """The two files of a record directory; see the module docstring.
+    """One run's record: a new run directory with its CAN and telemetry parts; see the
+    module docstring.
 
-    Use: ``rec = Recording.create(dir, robot_id)`` (before the runtime, which takes
+    Use: ``rec = Recording.create(record_dir, robot_id)`` (before the runtime, which takes
     ``rec.can_writer`` among its ``log_writers``), ``rec.attach(runtime)`` after any
     telemetry wiring, ``rec.start()``; after ``runtime.stop()`` (which closes the CAN
-    writer), ``rec.stop()``.
+    writer), ``rec.stop()``. ``rec.directory`` is the run directory.
     """
 
     def __init__(self, directory: Path, can_writer: can.Listener,
-                 telemetry: TelemetryRecorder) -> None:
+                 telemetry: TelemetryRecorder, budget: RecordBudget | None = None) -> None:
         """Use :meth:`create`."""
         self.directory = directory
         self.can_writer = can_writer
         self.telemetry = telemetry
+        self.budget = budget
 
     @classmethod
-    def create(cls, directory: str | os.PathLike[str], robot_id: str,
-               channel: str | None = None) -> Recording:
-        """Make ``directory`` (parents too) and its two files (``channel``: see
-        :func:`can_writer`).
+    def create(cls, record_dir: str | os.PathLike[str], robot_id: str,
+               channel: str | None = None, *, file_mb: float = FILE_MB_DEFAULT,
+               total_mb: float = TOTAL_MB_DEFAULT, now: datetime | None = None,
+               ) -> Recording:
+        """Make ``record_dir`` (parents too) if needed, a new run directory in it named by
+        ``now`` (default: the current time, UTC) and the first part of each record
+        (``channel``: see :func:`can_writer`); parts rotate at ``file_mb`` MB, all parts
+        under ``record_dir`` are capped at ``total_mb`` MB (oldest deleted, now and at
+        each rotation).
 
-        Raises :class:`RecordError` (one line) if it cannot be made or written, or already
-        holds a recording (a previous run's files are never overwritten).
+        Raises :class:`RecordError` (one line naming the directory) if it cannot be made
+        or written, or if ``total_mb`` cannot hold two parts of each record being written.
         """
-        path = Path(directory)
+        root = Path(record_dir)
+        if not (file_mb > 0 and total_mb >= 2 * file_mb):
+            raise RecordError(f"record_dir {record_dir}: record_total_mb ({total_mb:g}) must "
+                              f"be at least 2 × record_file_mb ({file_mb:g})")
         try:
-            path.mkdir(parents=True, exist_ok=True)
+            root.mkdir(parents=True, exist_ok=True)
+            run = new_run_dir(root, now)
         except OSError as exc:
-            raise RecordError(f"--record {directory}: cannot create the directory: "
+            raise RecordError(f"record_dir {record_dir}: cannot create a run directory: "
                               f"{exc.strerror or exc}") from None
-        for name in (CAN_FILE, TELEMETRY_FILE):
-            if (path / name).exists():
-                raise RecordError(f"--record {directory}: already holds a recording "
-                                  f"({name}); give a new directory")
-        made: list[Path] = []
+        budget = RecordBudget(root, total_mb * 1e6)
+        made: list[RotatingLineFile] = []
         try:
-            writer = can_writer(path / CAN_FILE, channel)
-            made.append(path / CAN_FILE)
-            telemetry = TelemetryRecorder(robot_id, path / TELEMETRY_FILE)
+            made.append(RotatingLineFile(run, CAN_PART, file_mb * 1e6, budget))
+            made.append(RotatingLineFile(run, TELEMETRY_PART, file_mb * 1e6, budget))
         except OSError as exc:
             for file in made:
-                file.unlink(missing_ok=True)
-            raise RecordError(f"--record {directory}: cannot write there: "
+                file.close()
+            shutil.rmtree(run, ignore_errors=True)
+            raise RecordError(f"record_dir {record_dir}: cannot write there: "
                               f"{exc.strerror or exc}") from None
-        return cls(path, writer, telemetry)
+        budget.enforce()  # room for this run, from the oldest ones
+        writer = can_writer(made[0], channel)
+        telemetry = TelemetryRecorder(robot_id, made[1])
+        return cls(run, writer, telemetry, budget)
 
     def attach(self, runtime: ServiceRuntime, *more_event_sources: Any) -> None:
         """Add the telemetry record to ``runtime.cycle_hook`` and ``runtime.core.on_event``
@@ -315,15 +550,14 @@ class Recording:
         self.telemetry.start()
 
     def stop(self) -> None:
-        """Finish the telemetry file (the runtime's stop closes the CAN file)."""
+        """Finish the telemetry record (the runtime's stop closes the CAN record)."""
         self.telemetry.stop()
 
     def discard(self) -> None:
-        """Close and delete both files, e.g. when the run never started."""
+        """Close the files and delete the run directory, e.g. when the run never started."""
         self.telemetry.stop()
         self.can_writer.stop()
-        for name in (CAN_FILE, TELEMETRY_FILE):
-            (self.directory / name).unlink(missing_ok=True)
+        shutil.rmtree(self.directory, ignore_errors=True)
 
 
 def _complete_lines(path: str | os.PathLike[str]) -> list[str]:
@@ -333,29 +567,41 @@ def _complete_lines(path: str | os.PathLike[str]) -> list[str]:
     return lines[:-1]  # the part after the last "\n" ("" if complete) is dropped
 
 
+def _files(path: str | os.PathLike[str], kind: str) -> list[Path]:
+    """``path`` itself if it is a file, else the ``kind`` parts of the run directory."""
+    p = Path(path)
+    return parts(p, kind) if p.is_dir() else [p]
+
+
 def read_can(path: str | os.PathLike[str]) -> list[can.Message]:
-    """The frames of a ``can.log`` record (python-can's reader; a cut last line ignored)."""
-    lines = [line for line in _complete_lines(path) if line.strip()]
-    return list(can.CanutilsLogReader(io.StringIO("\n".join(lines) + "\n")))
+    """The frames of a CAN record: one part file, or every part of a run directory in
+    order (python-can's reader; a cut last line of a part ignored)."""
+    frames: list[can.Message] = []
+    for file in _files(path, "can"):
+        lines = [line for line in _complete_lines(file) if line.strip()]
+        frames += can.CanutilsLogReader(io.StringIO("\n".join(lines) + "\n"))
+    return frames
 
 
 def read_telemetry(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
-    """The ``{"key", "recorded_at", "payload"}`` objects of a ``telemetry.jsonl`` record.
+    """The ``{"key", "recorded_at", "payload"}`` objects of a telemetry record: one part
+    file, or every part of a run directory in order.
 
     A last line without its newline (the process was killed while writing) is ignored;
-    any other line that is not a JSON object raises ``ValueError`` naming its number.
+    any other line that is not a JSON object raises ``ValueError`` naming file and line.
     """
     out: list[dict[str, Any]] = []
-    for number, line in enumerate(_complete_lines(path), 1):
-        if not line.strip():
-            continue
-        try:
-            item = json.loads(line)
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path}:{number}: not JSON: {exc}") from None
-        if not isinstance(item, dict) or "key" not in item or "payload" not in item:
-            raise ValueError(f"{path}:{number}: not a record line (key, payload)")
-        out.append(item)
+    for file in _files(path, "telemetry"):
+        for number, line in enumerate(_complete_lines(file), 1):
+            if not line.strip():
+                continue
+            try:
+                item = json.loads(line)
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"{file}:{number}: not JSON: {exc}") from None
+            if not isinstance(item, dict) or "key" not in item or "payload" not in item:
+                raise ValueError(f"{file}:{number}: not a record line (key, payload)")
+            out.append(item)
     return out
 
 

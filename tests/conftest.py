@@ -1,0 +1,39 @@
+"""Fixtures shared by the test modules.
+
+``netns``: the private network namespace in which the cross-process tests run python-can's
+``udp_multicast`` bus (``tests/test_crossprocess.py``, ``tests/test_record.py``): it holds
+nothing but ``lo`` (multicast on, a route for 224.0.0.0/4), so no packet can leave the
+machine. Creating it needs root (``ip netns add``); without, the test fails with the
+reason.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import uuid
+from collections.abc import Iterator
+
+import pytest
+
+
+def _ip(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=10)
+
+
+@pytest.fixture
+def netns() -> Iterator[str]:
+    """A fresh network namespace with only ``lo``, multicast on; deleted afterwards."""
+    name = f"wecs-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+    made = _ip("netns", "add", name)
+    assert made.returncode == 0, f"ip netns add (needs root): {made.stderr.strip()}"
+    try:
+        for cmd in (["link", "set", "lo", "up"], ["link", "set", "lo", "multicast", "on"],
+                    ["route", "add", "224.0.0.0/4", "dev", "lo"]):
+            done = _ip("netns", "exec", name, "ip", *cmd)
+            assert done.returncode == 0, f"ip {' '.join(cmd)}: {done.stderr}"
+        links = _ip("netns", "exec", name, "ip", "-o", "link").stdout.splitlines()
+        assert len(links) == 1 and ": lo:" in links[0], links  # nothing but lo
+        yield name
+    finally:
+        _ip("netns", "delete", name)
