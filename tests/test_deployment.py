@@ -41,6 +41,25 @@ def test_service_settings_and_path_load(tmp_path: pathlib.Path) -> None:
     assert cfg.controller == "smc-so" and cfg.speed_timeout_s == 0.02
 
 
+def test_deployed_recording_survives_crashes_and_restarts(tmp_path: pathlib.Path) -> None:
+    """The robot records with the flight recorder, under the unit's writable directory,
+    rotating and capped; no CAN log anywhere in deploy/ is BLF (unreadable once killed):
+    a CAN log there is candump .log or .asc only."""
+    settings = tmp_path / "service.toml"
+    settings.write_text((DEPLOY / "service.toml").read_text().replace(
+        "/etc/wecs/path.toml", str(DEPLOY / "path.toml")))
+    cfg = load_config(env={}, config_file=settings)
+    unit = configparser.ConfigParser(strict=True, interpolation=None)
+    unit.optionxform = str  # type: ignore[assignment,method-assign]
+    unit.read(DEPLOY / "wecs-service.service")
+    assert cfg.record_dir is not None
+    assert cfg.record_dir.startswith(unit["Service"]["ReadWritePaths"] + "/")
+    assert cfg.record_file_mb <= cfg.record_total_mb / 2
+    assert cfg.log_can is None or pathlib.Path(cfg.log_can).suffix in (".log", ".asc")
+    for path in DEPLOY.iterdir():
+        assert ".blf" not in path.read_text().lower(), path
+
+
 def test_systemd_unit_restarts_and_stops_cleanly() -> None:
     unit = configparser.ConfigParser(strict=True, interpolation=None)
     unit.optionxform = str  # type: ignore[assignment,method-assign]
