@@ -28,7 +28,7 @@ from vehicle_sim.params import PlantParams
 from vehicle_sim.truth_publisher import TruthPublisher, common_mode_inertia
 from wecs_service.daemon import ServiceConfig, ServiceCore, ServiceRuntime
 from wecs_service.daemon.cli import main as service_main
-from wecs_service.protocol import COUNTER_MODULUS, default_codec
+from wecs_service.protocol import COUNTER_MODULUS, E2EState, default_codec
 from wecs_service.scenario import load_scenario
 from wecs_service.telemetry import schema
 from wecs_service.telemetry.commands import RemotePolicy, wire_service
@@ -496,5 +496,6 @@ def test_status_counts_e2e_states_per_protected_message() -> None:
     assert frames["MotorSpeeds"]["received"] == 6 and frames["MotorSpeeds"]["invalid"] == 2
     assert "e2e" not in frames["ServiceStatus"] and "e2e" not in frames["unknown"]
     assert set(frames["Attitude"]["e2e"]) == set(schema.E2E_STATES)
+    assert schema.E2E_STATES == tuple(state.value for state in E2EState)
     del frames["MotorSpeeds"]["e2e"]["error"]
     assert schema.validate("status", status) != []

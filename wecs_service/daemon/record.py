@@ -369,7 +369,6 @@ class TelemetryRecorder(TelemetryPublisher):
                          max_events=max_events, batch_period_s=batch_period_s,
                          remote_control=remote_control)
         self._file = LineFile(out) if isinstance(out, Path) else out
-        self.path = self._file.path
         self.flush_period_s = flush_period_s
         self.lines = 0
         """Lines written."""
@@ -380,6 +379,11 @@ class TelemetryRecorder(TelemetryPublisher):
         self._done = False
         self._rec_thread = threading.Thread(target=self._record_loop,
                                             name=f"wecs-record-{robot_id}", daemon=True)
+
+    @property
+    def path(self) -> Path:
+        """The file (part) being written."""
+        return self._file.path
 
     def start(self) -> None:
         """Start the writer thread."""
