@@ -134,6 +134,8 @@ def test_bad_value_one_line_exit_2(
         ("scenario = 'missing.toml'\n", "scenario: missing.toml: file not found"),
         ("this is = not toml\n", "invalid TOML"),
         ("max_delta_counter = 15\n", "max_delta_counter: must be 1..14"),
+        ("record_dir = ''\n", "record_dir: must not be empty"),
+        ("record_file_mb = 0\n", "record_file_mb: must be > 0"),
         ("max_delta_counter = 1.5\n", "max_delta_counter: must be an integer"),
     ],
 )
