@@ -39,14 +39,21 @@ def run_direct(
 
     ``progress`` is called with the number of control periods done since the last call.
     The controller always keeps the *nominal* model; the vehicle uses the scenario's
-    plant scales.
+    plant scales. ``scenario.control.path_following`` false runs the paper's structure
+    (heading loop only, the reference sampled in time); true, the controller follows the
+    path with the supervisor (docs/guidance.md), and the trace's reference is the one it
+    followed.
     """
     duration = scenario.duration_s if duration_s is None else duration_s
     scenario = replace(scenario, duration_s=duration)
     vehicle = Vehicle(scenario)
-    nominal = NominalModel.from_params(PlantParams())
-    ctrl = WalkingController(controller, nominal, tuned=tuned)
+    machine = PlantParams()
+    nominal = NominalModel.from_params(machine)
+    ctrl = WalkingController(controller, nominal, tuned=tuned, machine=machine)
     ref = Reference.from_spec(scenario.reference)
+    follow = scenario.control.path_following
+    if follow:
+        ctrl.follow(ref)
     dt = CONTROL_PERIOD_S
     n = round(duration / dt)
     rows: list[tuple[float, ...]] = []  # one per period, in Trace.field_names() order
@@ -56,8 +63,13 @@ def run_direct(
     pressures = (0.0, 0.0)
     for k in range(n):
         t = k * dt
-        r = ref.sample(t)
-        u_l, u_r = ctrl.step(meas, r, dt)
+        if follow:
+            u_l, u_r = ctrl.step_path(meas, t, dt)
+            r = ctrl.path_sample
+            assert r is not None
+        else:
+            r = ref.sample(t)
+            u_l, u_r = ctrl.step(meas, r, dt)
         record(trace_row(t, vehicle.pose(), r, ctrl.diag, u_l, u_r))
         sample = vehicle.step(u_l, u_r, dt)
         if sample.attitude is not None:
