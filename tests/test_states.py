@@ -17,7 +17,14 @@ from wecs_service.daemon.states import (
     markdown_table,
     transition,
 )
-from wecs_service.protocol import EStopSource, Fault, ServiceCommand, ServiceState, default_codec
+from wecs_service.protocol import (
+    COUNTER_MODULUS,
+    EStopSource,
+    Fault,
+    ServiceCommand,
+    ServiceState,
+    default_codec,
+)
 
 CODEC = default_codec()
 S = ServiceState
@@ -53,7 +60,7 @@ class Driver:
 
     def send(self, name: str, key: Any = None, **signals: float) -> None:
         counter = self.counters.get((name, key), 0)
-        self.counters[(name, key)] = (counter + 1) % 16
+        self.counters[(name, key)] = (counter + 1) % COUNTER_MODULUS
         self.core.on_frame(CODEC.frame_id(name), CODEC.encode(name, signals, counter),
                            self.ms * 1e-3)
 

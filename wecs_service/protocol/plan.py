@@ -28,7 +28,7 @@ from cantools.database.conversion import (
 from wecs_service.protocol.e2e import (
     COUNTER_MODULUS,
     CRC8_TABLE_TUPLE,
-    CRC8_XOR_OUT,
+    P01_CRC_XOR_OUT,
     data_id_seed,
 )
 from wecs_service.protocol.frames import ProtocolConfigError, SignalValue
@@ -345,4 +345,4 @@ def encode_plan(
     table = CRC8_TABLE_TUPLE
     for byte in tail:  # crc8_update(), inlined
         crc = table[crc ^ byte]
-    return bytes((crc ^ CRC8_XOR_OUT,)) + tail
+    return bytes((crc ^ P01_CRC_XOR_OUT,)) + tail
