@@ -104,7 +104,7 @@ def test_help_exits_zero(capsys: pytest.CaptureFixture[str]) -> None:
         (["--duration", "0"], "--duration"),
         (["--scenario", "nowhere"], "nowhere"),
         (["--interface", "bogus"], "--interface"),
-        (["--config", "/nonexistent/wecs.toml"], "cannot read"),
+        (["--config", "/nonexistent/wecs.toml"], "/nonexistent/wecs.toml: file not found"),
         (["--log-can", "run.unknownformat"], "log_can"),
         (["--channel", ""], "--channel"),
         (["--rt-priority", "0"], "--rt-priority: must be 1..99"),

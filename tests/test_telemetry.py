@@ -464,10 +464,12 @@ def test_wecs_service_cli_refuses_bad_zenoh_settings(
 
 
 def test_wecs_sim_cli_flags() -> None:
-    from vehicle_sim.node_cli import build_parser
+    from vehicle_sim.node_cli import build_parser, sim_config
 
     args = build_parser().parse_args(["--robot-id", "r7", "--zenoh-connect",
                                       "tcp/127.0.0.1:7"])
-    assert args.telemetry and args.robot_id == "r7"
+    config = sim_config(args, env={})
+    assert config.telemetry and config.robot_id == "r7"
+    assert config.zenoh_connect == "tcp/127.0.0.1:7"
     assert _conf(config_from_args(args), "connect/endpoints") == ["tcp/127.0.0.1:7"]
-    assert not build_parser().parse_args(["--no-telemetry"]).telemetry
+    assert not sim_config(build_parser().parse_args(["--no-telemetry"]), env={}).telemetry

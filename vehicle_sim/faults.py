@@ -35,6 +35,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Final, Literal, get_args
 
+from wecs_service.errors import WecsError
 from wecs_service.scenario import FaultSpec, SensorMessage, ValveSide
 
 SENSOR_MESSAGES: Final[tuple[str, ...]] = get_args(SensorMessage)
@@ -44,7 +45,7 @@ MAX_DELAY_S: Final = 1.0
 """Longest frame delay accepted, s."""
 
 
-class FaultSpecError(ValueError):
+class FaultSpecError(WecsError, ValueError):
     """A fault spec cannot be parsed; the message is one line."""
 
 

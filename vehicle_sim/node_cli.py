@@ -10,8 +10,15 @@ Ground truth goes to zenoh (``wecs/<robot-id>/sim/truth``, ``docs/telemetry.md``
 ``--no-telemetry``: by default as a client of tcp/127.0.0.1:7447, retried in the background
 while nobody listens (the vehicle never waits for it).
 
-Only the bus options given are passed to ``can.Bus``, so python-can's configuration file and
-``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_BITRATE`` environment variables fill in the rest.
+Settings come as the service's do (``docs/service.md``, "Configuration"): flags >
+``WECS_<KEY>`` environment variables > ``--config FILE.toml`` (or ``WECS_CONFIG``) > defaults,
+read by the service's own loader, so one file describes the machine for both: the
+simulator takes the bus (``interface``, ``channel``, ``bitrate``), ``scenario``,
+``robot_id``, ``telemetry``, the ``zenoh_*`` keys and the ``[machine]`` table (the
+vehicle's nominal parameters; a scenario's ``[plant]`` scales make the true plant of them)
+and ignores the service-only keys. Only the bus options set are passed to ``can.Bus``, so
+python-can's configuration file and ``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_BITRATE``
+environment variables fill in the rest.
 Exit status: 0 on the end of ``--duration``, SIGINT or SIGTERM; 2 on a bad argument (a
 one-line message on stderr); 1 if the bus cannot be opened or the tick loop fails.
 """
@@ -24,7 +31,7 @@ import logging
 import signal
 import sys
 import threading
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from types import FrameType
 from typing import Any, NoReturn
 
@@ -33,9 +40,21 @@ import can
 from vehicle_sim.faults import GRAMMAR, FaultSpecError, InjectedFault, parse_fault
 from vehicle_sim.node import VehicleNode
 from vehicle_sim.node_runtime import NodeRuntime
+from vehicle_sim.params import PlantParams
+from wecs_service.daemon.config import (
+    ConfigError,
+    ServiceConfig,
+    load_config,
+    parse_machine_assignment,
+)
+from wecs_service.logsetup import LogLevelError, add_log_level_arg, log_level, setup_logging
 from wecs_service.scenario import ScenarioError, builtin_scenarios, load_scenario
-from wecs_service.telemetry.schema import valid_robot_id
-from wecs_service.telemetry.zconfig import ZenohConfigError, add_zenoh_args, config_from_args
+from wecs_service.telemetry.zconfig import (
+    ZenohConfigError,
+    add_zenoh_args,
+    make_config,
+    split_endpoints,
+)
 
 log = logging.getLogger("wecs-sim")
 
@@ -60,10 +79,16 @@ def build_parser() -> argparse.ArgumentParser:
     bus.add_argument("-c", "--channel", help="channel, e.g. can0, vcan0, 239.74.163.2")
     bus.add_argument("-b", "--bitrate", type=int, help="bit rate, bit/s (e.g. 1000000)")
     parser.add_argument(
-        "--scenario", default="step",
+        "--scenario",
         help=f"built-in scenario ({'|'.join(builtin_scenarios())}) or a TOML file "
         "(default: step)",
     )
+    parser.add_argument("--config", metavar="FILE.toml",
+                        help="TOML settings file, the service's format (its [machine] table "
+                        "is the vehicle's; default: $WECS_CONFIG)")
+    parser.add_argument("--machine", action="append", type=_machine_assignment, default=[],
+                        metavar="KEY=VALUE",
+                        help="a machine parameter (repeatable), e.g. mass=12000")
     parser.add_argument(
         "--fault", action="append", default=[], metavar="SPEC",
         help=f"inject a fault (repeatable): {GRAMMAR}; e.g. stop:MotorSpeeds@2.0, "
@@ -72,24 +97,36 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--duration", type=float, metavar="S",
                         help="stop after S seconds (default: run until SIGINT/SIGTERM)")
-    parser.add_argument("--log-level", default="INFO",
-                        choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="default: INFO")
-    parser.add_argument("--robot-id", default="wecs-1",
-                        help="robot name in the zenoh keys (default: wecs-1)")
+    add_log_level_arg(parser)
+    parser.add_argument("--robot-id", help="robot name in the zenoh keys (default: wecs-1)")
     tel = add_zenoh_args(parser)
-    tel.add_argument("--no-telemetry", dest="telemetry", action="store_false",
+    tel.add_argument("--no-telemetry", dest="telemetry", action="store_false", default=None,
                      help="do not publish the ground truth on zenoh")
     return parser
 
 
-def bus_kwargs(args: argparse.Namespace) -> dict[str, Any]:
-    """The ``can.Bus`` keyword arguments that were given on the command line."""
-    return {
-        key: value
-        for key, value in (("interface", args.interface), ("channel", args.channel),
-                           ("bitrate", args.bitrate))
-        if value is not None
-    }
+def _machine_assignment(text: str) -> tuple[str, float]:
+    try:
+        return parse_machine_assignment(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def sim_config(args: argparse.Namespace, env: Mapping[str, str] | None = None) -> ServiceConfig:
+    """The settings of this run: the flags over ``WECS_*`` over ``--config`` over defaults
+    (the service's loader; raises :class:`ConfigError`)."""
+    cli: dict[str, Any] = {key: getattr(args, key) for key in (
+        "interface", "channel", "bitrate", "scenario", "robot_id", "telemetry", "zenoh_config")}
+    for key in ("zenoh_connect", "zenoh_listen"):
+        given = split_endpoints(getattr(args, key))
+        cli[key] = ",".join(given) if given else None
+    cli["machine"] = dict(args.machine)
+    return load_config(cli, env, args.config, check_scenario=False)
+
+
+def bus_kwargs(args: argparse.Namespace, env: Mapping[str, str] | None = None) -> dict[str, Any]:
+    """The ``can.Bus`` keyword arguments that are set (flags, ``WECS_*``, ``--config``)."""
+    return sim_config(args, env).bus_kwargs()
 
 
 def _error(message: str, status: int) -> int:
@@ -100,30 +137,31 @@ def _error(message: str, status: int) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``wecs-sim``; return the exit status."""
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s "
-                        "%(message)s", stream=sys.stderr)
     try:
+        setup_logging(log_level(args.log_level))
+        config = sim_config(args)
         faults: list[InjectedFault] = [parse_fault(spec) for spec in args.fault]
-        scenario = load_scenario(args.scenario)
-    except (FaultSpecError, ScenarioError) as exc:
+        scenario = load_scenario(config.scenario)
+    except (LogLevelError, ConfigError, FaultSpecError, ScenarioError) as exc:
         return _error(str(exc), 2)
     if args.duration is not None and not args.duration > 0:
         return _error(f"--duration must be > 0, got {args.duration!r}", 2)
-    if not valid_robot_id(args.robot_id):
-        return _error(f"--robot-id {args.robot_id!r}: letters, digits, '_', '.', '-' only", 2)
+    params = PlantParams.from_machine(config.machine)
     truth = None
-    if args.telemetry:
+    if config.telemetry:
         from vehicle_sim.truth_publisher import TruthPublisher
 
         try:
-            truth = TruthPublisher(args.robot_id, config_from_args(args))
+            conf = make_config(split_endpoints(config.zenoh_connect),
+                               split_endpoints(config.zenoh_listen), config.zenoh_config)
+            truth = TruthPublisher(config.robot_id, conf, params=params)
         except ZenohConfigError as exc:
             return _error(str(exc), 2)
-    node = VehicleNode(scenario, faults)
+    node = VehicleNode(scenario, faults, params=params)
     try:
-        bus = can.Bus(**bus_kwargs(args))
+        bus = can.Bus(**config.bus_kwargs())
     except Exception as exc:  # noqa: BLE001 -- any backend failure is a one-line error
-        return _error(f"cannot open CAN bus {bus_kwargs(args)}: {exc}", 1)
+        return _error(f"cannot open CAN bus {config.bus_kwargs()}: {exc}", 1)
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: FrameType | None) -> None:

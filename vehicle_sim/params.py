@@ -8,7 +8,7 @@ are the simulator's and the analysis' (docs/model.md); the controller needs none
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 
 from wecs_service.machine import G, MachineParams
 from wecs_service.scenario import PlantScales
@@ -20,6 +20,11 @@ __all__ = ["G", "PlantParams", "common_mode_inertia", "steering_mode_inertia",
 @dataclass(frozen=True)
 class PlantParams(MachineParams):
     """The simulated vehicle's parameters: a :class:`MachineParams` that can be scaled."""
+
+    @classmethod
+    def from_machine(cls, machine: MachineParams) -> PlantParams:
+        """The simulated vehicle of ``machine`` (the service's ``[machine]`` table)."""
+        return cls(**{f.name: getattr(machine, f.name) for f in fields(MachineParams)})
 
     def scaled(self, scales: PlantScales) -> PlantParams:
         """The true plant: nominal × the scenario's scales (controllers keep nominal)."""

@@ -61,6 +61,7 @@ from wecs_experiments.runner import CONTROL_PERIOD_S, run_direct
 from wecs_experiments.trace import Trace
 from wecs_service.control import walking
 from wecs_service.control.laws import PIDGains
+from wecs_service.errors import WecsError
 from wecs_service.scenario import Scenario, ScenarioError, builtin_scenarios, load_scenario
 
 PROG = "wecs-experiment"
@@ -75,7 +76,7 @@ SHIPPED_TUNED = "wecs_service/tuned/pid_tuned.json"
 DEFAULT_OUT = pathlib.Path("out")
 
 
-class UsageError(Exception):
+class UsageError(WecsError):
     """Bad input: reported as one line, exit status 2."""
 
 

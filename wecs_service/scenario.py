@@ -11,13 +11,21 @@ from __future__ import annotations
 
 import math
 import pathlib
-import tomllib
-import types
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from importlib import resources
 from importlib.resources.abc import Traversable
-from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
+from typing import Any, Literal
+
+from wecs_service.errors import WecsError, one_line
+from wecs_service.typed_toml import (
+    TomlValueError,
+    build,
+    parse_toml,
+    read_toml,
+    sub_table,
+    toml_type,
+)
 
 ReferenceKind = Literal["straight", "arc", "waypoints"]
 Side = Literal["left", "right", "both"]
@@ -202,12 +210,12 @@ _REVERSAL_TOL_RAD = 1e-6
 """A waypoint corner turning by more than π − this is a reversal (no fillet possible)."""
 
 
-class ScenarioError(ValueError):
+class ScenarioError(WecsError, ValueError):
     """A scenario file or table is invalid. The message is one line: ``origin: problem``."""
 
 
 def _fail(origin: str, problem: str) -> ScenarioError:
-    return ScenarioError(f"{origin}: {problem}".replace("\r", " ").replace("\n", " "))
+    return ScenarioError(one_line(f"{origin}: {problem}"))
 
 
 Rule = Callable[[Any], str | None]
@@ -294,78 +302,6 @@ RULES: dict[str, Rule] = {
 }
 
 
-def _toml_type(value: object) -> str:
-    """The TOML name of a parsed value's type, for messages."""
-    names = {bool: "boolean", int: "integer", float: "float", str: "string", list: "array"}
-    if isinstance(value, dict):
-        return "table"
-    return names.get(type(value), type(value).__name__)
-
-
-def _convert(value: object, tp: Any, key: str, origin: str) -> Any:
-    """Check ``value`` (as parsed by tomllib) against the field type ``tp``; return it
-    converted (int -> float where a float is expected, arrays -> tuples)."""
-    kind = get_origin(tp)
-    args = get_args(tp)
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise _fail(origin, f"{key} must be a number, got {_toml_type(value)}")
-        if not math.isfinite(value):
-            raise _fail(origin, f"{key} must be finite, got {value!r}")
-        return float(value)
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise _fail(origin, f"{key} must be an integer, got {_toml_type(value)}")
-        return value
-    if tp is str:
-        if not isinstance(value, str):
-            raise _fail(origin, f"{key} must be a string, got {_toml_type(value)}")
-        return value
-    if kind is Literal:
-        if not isinstance(value, str) or value not in args:
-            allowed = "|".join(str(a) for a in args)
-            raise _fail(origin, f"{key} must be one of {allowed}, got {value!r}")
-        return value
-    if kind in (Union, types.UnionType):
-        # ``X | None``: TOML has no null, so a present value must be an X.
-        (inner,) = [a for a in args if a is not type(None)]
-        return _convert(value, inner, key, origin)
-    if kind is tuple:
-        if not isinstance(value, list):
-            raise _fail(origin, f"{key} must be an array, got {_toml_type(value)}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            element_types = [args[0]] * len(value)
-        elif len(value) != len(args):
-            raise _fail(origin, f"{key} must be an array of {len(args)}, got {len(value)} items")
-        else:
-            element_types = list(args)
-        return tuple(
-            _convert(v, t, f"{key}[{i}]", origin)
-            for i, (v, t) in enumerate(zip(value, element_types, strict=True))
-        )
-    raise TypeError(f"unsupported field type {tp!r} for {key}")  # a programming error
-
-
-def _build(cls: type[Any], data: dict[str, Any], prefix: str, origin: str) -> dict[str, Any]:
-    """Type-check the keys of one table against ``cls``'s fields; return constructor kwargs.
-
-    ``prefix`` is the dotted table name ("" for the top level); sub-tables listed in
-    ``TABLES`` are only allowed at the top level and are skipped here.
-    """
-    hints = get_type_hints(cls)
-    names = {f.name for f in fields(cls)}
-    kwargs: dict[str, Any] = {}
-    for key, value in data.items():
-        dotted = f"{prefix}{key}"
-        if not prefix and key in TABLES:
-            continue
-        if key not in names:
-            what = "table" if isinstance(value, dict) else "key"
-            raise _fail(origin, f"unknown {what} {dotted!r}")
-        kwargs[key] = _convert(value, hints[key], dotted, origin)
-    return kwargs
-
-
 def _check_rules(obj: Any, prefix: str, origin: str) -> None:
     for f in fields(obj):
         dotted = f"{prefix}{f.name}"
@@ -405,19 +341,18 @@ def parse_scenario(data: dict[str, Any], origin: str) -> Scenario:
     range (see ``RULES``), and on an invalid waypoint polyline.
     """
     if not isinstance(data, dict):
-        raise _fail(origin, f"scenario must be a table, got {_toml_type(data)}")
-    top = _build(Scenario, data, "", origin)
-    for table, cls in TABLES.items():
-        if table not in data:
-            continue
-        value = data[table]
-        if not isinstance(value, dict):
-            raise _fail(origin, f"{table} must be a table, got {_toml_type(value)}")
-        top[table] = cls(**_build(cls, value, f"{table}.", origin))
+        raise _fail(origin, f"scenario must be a table, got {toml_type(data)}")
+    try:
+        top = build(Scenario, data, "", skip=set(TABLES))
+        for name, cls in TABLES.items():
+            if name in data:
+                top[name] = cls(**build(cls, sub_table(data, name), f"{name}."))
+    except TomlValueError as exc:
+        raise _fail(origin, str(exc)) from None
     scenario = Scenario(**top)
     _check_rules(scenario, "", origin)
-    for table in TABLES:
-        _check_rules(getattr(scenario, table), f"{table}.", origin)
+    for name in TABLES:
+        _check_rules(getattr(scenario, name), f"{name}.", origin)
     _check_waypoints(scenario.reference, origin)
     return scenario
 
@@ -435,11 +370,9 @@ def builtin_scenarios() -> list[str]:
 
 def _parse_bytes(raw: bytes, origin: str) -> Scenario:
     try:
-        data = tomllib.loads(raw.decode("utf-8"))
-    except UnicodeDecodeError as exc:
-        raise _fail(origin, f"invalid TOML: not UTF-8 ({exc.reason} at byte {exc.start})") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise _fail(origin, f"invalid TOML: {exc}") from exc
+        data = parse_toml(raw)
+    except TomlValueError as exc:
+        raise _fail(origin, str(exc)) from exc
     return parse_scenario(data, origin)
 
 
@@ -454,16 +387,11 @@ def load_scenario(source: str | pathlib.Path) -> Scenario:
     if isinstance(source, str) and source in builtin_scenarios():
         return _parse_bytes((_scenario_dir() / f"{source}.toml").read_bytes(), f"{source}.toml")
     path = pathlib.Path(source)
-    origin = str(source)
-    if not path.exists():
-        hint = ""
-        if isinstance(source, str) and path.suffix == "" and len(path.parts) == 1:
-            hint = f" (and not a built-in scenario: {', '.join(builtin_scenarios())})"
-        raise _fail(origin, f"file not found{hint}")
-    if not path.is_file():
-        raise _fail(origin, "not a file")
+    hint = ""
+    if isinstance(source, str) and path.suffix == "" and len(path.parts) == 1:
+        hint = f" (and not a built-in scenario: {', '.join(builtin_scenarios())})"
     try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise _fail(origin, f"cannot read: {exc.strerror or exc}") from exc
-    return _parse_bytes(raw, origin)
+        data = read_toml(path, not_found_hint=hint)
+    except TomlValueError as exc:
+        raise _fail(str(source), str(exc)) from exc
+    return parse_scenario(data, str(source))

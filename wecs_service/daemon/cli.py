@@ -33,10 +33,17 @@ from typing import Any, NoReturn
 import can
 
 from wecs_service.control.walking import CONTROLLERS
-from wecs_service.daemon.config import CYCLE_TRIGGERS, ConfigError, ServiceConfig, load_config
+from wecs_service.daemon.config import (
+    CYCLE_TRIGGERS,
+    ConfigError,
+    ServiceConfig,
+    load_config,
+    parse_machine_assignment,
+)
 from wecs_service.daemon.core import ServiceCore
 from wecs_service.daemon.record import RecordError, Recording
 from wecs_service.daemon.runtime import ServiceRuntime
+from wecs_service.logsetup import LogLevelError, add_log_level_arg, log_level, setup_logging
 from wecs_service.scenario import ScenarioError
 from wecs_service.telemetry.zconfig import (
     ZenohConfigError,
@@ -66,14 +73,23 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _machine_assignment(text: str) -> tuple[str, float]:
+    try:
+        return parse_machine_assignment(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The command-line parser (flags left out fall back to env, config file, defaults)."""
     p = _Parser(prog=PROG, description="WECS walking-control service: reads speed, attitude "
                 "and pressure frames from a CAN bus, writes valve commands at 1 kHz.")
     bus = p.add_argument_group("CAN bus (unset: python-can's config, CAN_INTERFACE, ...)")
-    bus.add_argument("--interface", help="python-can interface (socketcan, pcan, virtual, ...)")
-    bus.add_argument("--channel", help="CAN channel (can0, vcan0, ...)")
-    bus.add_argument("--bitrate", type=int, help="bit rate, bit/s (the WECS bus: 1000000)")
+    bus.add_argument("-i", "--interface",
+                     help="python-can interface (socketcan, pcan, virtual, ...)")
+    bus.add_argument("-c", "--channel", help="CAN channel (can0, vcan0, ...)")
+    bus.add_argument("-b", "--bitrate", type=int,
+                     help="bit rate, bit/s (the WECS bus: 1000000)")
     ctl = p.add_argument_group("control")
     ctl.add_argument("--controller", choices=CONTROLLERS, help="walking controller")
     ctl.add_argument("--scenario", metavar="step|curve|PATH.toml",
@@ -81,6 +97,10 @@ def build_parser() -> argparse.ArgumentParser:
     ctl.add_argument("--autostart", action=argparse.BooleanOptionalAction, default=None,
                      help="START by itself the first time READY is reached")
     ctl.add_argument("--robot-id", help="robot name for telemetry")
+    ctl.add_argument("--machine", action="append", type=_machine_assignment, default=[],
+                     metavar="KEY=VALUE", help="a machine parameter (repeatable), e.g. "
+                     "mass=12000; overrides WECS_MACHINE_<KEY> and the [machine] table "
+                     "(docs/service.md)")
     run = p.add_argument_group("run")
     run.add_argument("--log-can", metavar="FILE",
                      help="record all frames received and sent (.asc, .blf, .log, .csv, ...)")
@@ -95,8 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--cycle-trigger", choices=CYCLE_TRIGGERS,
                      help="start each control cycle on a fixed clock grid (default) or on "
                           "the arrival of each MotorSpeeds frame")
-    run.add_argument("--log-level", default="INFO",
-                     choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="logging level")
+    add_log_level_arg(run)
     tel = add_zenoh_args(p)
     tel.add_argument("--no-telemetry", dest="telemetry", action="store_false", default=None,
                      help="no zenoh at all: no telemetry, no remote commands (not even E-stop)")
@@ -113,7 +132,8 @@ def _cli_values(args: argparse.Namespace) -> dict[str, Any]:
     keys = ("interface", "channel", "bitrate", "controller", "scenario", "autostart",
             "robot_id", "log_can", "rt_priority", "cycle_trigger", "telemetry", "zenoh_config",
             "allow_remote_control", "remote_token_file")
-    values = {key: getattr(args, key) for key in keys}
+    values: dict[str, Any] = {key: getattr(args, key) for key in keys}
+    values["machine"] = dict(args.machine)
     for key in ("zenoh_connect", "zenoh_listen"):
         given = split_endpoints(getattr(args, key))
         values[key] = ",".join(given) if given else None
@@ -127,12 +147,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # argparse: --help (0) or a bad flag (2, message printed)
         return int(exc.code or 0) if not isinstance(exc.code, str) else 2
-    logging.basicConfig(level=args.log_level, stream=sys.stderr,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
     def fail(message: str, status: int = 2) -> int:
         sys.stderr.write(f"{PROG}: error: {' '.join(message.split())}\n")
         return status
+
+    try:
+        setup_logging(log_level(args.log_level))
+    except LogLevelError as exc:
+        return fail(str(exc))
 
     try:
         config = load_config(_cli_values(args), config_file=args.config)

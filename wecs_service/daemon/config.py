@@ -6,8 +6,16 @@ Sources, highest first (see ``docs/service.md``):
 2. environment variables ``WECS_<KEY>`` (``WECS_CONTROLLER=smc``, ``WECS_INTERFACE=...``;
    booleans as ``1/0/true/false/yes/no/on/off``; an empty value unsets an optional key);
 3. a TOML file given by ``--config FILE`` (or ``WECS_CONFIG``), flat ``key = value`` pairs
-   with the field names of :class:`ServiceConfig`;
+   with the field names of :class:`ServiceConfig`, read by the project's one TOML loader
+   (:mod:`wecs_service.typed_toml`);
 4. the defaults below.
+
+The machine's parameters (:class:`~wecs_service.machine.MachineParams`: mass, track gauge,
+sprocket radius, motor displacement, valve rating, supply pressure, …; units in
+``docs/service.md``) are :attr:`ServiceConfig.machine`, with the same precedence per
+parameter: ``--machine KEY=VALUE`` > ``WECS_MACHINE_<KEY>`` > the file's ``[machine]`` table >
+today's values. The controller's nominal model and monitors are built from them; the
+simulator (``wecs-sim --config``) reads the same table.
 
 Every error is a :class:`ConfigError` with a one-line message naming where the value came
 from and the field, e.g. ``WECS_CONTROLLER: controller: unknown controller 'x' (...)``.
@@ -22,14 +30,16 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import tomllib
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, get_type_hints
 
 from wecs_service.control.walking import CONTROLLERS
+from wecs_service.errors import WecsError
+from wecs_service.machine import MachineParams
 from wecs_service.scenario import ScenarioError, load_scenario
+from wecs_service.typed_toml import TomlValueError, build, convert, read_toml, sub_table
 
 CYCLE_TRIGGERS: Final = ("clock", "frame")
 """The values of ``cycle_trigger``."""
@@ -39,7 +49,7 @@ ENV_CONFIG_FILE: Final = "WECS_CONFIG"
 """Environment variable naming the TOML config file when ``--config`` is not given."""
 
 
-class ConfigError(ValueError):
+class ConfigError(WecsError, ValueError):
     """An invalid configuration value. The message is one line naming origin and field."""
 
 
@@ -63,6 +73,9 @@ class ServiceConfig:
     """Record every frame received and sent to this file (.asc, .blf, .log, .csv, ...)."""
     robot_id: str = "wecs-1"
     """Name of this robot, for telemetry."""
+    machine: MachineParams = field(default_factory=MachineParams)
+    """The machine's physical parameters (the ``[machine]`` table): the controller's nominal
+    model and the tracking and plausibility monitors are built from them."""
     cycle_period_s: float = 0.001
     """Control cycle period, s (1 kHz)."""
     status_period_s: float = 0.1
@@ -165,6 +178,59 @@ COUNT_FIELDS: Final = {"late_cycles_fault": 1, "send_fail_cycles_fault": 1,
                        "e2e_error_count": 0}
 """Integer count fields → their smallest allowed value."""
 FIELD_NAMES: Final = tuple(f.name for f in fields(ServiceConfig))
+MACHINE: Final = "machine"
+"""The table (and field) of the machine's parameters."""
+MACHINE_FIELDS: Final = tuple(f.name for f in fields(MachineParams))
+ENV_MACHINE_PREFIX: Final = "WECS_MACHINE_"
+"""Environment variables ``WECS_MACHINE_<PARAMETER IN CAPITALS>`` set machine parameters."""
+_NON_NEGATIVE: Final = frozenset({"torsional_stiffness"})
+"""Machine parameters that may be 0 (the travel motor has no torsional spring,
+docs/model.md); every other one must be > 0."""
+_AT_MOST_ONE: Final = frozenset({"reducer_efficiency"})
+"""Machine parameters that are fractions: ≤ 1."""
+
+
+def check_machine(name: str, value: Any) -> str | None:
+    """The problem with ``value`` for machine parameter ``name``, or None: a finite number,
+    > 0 (≥ 0 for :data:`_NON_NEGATIVE`, ≤ 1 for :data:`_AT_MOST_ONE`)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return f"must be a number, got {type(value).__name__}"
+    if not math.isfinite(value):
+        return f"must be finite, got {value!r}"
+    if name in _NON_NEGATIVE:
+        return None if value >= 0 else f"must be >= 0, got {value!r}"
+    if not value > 0:
+        return f"must be > 0, got {value!r}"
+    if name in _AT_MOST_ONE and value > 1:
+        return f"must be <= 1, got {value!r}"
+    return None
+
+
+def machine_from(values: Mapping[str, tuple[Any, str]]) -> MachineParams:
+    """:class:`MachineParams` from ``values`` (parameter → (value, origin)), today's values
+    for the rest; raises :class:`ConfigError` naming the origin of a bad value."""
+    for key, (value, origin) in values.items():
+        if key not in MACHINE_FIELDS:
+            raise ConfigError(f"{origin}: unknown machine parameter {key!r} "
+                              f"(known: {', '.join(MACHINE_FIELDS)})")
+        problem = check_machine(key, value)
+        if problem is not None:
+            raise ConfigError(f"{origin}: {problem}")
+    return MachineParams(**{key: float(value) for key, (value, _) in values.items()})
+
+
+def parse_machine_assignment(text: str) -> tuple[str, float]:
+    """``KEY=VALUE`` of ``--machine`` → (parameter, value); raises ValueError."""
+    key, sep, value = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ValueError(f"expected KEY=VALUE, got {text!r}")
+    if key not in MACHINE_FIELDS:
+        raise ValueError(f"unknown machine parameter {key!r} (known: {', '.join(MACHINE_FIELDS)})")
+    try:
+        return key, float(value)
+    except ValueError:
+        raise ValueError(f"{key}: must be a number, got {value.strip()!r}") from None
 
 
 def field_type(name: str) -> type:
@@ -174,6 +240,11 @@ def field_type(name: str) -> type:
 
 def check_field(name: str, value: Any) -> str | None:
     """Return the problem with ``value`` for field ``name`` (type and range), or None."""
+    if name == MACHINE:
+        if not isinstance(value, MachineParams):
+            return f"must be a [{MACHINE}] table, got {type(value).__name__}"
+        return next((f"{key}: {problem}" for key in MACHINE_FIELDS
+                     if (problem := check_machine(key, getattr(value, key))) is not None), None)
     if value is None:
         return None if name in OPTIONAL_FIELDS else "must be set"
     tp = field_type(name)
@@ -244,28 +315,33 @@ def parse_env_value(name: str, text: str) -> Any:
 
 
 def read_config_file(path: str | Path) -> dict[str, Any]:
-    """Read a TOML config file: flat ``key = value`` pairs; raises :class:`ConfigError`."""
+    """Read a TOML config file: flat ``key = value`` pairs and the ``[machine]`` table, each
+    value type-checked against its field (``machine`` → a dict of parameter values); raises
+    :class:`ConfigError`."""
     origin = str(path)
+    hints = get_type_hints(ServiceConfig)
     try:
-        raw = Path(path).read_bytes()
-    except OSError as exc:
-        raise ConfigError(f"{origin}: cannot read config file: {exc.strerror or exc}") from exc
-    try:
-        data = tomllib.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        detail = str(exc).replace("\n", " ")
-        raise ConfigError(f"{origin}: invalid TOML: {detail}") from exc
-    for key in data:
-        if key not in FIELD_NAMES:
-            raise ConfigError(
-                f"{origin}: unknown key {key!r} (known: {', '.join(FIELD_NAMES)})"
-            )
-    return data
+        data = read_toml(path)
+        out: dict[str, Any] = {}
+        for key, value in data.items():
+            if key not in FIELD_NAMES:
+                raise ConfigError(
+                    f"{origin}: unknown key {key!r} (known: {', '.join(FIELD_NAMES)})")
+            if key == MACHINE:
+                out[key] = build(MachineParams, sub_table(data, MACHINE), f"{MACHINE}.")
+            else:
+                out[key] = convert(value, hints[key], key)
+    except TomlValueError as exc:
+        key = f"{exc.key}: " if exc.key else ""
+        raise ConfigError(f"{origin}: {key}{exc.problem}") from None
+    return out
 
 
 def _environment_values(env: Mapping[str, str]) -> dict[str, tuple[Any, str]]:
     out: dict[str, tuple[Any, str]] = {}
     for name in FIELD_NAMES:
+        if name == MACHINE:
+            continue  # one variable per parameter: _machine_environment
         var = ENV_PREFIX + name.upper()
         if var not in env:
             continue
@@ -273,6 +349,19 @@ def _environment_values(env: Mapping[str, str]) -> dict[str, tuple[Any, str]]:
             out[name] = (parse_env_value(name, env[var]), var)
         except ValueError as exc:
             raise ConfigError(f"{var}: {exc}") from None
+    return out
+
+
+def _machine_environment(env: Mapping[str, str]) -> dict[str, tuple[Any, str]]:
+    out: dict[str, tuple[Any, str]] = {}
+    for var, text in env.items():
+        if not var.startswith(ENV_MACHINE_PREFIX):
+            continue
+        key = var.removeprefix(ENV_MACHINE_PREFIX).lower()
+        try:
+            out[key] = (float(text), var)
+        except ValueError:
+            out[key] = (text.strip(), var)  # machine_from names the problem
     return out
 
 
@@ -285,7 +374,8 @@ def load_config(
 ) -> ServiceConfig:
     """Merge the sources (CLI > environment > config file > defaults) and validate.
 
-    ``cli`` maps field names to values; None values count as "not given". ``env`` defaults to
+    ``cli`` maps field names to values; None values count as "not given"; ``cli["machine"]``
+    maps machine parameters to values (``--machine KEY=VALUE``). ``env`` defaults to
     :data:`os.environ`. ``config_file`` defaults to ``$WECS_CONFIG`` if set. With
     ``check_scenario`` the scenario is loaded once, so that a bad one fails here
     (``ScenarioError`` message, one line). Raises :class:`ConfigError`.
@@ -294,14 +384,21 @@ def load_config(
     if config_file is None and env.get(ENV_CONFIG_FILE):
         config_file = env[ENV_CONFIG_FILE]
     merged: dict[str, tuple[Any, str]] = {}
+    machine: dict[str, tuple[Any, str]] = {}
     if config_file is not None:
         for key, value in read_config_file(config_file).items():
-            merged[key] = (value, f"{config_file}: {key}")
+            if key == MACHINE:
+                machine.update({k: (v, f"{config_file}: machine.{k}") for k, v in value.items()})
+            else:
+                merged[key] = (value, f"{config_file}: {key}")
     merged.update(_environment_values(env))
+    machine.update(_machine_environment(env))
     for key, value in (cli or {}).items():
         if key not in FIELD_NAMES:
             raise ConfigError(f"unknown setting {key!r}")
-        if value is not None:
+        if key == MACHINE:
+            machine.update({k: (v, f"--machine {k}") for k, v in (value or {}).items()})
+        elif value is not None:
             merged[key] = (value, "--" + key.replace("_", "-"))
     values: dict[str, Any] = {}
     for key, (value, origin) in merged.items():
@@ -309,7 +406,7 @@ def load_config(
         if problem is not None:
             raise ConfigError(f"{origin}: {problem}")
         values[key] = float(value) if field_type(key) is float else value
-    config = ServiceConfig(**values)
+    config = ServiceConfig(**values, machine=machine_from(machine))
     if check_scenario:
         try:
             load_scenario(config.scenario)

@@ -83,7 +83,6 @@ from wecs_service.daemon.states import (
     fault_names,
     states_where,
 )
-from wecs_service.machine import MachineParams
 from wecs_service.protocol import (
     ESTOP_FAULT,
     Codec,
@@ -142,7 +141,7 @@ class ServiceCore:
         """The reference of the current (or last) run: :attr:`reference`, anchored at the
         machine's pose for a START that is not the first on this scenario."""
         self._at_path_start = True
-        plant = MachineParams()
+        plant = config.machine  # the machine as configured ([machine]), never the simulator's
         self.nominal = NominalModel.from_params(plant)
         c = config
         self.e2e = E2EMonitor(c.e2e_error_count, c.e2e_window_s)

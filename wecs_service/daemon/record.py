@@ -35,6 +35,7 @@ from typing import TYPE_CHECKING, Any, Final, TextIO, cast
 import can
 import zenoh
 
+from wecs_service.errors import WecsError
 from wecs_service.telemetry.publisher import TelemetryPublisher
 from wecs_service.telemetry.schema import ServiceEvent
 from wecs_service.telemetry.zconfig import make_config
@@ -55,7 +56,7 @@ FLUSH_PERIOD_S: Final = 0.5
 """Telemetry record flush period, s (the issue asks ≥ once a second)."""
 
 
-class RecordError(ValueError):
+class RecordError(WecsError, ValueError):
     """The record directory cannot be used (one line naming the directory)."""
 
 

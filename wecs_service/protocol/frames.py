@@ -10,6 +10,8 @@ from __future__ import annotations
 import enum
 from typing import NamedTuple
 
+from wecs_service.errors import WecsError
+
 SignalValue = int | float | str
 """A value accepted by :meth:`Codec.encode`: a number, or a value-table name for enums."""
 
@@ -67,9 +69,9 @@ class Rejection(NamedTuple):
     """Counter of a frame whose CRC was valid (so a monitor may follow the sequence)."""
 
 
-class FrameEncodeError(ValueError):
+class FrameEncodeError(WecsError, ValueError):
     """A frame cannot be encoded: unknown message, wrong signal set, value out of range."""
 
 
-class ProtocolConfigError(ValueError):
+class ProtocolConfigError(WecsError, ValueError):
     """The DBC violates a rule this protocol relies on (E2E layout, data IDs, classic CAN)."""

@@ -40,6 +40,7 @@ from typing import TYPE_CHECKING, Any, Final
 
 import zenoh
 
+from wecs_service.errors import WecsError
 from wecs_service.telemetry import schema
 from wecs_service.telemetry.publisher import TelemetryPublisher
 from wecs_service.telemetry.schema import COMMANDS, VALUE_COMMANDS, ServiceEvent
@@ -62,7 +63,7 @@ POLL_S: Final = 0.005
 """Period at which the command thread polls the queryables' channels, s."""
 
 
-class TokenError(ValueError):
+class TokenError(WecsError, ValueError):
     """The token file cannot be read or is empty."""
 
 

@@ -47,6 +47,8 @@ from typing import Final
 
 import zenoh
 
+from wecs_service.errors import WecsError
+
 log = logging.getLogger(__name__)
 
 DEFAULT_ENDPOINT: Final = "tcp/127.0.0.1:7447"
@@ -54,7 +56,7 @@ DEFAULT_ENDPOINT: Final = "tcp/127.0.0.1:7447"
 _WILDCARDS: Final = ("0.0.0.0", "[::]", "::", "[0:0:0:0:0:0:0:0]")
 
 
-class ZenohConfigError(ValueError):
+class ZenohConfigError(WecsError, ValueError):
     """An invalid zenoh setting (one line naming the setting)."""
 
 
