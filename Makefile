@@ -11,7 +11,7 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[test]'
+	$(BIN)/pip install --quiet -e '.[sim,dashboard,experiments,test]'
 	touch $(STAMP)
 
 # The main job: the live demo (service + simulated vehicle + dashboard on 127.0.0.1:8080).
@@ -25,6 +25,7 @@ experiment: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy wecs_service vehicle_sim wecs_experiments dashboard
+	$(BIN)/lint-imports --no-cache
 
 # Debian's chromium for the browser test (tests/test_browser.py); Playwright never downloads
 # a browser of its own.
