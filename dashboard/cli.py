@@ -32,6 +32,7 @@ import zenoh
 from dashboard.app import Dashboard, is_loopback
 from dashboard.model import FleetModel
 from dashboard.zenoh_io import Commander, ZenohFeed
+from wecs_service.logsetup import LogLevelError, add_log_level_arg, log_level, setup_logging
 from wecs_service.telemetry.zconfig import (
     ZenohConfigError,
     add_zenoh_args,
@@ -60,8 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stop after S seconds (default: until SIGINT/SIGTERM)")
     p.add_argument("--exit-with-parent", action="store_true",
                    help="stop when the parent process exits (used by wecs-demo)")
-    p.add_argument("--log-level", default="INFO",
-                   choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="default: INFO")
+    add_log_level_arg(p, "INFO")
     return p
 
 
@@ -168,8 +168,11 @@ class ZenohLink:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the dashboard; return the exit status."""
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level, stream=sys.stderr,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        setup_logging(log_level(args.log_level, "INFO"))
+    except LogLevelError as exc:
+        sys.stderr.write(f"{PROG}: error: {exc}\n")
+        return 2
     if args.duration is not None and not args.duration > 0:
         sys.stderr.write(f"{PROG}: error: --duration must be > 0\n")
         return 2

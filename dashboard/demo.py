@@ -59,6 +59,7 @@ from wecs_service.daemon.core import ServiceCore
 from wecs_service.daemon.record import RecordError, Recording
 from wecs_service.daemon.runtime import ServiceRuntime
 from wecs_service.daemon.virtual_bus import LightVirtualBus
+from wecs_service.logsetup import LogLevelError, add_log_level_arg, log_level, setup_logging
 from wecs_service.protocol import ServiceState
 from wecs_service.scenario import builtin_scenarios, load_scenario
 from wecs_service.telemetry.commands import RemotePolicy, wire_service
@@ -109,8 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--record", metavar="DIR",
                    help="record the service's CAN traffic (DIR/can.log) and telemetry "
                    "(DIR/telemetry.jsonl), readable after a crash")
-    p.add_argument("--log-level", default="WARNING",
-                   choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="default: WARNING")
+    add_log_level_arg(p, "WARNING")
     return p
 
 
@@ -228,7 +228,7 @@ class DashboardProcess:
         self.argv = [sys.executable, "-m", "dashboard.cli", "--host", args.host,
                      "--port", str(args.port), "--window", str(args.window),
                      "--max-points", str(args.max_points), "--zenoh-connect", endpoint,
-                     "--exit-with-parent", "--log-level", "WARNING"]
+                     "--exit-with-parent", "--log-level", args.log_level or "WARNING"]
         self.proc: subprocess.Popen[str] | None = None
         self.url: str | None = None
         self.lines: list[str] = []
@@ -364,8 +364,12 @@ class DemoSystem:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the demo; return the exit status."""
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level, stream=sys.stderr,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:  # the level (flag, else $WECS_LOG_LEVEL) goes to the children too
+        args.log_level = log_level(args.log_level, "WARNING")
+    except LogLevelError as exc:
+        sys.stderr.write(f"{PROG}: error: {exc}\n")
+        return 2
+    setup_logging(args.log_level)
     token = args.token or secrets.token_urlsafe(12)
     try:
         system = DemoSystem(token=token, zenoh_listen=args.zenoh_listen,

@@ -39,6 +39,7 @@ from typing import Any
 from wecs_experiments import bench_cases as cases
 from wecs_experiments import bench_realtime
 from wecs_service.daemon.config import CYCLE_TRIGGERS
+from wecs_service.logsetup import LogLevelError, add_log_level_arg, log_level, setup_logging
 
 PROG = "wecs-bench"
 
@@ -157,6 +158,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--markdown", action="store_true", help="also print a Markdown table")
     p.add_argument("--out", help="also write the JSON object to this file")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress on stderr")
+    add_log_level_arg(p, "WARNING")
     return p
 
 
@@ -287,6 +289,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``wecs-bench``."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    try:
+        setup_logging(log_level(args.log_level, "WARNING"))
+    except LogLevelError as exc:
+        parser.error(str(exc))
     only: Sequence[str] = KEYS
     if args.only:
         only = [k.strip() for k in args.only.split(",") if k.strip()]

@@ -62,6 +62,7 @@ from wecs_experiments.trace import Trace
 from wecs_service.control import walking
 from wecs_service.control.laws import PIDGains
 from wecs_service.errors import WecsError
+from wecs_service.logsetup import LogLevelError, add_log_level_arg, log_level, setup_logging
 from wecs_service.scenario import Scenario, ScenarioError, builtin_scenarios, load_scenario
 
 PROG = "wecs-experiment"
@@ -177,6 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=_positive_int, metavar="K",
                    help="worker processes for --monte-carlo (default: the CPU count, at "
                         "most 2)")
+    add_log_level_arg(p, "WARNING")
     return p
 
 
@@ -466,6 +468,10 @@ def main(argv: list[str] | None = None) -> int:
         return exc.code if isinstance(exc.code, int) else EXIT_USAGE
     command = " ".join([PROG, *map(shlex.quote, argv)])
     try:
+        try:
+            setup_logging(log_level(args.log_level, "WARNING"))
+        except LogLevelError as exc:
+            raise UsageError(str(exc)) from None
         if args.tune is not None and args.controllers is not None:
             raise UsageError("--controllers does not apply to --tune")
         if args.monte_carlo is not None:

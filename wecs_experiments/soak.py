@@ -50,6 +50,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final, NoReturn
 
 from wecs_service.daemon.record import RecordError, tee_cycle, tee_event
+from wecs_service.logsetup import LogLevelError, add_log_level_arg, log_level, setup_logging
 from wecs_service.telemetry.publisher import DropQueue
 from wecs_service.telemetry.schema import ServiceEvent
 from wecs_service.telemetry.zconfig import ZenohConfigError
@@ -108,8 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--record", metavar="DIR",
                    help="also record CAN and telemetry into DIR (docs/recording.md)")
     p.add_argument("--markdown", action="store_true", help="a Markdown table after the JSON")
-    p.add_argument("--log-level", default="WARNING",
-                   choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="default: WARNING")
+    add_log_level_arg(p, "WARNING")
     return p
 
 
@@ -384,8 +384,12 @@ def _sample(t_s: float, system: Any, sequencer: Any, probe: CycleProbe,
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the soak; print the JSON (and ``--markdown`` table); return the exit status."""
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level, stream=sys.stderr,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:  # the level (flag, else $WECS_LOG_LEVEL) goes to the dashboard child too
+        args.log_level = log_level(args.log_level, "WARNING")
+    except LogLevelError as exc:
+        sys.stderr.write(f"{PROG}: error: {exc}\n")
+        return 2
+    setup_logging(args.log_level)
     if args.warmup is not None and args.warmup >= args.duration:
         sys.stderr.write(f"{PROG}: error: --warmup {args.warmup:g} must be shorter than "
                          f"--duration {args.duration:g}\n")

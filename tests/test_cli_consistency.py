@@ -1,0 +1,113 @@
+"""The tools' command lines agree: ``--log-level`` (any case) and ``WECS_LOG_LEVEL`` on every
+one, python-can's ``-i/-c/-b`` on the service and the simulator, and ``wecs-sim`` reading
+``WECS_*`` and ``--config`` as ``wecs-service`` does; the demo hands its level on."""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from dashboard import cli as dashboard_cli
+from dashboard import demo
+from vehicle_sim import node_cli
+from wecs_experiments import bench, soak
+from wecs_experiments import cli as experiment_cli
+from wecs_service.daemon import cli as service_cli
+from wecs_service.logsetup import LogLevelError, log_level
+
+PARSERS: dict[str, Callable[[], argparse.ArgumentParser]] = {
+    "wecs-service": service_cli.build_parser, "wecs-sim": node_cli.build_parser,
+    "wecs-dashboard": dashboard_cli.build_parser, "wecs-demo": demo.build_parser,
+    "wecs-soak": soak.build_parser, "wecs-experiment": experiment_cli.build_parser,
+    "wecs-bench": bench.build_parser,
+}
+
+
+@pytest.mark.parametrize("tool", sorted(PARSERS))
+def test_every_tool_takes_log_level_in_any_case(tool: str,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    parser = PARSERS[tool]()
+    assert parser.parse_args(["--log-level", "debug"]).log_level == "DEBUG"
+    assert parser.parse_args(["--log-level", "Warning"]).log_level == "WARNING"
+    assert parser.parse_args([]).log_level is None  # not given: WECS_LOG_LEVEL, default
+    with pytest.raises(SystemExit) as info:
+        parser.parse_args(["--log-level", "loud"])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert "unknown log level 'loud'" in err and err.strip().splitlines()[-1].startswith(
+        f"{parser.prog}: error: ")
+
+
+def test_log_level_precedence_flag_environment_default() -> None:
+    assert log_level("ERROR", "INFO", env={"WECS_LOG_LEVEL": "debug"}) == "ERROR"
+    assert log_level(None, "INFO", env={"WECS_LOG_LEVEL": " debug "}) == "DEBUG"
+    assert log_level(None, "INFO", env={"WECS_LOG_LEVEL": ""}) == "INFO"
+    assert log_level(None, "WARNING", env={}) == "WARNING"
+    with pytest.raises(LogLevelError, match="^WECS_LOG_LEVEL: unknown log level 'loud'"):
+        log_level(None, "INFO", env={"WECS_LOG_LEVEL": "loud"})
+
+
+@pytest.mark.parametrize("main", [service_cli.main, node_cli.main, dashboard_cli.main])
+def test_bad_wecs_log_level_is_one_line_exit_2(
+        main: Callable[[list[str]], int], monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setenv("WECS_LOG_LEVEL", "loud")
+    assert main(["--no-telemetry"] if main is not dashboard_cli.main else []) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "WECS_LOG_LEVEL: unknown log level 'loud'" in err, err
+
+
+@pytest.mark.parametrize("tool", ["wecs-service", "wecs-sim"])
+def test_python_can_short_bus_flags(tool: str) -> None:
+    parser = PARSERS[tool]()
+    short = parser.parse_args(["-i", "virtual", "-c", "wecs-x", "-b", "500000"])
+    long = parser.parse_args(["--interface", "virtual", "--channel", "wecs-x",
+                              "--bitrate", "500000"])
+    assert (short.interface, short.channel, short.bitrate) == ("virtual", "wecs-x", 500000)
+    assert (short.interface, short.channel, short.bitrate) == (
+        long.interface, long.channel, long.bitrate)
+
+
+def test_sim_reads_environment_and_config_file_like_the_service(tmp_path: Path) -> None:
+    path = tmp_path / "service.toml"
+    path.write_text('interface = "virtual"\nchannel = "from-file"\nrobot_id = "r-file"\n'
+                    'scenario = "curve"\ncontroller = "pid"\n', encoding="utf-8")
+    env = {"WECS_CHANNEL": "from-env", "WECS_BITRATE": "500000"}
+
+    def both(argv: list[str]) -> tuple[Any, Any]:
+        argv = [*argv, "--config", str(path)]
+        sim = node_cli.sim_config(node_cli.build_parser().parse_args(argv), env)
+        args = service_cli.build_parser().parse_args(argv)
+        service = service_cli.load_config(service_cli._cli_values(args), env, args.config)
+        return sim, service
+
+    sim, service = both([])
+    assert sim.bus_kwargs() == service.bus_kwargs() == {
+        "interface": "virtual", "channel": "from-env", "bitrate": 500000}
+    assert (sim.robot_id, sim.scenario) == (service.robot_id, service.scenario) == (
+        "r-file", "curve")
+    sim, service = both(["-c", "from-flag"])
+    assert sim.channel == service.channel == "from-flag"
+    args = node_cli.build_parser().parse_args(["--config", str(path)])
+    assert node_cli.sim_config(args, {}).channel == "from-file"
+    assert node_cli.sim_config(node_cli.build_parser().parse_args([]),
+                               {"WECS_CONFIG": str(path)}).channel == "from-file"
+
+
+def test_sim_bad_environment_is_one_line_exit_2(monkeypatch: pytest.MonkeyPatch,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setenv("WECS_BITRATE", "fast")
+    assert node_cli.main(["--no-telemetry", "-i", "virtual", "-c", "x"]) == 2
+    err = capsys.readouterr().err
+    assert err == "wecs-sim: error: WECS_BITRATE: must be an integer, got 'fast'\n", err
+
+
+def test_demo_hands_its_log_level_to_the_dashboard() -> None:
+    args = demo.build_parser().parse_args(["--log-level", "debug"])
+    child = demo.DashboardProcess(args, "tcp/127.0.0.1:7447")
+    i = child.argv.index("--log-level")
+    assert child.argv[i + 1] == "DEBUG"
