@@ -163,6 +163,19 @@ class MonteCarloSpec:
 
 
 @dataclass(frozen=True)
+class ControlSpec:
+    """How the controller walks the reference (docs/guidance.md).
+
+    path_following: True (default): the path loop on the dead-reckoned pose and the
+        steering-priority supervisor, the reference advancing along the path at the
+        speed actually commanded; False: the paper's structure (heading loop only, the
+        reference sampled in time, no supervisor).
+    """
+
+    path_following: bool = True
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A complete scenario (see module docstring)."""
 
@@ -175,6 +188,7 @@ class Scenario:
     sensors: SensorSpec = field(default_factory=SensorSpec)
     faults: FaultSpec = field(default_factory=FaultSpec)
     montecarlo: MonteCarloSpec = field(default_factory=MonteCarloSpec)
+    control: ControlSpec = field(default_factory=ControlSpec)
 
 
 # ---------------------------------------------------------------------------------------
@@ -192,6 +206,7 @@ TABLES: dict[str, type[Any]] = {
     "sensors": SensorSpec,
     "faults": FaultSpec,
     "montecarlo": MonteCarloSpec,
+    "control": ControlSpec,
 }
 
 MAX_SPEED_MPS = 0.35
@@ -366,6 +381,13 @@ def builtin_scenarios() -> list[str]:
     return sorted(
         p.name.removesuffix(".toml") for p in _scenario_dir().iterdir() if p.name.endswith(".toml")
     )
+
+
+def suite_scenarios() -> list[str]:
+    """Paths of the roadway suite's scenarios (``wecs_service/scenarios/suite/*.toml``),
+    sorted by file name."""
+    suite = _scenario_dir() / "suite"
+    return sorted(str(p) for p in suite.iterdir() if p.name.endswith(".toml"))
 
 
 def _parse_bytes(raw: bytes, origin: str) -> Scenario:

@@ -51,14 +51,14 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable
-from dataclasses import asdict
 from typing import Any, Final
 
 import can
 
 from wecs_service.control.nominal import NominalModel
 from wecs_service.control.observer_kernel import load as load_observer_kernels
-from wecs_service.control.walking import CONTROLLERS, Measurement, WalkingController
+from wecs_service.control.walking import CONTROLLERS, WalkingController
+from wecs_service.daemon import views
 from wecs_service.daemon.config import ServiceConfig
 from wecs_service.daemon.monitors import (
     E2EMonitor,
@@ -70,6 +70,7 @@ from wecs_service.daemon.output import (
     NEUTRAL,
     CommandStats,
     CycleStats,
+    ServiceFrames,
     ValveOutput,
     limit_spool,
 )
@@ -103,6 +104,9 @@ from wecs_service.telemetry.schema import CycleSample, ServiceEvent
 
 log = logging.getLogger(__name__)
 
+SPEED_LIMITED: Final = "speed limited (valve)"
+"""The ``limit`` event's state while the supervisor holds the walking speed down."""
+
 CONTROLLER_IDS: Final[dict[str, ControllerId]] = dict(zip(CONTROLLERS, ControllerId, strict=True))
 """Controller name → ``ControllerId`` on the bus."""
 _FRESH_CHECKED: Final = states_where(Event.SENSORS_FRESH)
@@ -134,6 +138,7 @@ class ServiceCore:
         load_observer_kernels()
         self.codec = codec if codec is not None else default_codec()
         self.validator = FrameValidator(self.codec)
+        self.frames = ServiceFrames(self.codec)
         self.scenario = scenario if scenario is not None else load_scenario(config.scenario)
         self.reference = Reference.from_spec(self.scenario.reference)
         """The scenario's reference, as written (the path from the scenario's start pose)."""
@@ -142,6 +147,8 @@ class ServiceCore:
         machine's pose for a START that is not the first on this scenario."""
         self._at_path_start = True
         plant = config.machine  # the machine as configured ([machine]), never the simulator's
+        self.machine = plant
+        """The machine's parameters the controller's model, monitors and supervisor use."""
         self.nominal = NominalModel.from_params(plant)
         c = config
         self.e2e = E2EMonitor(c.e2e_error_count, c.e2e_window_s)
@@ -158,6 +165,7 @@ class ServiceCore:
         self.command_stats = CommandStats()
         self.cycle_stats = CycleStats()
         self._state = ServiceState.INIT
+        self._speed_limited = False
         self._faults = Fault.NONE
         self._bus_error = False
         self._latest = self.sensors.latest  # the same dict, read on the hot path
@@ -168,8 +176,6 @@ class ServiceCore:
         self._next_status: float | None = None
         self._output = NEUTRAL
         self._ref: ReferenceSample | None = None
-        self._tx_counter = 0
-        self._valve_id = self.codec.frame_id("ValveCommand")
         self.on_event: Callable[[ServiceEvent], None] | None = None
         """Called with every state change and fault change (from the calling thread;
         must not block, e.g. ``TelemetryPublisher.push_event``)."""
@@ -195,6 +201,16 @@ class ServiceCore:
     def output(self) -> ValveOutput:
         """The valve command of the last cycle."""
         return self._output
+
+    @property
+    def last_t(self) -> float | None:
+        """Time of the last cycle, s (None before the first)."""
+        return self._last_t
+
+    @property
+    def run_start(self) -> float:
+        """When the current (or last) run entered RUNNING, s."""
+        return self._run_start
 
     @property
     def stats(self) -> dict[str, MessageStats]:
@@ -362,6 +378,21 @@ class ServiceCore:
         if old != new:
             self._emit(ServiceEvent(t, "fault", fault_names(old), fault_names(new), cause))
 
+    @property
+    def reference_sample(self) -> ReferenceSample | None:
+        """The reference of the last RUNNING cycle (in path-following mode the one the
+        controller followed); None before the first."""
+        return self._ref
+
+    def _emit_limit(self, t: float) -> None:
+        """The event of the supervisor starting or ending a speed limit (docs/guidance.md)."""
+        new = SPEED_LIMITED if self._speed_limited else "free"
+        old = "free" if self._speed_limited else SPEED_LIMITED
+        scale = self.controller.diag.speed_scale
+        log.info("walking speed %s at t=%.3f s (scale %.3f)", new, t, scale)
+        self._emit(ServiceEvent(t, "limit", old, new,
+                                f"speed scale {scale:.3f} (valve capacity)"))
+
     def _emit(self, event: ServiceEvent) -> None:
         if self.on_event is not None:
             try:
@@ -416,7 +447,7 @@ class ServiceCore:
                 and self._state in _AUTOSTART_CHECKED):
             self._event(Event.AUTOSTART, t, "autostart")
         self._output = self._control(t, dt) if self._state is ServiceState.RUNNING else NEUTRAL
-        frames = [self._valve_message(self._output, t)]
+        frames = [self.frames.valve(self._output, t)]
         if self._next_status is None or t >= self._next_status - SLACK_S:
             base = t if self._next_status is None else self._next_status
             self._next_status = base + self.config.status_period_s
@@ -426,18 +457,18 @@ class ServiceCore:
         return frames
 
     def _control(self, t: float, dt: float) -> ValveOutput:
-        speeds = self._latest["MotorSpeeds"][1]
-        attitude = self._latest["Attitude"][1]
-        pressures = self._latest.get("LoadPressures", (0.0, {}))[1]
-        m = Measurement(
-            omega_left=float(speeds["LeftSpeed"]), omega_right=float(speeds["RightSpeed"]),
-            heading=float(attitude["Heading"]), yaw_rate=float(attitude["YawRate"]),
-            pressure_left=float(pressures.get("LeftPressure", 0.0)),
-            pressure_right=float(pressures.get("RightPressure", 0.0)),
-        )
-        self._ref = self.run_reference.sample(t - self._run_start)
+        m = self.sensors.measurement()
+        ctrl = self.controller
         try:
-            u_left, u_right = self.controller.step(m, self._ref, dt)
+            if self.scenario.control.path_following:
+                u_left, u_right = ctrl.step_path(m, t - self._run_start, dt)
+                self._ref = ctrl.path_sample
+                if ctrl.speed_limited is not self._speed_limited:
+                    self._speed_limited = not self._speed_limited
+                    self._emit_limit(t)
+            else:
+                self._ref = self.run_reference.sample(t - self._run_start)
+                u_left, u_right = ctrl.step(m, self._ref, dt)
         except Exception:  # a controller bug must stop the machine, not the service
             log.exception("controller %s raised", self.controller.name)
             u_left = u_right = math.nan
@@ -451,6 +482,7 @@ class ServiceCore:
         out = ValveOutput(ValveMode.ACTIVE, limit_spool(u_left / u_max, prev.left, step),
                           limit_spool(u_right / u_max, prev.right, step))
         ref, spools = self._ref, (out.left, out.right)
+        assert ref is not None
         if self.tracking.update(m.omega_left, m.omega_right, m.heading, dt,
                                 ref.x_m, ref.y_m, ref.heading_rad):
             e = self.tracking.last
@@ -480,6 +512,11 @@ class ServiceCore:
             self.plausibility.reset()
         if old is ServiceState.RUNNING or state is ServiceState.RUNNING:
             self.controller.reset()
+            if self._speed_limited:
+                self._speed_limited = False
+                self._emit_limit(t)
+        if state is ServiceState.RUNNING and self.scenario.control.path_following:
+            self.controller.follow(self.run_reference)
         if state is not ServiceState.RUNNING:
             self._output = NEUTRAL
         log.info("%s -> %s at t=%.3f s", old.name, state.name, t)
@@ -505,34 +542,20 @@ class ServiceCore:
             else self.run_reference.start_pose[2]
         return self.reference.anchored((self.tracking.x_m, self.tracking.y_m, heading))
 
-    def _valve_message(self, out: ValveOutput, t: float) -> can.Message:
-        signals = {"Mode": int(out.mode), "LeftSpool": out.left, "RightSpool": out.right}
-        counter, self._tx_counter = self._tx_counter, (self._tx_counter + 1) % 16
-        return self.codec.encode_message("ValveCommand", signals, counter, t)
-
     def send_failed(self, msg: can.Message) -> None:
-        """Tell the core that ``msg`` (from :meth:`cycle`) could not be sent.
-
-        A failed ValveCommand is not resent (it would be stale): if it is the last one
-        issued, its E2E counter is handed out again, so the receiver sees no counter gap
-        when the next cycle's fresh command goes through.
-        """
-        if msg.arbitration_id != self._valve_id:
-            return
-        decoded = self.codec.decode_message(msg)
-        if decoded.counter is not None and decoded.counter == (self._tx_counter - 1) % 16:
-            self._tx_counter = decoded.counter
+        """Tell the core that ``msg`` (from :meth:`cycle`) could not be sent (a failed
+        ValveCommand is not resent: :meth:`ServiceFrames.send_failed`)."""
+        self.frames.send_failed(msg)
 
     def status_message(self, t: float) -> can.Message:
         """A ServiceStatus frame of the current state, controller and faults."""
-        signals = {"State": int(self._state), "Faults": int(self.faults),
-                   "Controller": int(CONTROLLER_IDS[self.controller.name])}
-        return self.codec.encode_message("ServiceStatus", signals, None, t)
+        return self.frames.status(self._state, self.faults,
+                                  CONTROLLER_IDS[self.controller.name], t)
 
     def neutral_command(self, t: float) -> can.Message:
         """A NEUTRAL ValveCommand (spools 0) with the next counter, whatever the state."""
         self._output = NEUTRAL
-        return self._valve_message(NEUTRAL, t)
+        return self.frames.valve(NEUTRAL, t)
 
     def shutdown(self, t: float) -> list[can.Message]:
         """Leave service: back to INIT (controller reset); return [neutral command, status]."""
@@ -540,45 +563,17 @@ class ServiceCore:
         return [self.neutral_command(t), self.status_message(t)]
 
     def snapshot(self, t: float | None = None) -> dict[str, Any]:
-        """Plain-data view of the service for telemetry (ages at ``t``, default last cycle)."""
-        t = self._last_t if t is None else t
-        now, out, running = (t or 0.0), self._output, self._state is ServiceState.RUNNING
-        return {
-            "t": t, "robot_id": self.config.robot_id, "state": self._state.name,
-            "controller": self.controller.name, "scenario": self.scenario.name,
-            "faults": int(self.faults),
-            "fault_names": [f.name for f in Fault if f and f in self.faults],
-            "output": {"mode": out.mode.name, "left": out.left, "right": out.right},
-            "sensors": {name: dict(v[1]) for name, v in self._latest.items()},
-            "ages_s": {name: self.age(name, now) for name in SENSOR_MESSAGES},
-            "reference": None if self._ref is None else asdict(self._ref),
-            "run_time_s": now - self._run_start if running else None,
-            "diag": asdict(self.controller.diag), "cycle": asdict(self.cycle_stats),
-            "commands": asdict(self.command_stats),
-            "rx": {name: s.as_dict() for name, s in self.stats.items()},
-        }
+        """Plain-data view of the service for telemetry (ages at ``t``, default last cycle;
+        :func:`~wecs_service.daemon.views.snapshot`)."""
+        return views.snapshot(self, t)
 
     def telemetry_sample(self) -> CycleSample:
-        """This cycle's telemetry sample (cheap: one tuple; NaN where undefined)."""
-        nan = math.nan
-        speeds = self._latest.get("MotorSpeeds")
-        attitude = self._latest.get("Attitude")
-        d, out = self.controller.diag, self._output
-        ref = self._ref if self._state is ServiceState.RUNNING else None
-        return CycleSample._make((  # _make: tuple.__new__, skips the per-field __new__
-            nan if self._last_t is None else self._last_t,
-            float(speeds[1]["LeftSpeed"]) if speeds else nan,
-            float(speeds[1]["RightSpeed"]) if speeds else nan,
-            d.omega_ref_left, d.omega_ref_right,
-            float(attitude[1]["Heading"]) if attitude else nan,
-            ref.heading_rad if ref else nan, out.left, out.right,
-            d.s_left, d.s_right, d.s_heading, d.f_hat_left, d.f_hat_right, d.f_hat_heading,
-            d.neurons_left, d.neurons_right, d.neurons_heading,
-            ref.x_m if ref else nan, ref.y_m if ref else nan, ref.speed_mps if ref else nan))
+        """This cycle's telemetry sample (:func:`~wecs_service.daemon.views.cycle_sample`)."""
+        return views.cycle_sample(self)
 
     def _build_controller(self, name: str) -> WalkingController:
         try:
-            return WalkingController(name, self.nominal)
+            return WalkingController(name, self.nominal, machine=self.machine)
         except (OSError, KeyError, ValueError) as exc:
             raise ValueError(f"controller {name!r} cannot be built: {exc}") from exc
 

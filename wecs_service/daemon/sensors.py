@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from typing import Final
 
+from wecs_service.control.walking import Measurement
 from wecs_service.daemon.config import ServiceConfig
 from wecs_service.daemon.monitors import limit_faults
 from wecs_service.protocol import Fault
@@ -52,6 +53,19 @@ class SensorInputs:
         self.over[name] = limit_faults(name, signals, speed_limit_radps=c.speed_limit_radps,
                                        pressure_limit_mpa=c.pressure_limit_mpa,
                                        tilt_limit_rad=c.tilt_limit_rad)
+
+    def measurement(self) -> Measurement:
+        """The controller's input from the latest MotorSpeeds and Attitude (both needed)
+        and LoadPressures (0 MPa until one has arrived)."""
+        speeds = self.latest["MotorSpeeds"][1]
+        attitude = self.latest["Attitude"][1]
+        pressures = self.latest.get("LoadPressures", (0.0, {}))[1]
+        return Measurement(
+            omega_left=float(speeds["LeftSpeed"]), omega_right=float(speeds["RightSpeed"]),
+            heading=float(attitude["Heading"]), yaw_rate=float(attitude["YawRate"]),
+            pressure_left=float(pressures.get("LeftPressure", 0.0)),
+            pressure_right=float(pressures.get("RightPressure", 0.0)),
+        )
 
     def age(self, name: str, t: float) -> float:
         """Time since the last valid ``name`` frame at ``t``, s (``inf`` if none yet)."""
