@@ -10,6 +10,7 @@ venv's path: the commands run from an empty directory.
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import venv
@@ -72,8 +73,13 @@ def _run(cmd: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
 def test_base_install_runs_the_service(tmp_path: Path) -> None:
     wheels, env_dir, work = tmp_path / "wheels", tmp_path / "venv", tmp_path / "work"
     work.mkdir()
+    # a copy of the sources: the build writes build/ and *.egg-info beside them
+    source = tmp_path / "source"
+    shutil.copytree(REPO, source, ignore=shutil.ignore_patterns(
+        ".venv", ".git", "build", "out", "*.egg-info", "__pycache__", ".*_cache",
+        ".hypothesis", "test-artifacts", "*.png"))
     _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--quiet", "-w", str(wheels),
-          str(REPO)], cwd=work)
+          str(source)], cwd=work)
     (wheel,) = wheels.glob("wecs-*.whl")
     venv.EnvBuilder(with_pip=True).create(env_dir)
     python, bin_dir = env_dir / "bin" / "python", env_dir / "bin"

@@ -98,7 +98,7 @@ class ServiceConfig:
     """A cycle starting later than this after its slot counts as late, s."""
     late_cycles_fault: int = 20
     """This many late cycles in a row → CYCLE_OVERRUN (latched FAULT); fewer are counted
-    (20 = the speed watchdog's 20 ms; a loaded 2-core machine showed runs of 7)."""
+    (20 = the speed watchdog's 20 ms)."""
     send_fail_cycles_fault: int = 50
     """This many cycles in a row with a failed ``bus.send`` → BUS_ERROR latched, FAULT."""
     bus_reopen_first_s: float = 0.1
