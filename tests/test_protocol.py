@@ -1,4 +1,5 @@
-"""Tests of the CAN protocol layer: wecs.dbc, E2E protection, codec, validator, bus load."""
+"""Tests of the CAN protocol layer: wecs.dbc, E2E protection, codec, validator (round trips
+and decoder fuzzing: tests/test_codec_roundtrip.py; bus load: tests/test_busload.py)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,6 @@ from pathlib import Path
 from typing import Any
 
 import can
-import cantools
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -32,12 +32,9 @@ from wecs_service.protocol import (
     ServiceState,
     TxCounter,
     ValveMode,
-    bus_load,
     crc8_sae_j1850,
     default_codec,
-    format_bus_load,
     frame_crc,
-    worst_case_frame_bits,
 )
 
 SETTINGS = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -321,130 +318,6 @@ def test_enum_names_encode_like_numbers(codec: Codec) -> None:
     assert by_name == by_value
 
 
-# -- round trip -----------------------------------------------------------------------------
-
-
-def _value_strategy(signal: Any) -> st.SearchStrategy[float]:
-    if signal.choices:
-        return st.sampled_from(sorted(int(k) for k in signal.choices))
-    if signal.scale == 1 and signal.offset == 0:
-        return st.integers(int(signal.minimum), int(signal.maximum))
-    return st.floats(signal.minimum, signal.maximum, allow_nan=False, allow_infinity=False)
-
-
-def _message_strategy() -> st.SearchStrategy[tuple[str, dict[str, float], int]]:
-    codec = default_codec()
-
-    def for_message(name: str) -> st.SearchStrategy[tuple[str, dict[str, float], int]]:
-        message = codec.message(name)
-        values = st.fixed_dictionaries(
-            {s: _value_strategy(message.get_signal_by_name(s)) for s in codec.signal_names(name)}
-        )
-        return st.tuples(st.just(name), values, st.integers(0, 15))
-
-    return st.sampled_from(codec.names).flatmap(for_message)
-
-
-@SETTINGS
-@given(_message_strategy())
-def test_round_trip_within_one_scale_step(case: tuple[str, dict[str, float], int]) -> None:
-    codec = default_codec()
-    name, signals, counter = case
-    data = codec.encode(name, signals, counter)
-    assert len(data) == codec.message(name).length
-    result = codec.decode(codec.frame_id(name), data)
-    assert isinstance(result, DecodedFrame), result
-    assert result.counter == (counter if codec.is_protected(name) else None)
-    for key, value in signals.items():
-        scale = codec.message(name).get_signal_by_name(key).scale
-        assert abs(result.signals[key] - value) <= scale * (0.5 + 1e-6), key
-
-
-@SETTINGS
-@given(
-    st.floats(-1.2, 1.2) | st.sampled_from([math.nan, math.inf, -math.inf, 1.0, -1.0]),
-    st.floats(-1.2, 1.2),
-    st.integers(0, 2),
-)
-def test_encode_range_check_agrees_with_cantools_strict(
-    left: float, right: float, mode: int
-) -> None:
-    codec = default_codec()
-    signals = {"Mode": mode, "LeftSpool": left, "RightSpool": right}
-    try:
-        reference = codec.message("ValveCommand").encode(
-            {**signals, "Crc": 0, "Counter": 4}, strict=True
-        )
-    except Exception:  # noqa: BLE001 - any cantools refusal
-        reference = None
-    if reference is None:
-        with pytest.raises(FrameEncodeError):
-            codec.encode("ValveCommand", signals, 4)
-    else:
-        assert codec.encode("ValveCommand", signals, 4)[1:] == reference[1:]
-
-
-# -- fuzzing the decoder --------------------------------------------------------------------
-
-
-def _assert_accepted_frame_is_valid(codec: Codec, arbitration_id: int, data: bytes) -> None:
-    name = codec.name_of(arbitration_id)
-    assert name is not None
-    message: Any = codec.message(name)
-    assert len(data) == message.length
-    if codec.is_protected(name):
-        assert data[0] == frame_crc(codec.data_id(name) or 0, data)
-    raw = message.decode(data, decode_choices=False)
-    for signal in message.signals:
-        assert signal.minimum - 1e-9 <= raw[signal.name] <= signal.maximum + 1e-9
-
-
-@SETTINGS
-@given(
-    st.integers(-10, 0x800) | st.sampled_from(sorted(EXPECTED_IDS.values())),
-    st.binary(max_size=8),
-)
-def test_decode_never_raises_on_random_frames(arbitration_id: int, data: bytes) -> None:
-    codec = default_codec()
-    result = codec.decode(arbitration_id, data)
-    assert isinstance(result, DecodedFrame | Rejection)
-    if isinstance(result, DecodedFrame):
-        _assert_accepted_frame_is_valid(codec, arbitration_id, data)
-
-
-@SETTINGS
-@given(st.sampled_from(sorted(EXPECTED_IDS.values())), st.data())
-def test_decode_accepts_random_payload_with_right_crc_iff_in_range(
-    arbitration_id: int, draw: st.DataObject
-) -> None:
-    codec = default_codec()
-    name = codec.name_of(arbitration_id)
-    assert name is not None
-    message: Any = codec.message(name)
-    data = draw.draw(st.binary(min_size=message.length, max_size=message.length))
-    if codec.is_protected(name):
-        data = with_crc(codec, name, data)
-    raw = message.decode(data, decode_choices=False)
-    in_range = all(
-        s.minimum - 1e-9 <= raw[s.name] <= s.maximum + 1e-9
-        and (not s.choices or raw[s.name] in s.choices)
-        for s in message.signals
-    )
-    result = codec.decode(arbitration_id, data)
-    assert isinstance(result, DecodedFrame) == in_range
-    if not in_range:
-        assert isinstance(result, Rejection) and result.reason is RejectReason.OUT_OF_RANGE
-
-
-@pytest.mark.parametrize("bad", [None, "text", 3.5, [1, 2, 300], object()])
-def test_decode_never_raises_on_bad_input_types(codec: Codec, bad: Any) -> None:
-    result = codec.decode(0x110, bad)
-    assert isinstance(result, Rejection)
-    assert result.reason in (RejectReason.DECODE_ERROR, RejectReason.BAD_DLC)
-    unhashable = codec.decode([1], b"")  # type: ignore[arg-type]
-    assert isinstance(unhashable, Rejection) and unhashable.reason is RejectReason.DECODE_ERROR
-
-
 # -- every rejection reason -----------------------------------------------------------------
 
 
@@ -698,47 +571,3 @@ def test_validator_resync_and_max_delta(codec: Codec) -> None:
     assert isinstance(rx.validate(0x130, frame(12)), DecodedFrame)  # accepted after resync
     with pytest.raises(ValueError):
         FrameValidator(codec, max_delta_counter=0)
-
-
-# -- bus load -------------------------------------------------------------------------------
-
-
-def test_worst_case_frame_bits_formula() -> None:
-    # 47 + 8n + floor((34 + 8n - 1) / 4), Davis et al. 2007, 11-bit identifiers
-    expected = [55, 65, 75, 85, 95, 105, 115, 125, 135]
-    assert [worst_case_frame_bits(n) for n in range(9)] == expected
-    with pytest.raises(ValueError):
-        worst_case_frame_bits(9)
-
-
-def test_bus_load_at_1_mbit_is_within_budget(codec: Codec) -> None:
-    load = bus_load(codec.db, 1_000_000)
-    assert load["load_pct"] <= 35.0
-    assert load["load_pct_with_fast"] <= 35.0
-    rows = {row["name"]: row for row in load["messages"]}
-    # Hand-computed MotorSpeeds: DLC 6 -> 47 + 48 + floor(81 / 4) = 115 bits, 1000 frames/s
-    # -> 115 000 bit/s = 11.5 % of 1 Mbit/s.
-    speeds = rows["MotorSpeeds"]
-    assert speeds["worst_case_bits"] == 115 and speeds["frames_per_s"] == 1000
-    assert speeds["bits_per_s"] == pytest.approx(115_000)
-    assert speeds["load_pct"] == pytest.approx(11.5)
-    # Hand-computed total: 2 x 115 000 (1 kHz, DLC 6) + 135 x 200 (Attitude) + 115 x 100
-    # (LoadPressures) + 85 x 10 (ServiceStatus) = 269 350 bit/s.
-    assert load["total_bits_per_s"] == pytest.approx(269_350)
-    assert load["load_pct"] == pytest.approx(26.935)
-    # EStop repeating every 10 ms while active: + 75 x 100 bit/s.
-    assert load["load_pct_with_fast"] == pytest.approx(27.685)
-    assert load["event_driven"] == ["EStop", "ServiceControl"]
-    assert "MotorSpeeds" in format_bus_load(load)
-
-
-def test_bus_load_at_500_kbit_exceeds_budget(codec: Codec) -> None:
-    load = bus_load(codec.db, 500_000)
-    assert load["load_pct"] == pytest.approx(53.87)
-    assert load["load_pct"] > 35.0  # documented: 1 kHz rates need 1 Mbit/s
-
-
-def test_bus_load_of_the_loaded_file_matches(codec: Codec) -> None:
-    fresh = cantools.database.load_file(str(DBC_PATH), strict=True)
-    assert isinstance(fresh, cantools.database.can.Database)
-    assert bus_load(fresh, 1e6) == bus_load(codec.db, 1e6)
