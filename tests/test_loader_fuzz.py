@@ -28,7 +28,9 @@ KEYS = [
     "speed_noise_std_radps", "heading_noise_std_rad", "bogus", "Duration_s",
 ]
 SERVICE_KEYS = ["interface", "channel", "bitrate", "controller", "scenario", "autostart",
-                "speed_timeout_s", "attitude_timeout_s", "robot_id", "bogus"]
+                "speed_timeout_s", "attitude_timeout_s", "robot_id", "bogus",
+                "machine", "mass", "sprocket_radius", "torsional_stiffness"]
+SERVICE_TABLES = ["", "machine"]
 
 toml_values = st.one_of(
     st.integers(min_value=-10**12, max_value=10**12).map(str),
@@ -89,7 +91,7 @@ def test_scenario_files_never_traceback(data: bytes, capsys: pytest.CaptureFixtu
 
 @settings(max_examples=150, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(data=st.one_of(st.binary(max_size=200), toml_files(SERVICE_KEYS, [""])))
+@given(data=st.one_of(st.binary(max_size=200), toml_files(SERVICE_KEYS, SERVICE_TABLES)))
 def test_service_config_files_never_traceback(data: bytes,
                                               capsys: pytest.CaptureFixture[str]) -> None:
     with tempfile.TemporaryDirectory() as tmp:
