@@ -65,6 +65,8 @@ from wecs_experiments.trace import Trace
 from wecs_service.control import walking
 from wecs_service.control.envelope import scenario_warnings
 from wecs_service.control.laws import PIDGains
+from wecs_service.errors import WecsError
+from wecs_service.logsetup import LogLevelError, add_log_level_arg, log_level, setup_logging
 from wecs_service.machine import MachineParams
 from wecs_service.reference import Reference
 from wecs_service.scenario import (
@@ -88,7 +90,7 @@ SHIPPED_TUNED = "wecs_service/tuned/pid_tuned.json"
 DEFAULT_OUT = pathlib.Path("out")
 
 
-class UsageError(Exception):
+class UsageError(WecsError):
     """Bad input: reported as one line, exit status 2."""
 
 
@@ -195,6 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=_positive_int, metavar="K",
                    help="worker processes for --monte-carlo (default: the CPU count, at "
                         "most 2)")
+    add_log_level_arg(p, "WARNING")
     return p
 
 
@@ -500,6 +503,10 @@ def main(argv: list[str] | None = None) -> int:
         return exc.code if isinstance(exc.code, int) else EXIT_USAGE
     command = " ".join([PROG, *map(shlex.quote, argv)])
     try:
+        try:
+            setup_logging(log_level(args.log_level, "WARNING"))
+        except LogLevelError as exc:
+            raise UsageError(str(exc)) from None
         if args.tune is not None and args.controllers is not None:
             raise UsageError("--controllers does not apply to --tune")
         if args.monte_carlo is not None:

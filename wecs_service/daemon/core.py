@@ -51,7 +51,6 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable
-from dataclasses import asdict
 from typing import Any, Final
 
 import can
@@ -59,7 +58,8 @@ import can
 from wecs_service.control.envelope import scenario_warnings
 from wecs_service.control.nominal import NominalModel
 from wecs_service.control.observer_kernel import load as load_observer_kernels
-from wecs_service.control.walking import CONTROLLERS, Measurement, WalkingController
+from wecs_service.control.walking import CONTROLLERS, WalkingController
+from wecs_service.daemon import views
 from wecs_service.daemon.config import ServiceConfig
 from wecs_service.daemon.monitors import (
     E2EMonitor,
@@ -71,6 +71,7 @@ from wecs_service.daemon.output import (
     NEUTRAL,
     CommandStats,
     CycleStats,
+    ServiceFrames,
     ValveOutput,
     limit_spool,
 )
@@ -84,9 +85,7 @@ from wecs_service.daemon.states import (
     fault_names,
     states_where,
 )
-from wecs_service.machine import MachineParams
 from wecs_service.protocol import (
-    COUNTER_MODULUS,
     ESTOP_FAULT,
     Codec,
     ControllerId,
@@ -99,7 +98,6 @@ from wecs_service.protocol import (
     ServiceState,
     ValveMode,
     default_codec,
-    fault_signals,
 )
 from wecs_service.reference import Reference, ReferenceSample
 from wecs_service.scenario import Scenario, load_scenario
@@ -141,6 +139,7 @@ class ServiceCore:
         load_observer_kernels()
         self.codec = codec if codec is not None else default_codec()
         self.validator = FrameValidator(self.codec, config.max_delta_counter)
+        self.frames = ServiceFrames(self.codec)
         self.scenario = scenario if scenario is not None else load_scenario(config.scenario)
         self.reference = Reference.from_spec(self.scenario.reference)
         """The scenario's reference, as written (the path from the scenario's start pose)."""
@@ -148,7 +147,7 @@ class ServiceCore:
         """The reference of the current (or last) run: :attr:`reference`, anchored at the
         machine's pose for a START that is not the first on this scenario."""
         self._at_path_start = True
-        plant = MachineParams()
+        plant = config.machine  # the machine as configured ([machine]), never the simulator's
         self.machine = plant
         """The machine's parameters the controller's model, monitors and supervisor use."""
         self.nominal = NominalModel.from_params(plant)
@@ -179,8 +178,6 @@ class ServiceCore:
         self._next_status: float | None = None
         self._output = NEUTRAL
         self._ref: ReferenceSample | None = None
-        self._tx_counter = 0
-        self._valve_id = self.codec.frame_id("ValveCommand")
         self.on_event: Callable[[ServiceEvent], None] | None = None
         """Called with every state change and fault change (from the calling thread;
         must not block, e.g. ``TelemetryPublisher.push_event``)."""
@@ -206,6 +203,16 @@ class ServiceCore:
     def output(self) -> ValveOutput:
         """The valve command of the last cycle."""
         return self._output
+
+    @property
+    def last_t(self) -> float | None:
+        """Time of the last cycle, s (None before the first)."""
+        return self._last_t
+
+    @property
+    def run_start(self) -> float:
+        """When the current (or last) run entered RUNNING, s."""
+        return self._run_start
 
     @property
     def stats(self) -> dict[str, MessageStats]:
@@ -449,7 +456,7 @@ class ServiceCore:
                 and self._state in _AUTOSTART_CHECKED):
             self._event(Event.AUTOSTART, t, "autostart")
         self._output = self._control(t, dt) if self._state is ServiceState.RUNNING else NEUTRAL
-        frames = [self._valve_message(self._output, t)]
+        frames = [self.frames.valve(self._output, t)]
         if self._next_status is None or t >= self._next_status - SLACK_S:
             base = t if self._next_status is None else self._next_status
             self._next_status = base + self.config.status_period_s
@@ -459,15 +466,7 @@ class ServiceCore:
         return frames
 
     def _control(self, t: float, dt: float) -> ValveOutput:
-        speeds = self._latest["MotorSpeeds"][1]
-        attitude = self._latest["Attitude"][1]
-        pressures = self._latest.get("LoadPressures", (0.0, {}))[1]
-        m = Measurement(
-            omega_left=float(speeds["LeftSpeed"]), omega_right=float(speeds["RightSpeed"]),
-            heading=float(attitude["Heading"]), yaw_rate=float(attitude["YawRate"]),
-            pressure_left=float(pressures.get("LeftPressure", 0.0)),
-            pressure_right=float(pressures.get("RightPressure", 0.0)),
-        )
+        m = self.sensors.measurement()
         ctrl = self.controller
         try:
             if self.scenario.control.path_following:
@@ -552,35 +551,20 @@ class ServiceCore:
             else self.run_reference.start_pose[2]
         return self.reference.anchored((self.tracking.x_m, self.tracking.y_m, heading))
 
-    def _valve_message(self, out: ValveOutput, t: float) -> can.Message:
-        signals = {"Mode": int(out.mode), "LeftSpool": out.left, "RightSpool": out.right}
-        counter, self._tx_counter = self._tx_counter, (self._tx_counter + 1) % COUNTER_MODULUS
-        return self.codec.encode_message("ValveCommand", signals, counter, t)
-
     def send_failed(self, msg: can.Message) -> None:
-        """Tell the core that ``msg`` (from :meth:`cycle`) could not be sent.
-
-        A failed ValveCommand is not resent (it would be stale): if it is the last one
-        issued, its E2E counter is handed out again, so the receiver sees no counter gap
-        when the next cycle's fresh command goes through.
-        """
-        if msg.arbitration_id != self._valve_id:
-            return
-        decoded = self.codec.decode_message(msg)
-        last = (self._tx_counter - 1) % COUNTER_MODULUS
-        if decoded.counter is not None and decoded.counter == last:
-            self._tx_counter = decoded.counter
+        """Tell the core that ``msg`` (from :meth:`cycle`) could not be sent (a failed
+        ValveCommand is not resent: :meth:`ServiceFrames.send_failed`)."""
+        self.frames.send_failed(msg)
 
     def status_message(self, t: float) -> can.Message:
         """A ServiceStatus frame of the current state, controller and faults."""
-        signals = {"State": int(self._state), **fault_signals(self.faults),
-                   "Controller": int(CONTROLLER_IDS[self.controller.name])}
-        return self.codec.encode_message("ServiceStatus", signals, None, t)
+        return self.frames.status(self._state, self.faults,
+                                  CONTROLLER_IDS[self.controller.name], t)
 
     def neutral_command(self, t: float) -> can.Message:
         """A NEUTRAL ValveCommand (spools 0) with the next counter, whatever the state."""
         self._output = NEUTRAL
-        return self._valve_message(NEUTRAL, t)
+        return self.frames.valve(NEUTRAL, t)
 
     def shutdown(self, t: float) -> list[can.Message]:
         """Leave service: back to INIT (controller reset); return [neutral command, status]."""
@@ -588,42 +572,13 @@ class ServiceCore:
         return [self.neutral_command(t), self.status_message(t)]
 
     def snapshot(self, t: float | None = None) -> dict[str, Any]:
-        """Plain-data view of the service for telemetry (ages at ``t``, default last cycle)."""
-        t = self._last_t if t is None else t
-        now, out, running = (t or 0.0), self._output, self._state is ServiceState.RUNNING
-        return {
-            "t": t, "robot_id": self.config.robot_id, "state": self._state.name,
-            "controller": self.controller.name, "scenario": self.scenario.name,
-            "faults": int(self.faults),
-            "fault_names": [f.name for f in Fault if f and f in self.faults],
-            "output": {"mode": out.mode.name, "left": out.left, "right": out.right},
-            "sensors": {name: dict(v[1]) for name, v in self._latest.items()},
-            "ages_s": {name: self.age(name, now) for name in SENSOR_MESSAGES},
-            "reference": None if self._ref is None else asdict(self._ref),
-            "run_time_s": now - self._run_start if running else None,
-            "diag": asdict(self.controller.diag), "cycle": asdict(self.cycle_stats),
-            "commands": asdict(self.command_stats),
-            "rx": {name: s.as_dict() for name, s in self.stats.items()},
-        }
+        """Plain-data view of the service for telemetry (ages at ``t``, default last cycle;
+        :func:`~wecs_service.daemon.views.snapshot`)."""
+        return views.snapshot(self, t)
 
     def telemetry_sample(self) -> CycleSample:
-        """This cycle's telemetry sample (cheap: one tuple; NaN where undefined)."""
-        nan = math.nan
-        speeds = self._latest.get("MotorSpeeds")
-        attitude = self._latest.get("Attitude")
-        d, out = self.controller.diag, self._output
-        ref = self._ref if self._state is ServiceState.RUNNING else None
-        return CycleSample._make((  # _make: tuple.__new__, skips the per-field __new__
-            nan if self._last_t is None else self._last_t,
-            float(speeds[1]["LeftSpeed"]) if speeds else nan,
-            float(speeds[1]["RightSpeed"]) if speeds else nan,
-            d.omega_ref_left, d.omega_ref_right,
-            float(attitude[1]["Heading"]) if attitude else nan,
-            ref.heading_rad if ref else nan, out.left, out.right,
-            d.s_left, d.s_right, d.s_heading, d.f_hat_left, d.f_hat_right, d.f_hat_heading,
-            d.neurons_left, d.neurons_right, d.neurons_heading,
-            ref.x_m if ref else nan, ref.y_m if ref else nan, ref.speed_mps if ref else nan,
-            d.speed_scale))
+        """This cycle's telemetry sample (:func:`~wecs_service.daemon.views.cycle_sample`)."""
+        return views.cycle_sample(self)
 
     def _build_controller(self, name: str) -> WalkingController:
         try:

@@ -1,13 +1,20 @@
 """What one control cycle of :class:`~wecs_service.daemon.core.ServiceCore` produces and
-counts: the valve command (:class:`ValveOutput`, its rate limit :func:`limit_spool`) and the
-cycle and command counters (:class:`CycleStats`, :class:`CommandStats`)."""
+counts: the valve command (:class:`ValveOutput`, its rate limit :func:`limit_spool`), the
+frames the service sends (:class:`ServiceFrames`: ValveCommand with its E2E counter,
+ServiceStatus) and the cycle and command counters (:class:`CycleStats`,
+:class:`CommandStats`)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Final, NamedTuple
+from typing import TYPE_CHECKING, Final, NamedTuple
 
-from wecs_service.protocol import ValveMode
+from wecs_service.protocol import Codec, ControllerId, Fault, ServiceState, ValveMode
+from wecs_service.protocol.e2e import COUNTER_MODULUS
+from wecs_service.protocol.enums import fault_signals
+
+if TYPE_CHECKING:
+    import can
 
 
 @dataclass
@@ -66,3 +73,40 @@ def limit_spool(target: float, previous: float, step: float) -> float:
     move = step if move > step else (-step if move < -step else move)
     out = previous + move
     return 1.0 if out > 1.0 else (-1.0 if out < -1.0 else out)
+
+
+class ServiceFrames:
+    """The frames the service sends, encoded: ValveCommand (E2E protected: the rolling
+    counter is kept here) and ServiceStatus."""
+
+    def __init__(self, codec: Codec) -> None:
+        self.codec = codec
+        self._counter = 0
+        self._valve_id = codec.frame_id("ValveCommand")
+
+    def valve(self, out: ValveOutput, t: float) -> can.Message:
+        """The ValveCommand of ``out`` at ``t`` s, with the next counter."""
+        signals = {"Mode": int(out.mode), "LeftSpool": out.left, "RightSpool": out.right}
+        counter, self._counter = self._counter, (self._counter + 1) % COUNTER_MODULUS
+        return self.codec.encode_message("ValveCommand", signals, counter, t)
+
+    def send_failed(self, msg: can.Message) -> None:
+        """``msg`` (from :meth:`valve` or :meth:`status`) could not be sent.
+
+        A failed ValveCommand is not resent (it would be stale): if it is the last one
+        issued, its E2E counter is handed out again, so the receiver sees no counter gap
+        when the next cycle's fresh command goes through.
+        """
+        if msg.arbitration_id != self._valve_id:
+            return
+        decoded = self.codec.decode_message(msg)
+        if decoded.counter is not None and \
+                decoded.counter == (self._counter - 1) % COUNTER_MODULUS:
+            self._counter = decoded.counter
+
+    def status(self, state: ServiceState, faults: Fault, controller: ControllerId,
+               t: float) -> can.Message:
+        """A ServiceStatus frame of ``state``, ``faults`` and ``controller`` at ``t`` s."""
+        signals = {"State": int(state), **fault_signals(faults),
+                   "Controller": int(controller)}
+        return self.codec.encode_message("ServiceStatus", signals, None, t)

@@ -24,6 +24,8 @@ from typing import Any, Final
 
 import can
 
+from wecs_service.errors import WecsError
+
 log = logging.getLogger(__name__)
 
 CAN_PART: Final = "can-{:04d}.log"
@@ -47,7 +49,7 @@ _RUN_NAME: Final = re.compile(r"^\d{8}T\d{6}Z(-\d{3})?$")
 _PART_NAME: Final = re.compile(r"^(can|telemetry)-(\d{4,})\.(log|jsonl)$")
 
 
-class RecordError(ValueError):
+class RecordError(WecsError, ValueError):
     """The record directory cannot be used (one line naming the directory)."""
 
 
