@@ -16,6 +16,8 @@ from collections.abc import Iterator
 
 import pytest
 
+from wecs_service.protocol import Codec, default_codec
+
 
 def _ip(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=10)
@@ -37,3 +39,9 @@ def netns() -> Iterator[str]:
         yield name
     finally:
         _ip("netns", "delete", name)
+
+
+@pytest.fixture(scope="module")
+def codec() -> Codec:
+    """The codec of the shipped DBC (wecs_service/wecs.dbc)."""
+    return default_codec()

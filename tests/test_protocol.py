@@ -14,17 +14,13 @@ from hypothesis import strategies as st
 
 import wecs_service
 from wecs_service.protocol import (
-    COUNTER_MODULUS,
     CRC8_CHECK,
     DBC_PATH,
     DEFAULT_MAX_DELTA_COUNTER,
     FAULT_SIGNALS,
     Codec,
     ControllerId,
-    CounterMonitor,
-    CounterStatus,
     DecodedFrame,
-    E2EState,
     EStopSource,
     Fault,
     FrameEncodeError,
@@ -34,24 +30,14 @@ from wecs_service.protocol import (
     RejectReason,
     ServiceCommand,
     ServiceState,
-    TxCounter,
     ValveMode,
-    bus_load,
     crc8_sae_j1850,
-    default_codec,
     fault_signals,
     faults_of,
-    format_bus_load,
     frame_crc,
-    worst_case_frame_bits,
 )
 
 SETTINGS = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-
-
-@pytest.fixture(scope="module")
-def codec() -> Codec:
-    return default_codec()
 
 
 def crc8_bitwise(data: bytes, init: int = 0xFF, xor_out: int = 0xFF) -> int:
@@ -361,133 +347,6 @@ def test_enum_names_encode_like_numbers(codec: Codec) -> None:
     assert by_name == by_value
 
 
-# -- round trip -----------------------------------------------------------------------------
-
-
-def _value_strategy(signal: Any) -> st.SearchStrategy[float]:
-    if signal.choices:
-        return st.sampled_from(sorted(int(k) for k in signal.choices))
-    if signal.scale == 1 and signal.offset == 0:
-        return st.integers(int(signal.minimum), int(signal.maximum))
-    return st.floats(signal.minimum, signal.maximum, allow_nan=False, allow_infinity=False)
-
-
-def _message_strategy() -> st.SearchStrategy[tuple[str, dict[str, float], int]]:
-    codec = default_codec()
-
-    def for_message(name: str) -> st.SearchStrategy[tuple[str, dict[str, float], int]]:
-        message = codec.message(name)
-        values = st.fixed_dictionaries(
-            {s: _value_strategy(message.get_signal_by_name(s)) for s in codec.signal_names(name)}
-        )
-        return st.tuples(st.just(name), values, st.integers(0, COUNTER_MODULUS - 1))
-
-    return st.sampled_from(codec.names).flatmap(for_message)
-
-
-@SETTINGS
-@given(_message_strategy())
-def test_round_trip_within_one_scale_step(case: tuple[str, dict[str, float], int]) -> None:
-    codec = default_codec()
-    name, signals, counter = case
-    data = codec.encode(name, signals, counter)
-    assert len(data) == codec.message(name).length
-    result = codec.decode(codec.frame_id(name), data)
-    assert isinstance(result, DecodedFrame), result
-    assert result.counter == (counter if codec.is_protected(name) else None)
-    for key, value in signals.items():
-        scale = codec.message(name).get_signal_by_name(key).scale
-        assert abs(result.signals[key] - value) <= scale * (0.5 + 1e-6), key
-
-
-@SETTINGS
-@given(
-    st.floats(-1.2, 1.2) | st.sampled_from([math.nan, math.inf, -math.inf, 1.0, -1.0]),
-    st.floats(-1.2, 1.2),
-    st.integers(0, 2),
-)
-def test_encode_range_check_agrees_with_cantools_strict(
-    left: float, right: float, mode: int
-) -> None:
-    codec = default_codec()
-    signals = {"Mode": mode, "LeftSpool": left, "RightSpool": right}
-    try:
-        reference = codec.message("ValveCommand").encode(
-            {**signals, "Crc": 0, "Counter": 4}, strict=True
-        )
-    except Exception:  # noqa: BLE001 - any cantools refusal
-        reference = None
-    if reference is None:
-        with pytest.raises(FrameEncodeError):
-            codec.encode("ValveCommand", signals, 4)
-    else:
-        assert codec.encode("ValveCommand", signals, 4)[1:] == reference[1:]
-
-
-# -- fuzzing the decoder --------------------------------------------------------------------
-
-
-def _assert_accepted_frame_is_valid(codec: Codec, arbitration_id: int, data: bytes) -> None:
-    name = codec.name_of(arbitration_id)
-    assert name is not None
-    message: Any = codec.message(name)
-    assert len(data) == message.length
-    if codec.is_protected(name):
-        assert data[0] == frame_crc(codec.data_id(name) or 0, data)
-    raw = message.decode(data, decode_choices=False)
-    for signal in message.signals:
-        assert signal.minimum - 1e-9 <= raw[signal.name] <= signal.maximum + 1e-9
-
-
-@SETTINGS
-@given(
-    st.integers(-10, 0x800) | st.sampled_from(sorted(EXPECTED_IDS.values())),
-    st.binary(max_size=8),
-)
-def test_decode_never_raises_on_random_frames(arbitration_id: int, data: bytes) -> None:
-    codec = default_codec()
-    result = codec.decode(arbitration_id, data)
-    assert isinstance(result, DecodedFrame | Rejection)
-    if isinstance(result, DecodedFrame):
-        _assert_accepted_frame_is_valid(codec, arbitration_id, data)
-
-
-@SETTINGS
-@given(st.sampled_from(sorted(EXPECTED_IDS.values())), st.data())
-def test_decode_accepts_random_payload_with_right_crc_iff_in_range(
-    arbitration_id: int, draw: st.DataObject
-) -> None:
-    codec = default_codec()
-    name = codec.name_of(arbitration_id)
-    assert name is not None
-    message: Any = codec.message(name)
-    data = draw.draw(st.binary(min_size=message.length, max_size=message.length))
-    if codec.is_protected(name):
-        data = with_crc(codec, name, data)
-        if data[1] & 0x0F == 15:  # not a Profile 1 counter: rejected before the values
-            assert _reason(codec.decode(arbitration_id, data)) is RejectReason.BAD_COUNTER
-            return
-    raw = message.decode(data, decode_choices=False)
-    in_range = all(
-        s.minimum - 1e-9 <= raw[s.name] <= s.maximum + 1e-9
-        and (not s.choices or raw[s.name] in s.choices)
-        for s in message.signals
-    )
-    result = codec.decode(arbitration_id, data)
-    assert isinstance(result, DecodedFrame) == in_range
-    if not in_range:
-        assert isinstance(result, Rejection) and result.reason is RejectReason.OUT_OF_RANGE
-
-
-@pytest.mark.parametrize("bad", [None, "text", 3.5, [1, 2, 300], object()])
-def test_decode_never_raises_on_bad_input_types(codec: Codec, bad: Any) -> None:
-    result = codec.decode(0x110, bad)
-    assert isinstance(result, Rejection)
-    assert result.reason in (RejectReason.DECODE_ERROR, RejectReason.BAD_DLC)
-    unhashable = codec.decode([1], b"")  # type: ignore[arg-type]
-    assert isinstance(unhashable, Rejection) and unhashable.reason is RejectReason.DECODE_ERROR
-
-
 # -- every rejection reason -----------------------------------------------------------------
 
 
@@ -673,158 +532,3 @@ def test_encode_message_builds_classic_can_message(codec: Codec) -> None:
     assert msg.arbitration_id == 0x100 and not msg.is_extended_id and msg.dlc == 6
     assert msg.timestamp == 2.5
     assert isinstance(FrameValidator(codec).validate_message(msg), DecodedFrame)
-
-
-# -- counter monitor ------------------------------------------------------------------------
-
-
-def test_counter_monitor_default_semantics() -> None:
-    """Profile 1 counter 0..14 (delta mod 15), default max_delta 2."""
-    monitor = CounterMonitor()
-    assert monitor.max_delta == 2
-    assert monitor.check(13) is CounterStatus.INITIAL  # first frame accepted
-    assert monitor.check(14) is CounterStatus.OK
-    assert monitor.check(0) is CounterStatus.OK  # wrap 14 -> 0
-    assert monitor.check(0) is CounterStatus.REPEATED
-    assert monitor.last == 0
-    assert monitor.check(2) is CounterStatus.OK_SOME_LOST  # one lost frame: accepted
-    assert monitor.lost == 1
-    assert monitor.check(5) is CounterStatus.WRONG_SEQUENCE  # two lost: rejected
-    assert monitor.check(6) is CounterStatus.OK  # resynced on 5
-    assert monitor.check(5) is CounterStatus.WRONG_SEQUENCE  # going back is a jump of 14
-    assert monitor.check(14) is CounterStatus.WRONG_SEQUENCE  # 5 -> 14: delta 9
-    assert monitor.check(1) is CounterStatus.OK_SOME_LOST  # 14 -> 1 over the wrap: delta 2
-    monitor.resync()
-    assert monitor.check(9) is CounterStatus.INITIAL
-    assert monitor.lost == 2
-    assert all(s.accepted for s in (CounterStatus.INITIAL, CounterStatus.OK,
-                                    CounterStatus.OK_SOME_LOST))
-    assert not CounterStatus.REPEATED.accepted and not CounterStatus.WRONG_SEQUENCE.accepted
-    assert CounterStatus.INITIAL.state is E2EState.OK
-    assert CounterStatus.WRONG_SEQUENCE.state is E2EState.WRONG_SEQUENCE
-
-
-def test_counter_monitor_max_delta_counts_lost_frames() -> None:
-    monitor = CounterMonitor(max_delta=3)
-    assert monitor.check(0) is CounterStatus.INITIAL
-    assert monitor.check(3) is CounterStatus.OK_SOME_LOST  # two lost
-    assert monitor.check(4) is CounterStatus.OK
-    assert monitor.check(8) is CounterStatus.WRONG_SEQUENCE
-    assert monitor.lost == 2
-    one = CounterMonitor(max_delta=1)
-    assert one.check(0) is CounterStatus.INITIAL
-    assert one.check(2) is CounterStatus.WRONG_SEQUENCE
-
-
-@pytest.mark.parametrize("max_delta", [0, 15, 16, -1])
-def test_counter_monitor_rejects_bad_configuration(max_delta: int) -> None:
-    with pytest.raises(ValueError):
-        CounterMonitor(max_delta)
-    with pytest.raises(ValueError):
-        CounterMonitor().check(15)
-
-
-@given(st.integers(0, COUNTER_MODULUS - 1), st.integers(1, 200))
-def test_consecutive_counters_are_always_accepted(start: int, count: int) -> None:
-    tx = TxCounter(start)
-    monitor = CounterMonitor()
-    assert all(monitor.check(tx.next()).accepted for _ in range(count))
-    assert monitor.lost == 0
-
-
-def test_tx_counter_wraps() -> None:
-    tx = TxCounter(13)
-    assert [tx.next() for _ in range(4)] == [13, 14, 0, 1]
-    with pytest.raises(ValueError):
-        TxCounter(15)
-
-
-# -- validator ------------------------------------------------------------------------------
-
-
-def test_validator_counts_and_follows_sequence_through_bad_values(codec: Codec) -> None:
-    rx = FrameValidator(codec)
-    ok = {"LeftSpeed": 1.0, "RightSpeed": 1.0}
-    assert isinstance(rx.validate(0x110, codec.encode("MotorSpeeds", ok, 0)), DecodedFrame)
-    bad_value = raw_frame(codec, "MotorSpeeds", {"LeftSpeed": 31_000}, counter=1)
-    assert _reason(rx.validate(0x110, bad_value)) is RejectReason.OUT_OF_RANGE
-    # The out-of-range frame had a valid CRC: its counter was followed, 2 is not a jump.
-    assert isinstance(rx.validate(0x110, codec.encode("MotorSpeeds", ok, 2)), DecodedFrame)
-    assert _reason(rx.validate(0x999, b"")) is RejectReason.UNKNOWN_ID
-    assert rx.unknown.rejected == {RejectReason.UNKNOWN_ID: 1}
-    flat = rx.stats["MotorSpeeds"].as_dict()
-    assert flat["received"] == 3 and flat["accepted"] == 2 and flat["rejected_out_of_range"] == 1
-    rx.reset_stats()
-    assert rx.stats["MotorSpeeds"].received == 0 and rx.unknown.received == 0
-
-
-def test_validator_follows_estop_counter_per_source(codec: Codec) -> None:
-    rx = FrameValidator(codec)
-
-    def estop(source: EStopSource, counter: int) -> DecodedFrame | Rejection:
-        return rx.validate(0x010, codec.encode("EStop", {"Active": 1, "Source": source}, counter))
-
-    assert isinstance(estop(EStopSource.HOST, 0), DecodedFrame)
-    assert isinstance(estop(EStopSource.VEHICLE, 9), DecodedFrame)  # own sequence
-    assert isinstance(estop(EStopSource.HOST, 1), DecodedFrame)
-    assert isinstance(estop(EStopSource.VEHICLE, 10), DecodedFrame)
-    assert _reason(estop(EStopSource.VEHICLE, 10)) is RejectReason.REPEATED_COUNTER
-
-
-def test_validator_resync_and_max_delta(codec: Codec) -> None:
-    rx = FrameValidator(codec, max_delta_counter=2)
-
-    def frame(counter: int) -> bytes:
-        return codec.encode("LoadPressures", {"LeftPressure": 1, "RightPressure": 2}, counter)
-
-    assert isinstance(rx.validate(0x130, frame(0)), DecodedFrame)
-    assert isinstance(rx.validate(0x130, frame(2)), DecodedFrame)  # one lost, accepted
-    assert rx.stats["LoadPressures"].lost == 1
-    rx.resync("LoadPressures")
-    assert isinstance(rx.validate(0x130, frame(12)), DecodedFrame)  # accepted after resync
-    with pytest.raises(ValueError):
-        FrameValidator(codec, max_delta_counter=0)
-
-
-# -- bus load -------------------------------------------------------------------------------
-
-
-def test_worst_case_frame_bits_formula() -> None:
-    # 47 + 8n + floor((34 + 8n - 1) / 4), Davis et al. 2007, 11-bit identifiers
-    expected = [55, 65, 75, 85, 95, 105, 115, 125, 135]
-    assert [worst_case_frame_bits(n) for n in range(9)] == expected
-    with pytest.raises(ValueError):
-        worst_case_frame_bits(9)
-
-
-def test_bus_load_at_1_mbit_is_within_budget(codec: Codec) -> None:
-    load = bus_load(codec.db, 1_000_000)
-    assert load["load_pct"] <= 35.0
-    assert load["load_pct_with_fast"] <= 35.0
-    rows = {row["name"]: row for row in load["messages"]}
-    # Hand-computed MotorSpeeds: DLC 6 -> 47 + 48 + floor(81 / 4) = 115 bits, 1000 frames/s
-    # -> 115 000 bit/s = 11.5 % of 1 Mbit/s.
-    speeds = rows["MotorSpeeds"]
-    assert speeds["worst_case_bits"] == 115 and speeds["frames_per_s"] == 1000
-    assert speeds["bits_per_s"] == pytest.approx(115_000)
-    assert speeds["load_pct"] == pytest.approx(11.5)
-    # Hand-computed total: 2 x 115 000 (1 kHz, DLC 6) + 135 x 200 (Attitude) + 115 x 100
-    # (LoadPressures) + 85 x 10 (ServiceStatus) = 269 350 bit/s.
-    assert load["total_bits_per_s"] == pytest.approx(269_350)
-    assert load["load_pct"] == pytest.approx(26.935)
-    # EStop repeating every 10 ms while active: + 75 x 100 bit/s.
-    assert load["load_pct_with_fast"] == pytest.approx(27.685)
-    assert load["event_driven"] == ["EStop", "ServiceControl"]
-    assert "MotorSpeeds" in format_bus_load(load)
-
-
-def test_bus_load_at_500_kbit_exceeds_budget(codec: Codec) -> None:
-    load = bus_load(codec.db, 500_000)
-    assert load["load_pct"] == pytest.approx(53.87)
-    assert load["load_pct"] > 35.0  # documented: 1 kHz rates need 1 Mbit/s
-
-
-def test_bus_load_of_the_loaded_file_matches(codec: Codec) -> None:
-    fresh = cantools.database.load_file(str(DBC_PATH), strict=True)
-    assert isinstance(fresh, cantools.database.can.Database)
-    assert bus_load(fresh, 1e6) == bus_load(codec.db, 1e6)
