@@ -427,6 +427,32 @@ def test_late_cycles_counted_and_a_run_of_twenty_is_cycle_overrun() -> None:
     assert loop.reset() == ""
 
 
+def test_timeout_event_says_whether_the_service_itself_was_late() -> None:
+    """A sensor that goes silent while the service keeps its slots: the SPEED_TIMEOUT
+    event's data says the service was on time (lateness 0) with the sensor's age past
+    20 ms. The same silence found by a cycle that started 22 ms late (a host stall that
+    held the service too): ``service_late`` with that lateness."""
+    for stall_s, late in ((0.0, False), (0.022, True)):
+        loop = Loop(**NO_PLAUSIBILITY).start()
+        loop.sending = False
+        for _ in range(100):
+            if loop.core.state is S.FAULT:
+                break
+            gap = loop.core.age("MotorSpeeds", loop.t)
+            # the stall case: the cycle that finds the stale sensor is the late one
+            lateness = stall_s if stall_s and gap > 0.015 else 0.0
+            loop.core.report_cycle_timing(lateness > 5e-4, loop.t, lateness)
+            loop.step()
+        assert_faulted(loop, Fault.SPEED_TIMEOUT)
+        event = next(e for e in loop.fault_events() if "SPEED_TIMEOUT" in e.new)
+        assert event.data is not None
+        assert event.data["service_late"] is late
+        assert event.data["lateness_s"] == pytest.approx(stall_s)
+        assert event.data["peak_lateness_s"] == pytest.approx(stall_s)
+        assert event.data["age_s"]["MotorSpeeds"] > 0.020
+        assert event.data["age_s"]["Attitude"] < 0.050  # its 50 ms watchdog not yet due
+
+
 def test_send_failures_latch_bus_error_after_fifty_cycles() -> None:
     loop = Loop(**NO_PLAUSIBILITY).start()
     for _ in range(49):

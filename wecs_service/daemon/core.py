@@ -228,6 +228,9 @@ class ServiceCore:
         self._ref: ReferenceSample | None = None
         self._tx_counter = 0
         self._valve_id = self.codec.frame_id("ValveCommand")
+        self._lateness_s = 0.0
+        self._peak_lateness_s, self._peak_lateness_t = 0.0, -math.inf
+        self._peak_span_s = max(self._timeout(name) for name in _TIMEOUT_FIELDS)
         self.on_event: Callable[[ServiceEvent], None] | None = None
         """Called with every state change and fault change (from the calling thread;
         must not block, e.g. ``TelemetryPublisher.push_event``)."""
@@ -289,12 +292,17 @@ class ServiceCore:
             self._fault(Fault.BUS_ERROR, t,
                         f"bus: {self.failed_sends.streak} cycles in a row with a failed send")
 
-    def report_cycle_timing(self, late: bool, t: float) -> None:
+    def report_cycle_timing(self, late: bool, t: float, lateness_s: float = 0.0) -> None:
         """Whether the cycle at ``t`` s started late (runtime); call before :meth:`cycle`.
 
         ``late_cycles_fault`` late cycles in a row → CYCLE_OVERRUN, FAULT (in
         READY/RUNNING); isolated late cycles are only counted (``cycle_stats``).
+        ``lateness_s``: how late the cycle started against its slot, s; kept for the
+        ``data`` of a timeout fault's event (:meth:`_timeout_data`).
         """
+        self._lateness_s = lateness_s
+        if lateness_s >= self._peak_lateness_s or t - self._peak_lateness_t > self._peak_span_s:
+            self._peak_lateness_s, self._peak_lateness_t = lateness_s, t
         tripped = self.late_cycles.update(late)
         self.cycle_stats.longest_late_streak = self.late_cycles.longest
         if tripped and self._supervising():
@@ -421,15 +429,40 @@ class ServiceCore:
             return ""
         return f"unknown command {name!r}"
 
-    def _latch(self, bits: Fault, t: float, cause: str) -> None:
-        """Latch fault ``bits`` and report the change."""
+    def _latch(self, bits: Fault, t: float, cause: str,
+               data: dict[str, Any] | None = None) -> None:
+        """Latch fault ``bits`` and report the change (with ``data``, if given)."""
         old = self._faults
         self._faults |= bits
-        self._emit_faults(old, self._faults, t, cause)
+        self._emit_faults(old, self._faults, t, cause, data)
 
-    def _emit_faults(self, old: Fault, new: Fault, t: float, cause: str) -> None:
+    def _emit_faults(self, old: Fault, new: Fault, t: float, cause: str,
+                     data: dict[str, Any] | None = None) -> None:
         if old != new:
-            self._emit(ServiceEvent(t, "fault", fault_names(old), fault_names(new), cause))
+            self._emit(ServiceEvent(t, "fault", fault_names(old), fault_names(new), cause,
+                                    data))
+
+    def _timeout_data(self, t: float, lost: Fault) -> dict[str, Any]:
+        """What a timeout fault's event carries besides its cause (``docs/faults.md``):
+        whether the service itself was late when it found the stale sensor, so that a
+        host that stalled every process (the service too) is told from a sensor that
+        went silent while the service kept its slots.
+
+        ``lateness_s``: this cycle's start delay against its slot, s; ``peak_lateness_s``:
+        the largest start delay since at least the longest sensor timeout ago (a running
+        maximum renewed after that span), s; ``service_late``: the larger of the two is at
+        least half the shortest timeout exceeded (``lost``), i.e. the service itself lost
+        that much of the watchdog's span to not being scheduled; ``age_s``: each timed
+        sensor's age, s (null: none yet).
+        """
+        threshold = 0.5 * min((self._timeout(name) for name, bit in TIMEOUT_FAULTS.items()
+                               if lost & bit), default=self.config.speed_timeout_s)
+        peak = self._peak_lateness_s if t - self._peak_lateness_t <= self._peak_span_s \
+            else self._lateness_s
+        ages = {name: self.age(name, t) for name in _TIMEOUT_FIELDS}
+        return {"lateness_s": round(self._lateness_s, 6), "peak_lateness_s": round(peak, 6),
+                "service_late": max(self._lateness_s, peak) >= threshold,
+                "age_s": {k: None if math.isinf(v) else round(v, 6) for k, v in ages.items()}}
 
     def _emit(self, event: ServiceEvent) -> None:
         if self.on_event is not None:
@@ -479,7 +512,7 @@ class ServiceCore:
             lost = self._timeouts(t)
             if lost:
                 cause = f"watchdog: {lost.name or int(lost)}"
-                self._latch(lost, t, cause)
+                self._latch(lost, t, cause, self._timeout_data(t, lost))
                 for name, bit in TIMEOUT_FAULTS.items():
                     if lost & bit:
                         self.validator.resync(name)

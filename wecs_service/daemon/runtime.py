@@ -436,7 +436,7 @@ class ServiceRuntime:
         if late:
             stats.late += 1
         t = start - self._t0
-        core.report_cycle_timing(late, t)
+        core.report_cycle_timing(late, t, lateness)
         self._drain_commands(t)
         retry, self._retry = self._retry, []
         ok = all([self._send_one(m) for m in retry + core.cycle(t)])

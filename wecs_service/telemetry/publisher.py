@@ -336,6 +336,8 @@ class TelemetryPublisher(SessionWorker):
         for ev in events:
             message = {"schema": schema.EVENT_SCHEMA, "robot_id": self.robot_id, "t": ev.t,
                        "kind": ev.kind, "from": ev.old, "to": ev.new, "cause": ev.cause}
+            if ev.data is not None:
+                message["data"] = ev.data
             if self.put(session, self.keys["events"], message):
                 self.published["events"] += 1
             else:

@@ -106,6 +106,8 @@ class ServiceEvent(NamedTuple):
     t: service run time, s. kind: ``state`` | ``fault`` | ``command``. old/new: the
     ``"from"``/``"to"`` fields (state names; fault names joined by ``|``; for commands the
     origin ``remote`` and the command text). cause: why (free text, never a secret).
+    data: details of the cause as JSON-able values, or None (a timeout fault's
+    ``lateness_s``, ``peak_lateness_s``, ``service_late``, ``age_s``: ``docs/telemetry.md``).
     """
 
     t: float
@@ -113,6 +115,7 @@ class ServiceEvent(NamedTuple):
     old: str
     new: str
     cause: str
+    data: dict[str, Any] | None = None
 
 
 def valid_robot_id(robot_id: str) -> bool:
