@@ -1,34 +1,38 @@
 """``wecs-demo``: the whole system in one command, in real time, with the dashboard.
 
-One process with threads, plus the dashboard as a child process (``docs/dashboard.md``):
+Separate processes on one real CAN bus, as on the machine (``docs/dashboard.md``;
+:class:`~dashboard.launcher.DemoProcesses` starts and supervises them):
 
-- a zenoh **router** session listening on ``--zenoh-listen`` (default
-  ``tcp/127.0.0.1:7447``, scouting off): the hub other tools connect to, e.g. a second
-  ``wecs-dashboard`` (a client of that endpoint by default);
-- the **service** (:class:`~wecs_service.daemon.runtime.ServiceRuntime`, 1 kHz, controller
-  ``smc-so``, autostart) and the **vehicle** (:class:`~vehicle_sim.node_runtime.NodeRuntime`)
-  on one python-can ``virtual`` bus;
-- the service's telemetry publisher and command server, and the simulator's truth
-  publisher (:mod:`wecs_service.telemetry`, :mod:`vehicle_sim.truth_publisher`): zenoh
-  clients of the router, over loopback TCP like any other process;
-- the **dashboard**: ``wecs-dashboard`` in a child process (viser on ``--host``/``--port``,
-  default ``http://127.0.0.1:8080``), a zenoh client of the router like any other, so it
-  is fed only by zenoh and its work (plots, web server) does not compete with the two
-  1 kHz threads for this interpreter's GIL. It exits with the demo.
+- the CAN bus: SocketCAN ``vcan0`` when the kernel has it, else python-can-remote's server
+  on ``127.0.0.1`` over a ``virtual`` channel (``--can``; the demo prints which);
+- ``wecs-service`` (1 kHz, controller ``smc-so``, autostart, the service's default
+  configuration or ``--service-config FILE``, remote control with the token) and
+  ``wecs-sim`` (the simulated vehicle), each its own process on that bus;
+- the zenoh **router**: this process listens on ``--zenoh-listen`` (default
+  ``tcp/127.0.0.1:7447``, scouting off); every child is a client of it, and so can be a
+  second ``wecs-dashboard``;
+- ``wecs-dashboard`` (viser on ``--host``/``--port``, default ``http://127.0.0.1:8080``),
+  5 nicer than the rest.
 
 Remote control is enabled with a token printed once at start (or ``--token``). The demo
 runs ``curve``, then loops through the built-in scenarios: when a run has lasted its
-scenario's ``duration_s``, the service is stopped, the vehicle reset (a fresh vehicle of
-the next scenario at the origin) and the next scenario selected and started. A run that
-ends otherwise (operator STOP, E-stop, fault) is left to the operator. Ctrl-C (or
-``--duration``) stops everything cleanly, exit status 0; the service's measured loop rate
-is printed every ``--report-every`` seconds and at the end.
+scenario's ``duration_s``, the service is stopped (READY, valves neutral), the vehicle
+reset (``wecs-sim`` SIGUSR1: a fresh vehicle of the next scenario at the origin) and the
+next scenario selected and started, all through the service's zenoh commands. A run that
+ends otherwise (operator STOP, E-stop, fault) is left to the operator; a fault is printed
+with what its event says (a timeout found while the service itself was late is a host
+stall, not a dead sensor). A child that exits is reported by name with its exit status and
+ends the demo (status 1) after the service has had a second to react (a dead vehicle: its
+watchdog puts the valves at neutral, FAULT). Ctrl-C, SIGTERM or ``--duration`` stop
+everything in order — the service first (NEUTRAL), then the vehicle, the page, the bus —
+exit status 0. The service's loop rate (from its status) is printed every
+``--report-every`` seconds and at the end.
 
-``--record DIR`` records the service's CAN traffic and telemetry as ``wecs-service
---record`` does (``docs/recording.md``). The page binds to ``127.0.0.1`` and the router to
-``tcp/127.0.0.1:7447`` unless ``--host``/``--zenoh-listen`` say otherwise; another address
-is logged as a WARNING. :class:`DemoSystem` (everything but the page) is also what
-``wecs-soak`` runs.
+``--record DIR`` is passed to ``wecs-service --record`` (``docs/recording.md``). The page
+binds to ``127.0.0.1`` and the router to ``tcp/127.0.0.1:7447`` unless
+``--host``/``--zenoh-listen`` say otherwise; another address is logged as a WARNING.
+``wecs-soak`` runs the same processes; :class:`DemoSystem` (service and vehicle as threads
+of one process, the earlier demo) stays for ``wecs-soak --in-process`` and in-process tests.
 """
 
 from __future__ import annotations
@@ -45,18 +49,27 @@ import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
 from typing import NoReturn
 
 import zenoh
 
 from dashboard.cli import add_web_args, install_stop_signals, warn_if_exposed_host
+from dashboard.launcher import (
+    CAN_CHOICES,
+    DemoProcesses,
+    LaunchError,
+    ServiceLink,
+    exit_text,
+    realtime_allowed,
+)
 from vehicle_sim.node import VehicleNode
 from vehicle_sim.node_runtime import NodeRuntime
 from vehicle_sim.truth_publisher import TruthPublisher
 from vehicle_sim.vehicle import Vehicle
 from wecs_service.daemon.config import FIELD_NAMES, ServiceConfig
 from wecs_service.daemon.core import ServiceCore
-from wecs_service.daemon.record import RecordError, Recording
+from wecs_service.daemon.record import Recording
 from wecs_service.daemon.runtime import ServiceRuntime
 from wecs_service.daemon.virtual_bus import LightVirtualBus
 from wecs_service.protocol import ServiceState
@@ -65,6 +78,10 @@ from wecs_service.telemetry.commands import RemotePolicy, wire_service
 from wecs_service.telemetry.zconfig import ZenohConfigError, check_endpoint, make_config
 
 PROG = "wecs-demo"
+RT_PRIORITY = 50
+"""The demo's default SCHED_FIFO priority for the service, the vehicle and the CAN server
+when allowed (the machine's, ``docs/service.md``): on a shared host the 1 kHz loops
+otherwise lose the CPU to everything else (``docs/dashboard.md``, "Real time")."""
 FIRST_SCENARIO = "curve"
 DEMO_WATCHDOGS: dict[str, float | int] = {
     "speed_timeout_s": 0.1, "attitude_timeout_s": 0.15, "pressure_timeout_s": 0.3,
@@ -103,9 +120,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stop after S seconds (default: until Ctrl-C)")
     p.add_argument("--report-every", type=float, default=10.0, metavar="S",
                    help="print the service's loop rate every S seconds (default 10)")
-    p.add_argument("--strict-watchdogs", action="store_true",
-                   help="keep the service's sensor watchdogs (20/50/100 ms) instead of the "
-                   "demo's 100/150/300 ms")
+    p.add_argument("--can", choices=CAN_CHOICES, default="auto",
+                   help="the CAN bus: SocketCAN on --can-device if the kernel has it (auto), "
+                   "else python-can-remote on 127.0.0.1 (default auto)")
+    p.add_argument("--can-device", default="vcan0", metavar="DEV",
+                   help="the SocketCAN device (default vcan0)")
+    p.add_argument("--rt-priority", type=int, metavar="0..99",
+                   help="the service's control thread, the vehicle's tick thread and the CAN "
+                   f"server under SCHED_FIFO at this priority, as on the machine (default "
+                   f"{RT_PRIORITY} when this user may, i.e. root or CAP_SYS_NICE; 0: never)")
+    p.add_argument("--service-config", metavar="FILE.toml",
+                   help="wecs-service --config FILE: e.g. the watchdogs a stalling host "
+                   "needs (docs/dashboard.md); default: the service's own defaults")
     p.add_argument("--record", metavar="DIR",
                    help="record the service's CAN traffic (DIR/can.log) and telemetry "
                    "(DIR/telemetry.jsonl), readable after a crash")
@@ -361,68 +387,228 @@ class DemoSystem:
         self.vehicle_bus.shutdown()
 
 
+class ProcessSequencer:
+    """The scenario loop of the process demo (see the module docstring): the service's
+    state from its zenoh status and events, its commands as zenoh queries, the vehicle
+    reset by :meth:`DemoProcesses.reset_vehicle`. Same interface as :class:`Sequencer`."""
+
+    def __init__(self, system: DemoProcesses, first: str,
+                 say: Callable[[str], None] | None = None) -> None:
+        """Drive ``system``, starting with scenario ``first`` (already set)."""
+        assert system.link is not None
+        self.system, self.link = system, system.link
+        self.say = _say if say is None else say
+        self._names = scenario_cycle(first)
+        self.current = next(self._names)
+        self.duration_s = load_scenario(self.current).duration_s
+        self._running_since: float | None = None
+        self._last_state: str | None = None
+        self.runs = 0
+        self.recoveries = 0
+
+    def poll(self) -> None:
+        """Check the run; at the end of its duration move to the next scenario."""
+        state, now = self.link.state, time.monotonic()
+        if state != self._last_state and state in ("FAULT", "ESTOP"):
+            self.say(f"{PROG}: service {state}: {describe_fault(self.link)}; Reset, then "
+                     "Start, on the page (token required)")
+        self._last_state = state
+        if state != "RUNNING":
+            self._running_since = None
+            return
+        if self._running_since is None:
+            self._running_since = now
+            self.runs += 1
+            log.info("run %d: scenario %s", self.runs, self.current)
+        if now - self._running_since >= self.duration_s:
+            why = self.link.command("stop")
+            if why:
+                log.warning("stop refused: %s", why)
+                return
+            self._switch()
+
+    def recover(self) -> str:
+        """After a FAULT or E-stop: RESET, a fresh vehicle, the next scenario, START (what
+        ``wecs-soak --reset-after-fault`` does). Returns "" if restarted, else why not."""
+        why = self.link.command("reset")
+        if why:
+            return f"reset refused: {why}"
+        self.recoveries += 1
+        return self._switch()
+
+    def _switch(self) -> str:
+        """From READY: a fresh vehicle of the next scenario, selected and started."""
+        name = next(self._names)
+        try:
+            reset_to = self.system.reset_vehicle()
+        except LaunchError as exc:
+            return str(exc)
+        if Path(reset_to).stem != Path(name).stem:
+            log.warning("the vehicle reset to %s, the service runs %s", reset_to, name)
+        why = self.link.command("scenario", name) or self.link.command("start")
+        self.current, self.duration_s = name, load_scenario(name).duration_s
+        self._running_since = None
+        if why:
+            log.warning("scenario %s not started: %s", name, why)
+        else:
+            self.say(f"{PROG}: scenario {name} ({self.duration_s:g} s)")
+        return why
+
+
+def describe_fault(link: ServiceLink) -> str:
+    """The latest fault event of the service in one line: its cause and, for a timeout,
+    whether the service itself was late (a host stall) or kept its slots (the sensor went
+    silent: a dead vehicle or its process stalled)."""
+    event = next((e for e in reversed(link.events) if e.get("kind") == "fault"
+                  and e.get("to")), None)
+    faults = "|".join((link.status or {}).get("faults", []))
+    if event is None:
+        return faults or "no fault bits"
+    text = f"{event.get('to')} ({event.get('cause', '')})"
+    data = event.get("data") or {}
+    if "service_late" in data:
+        late_ms = 1e3 * max(data.get("lateness_s", 0.0), data.get("peak_lateness_s", 0.0))
+        text += (f": the service itself was {late_ms:.1f} ms late — a host stall, not a "
+                 "dead sensor" if data["service_late"] else
+                 f": the service kept its slots (late {late_ms:.1f} ms at most) — the "
+                 "sensor went silent")
+    return text
+
+
+class StatusMeter:
+    """The service's loop rate between two reports, from its status (cycles, service t)."""
+
+    def __init__(self, link: ServiceLink) -> None:
+        """Measure the service seen through ``link``."""
+        self.link = link
+        self._first = self._last = self._point()
+
+    def _point(self) -> tuple[float, int, int, int]:
+        s = self.link.status or {}
+        return (float(s.get("t", 0.0)), int(s.get("cycles", 0)), int(s.get("late_cycles", 0)),
+                int(s.get("overruns", 0)))
+
+    def report(self, final: bool = False) -> str:
+        """One line: rate since the last report (not when ``final``), overall rate since
+        the start of the meter, late cycles and overruns since then."""
+        now = self._point()
+        (t0, n0, l0, o0), (t1, n1, _, _) = self._first, self._last
+        rate = (now[1] - n1) / max(now[0] - t1, 1e-9)
+        overall = (now[1] - n0) / max(now[0] - t0, 1e-9)
+        self._last = now
+        window = "" if final else f"{rate:6.1f} Hz (since start "
+        p99 = (self.link.status or {}).get("cycle_time_us_p99")
+        return (f"service loop {window}{overall:6.1f} Hz{'' if final else ')'}: "
+                f"{now[1] - n0} cycles, late {now[2] - l0}, overruns {now[3] - o0}"
+                + ("" if p99 is None else f", cycle p99 {p99:.0f} µs"))
+
+
+def rt_priority(args: argparse.Namespace) -> int | None:
+    """The SCHED_FIFO priority of the real-time children: ``--rt-priority`` (0: none),
+    else :data:`RT_PRIORITY` if this user may set it, else none."""
+    if args.rt_priority is not None:
+        return args.rt_priority or None
+    return RT_PRIORITY if realtime_allowed() else None
+
+
+def dashboard_args(args: argparse.Namespace) -> list[str]:
+    """The ``wecs-dashboard`` flags of the demo's page."""
+    return ["--host", args.host, "--port", str(args.port), "--window", str(args.window),
+            "--max-points", str(args.max_points), "--exit-with-parent"]
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the demo; return the exit status."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     token = args.token or secrets.token_urlsafe(12)
+    if args.rt_priority is not None and not 0 <= args.rt_priority <= 99:
+        sys.stderr.write(f"{PROG}: error: --rt-priority must be 0..99, got {args.rt_priority}\n")
+        return 2
     try:
-        system = DemoSystem(token=token, zenoh_listen=args.zenoh_listen,
-                            robot_id=args.robot_id, controller=args.controller,
-                            strict_watchdogs=args.strict_watchdogs, record_dir=args.record)
-    except (ZenohConfigError, RecordError, ValueError) as exc:
+        system = DemoProcesses(
+            token=token, zenoh_listen=args.zenoh_listen, robot_id=args.robot_id,
+            controller=args.controller, scenarios=list(_first_round()), can=args.can,
+            can_device=args.can_device, service_config=args.service_config,
+            record_dir=args.record, log_level=args.log_level, rt_priority=rt_priority(args),
+            dashboard_args=dashboard_args(args), say=_say)
+    except (ZenohConfigError, LaunchError, ValueError) as exc:
         sys.stderr.write(f"{PROG}: error: {' '.join(str(exc).split())}\n")
         return 2
     warn_if_exposed_host(args.host)
-    try:
-        system.start()
-    except RuntimeError as exc:
-        system.stop()
-        sys.stderr.write(f"{PROG}: error: {exc}\n")
-        return 1
     stop = threading.Event()
     previous = install_stop_signals(stop)
-    runtime = system.runtime
-    dashboard = DashboardProcess(args, args.zenoh_listen)
     status = 0
     try:
-        url = dashboard.start()
-        _say(f"{PROG}: dashboard {url}")
+        _say(f"{PROG}: CAN bus: {system.transport.describe()}")
+        _say(f"{PROG}: real time: " + (f"SCHED_FIFO {system.rt_priority} (service, vehicle, "
+             "CAN server)" if system.rt_priority else "normal scheduling (no SCHED_FIFO)"))
+        system.start()
+        assert system.link is not None
+        _say(f"{PROG}: dashboard {system.url}")
         _say(f"{PROG}: zenoh router {args.zenoh_listen} (robot {args.robot_id})")
         _say(f"{PROG}: remote-control token: {token}")
+        _say(f"{PROG}: processes: " + ", ".join(
+            f"{name} {child.pid}" for name, child in system.children.items()))
         if args.record is not None:
             _say(f"{PROG}: recording to {args.record}")
         _say(f"{PROG}: scenario {FIRST_SCENARIO}; Ctrl-C to stop")
-        sequencer = Sequencer(runtime, system.node, FIRST_SCENARIO)
-        meter = LoopMeter(runtime)
-        deadline = None if args.duration is None else time.monotonic() + args.duration
-        next_report = time.monotonic() + args.report_every
-        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
-            if stop.wait(0.1):
-                break  # Ctrl-C (the dashboard child gets it too and exits)
-            if system.error is not None:
-                sys.stderr.write(f"{PROG}: error: {system.error!r}\n")
-                status = 1
-                break
-            if not dashboard.alive():
-                sys.stderr.write(f"{PROG}: error: the dashboard exited: "
-                                 + " | ".join(dashboard.lines[-5:]) + "\n")
-                status = 1
-                break
-            sequencer.poll()
-            if time.monotonic() >= next_report:
-                next_report += args.report_every
-                _say(f"{PROG}: {meter.report()}")
-        _say(f"{PROG}: stopping; {meter.report(final=True)}")
-    except RuntimeError as exc:
+        status = supervise(system, stop, args.duration, args.report_every)
+    except LaunchError as exc:
         sys.stderr.write(f"{PROG}: error: {exc}\n")
         status = 1
     finally:
-        dashboard.stop()
-        system.stop()
+        codes = system.stop()
+        bad = {k: v for k, v in codes.items() if v not in (0, None)}
+        if bad and status == 0 and not stop.is_set():
+            status = 1
+        if bad:
+            log.info("exit statuses: %s", bad)
         for signum, handler in previous.items():
             signal.signal(signum, handler)  # type: ignore[arg-type]
+    return status
+
+
+def _first_round() -> list[str]:
+    names = scenario_cycle(FIRST_SCENARIO)
+    first = [next(names)]
+    while (name := next(names)) != first[0]:
+        first.append(name)
+    return first
+
+
+def supervise(system: DemoProcesses, stop: threading.Event, duration_s: float | None,
+              report_every_s: float) -> int:
+    """Run the scenario loop and watch the children until ``stop``, the duration, or a
+    child's exit (reported by name and exit status; then 1 s for the service to react and
+    status 1). Returns the exit status."""
+    assert system.link is not None
+    sequencer = ProcessSequencer(system, FIRST_SCENARIO)
+    meter = StatusMeter(system.link)
+    deadline = None if duration_s is None else time.monotonic() + duration_s
+    next_report = time.monotonic() + report_every_s
+    status = 0
+    while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+        if stop.wait(0.1):
+            break
+        gone = system.exited()
+        if gone:
+            for name, code in gone:
+                sys.stderr.write(f"{PROG}: {name} exited with status {exit_text(code)}: "
+                                 f"{system.children[name].tail(3)}\n")
+            time.sleep(1.0)  # let the service's watchdog act, then say what it did
+            state = system.link.state
+            sys.stderr.write(f"{PROG}: service {state}" + (
+                f": {describe_fault(system.link)}" if state in ("FAULT", "ESTOP") else "")
+                + "; stopping\n")
+            status = 1
+            break
+        sequencer.poll()
+        if time.monotonic() >= next_report:
+            next_report += report_every_s
+            _say(f"{PROG}: {meter.report()}")
+    _say(f"{PROG}: stopping; {meter.report(final=True)}")
     return status
 
 

@@ -10,6 +10,13 @@ Ground truth goes to zenoh (``wecs/<robot-id>/sim/truth``, ``docs/telemetry.md``
 ``--no-telemetry``: by default as a client of tcp/127.0.0.1:7447, retried in the background
 while nobody listens (the vehicle never waits for it).
 
+``SIGUSR1`` resets the vehicle: a fresh one of the next scenario of ``--reset-cycle``
+(comma-separated names or files, in turn; default: ``--scenario`` again), at rest at the
+origin, swapped in between two ticks (the node, its E2E counters and the bus stay); it
+prints ``wecs-sim: reset: scenario NAME`` on stdout when done. ``wecs-demo`` uses it
+between two scenarios while the service is READY (valves neutral). Injected faults are
+not carried over to the fresh vehicle.
+
 Only the bus options given are passed to ``can.Bus``, so python-can's configuration file and
 ``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_BITRATE`` environment variables fill in the rest.
 Exit status: 0 on the end of ``--duration``, SIGINT or SIGTERM; 2 on a bad argument (a
@@ -20,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import itertools
 import logging
 import signal
 import sys
@@ -33,6 +41,7 @@ import can
 from vehicle_sim.faults import GRAMMAR, FaultSpecError, InjectedFault, parse_fault
 from vehicle_sim.node import VehicleNode
 from vehicle_sim.node_runtime import NodeRuntime
+from vehicle_sim.vehicle import Vehicle
 from wecs_service.scenario import ScenarioError, builtin_scenarios, load_scenario
 from wecs_service.telemetry.schema import valid_robot_id
 from wecs_service.telemetry.zconfig import ZenohConfigError, add_zenoh_args, config_from_args
@@ -65,6 +74,10 @@ def build_parser() -> argparse.ArgumentParser:
         "(default: step)",
     )
     parser.add_argument(
+        "--reset-cycle", metavar="NAMES",
+        help="scenarios a SIGUSR1 resets the vehicle to, in turn (comma-separated; "
+        "default: --scenario again)")
+    parser.add_argument(
         "--fault", action="append", default=[], metavar="SPEC",
         help=f"inject a fault (repeatable): {GRAMMAR}; e.g. stop:MotorSpeeds@2.0, "
         "crc:Attitude@1.0=4, freeze:MotorSpeeds@2, delay:LoadPressures@0=20ms, "
@@ -72,6 +85,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--duration", type=float, metavar="S",
                         help="stop after S seconds (default: run until SIGINT/SIGTERM)")
+    parser.add_argument("--rt-priority", type=int, metavar="1..99",
+                        help="run the tick thread under SCHED_FIFO (Linux, root/CAP_SYS_NICE), "
+                        "as wecs-service --rt-priority")
     parser.add_argument("--log-level", default="INFO",
                         choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="default: INFO")
     parser.add_argument("--robot-id", default="wecs-1",
@@ -105,10 +121,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         faults: list[InjectedFault] = [parse_fault(spec) for spec in args.fault]
         scenario = load_scenario(args.scenario)
+        reset_names = [n.strip() for n in (args.reset_cycle or "").split(",") if n.strip()]
+        resets = [load_scenario(n) for n in reset_names] or [scenario]
     except (FaultSpecError, ScenarioError) as exc:
         return _error(str(exc), 2)
     if args.duration is not None and not args.duration > 0:
         return _error(f"--duration must be > 0, got {args.duration!r}", 2)
+    if args.rt_priority is not None and not 1 <= args.rt_priority <= 99:
+        return _error(f"--rt-priority must be 1..99, got {args.rt_priority}", 2)
     if not valid_robot_id(args.robot_id):
         return _error(f"--robot-id {args.robot_id!r}: letters, digits, '_', '.', '-' only", 2)
     truth = None
@@ -125,13 +145,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as exc:  # noqa: BLE001 -- any backend failure is a one-line error
         return _error(f"cannot open CAN bus {bus_kwargs(args)}: {exc}", 1)
     stop = threading.Event()
+    reset_asked = threading.Event()
 
     def on_signal(signum: int, _frame: FrameType | None) -> None:
         log.info("signal %d: stopping", signum)
         stop.set()
 
+    def on_reset(_signum: int, _frame: FrameType | None) -> None:
+        reset_asked.set()
+
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    runtime = NodeRuntime(node, bus, duration_s=args.duration,
+    previous[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, on_reset)
+    next_reset = itertools.cycle(resets)
+    runtime = NodeRuntime(node, bus, duration_s=args.duration, rt_priority=args.rt_priority,
                           on_step=truth.on_step if truth is not None else None)
     if truth is not None:
         truth.start()
@@ -142,7 +168,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         gc.freeze()  # setup objects out of the collector's way: shorter GC pauses in the loop
         runtime.start()
         while not stop.is_set() and not runtime.wait(0.1):
-            pass
+            if reset_asked.is_set():
+                reset_asked.clear()
+                fresh = next(next_reset)
+                # the tick thread reads node.vehicle afresh every step; nominal plant
+                # scaled by the fresh scenario (as VehicleNode builds it)
+                node.vehicle = Vehicle(fresh)
+                sys.stdout.write(f"wecs-sim: reset: scenario {fresh.name}\n")
+                sys.stdout.flush()
         runtime.join(2.0)
     finally:
         if truth is not None:

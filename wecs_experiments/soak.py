@@ -4,35 +4,46 @@ Usage::
 
     wecs-soak [--duration S] [--sample-every S] [--warmup S] [--markdown]
               [--zenoh-listen ENDPOINT] [--dashboard [--host H] [--port P]]
-              [--strict-watchdogs] [--reset-after-fault S] [--record DIR]
+              [--can auto|socketcan|remote] [--rt-priority N] [--service-config FILE]
+              [--reset-after-fault S] [--record DIR] [--in-process [--strict-watchdogs]]
 
-Runs what ``wecs-demo`` runs (:class:`dashboard.demo.DemoSystem`: zenoh router, service at
-1 kHz with its telemetry publisher and command server, simulated vehicle with its truth
-publisher, on one virtual CAN bus; the scenarios in turn, as the demo's
-:class:`~dashboard.demo.Sequencer` does), without the browser dashboard unless
-``--dashboard``, for ``--duration`` s (default 600). Every ``--sample-every`` s (default 5)
-it samples: this process's resident memory (``VmRSS`` of ``/proc/self/status``, MB), the
-p99 and max of the control cycle's execution time over the window (µs, from the runtime's
-cycle hook), the loop rate over the window (Hz), and the running totals of late cycles,
-overruns, skipped slots, telemetry drops (the publisher's), fault events, plus the service
-state and the scenario runs.
+Runs what ``wecs-demo`` runs — the same processes, started by the same launcher
+(:class:`dashboard.launcher.DemoProcesses`: the CAN bus, ``wecs-service`` with its default
+configuration, ``wecs-sim``, this process as the zenoh router; the scenarios in turn, as
+the demo's :class:`~dashboard.demo.ProcessSequencer` does) — without the browser
+dashboard unless ``--dashboard``, for ``--duration`` s (default 600). Every
+``--sample-every`` s (default 5) it samples: the resident memory (``VmRSS`` of
+``/proc/PID/status``, MB) of every process of the demo (this one included) and their sum,
+the service's status (``docs/telemetry.md``: its cycle counter and run time, so the loop
+rate over the window is Δcycles/Δt of the service's own clock; late cycles, overruns,
+telemetry drops, cycle-time p99 over its last 1000 cycles, state), the fault events seen
+on its ``events`` topic, and the scenario runs. Counts are taken from the first sample on.
+
+``--in-process`` runs the earlier demo instead (:class:`dashboard.demo.DemoSystem`:
+service and vehicle as two threads of this process on one virtual bus, the demo's relaxed
+watchdogs unless ``--strict-watchdogs``), sampled from the runtime itself (cycle p99 and
+max from its cycle hook, RSS of this process): the baseline the process demo is compared
+with (``docs/soak.md``).
 
 Memory growth = RSS at the end − RSS after the warm-up; the warm-up is ``--warmup`` s,
 default max(10 % of the run, 30 s) but at most half of it (600 s → 60 s, 60 s → 30 s).
 Also reported, to tell a leak from a one-off step: the growth over the second half of the
 run and the least-squares slope of RSS after the warm-up, MB/min.
 A *fault event* is a change of the service state to FAULT or ESTOP, or a fault-bit change
-(telemetry ``events``) during the measured time (not during the stop that follows it); the
-demo does not reset a fault by itself, so after one the run goes on in FAULT and the report
-says so; with ``--reset-after-fault S`` the soak does what an operator would, S s after the
-fault: RESET, a fresh vehicle, the next scenario, START (counted in ``recoveries``), so the
-rest of the run still exercises the closed loop.
+(telemetry ``events``) during the measured time (not during the stop that follows it);
+those whose data say the service itself was late (``service_late``: a host stall, not a
+dead sensor) are counted apart (``host_stall_faults``). The demo does not reset a fault by
+itself, so after one the run goes on in FAULT and the report says so; with
+``--reset-after-fault S`` the soak does what an operator would, S s after the fault:
+RESET, a fresh vehicle, the next scenario, START (counted in ``recoveries``), so the rest
+of the run still exercises the closed loop.
 
 Prints one JSON object on stdout (``summary`` and ``samples``); ``--markdown`` adds a
 Markdown table after it (a blank line between). Progress goes to stderr. Exit status 0
-when the run completed (whatever the figures), 1 if a thread of the system failed or the
-router could not listen, 2 for a bad argument. A benchmark, not a test: ``tests/test_soak.py``
-runs 60 s of it and checks that no fault occurred and memory stayed bounded.
+when the run completed (whatever the figures), 1 if a process or thread of the system
+failed or the router could not listen, 2 for a bad argument. A benchmark, not a test:
+``tests/test_soak.py`` runs 60 s of it and checks that no fault occurred and memory stayed
+bounded.
 """
 
 from __future__ import annotations
@@ -100,8 +111,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --dashboard: address of the page (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8080,
                    help="with --dashboard: HTTP port (default 8080)")
+    p.add_argument("--can", choices=("auto", "socketcan", "remote"), default="auto",
+                   help="the CAN bus, as wecs-demo --can (default auto)")
+    p.add_argument("--rt-priority", type=int, metavar="0..99",
+                   help="as wecs-demo --rt-priority (default 50 when allowed; 0: none)")
+    p.add_argument("--service-config", metavar="FILE.toml",
+                   help="as wecs-demo --service-config (default: the service's defaults)")
+    p.add_argument("--in-process", action="store_true",
+                   help="the earlier demo: service and vehicle as threads of this process")
     p.add_argument("--strict-watchdogs", action="store_true",
-                   help="the service's own sensor watchdogs instead of the demo's")
+                   help="with --in-process: the service's own sensor watchdogs instead of the "
+                   "in-process demo's relaxed ones")
     p.add_argument("--reset-after-fault", type=_positive, metavar="S",
                    help="S s after a FAULT/ESTOP, reset and start the next scenario (as an "
                    "operator would; default: stay in FAULT)")
@@ -168,10 +188,19 @@ class CycleProbe:
 
     def on_event(self, event: ServiceEvent) -> None:
         """Keep the events that are faults (see the module docstring)."""
-        if (event.kind == "state" and event.new in ("FAULT", "ESTOP")) or \
-                (event.kind == "fault" and event.new not in ("", "NONE")):
-            self.fault_events.append({"t": event.t, "kind": event.kind, "from": event.old,
-                                      "to": event.new, "cause": event.cause})
+        self.on_payload({"t": event.t, "kind": event.kind, "from": event.old,
+                         "to": event.new, "cause": event.cause, "data": event.data})
+
+    def on_payload(self, event: dict[str, Any]) -> None:
+        """As :meth:`on_event`, for an ``events`` payload from zenoh (a dict)."""
+        kind, new = event.get("kind"), event.get("to")
+        if (kind == "state" and new in ("FAULT", "ESTOP")) or \
+                (kind == "fault" and new not in ("", "NONE")):
+            record = {"t": event.get("t"), "kind": kind, "from": event.get("from"),
+                      "to": new, "cause": event.get("cause")}
+            if event.get("data") is not None:
+                record["data"] = event["data"]
+            self.fault_events.append(record)
 
 
 @dataclass
@@ -193,6 +222,16 @@ class Sample:
     scenario: str
     runs: int
     recoveries: int = 0
+    service_t_s: float | None = None
+    """The service's run time at the sample (process demo; from its status), s."""
+    rss_by_process_mb: dict[str, float] | None = None
+    """Resident memory of each process of the demo (process demo), MB."""
+
+
+def host_stall(event: dict[str, Any]) -> bool:
+    """True if a fault event's data say the service itself was late (a host stall)."""
+    data = event.get("data")
+    return isinstance(data, dict) and data.get("service_late") is True
 
 
 @dataclass
@@ -216,6 +255,15 @@ class SoakResult:
         growth = None if ref is None or end is None else end.rss_mb - ref.rss_mb
         half = [x for x in s if x.t_s >= self.duration_s / 2]
         states = sorted({x.state for x in s})
+        first = s[0] if s else None
+        if end is not None and first is not None and end.service_t_s is not None \
+                and first.service_t_s is not None and end.service_t_s > first.service_t_s:
+            hz_mean: float | None = (end.cycles - first.cycles) / (end.service_t_s
+                                                                    - first.service_t_s)
+        else:
+            hz_mean = (end.cycles / end.t_s) if end and end.t_s > 0 else None
+        minutes = (end.t_s - first.t_s) / 60.0 if end and first and end.t_s > first.t_s \
+            else None
         return {
             "duration_s": self.duration_s,
             "measured_s": end.t_s if end else 0.0,
@@ -233,7 +281,7 @@ class SoakResult:
             "rss_slope_mb_per_min_after_warmup": slope_per_min(
                 [(x.t_s, x.rss_mb) for x in after]),
             "cycles": end.cycles if end else 0,
-            "loop_hz_mean": (end.cycles / end.t_s) if end and end.t_s > 0 else None,
+            "loop_hz_mean": hz_mean,
             "loop_hz_min_window": min((x.loop_hz for x in s if x.loop_hz is not None),
                                       default=None),
             "cycle_us_p99_median": percentile(p99s, 0.5),
@@ -242,9 +290,16 @@ class SoakResult:
             "cycle_us_max": max((x.cycle_us_max or 0.0 for x in s), default=None),
             "late": end.late if end else 0,
             "overruns": end.overruns if end else 0,
+            "overruns_per_min": (end.overruns - first.overruns) / minutes
+            if end and first and minutes else None,
             "skipped": end.skipped if end else 0,
             "telemetry_drops": end.telemetry_drops if end else 0,
             "fault_events": len(self.fault_events),
+            "host_stall_faults": sum(1 for e in self.fault_events
+                                     if e.get("kind") == "fault" and host_stall(e)),
+            "other_faults": sum(1 for e in self.fault_events
+                                if e.get("kind") == "fault" and not host_stall(e)),
+            "rss_by_process_end_mb": end.rss_by_process_mb if end else None,
             "faults": self.fault_events[:20],
             "states_seen": states,
             "scenario_runs": end.runs if end else 0,
@@ -280,17 +335,159 @@ def markdown(result: SoakResult) -> str:
                 f"{num(s['rss_slope_mb_per_min_after_warmup'], '.3f')} MB/min). "
                 f"Cycle p99: median {num(s['cycle_us_p99_median'])} µs, worst window "
                 f"{num(s['cycle_us_p99_max'])} µs. Late {s['late']}, overruns "
-                f"{s['overruns']}, telemetry drops {s['telemetry_drops']}, fault events "
-                f"{s['fault_events']}, scenario runs {s['scenario_runs']}, restarts after a "
+                f"{s['overruns']} ({num(s['overruns_per_min'], '.1f')}/min), telemetry drops "
+                f"{s['telemetry_drops']}, fault events {s['fault_events']} (faults with a host "
+                f"stall {s['host_stall_faults']}, others {s['other_faults']}), loop "
+                f"{num(s['loop_hz_mean'], '.1f')} Hz mean, worst window "
+                f"{num(s['loop_hz_min_window'], '.1f')} Hz, scenario runs {s['scenario_runs']}, restarts after a "
                 f"fault {s['recoveries']}.")
     return "\n".join(rows)
 
 
 def run(args: argparse.Namespace) -> SoakResult:
-    """Run the soak described by ``args`` (from :func:`build_parser`).
+    """Run the soak described by ``args`` (from :func:`build_parser`): the process demo,
+    or with ``--in-process`` the earlier one.
 
     Raises ``ValueError`` (one line) for a bad endpoint or record directory.
     """
+    return run_in_process(args) if args.in_process else run_processes(args)
+
+
+def rss_of(pid: int) -> float | None:
+    """Resident memory of process ``pid`` (``VmRSS``), MB; None if it is gone."""
+    try:
+        text = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return None
+    for line in text.splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) * 1024 / 1e6
+    return None
+
+
+def run_processes(args: argparse.Namespace) -> SoakResult:
+    """The soak of the process demo (see the module docstring)."""
+    import os
+
+    from dashboard.demo import (
+        FIRST_SCENARIO,
+        RT_PRIORITY,
+        ProcessSequencer,
+        _first_round,
+        dashboard_args,
+    )
+    from dashboard.launcher import DemoProcesses, LaunchError, exit_text, realtime_allowed
+
+    if args.rt_priority is not None:
+        rt = args.rt_priority or None
+    else:
+        rt = RT_PRIORITY if realtime_allowed() else None
+    web = None
+    if args.dashboard:
+        args.window, args.max_points = 30.0, 600
+        web = dashboard_args(args)
+    system = DemoProcesses(token=secrets.token_urlsafe(12), zenoh_listen=args.zenoh_listen,
+                           scenarios=_first_round(), can=args.can,
+                           service_config=args.service_config, record_dir=args.record,
+                           log_level="WARNING", rt_priority=rt, dashboard_args=web,
+                           say=log.info)
+    probe = CycleProbe()
+    result = SoakResult(args.duration, warmup_s(args.duration, args.warmup))
+    log.warning("soak of the process demo: CAN %s, SCHED_FIFO %s",
+                system.transport.describe(), rt or "off")
+    try:
+        system.start()
+        assert system.link is not None
+        system.link.on_event = probe.on_payload
+        sequencer = ProcessSequencer(system, FIRST_SCENARIO, say=log.info)
+        link = system.link
+
+        def sample(t_s: float) -> Sample:
+            status = dict(link.status or {})
+            rss = {"wecs-soak": rss_of(os.getpid()) or 0.0}
+            for name, child in system.children.items():
+                value = None if child.pid is None else rss_of(child.pid)
+                if value is not None:
+                    rss[name] = value
+            p99 = status.get("cycle_time_us_p99")
+            return Sample(
+                t_s=t_s, rss_mb=sum(rss.values()), cycles=int(status.get("cycles", 0)),
+                loop_hz=None, cycle_us_p99=p99, cycle_us_max=None,
+                late=int(status.get("late_cycles", 0)), overruns=int(status.get("overruns", 0)),
+                skipped=0, telemetry_drops=int(status.get("telemetry_drops", 0)),
+                fault_events=len(probe.fault_events), state=str(status.get("state")),
+                scenario=sequencer.current, runs=sequencer.runs,
+                recoveries=sequencer.recoveries, service_t_s=status.get("t"),
+                rss_by_process_mb={k: round(v, 2) for k, v in rss.items()})
+
+        def failed() -> str | None:
+            gone = system.exited()
+            return None if not gone else "; ".join(
+                f"{name} exited with status {exit_text(code)}" for name, code in gone)
+
+        _sampled_loop(args, sequencer, link, probe, result, sample, failed)
+    except LaunchError as exc:
+        result.error = str(exc)
+    except RuntimeError as exc:
+        result.error = str(exc)
+    finally:
+        system.stop()
+    return result
+
+
+def _sampled_loop(args: argparse.Namespace, sequencer: Any, link: Any, probe: CycleProbe,
+                  result: SoakResult, sample: Any, failed: Any) -> None:
+    """Poll the sequencer (10 Hz), sample every ``args.sample_every`` s; counts relative to
+    the first sample; the loop rate of a window from the service's clock."""
+    t0 = time.monotonic()
+    base = sample(0.0)
+    probe.fault_events.clear()
+    offsets = (base.cycles, base.late, base.overruns, base.telemetry_drops)
+
+    def rel(x: Sample, prev: Sample | None) -> Sample:
+        x.cycles -= offsets[0]
+        x.late -= offsets[1]
+        x.overruns -= offsets[2]
+        x.telemetry_drops -= offsets[3]
+        if prev is not None and x.service_t_s is not None and prev.service_t_s is not None \
+                and x.service_t_s > prev.service_t_s:
+            x.loop_hz = (x.cycles - prev.cycles) / (x.service_t_s - prev.service_t_s)
+        return x
+
+    result.samples.append(rel(base, None))
+    next_sample = t0 + min(args.sample_every, args.duration)
+    fault_since: float | None = None
+    while True:
+        now = time.monotonic()
+        why = failed()
+        if why is not None:
+            raise RuntimeError(why)
+        sequencer.poll()
+        if args.reset_after_fault is None or link.state not in ("FAULT", "ESTOP"):
+            fault_since = None
+        elif fault_since is None:
+            fault_since = now
+        elif now - fault_since >= args.reset_after_fault:
+            why = sequencer.recover()
+            log.warning("restart after the fault: %s", why or f"scenario {sequencer.current}")
+            fault_since = now if why else None
+        if now >= next_sample:
+            x = rel(sample(now - t0), result.samples[-1])
+            result.samples.append(x)
+            result.fault_events = list(probe.fault_events)
+            log.warning("%5.0f s: RSS %.1f MB, loop %s Hz, p99 %s µs, overruns %d, "
+                        "drops %d, faults %d, %s", x.t_s, x.rss_mb,
+                        "–" if x.loop_hz is None else f"{x.loop_hz:.1f}",
+                        "–" if x.cycle_us_p99 is None else f"{x.cycle_us_p99:.0f}",
+                        x.overruns, x.telemetry_drops, x.fault_events, x.state)
+            if now - t0 >= args.duration - 1e-6:
+                return
+            next_sample = min(next_sample + args.sample_every, t0 + args.duration)
+        time.sleep(max(0.0, min(0.1, next_sample - time.monotonic())))
+
+
+def run_in_process(args: argparse.Namespace) -> SoakResult:
+    """The soak of the earlier, in-process demo (``--in-process``)."""
     from dashboard.demo import FIRST_SCENARIO, DashboardProcess, DemoSystem, Sequencer
 
     system = DemoSystem(token=secrets.token_urlsafe(12), zenoh_listen=args.zenoh_listen,
