@@ -125,6 +125,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "else python-can-remote on 127.0.0.1 (default auto)")
     p.add_argument("--can-device", default="vcan0", metavar="DEV",
                    help="the SocketCAN device (default vcan0)")
+    p.add_argument("--no-dashboard", dest="dashboard", action="store_false",
+                   help="no page: the service and the vehicle only (e.g. for a wecs-dashboard "
+                   "elsewhere)")
     p.add_argument("--rt-priority", type=int, metavar="0..99",
                    help="the service's control thread, the vehicle's tick thread and the CAN "
                    f"server under SCHED_FIFO at this priority, as on the machine (default "
@@ -532,7 +535,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             controller=args.controller, scenarios=list(_first_round()), can=args.can,
             can_device=args.can_device, service_config=args.service_config,
             record_dir=args.record, log_level=args.log_level, rt_priority=rt_priority(args),
-            dashboard_args=dashboard_args(args), say=_say)
+            dashboard_args=dashboard_args(args) if args.dashboard else None, say=_say)
     except (ZenohConfigError, LaunchError, ValueError) as exc:
         sys.stderr.write(f"{PROG}: error: {' '.join(str(exc).split())}\n")
         return 2
@@ -546,7 +549,8 @@ def main(argv: Sequence[str] | None = None) -> int:
              "CAN server)" if system.rt_priority else "normal scheduling (no SCHED_FIFO)"))
         system.start()
         assert system.link is not None
-        _say(f"{PROG}: dashboard {system.url}")
+        if system.url is not None:
+            _say(f"{PROG}: dashboard {system.url}")
         _say(f"{PROG}: zenoh router {args.zenoh_listen} (robot {args.robot_id})")
         _say(f"{PROG}: remote-control token: {token}")
         _say(f"{PROG}: processes: " + ", ".join(

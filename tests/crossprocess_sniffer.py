@@ -1,12 +1,17 @@
 """Bus sniffer for ``test_crossprocess.py``: record and decode every frame, independently.
 
-Run *inside the test's network namespace* only (udp_multicast)::
+A third process on the demo's bus (the channel ``wecs-demo`` prints)::
 
-    python tests/crossprocess_sniffer.py --channel 239.74.163.2 --out frames.jsonl
+    python tests/crossprocess_sniffer.py --interface remote --channel ws://127.0.0.1:PORT/ \
+        --out frames.jsonl
+    python tests/crossprocess_sniffer.py --interface socketcan --channel vcan0 --out f.jsonl
 
-Prints ``ready`` on stdout once the bus is open and captures every frame until SIGTERM/SIGINT
-or ``--max-duration``; then (so that decoding does not load the machine during the run)
-writes one JSON line per frame: ``t`` (the socket's receive timestamp, s),
+Prints ``ready`` on stdout once the bus is open and captures every frame until SIGTERM/SIGINT,
+``--max-duration`` or the end of the bus (a closed connection); then (so that decoding does
+not load the machine during the run)
+writes one JSON line per frame: ``t`` (the frame's timestamp: for SocketCAN the kernel's
+receive time, for python-can-remote the time its server put the frame on its bus, s),
+``rx`` (this process's receive time, ``time.time()``, s),
 ``id``, ``name``, ``signals`` (decoded with cantools and the DBC, physical values),
 ``counter`` and ``crc_ok``. The E2E CRC is recomputed here from the DBC's ``E2EDataID``
 attribute with a CRC-8 SAE J1850 written for this check (not the project's codec), so the
@@ -41,6 +46,7 @@ def crc8_j1850(data: bytes) -> int:
 
 def main() -> int:
     parser = argparse.ArgumentParser()
+    parser.add_argument("--interface", default="remote")
     parser.add_argument("--channel", required=True)
     parser.add_argument("--out", required=True)
     parser.add_argument("--max-duration", type=float, default=30.0)
@@ -61,16 +67,23 @@ def main() -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     end = time.monotonic() + args.max_duration
-    raw: list[tuple[float, int, bytes]] = []
-    with can.Bus(interface="udp_multicast", channel=args.channel) as bus:
-        print("ready", flush=True)
+    raw: list[tuple[float, float, int, bytes]] = []
+    bus = can.Bus(interface=args.interface, channel=args.channel)
+    print("ready", flush=True)
+    try:
         while not stop and time.monotonic() < end:
             msg = bus.recv(timeout=0.1)
             if msg is not None:  # keep the capture loop light: decode after the run
-                raw.append((msg.timestamp, msg.arbitration_id, bytes(msg.data)))
+                raw.append((msg.timestamp, time.time(), msg.arbitration_id, bytes(msg.data)))
+    except Exception as exc:  # noqa: BLE001 -- the bus went away (the demo stopped its server)
+        sys.stderr.write(f"sniffer: capture ended: {exc!r}\n")
+    try:
+        bus.shutdown()
+    except Exception:  # noqa: BLE001 -- already closed by the other end
+        pass
     with open(args.out, "w", encoding="utf-8") as out:
-        for t, frame_id, data in raw:
-            record: dict[str, object] = {"t": t, "id": frame_id}
+        for t, rx, frame_id, data in raw:
+            record: dict[str, object] = {"t": t, "rx": rx, "id": frame_id}
             try:
                 message = db.get_message_by_frame_id(frame_id)
                 record["name"] = message.name

@@ -1,172 +1,196 @@
-"""``wecs-service`` and ``wecs-sim`` as separate processes on udp_multicast, in a private netns.
+"""``wecs-demo``'s processes on one real bus: the closed loop, a killed vehicle, no orphans.
 
-DESIGN §3: udp_multicast only inside a network namespace created here, holding nothing but
-``lo`` (with multicast on and a route for 224.0.0.0/4), so no packet can leave the machine.
-Three processes run in it, each through ``ip netns exec``: the service, the simulated vehicle
-and ``crossprocess_sniffer.py``, which timestamps (socket receive time), decodes (cantools +
-DBC) and CRC-checks (its own CRC-8) every frame. Then the vehicle is SIGKILLed and the
-service must drive the valves to neutral within its speed watchdog plus one cycle of the
-last sensor frame, as seen by the sniffer.
-
-The speed watchdog is set to :data:`SPEED_TIMEOUT_S` (50 ms, through ``--config``; the
-attitude watchdog to 80 ms to stay above it) instead of the service's default 20 ms: the
-virtual machines this runs on stall a process for 21–25 ms every few seconds even when idle
-(``time.sleep(0.8 ms)`` overslept by 21–22 ms about once in 1,000–3,000 calls, under
-``SCHED_FIFO`` too), so with 20 ms the closed loop faulted — correctly — before the kill in
-most runs. The mechanism under test (no valid MotorSpeeds for the watchdog time → NEUTRAL,
-FAULT/SPEED_TIMEOUT) is the same; the default 20 ms is checked to the exact cycle in
-tests/test_service_core.py. Both processes run with ``--no-telemetry``: this test is about
-the bus, and in the namespace no zenoh router can be reached (telemetry's own tests cover an
-unreachable router).
+What is tested is what the demo runs: ``wecs-demo --no-dashboard`` (the launcher of
+:mod:`dashboard.launcher`: the CAN bus — SocketCAN ``vcan0`` if the kernel has it, else
+python-can-remote's server on 127.0.0.1 —, ``wecs-service`` with its **default**
+configuration, ``wecs-sim``, zenoh on a free loopback port), plus a third process on the
+same bus, ``crossprocess_sniffer.py``, which timestamps, decodes (cantools + DBC) and
+CRC-checks (its own CRC-8) every frame. Then the vehicle process is SIGKILLed: the service
+must drive the valves to neutral within its speed watchdog (20 ms) plus one cycle of the
+last sensor frame, as seen on the bus, and go to FAULT/SPEED_TIMEOUT; the demo must report
+the dead child by name with its exit status, exit 1, and leave no process behind.
 
 Timing tolerance: the neutral command may come up to :data:`JITTER_S` (25 ms) later than
-the nominal watchdog + 1 cycle; rates are checked to ±30 %. A run in which a process was
-stalled for longer than the watchdog before the kill says nothing about the code and is
-repeated, up to :data:`ATTEMPTS` runs; the last run is always checked. About 5 s per run.
-The test skips only if ``ip netns add`` fails (not root / no permission).
+the nominal watchdog + 1 cycle; rates are checked to ±30 %. The virtual machines this runs
+on stall every process for 21–25 ms about once in 1,000–3,000 sleeps (docs/dashboard.md,
+"Real time"): a run in which a stream stalled for longer than the watchdog before the kill
+(so the service faulted, correctly, before it) says nothing about the code and is repeated,
+up to :data:`ATTEMPTS` runs; the last run is always checked.
+
+The other tests: Ctrl-C stops every child in order (exit 0, every pid gone), and a demo
+killed with SIGKILL leaves no child either (each gets SIGTERM from the kernel through
+``PR_SET_PDEATHSIG``).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
+import threading
 import time
-import uuid
 import warnings
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from dashboard.launcher import free_port
 from vehicle_sim.params import PlantParams
 from wecs_service.daemon.config import ServiceConfig
 from wecs_service.protocol import Fault, ServiceState, ValveMode
 
-GROUP = "239.74.163.2"
 BIN = Path(sys.executable).parent
 SNIFFER = Path(__file__).with_name("crossprocess_sniffer.py")
 RUN_S = 2.0
 """How long the closed loop runs before the vehicle is killed, s."""
-SPEED_TIMEOUT_S = 0.05
-"""The service's speed watchdog in this test, s (see the module docstring)."""
-ATTITUDE_TIMEOUT_S = 0.08
-"""The attitude watchdog in this test, s: above the speed watchdog by more than the 5 ms
-Attitude period, so that after the kill the speed watchdog fires first, as with the
-defaults (20 / 50 ms)."""
-CONFIG = ServiceConfig().replace(speed_timeout_s=SPEED_TIMEOUT_S,
-                                 attitude_timeout_s=ATTITUDE_TIMEOUT_S)
-"""The service's configuration in this test (the defaults but these two watchdogs)."""
+CONFIG = ServiceConfig()
+"""The service's configuration in this test: its defaults, as the demo runs it."""
 JITTER_S = 0.025
 """Scheduling-jitter allowance on the neutral command after the kill, s."""
 ATTEMPTS = 4
 """Runs tried when the machine stalled the processes before the kill (see the test)."""
 RATE_TOL = 0.30
 SPEED_REF = 0.2 / PlantParams().track_per_motor  # motor speed of 0.2 m/s, rad/s (≈ 3.57)
+STARTUP_S = 120.0
+"""How long the demo may take to come up on a loaded machine (imports, numba's cache), s."""
 
 
-def _ip(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=10)
+class Demo:
+    """``wecs-demo`` in a subprocess, its output (stdout and stderr) read line by line."""
 
+    def __init__(self, *extra: str) -> None:
+        script = BIN / "wecs-demo"
+        argv = [str(script)] if script.exists() else [sys.executable, "-m", "dashboard.demo"]
+        self.proc = subprocess.Popen(
+            [*argv, "--no-dashboard", "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}",
+             "--duration", "90", "--report-every", "1000", *extra],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+        self.lines: list[str] = []
+        self._cond = threading.Condition()
+        threading.Thread(target=self._read, daemon=True).start()
 
-@pytest.fixture
-def netns() -> Iterator[str]:
-    """A fresh network namespace with only ``lo``, multicast-enabled; deleted afterwards."""
-    name = f"wecs-xp-{os.getpid()}-{uuid.uuid4().hex[:6]}"
-    try:
-        made = _ip("netns", "add", name)
-    except (OSError, subprocess.SubprocessError) as exc:
-        pytest.skip(f"ip netns add failed: {exc}")
-    if made.returncode != 0:
-        pytest.skip(f"ip netns add failed (needs root / CAP_SYS_ADMIN): {made.stderr.strip()}")
-    try:
-        for cmd in (["link", "set", "lo", "up"], ["link", "set", "lo", "multicast", "on"],
-                    ["route", "add", "224.0.0.0/4", "dev", "lo"]):
-            done = _ip("netns", "exec", name, "ip", *cmd)
-            assert done.returncode == 0, f"ip {' '.join(cmd)}: {done.stderr}"
-        links = _ip("netns", "exec", name, "ip", "-o", "link").stdout.splitlines()
-        assert len(links) == 1 and ": lo:" in links[0], links  # nothing but lo
-        yield name
-    finally:
-        _ip("netns", "delete", name)
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            with self._cond:
+                self.lines.append(line.rstrip())
+                self._cond.notify_all()
+        with self._cond:
+            self._cond.notify_all()
 
+    def wait_line(self, pattern: str, timeout_s: float = STARTUP_S) -> re.Match[str]:
+        """The first output line matching ``pattern`` (waits for it), or fail."""
+        regex = re.compile(pattern)
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while True:
+                for line in self.lines:
+                    if (m := regex.search(line)) is not None:
+                        return m
+                if self.proc.poll() is not None and not self._cond.wait(0.5):
+                    break
+                if time.monotonic() > deadline:
+                    break
+                self._cond.wait(0.1)
+        raise AssertionError(f"no {pattern!r} from wecs-demo:\n" + "\n".join(self.lines[-30:]))
 
-def _spawn(ns: str, argv: list[str], log: Path, *, pipe: bool = False,
-           ) -> subprocess.Popen[str]:
-    log.parent.mkdir(parents=True, exist_ok=True)
-    # ``ip netns exec`` execs the command: the Popen pid is the program itself.
-    with log.open("w") as err:
-        return subprocess.Popen(["ip", "netns", "exec", ns, *argv],
-                                stdout=subprocess.PIPE if pipe else subprocess.DEVNULL,
-                                stderr=err, text=True)
+    def bus(self) -> tuple[str, str]:
+        """(interface, channel) of the demo's CAN bus, as it printed it."""
+        m = self.wait_line(r"CAN bus: (SocketCAN|python-can-remote) (\S+)")
+        return ("socketcan" if m.group(1) == "SocketCAN" else "remote"), m.group(2)
 
+    def pids(self) -> dict[str, int]:
+        """The children's process ids, as it printed them."""
+        m = self.wait_line(r"processes: (.*)$")
+        return {name: int(pid) for name, pid in
+                (item.rsplit(" ", 1) for item in m.group(1).split(", "))}
 
-def _stop(proc: subprocess.Popen[str], sig: int = signal.SIGTERM) -> None:
-    if proc.poll() is None:
-        proc.send_signal(sig)
+    def stop(self, sig: int = signal.SIGINT, timeout_s: float = 30.0) -> int:
+        """Send ``sig`` if it runs; wait; return the exit status (killed after timeout)."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
         try:
-            proc.wait(timeout=5)
+            return self.proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
+            self.proc.kill()
+            self.proc.wait()
+            raise AssertionError("wecs-demo did not stop:\n"
+                                 + "\n".join(self.lines[-30:])) from None
+
+    def text(self) -> str:
+        """Everything it printed."""
+        with self._cond:
+            return "\n".join(self.lines)
 
 
 def _rate(frames: list[dict[str, Any]], t0: float, t1: float) -> float:
     return sum(1 for f in frames if t0 <= f["t"] < t1) / (t1 - t0)
 
 
-def _run_once(netns: str, tmp_path: Path) -> list[dict[str, Any]]:
-    """Sniffer, service, sim; the sim is SIGKILLed after RUN_S; returns the recording."""
-    out = tmp_path / "frames.jsonl"
-    procs: list[subprocess.Popen[str]] = []
+def alive(pid: int) -> bool:
+    """True if ``pid`` exists and is not a zombie."""
     try:
-        sniffer = _spawn(netns, [sys.executable, str(SNIFFER), "--channel", GROUP, "--out",
-                                 str(out), "--max-duration", "15"], tmp_path / "sniffer.log",
-                         pipe=True)
-        procs.append(sniffer)
-        assert sniffer.stdout is not None and sniffer.stdout.readline().strip() == "ready"
-        bus = ["--interface", "udp_multicast", "--channel", GROUP]
-        config = tmp_path / "service.toml"
-        config.write_text(f"speed_timeout_s = {SPEED_TIMEOUT_S}\n"
-                          f"attitude_timeout_s = {ATTITUDE_TIMEOUT_S}\n")
-        service = _spawn(netns, [str(BIN / "wecs-service"), *bus, "--controller", "smc-so",
-                                 "--scenario", "step", "--autostart", "--no-telemetry",
-                                 "--config", str(config)], tmp_path / "service.log")
-        procs.append(service)
-        # let the service come up first (it idles in INIT without sensors); wait for its
-        # log line, however long the imports take on a loaded machine
-        _wait_for_log(tmp_path / "service.log", "service running on", service)
-        sim = _spawn(netns, [str(BIN / "wecs-sim"), *bus, "--scenario", "step",
-                             "--no-telemetry"], tmp_path / "sim.log")
-        procs.append(sim)
-        _wait_for_log(tmp_path / "sim.log", " scenario ", sim)
-        time.sleep(RUN_S)
-        assert sim.poll() is None and service.poll() is None, (tmp_path / "sim.log").read_text()
-        sim.send_signal(signal.SIGKILL)
-        sim.wait(timeout=5)
-        time.sleep(0.5)
-        _stop(service)
-        assert service.returncode == 0, (tmp_path / "service.log").read_text()[-2000:]
-        _stop(sniffer)
-    finally:
-        for proc in procs:
-            _stop(proc, signal.SIGKILL)
-    return [json.loads(line) for line in out.read_text().splitlines()]
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state != "Z"
 
 
-def _wait_for_log(path: Path, text: str, proc: subprocess.Popen[str],
-                  timeout_s: float = 60.0) -> None:
-    """Block until ``text`` appears in the process's log file (it is up), or fail."""
+def wait_gone(pids: list[int], timeout_s: float = 15.0) -> list[int]:
+    """Wait until none of ``pids`` is alive; return those still alive after the timeout."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        if path.exists() and text in path.read_text(errors="replace"):
-            return
-        assert proc.poll() is None, path.read_text(errors="replace")[-2000:]
+        left = [p for p in pids if alive(p)]
+        if not left:
+            return []
+        time.sleep(0.1)
+    return [p for p in pids if alive(p)]
+
+
+def _sniffer(interface: str, channel: str, out: Path, log: Path) -> subprocess.Popen[str]:
+    """The sniffer on the demo's bus, once its CAN server accepts it (retried)."""
+    deadline = time.monotonic() + STARTUP_S
+    while True:
+        with log.open("w") as err:
+            proc = subprocess.Popen([sys.executable, str(SNIFFER), "--interface", interface,
+                                     "--channel", channel, "--out", str(out),
+                                     "--max-duration", "60"],
+                                    stdout=subprocess.PIPE, stderr=err, text=True)
+        assert proc.stdout is not None
+        if proc.stdout.readline().strip() == "ready":
+            return proc
+        proc.wait(timeout=10)
+        if time.monotonic() > deadline:
+            raise AssertionError("the sniffer could not open the bus: " + log.read_text())
         time.sleep(0.05)
-    raise AssertionError(f"{path.name}: no {text!r} within {timeout_s} s")
+
+
+def _run_once(tmp_path: Path) -> tuple[list[dict[str, Any]], Demo, int, dict[str, int]]:
+    """The demo and the sniffer; the vehicle is SIGKILLed RUN_S after the closed loop
+    started; returns the recording, the demo (exited), its exit status and its children."""
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    out = tmp_path / "frames.jsonl"
+    demo = Demo()
+    sniffer = None
+    try:
+        interface, channel = demo.bus()
+        sniffer = _sniffer(interface, channel, out, tmp_path / "sniffer.log")
+        pids = demo.pids()
+        demo.wait_line(r"scenario curve; Ctrl-C to stop")
+        time.sleep(RUN_S)
+        assert demo.proc.poll() is None, demo.text()
+        os.kill(pids["wecs-sim"], signal.SIGKILL)
+        code = demo.proc.wait(timeout=30)  # it reports the child and stops by itself
+    finally:
+        demo.stop(signal.SIGKILL)
+        if sniffer is not None:
+            sniffer.send_signal(signal.SIGTERM)
+            sniffer.wait(timeout=30)
+    return [json.loads(line) for line in out.read_text().splitlines()], demo, code, pids
 
 
 def stall_before_kill(records: list[dict[str, Any]]) -> str | None:
@@ -182,10 +206,14 @@ def stall_before_kill(records: list[dict[str, Any]]) -> str | None:
         gap = max((b - a for a, b in zip(t, t[1:], strict=False)), default=0.0)
         if gap > limit:
             return f"{name} stream stalled for {gap * 1e3:.0f} ms before the kill"
+    early = [r for r in records if r.get("name") == "ServiceStatus" and r["t"] <= sensors[-1]
+             and r["signals"]["State"] == ServiceState.FAULT]
+    if early:
+        return f"the service was in FAULT {sensors[-1] - early[0]['t']:.2f} s before the kill"
     return None
 
 
-def test_service_and_sim_processes_on_udp_multicast(netns: str, tmp_path: Path) -> None:
+def test_demo_processes_closed_loop_and_killed_vehicle(tmp_path: Path) -> None:
     """The closed loop across processes, then the kill (see the module docstring).
 
     A run in which the machine (not the code) stalled a process for longer than the speed
@@ -193,12 +221,39 @@ def test_service_and_sim_processes_on_udp_multicast(netns: str, tmp_path: Path) 
     whatever happened.
     """
     for attempt in range(ATTEMPTS):
-        records = _run_once(netns, tmp_path / f"run{attempt}")
+        records, demo, code, pids = _run_once(tmp_path / f"run{attempt}")
         why = stall_before_kill(records)
         if why is None:
             break
         warnings.warn(f"attempt {attempt + 1}: {why}", stacklevel=1)
     check_recording(records)
+    text = demo.text()
+    assert code == 1, text
+    assert "wecs-sim exited with status -9 (SIGKILL)" in text, text
+    assert re.search(r"service FAULT: SPEED_TIMEOUT", text), text
+    assert wait_gone(list(pids.values())) == [], (pids, text)
+
+
+def test_ctrl_c_stops_every_child_in_order_and_exits_0() -> None:
+    """SIGINT: exit 0, every child gone; the service stopped before the vehicle (the
+    service's NEUTRAL on stop is checked by tests/test_service_bus.py)."""
+    demo = Demo()
+    pids = demo.pids()
+    demo.wait_line(r"scenario curve; Ctrl-C to stop")
+    assert all(alive(p) for p in pids.values()), pids
+    assert demo.stop(signal.SIGINT) == 0, demo.text()
+    assert wait_gone(list(pids.values()), 1.0) == [], (pids, demo.text())
+    assert "exited with status" not in demo.text(), demo.text()
+
+
+def test_killed_demo_leaves_no_orphan() -> None:
+    """SIGKILL to the demo itself (no chance to clean up): the kernel's parent-death
+    signal stops every child all the same."""
+    demo = Demo()
+    pids = demo.pids()
+    demo.wait_line(r"scenario curve; Ctrl-C to stop")
+    demo.stop(signal.SIGKILL)
+    assert wait_gone(list(pids.values())) == [], pids
 
 
 def _summary(by: dict[str, list[dict[str, Any]]]) -> str:
@@ -311,11 +366,12 @@ def _synthetic(neutral_after_s: float, crc_ok: bool = True) -> list[dict[str, An
 
 def test_recording_checks_pass_and_can_fail() -> None:
     """The assertions of the cross-process test accept a good recording and reject bad ones
-    (so the real test can fail): a late neutral command, a bad CRC."""
-    check_recording(_synthetic(0.051))
+    (so the real test can fail): a late neutral command, one sooner than the watchdog, a
+    bad CRC."""
+    check_recording(_synthetic(0.021))
     with pytest.raises(AssertionError, match="ms"):
-        check_recording(_synthetic(0.090))
+        check_recording(_synthetic(0.060))
     with pytest.raises(AssertionError, match="ms"):
-        check_recording(_synthetic(0.030))  # sooner than the watchdog: not the watchdog
+        check_recording(_synthetic(0.010))  # sooner than the watchdog: not the watchdog
     with pytest.raises(AssertionError):
-        check_recording(_synthetic(0.051, crc_ok=False))
+        check_recording(_synthetic(0.021, crc_ok=False))

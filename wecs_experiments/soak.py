@@ -339,8 +339,8 @@ def markdown(result: SoakResult) -> str:
                 f"{s['telemetry_drops']}, fault events {s['fault_events']} (faults with a host "
                 f"stall {s['host_stall_faults']}, others {s['other_faults']}), loop "
                 f"{num(s['loop_hz_mean'], '.1f')} Hz mean, worst window "
-                f"{num(s['loop_hz_min_window'], '.1f')} Hz, scenario runs {s['scenario_runs']}, restarts after a "
-                f"fault {s['recoveries']}.")
+                f"{num(s['loop_hz_min_window'], '.1f')} Hz, scenario runs "
+                f"{s['scenario_runs']}, restarts after a fault {s['recoveries']}.")
     return "\n".join(rows)
 
 
