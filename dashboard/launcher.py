@@ -92,7 +92,11 @@ def rt_priorities(priority: int) -> dict[str, int]:
     Strictly ordered, because threads of one FIFO priority never preempt each other: a
     vehicle spinning for its next tick or the server relaying a burst would otherwise
     hold the CPU the service's cycle is due on (on the machine the vehicle is another
-    computer and the bus is hardware)."""
+    computer and the bus is hardware). Every thread of each child runs at its priority:
+    with only the loop thread real-time, another thread of the process (telemetry, a
+    vehicle reset) holding the GIL could be preempted by any other load on the machine
+    while the loop thread waits for it — a stall of the 1 kHz loop by priority
+    inversion."""
     return {"wecs-service": priority, "can-server": max(1, priority - 1),
             "wecs-sim": max(1, priority - 2)}
 
@@ -111,15 +115,20 @@ def _libc_prctl() -> Callable[..., int] | None:
 _PRCTL = _libc_prctl()  # resolved in the parent: the child only calls it
 
 
-def _die_with_parent(parent: int) -> Callable[[], None]:
-    """A ``preexec_fn``: SIGTERM to the child when ``parent`` (this thread) dies; if it
-    already died between fork and here, exit at once."""
+def _preexec(parent: int, rt_priority: int | None = None) -> Callable[[], None]:
+    """A ``preexec_fn``: SIGTERM to the child when ``parent`` (this thread) dies (if it
+    already died between fork and here, exit at once); with ``rt_priority``, the child
+    under ``SCHED_FIFO`` at that priority, all its threads (``chrt -f N``: inherited
+    through exec and by every thread it starts)."""
 
     def preexec() -> None:
         if _PRCTL is not None:
             _PRCTL(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
         if os.getppid() != parent:
             os._exit(1)
+        if rt_priority is not None:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
 
     return preexec
 
@@ -198,10 +207,12 @@ class Child:
     output (stdout and stderr together) read line by line into :attr:`lines`."""
 
     def __init__(self, name: str, argv: Sequence[str], *, niceness: int = 0,
+                 rt_priority: int | None = None,
                  on_line: Callable[[Child, str], None] | None = None) -> None:
-        """``name`` is how the demo reports it; ``on_line`` sees every output line (from
-        the reader thread)."""
+        """``name`` is how the demo reports it; ``rt_priority``: the whole child under
+        SCHED_FIFO; ``on_line`` sees every output line (from the reader thread)."""
         self.name, self.argv, self.niceness = name, list(argv), niceness
+        self.rt_priority = rt_priority
         self.on_line = on_line
         self.proc: subprocess.Popen[str] | None = None
         self.lines: deque[str] = deque(maxlen=200)
@@ -220,7 +231,8 @@ class Child:
             self.proc = subprocess.Popen(
                 self.argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                 stderr=subprocess.STDOUT, text=True, bufsize=1, env=env,
-                start_new_session=True, preexec_fn=_die_with_parent(os.getpid()))
+                start_new_session=True,
+                preexec_fn=_preexec(os.getpid(), self.rt_priority))
         except OSError as exc:
             raise LaunchError(f"cannot start {self.name}: {exc}") from None
         if self.niceness:
@@ -351,9 +363,10 @@ class DemoProcesses:
                  say: Callable[[str], None] | None = None) -> None:
         """Describe the children; nothing starts yet. ``scenarios``: the first one runs
         first, a vehicle reset moves to the next (cycled). ``dashboard_args``: the
-        ``wecs-dashboard`` flags (None: no dashboard). ``rt_priority``: passed to
-        ``wecs-service --rt-priority`` and ``wecs-sim --rt-priority`` (SCHED_FIFO, as on
-        the machine) and set on the CAN server's process. ``say`` gets the lines for the
+        ``wecs-dashboard`` flags (None: no dashboard). ``rt_priority``: the service, the
+        CAN server and the vehicle run under SCHED_FIFO (:func:`rt_priorities`), every
+        thread of each (as ``chrt -f``; the service and the vehicle also get
+        ``--rt-priority``). ``say`` gets the lines for the
         operator. Raises ``ValueError`` (``ZenohConfigError``, :class:`LaunchError`)."""
         check_endpoint(zenoh_listen)
         self.zenoh_listen, self.robot_id, self.token = zenoh_listen, robot_id, token
@@ -375,21 +388,24 @@ class DemoProcesses:
             service += ["--config", service_config]
         if record_dir is not None:
             service += ["--record", record_dir]
-        if rt_priority is not None:
-            service += ["--rt-priority", str(rt_priority)]
         sim = [*entry_point("wecs-sim", "vehicle_sim.node_cli"), *self.transport.bus_args,
                "--scenario", names[0], "--reset-cycle", ",".join(names[1:] + names[:1]),
                *connect]
-        if rt_priority is not None:  # below the service and the bus: see rt_priorities
-            sim += ["--rt-priority", str(rt_priorities(rt_priority)["wecs-sim"])]
+        prio = {} if rt_priority is None else rt_priorities(rt_priority)
+        if prio:
+            service += ["--rt-priority", str(prio["wecs-service"])]
+            sim += ["--rt-priority", str(prio["wecs-sim"])]
         self.rt_priority = rt_priority
         self._resets: deque[str] = deque()
         self._reset_done = threading.Condition()
         self.children: dict[str, Child] = {}
         if self.transport.server_argv:
-            self.children["can-server"] = Child("can-server", self.transport.server_argv)
-        self.children["wecs-service"] = Child("wecs-service", service, on_line=self._line)
-        self.children["wecs-sim"] = Child("wecs-sim", sim, on_line=self._line)
+            self.children["can-server"] = Child("can-server", self.transport.server_argv,
+                                                rt_priority=prio.get("can-server"))
+        self.children["wecs-service"] = Child("wecs-service", service, on_line=self._line,
+                                              rt_priority=prio.get("wecs-service"))
+        self.children["wecs-sim"] = Child("wecs-sim", sim, on_line=self._line,
+                                          rt_priority=prio.get("wecs-sim"))
         self.url: str | None = None
         self._url_seen = threading.Event()
         if dashboard_args is not None:
@@ -431,12 +447,6 @@ class DemoProcesses:
         server = self.children.get("can-server")
         if server is not None:
             server.start()
-            if self.rt_priority is not None and server.pid is not None:
-                # its main thread, before it accepts a client: the connection threads it
-                # starts inherit the policy (the bus is the kernel's on the machine)
-                with contextlib.suppress(OSError):
-                    os.sched_setscheduler(server.pid, os.SCHED_FIFO, os.sched_param(
-                        rt_priorities(self.rt_priority)["can-server"]))
             self._wait_port(server, self.transport.port, 20.0)
         service = self.children["wecs-service"]
         service.start()

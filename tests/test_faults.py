@@ -422,6 +422,8 @@ def test_late_cycles_counted_and_a_run_of_twenty_is_cycle_overrun() -> None:
         loop.core.report_cycle_timing(True, loop.t)
         loop.step()
     assert_faulted(loop, Fault.CYCLE_OVERRUN)
+    event = next(e for e in loop.fault_events() if "CYCLE_OVERRUN" in e.new)
+    assert event.data is not None and event.data["service_late"] is True
     assert loop.reset() == "control cycles still late"
     loop.core.report_cycle_timing(False, loop.t)
     assert loop.reset() == ""

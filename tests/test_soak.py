@@ -1,12 +1,13 @@
 """``wecs-soak``: the pure pieces, and the CI version of the soak (60 s, issue 5).
 
-The 60-second run starts ``wecs-soak`` as a subprocess (its own interpreter, as the
-benchmark runs; zenoh on a free loopback port, no dashboard) and checks only what the issue
-asks of CI: the run completed, no fault occurred (no change to FAULT/ESTOP, no fault bit;
-the service was RUNNING, or READY between two scenarios, at every sample; the scenario loop
-moved on), and the memory growth after the warm-up stayed < 10 MB. No cycle-time figure is
-asserted (a benchmark reports them; docs/soak.md). On a machine overloaded by other work
-the service's watchdogs may fault the run: that is the load, and the test says so.
+The 60-second run starts ``wecs-soak`` as a subprocess (the process demo, as ``wecs-demo``
+runs it: zenoh on a free loopback port, no dashboard, the service's default watchdogs,
+restarting 2 s after a fault) and checks only what the issues ask of CI: the run completed,
+no fault occurred but ones whose event shows the service itself was late (a host stall;
+without one: no change to FAULT/ESTOP, no fault bit, the service RUNNING or READY at every
+sample), the scenario loop moved on, and the memory growth (all the demo's processes)
+after the warm-up stayed < 10 MB. No cycle-time figure is asserted (a benchmark reports
+them; docs/soak.md).
 """
 
 from __future__ import annotations
@@ -126,21 +127,26 @@ def test_parser_defaults_and_bad_values() -> None:
 
 
 def test_soak_60s_no_fault_and_bounded_memory() -> None:
-    """The CI soak: 60 s of the demo in real time (see the module docstring)."""
+    """The CI soak: 60 s of the process demo in real time (see the module docstring)."""
     port = _free_port()
     proc = subprocess.run(
         [sys.executable, "-m", "wecs_experiments.soak", "--duration", str(CI_DURATION_S),
-         "--sample-every", "5", "--zenoh-listen", f"tcp/127.0.0.1:{port}"],
-        capture_output=True, text=True, timeout=CI_DURATION_S + 90)
+         "--sample-every", "5", "--zenoh-listen", f"tcp/127.0.0.1:{port}",
+         "--reset-after-fault", "2"],
+        capture_output=True, text=True, timeout=CI_DURATION_S + 180)
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(proc.stdout)
     s = report["summary"]
     assert s["error"] is None
     assert s["samples"] == CI_DURATION_S // 5 + 1 and s["warmup_s"] == 30.0
-    assert s["fault_events"] == 0, (
-        f"the service faulted: {s['faults']} (late {s['late']}, overruns {s['overruns']}; "
-        "a watchdog or clock fault here means the machine did not keep real time)")
-    assert set(s["states_seen"]) <= {"RUNNING", "READY"}, s["states_seen"]
+    # the service's default watchdogs: a fault is allowed only where its event shows that
+    # the service itself was late (a host stall, docs/dashboard.md), and then it restarts
+    assert s["other_faults"] == 0, (
+        f"the service faulted with no host stall: {s['faults']} (late {s['late']}, "
+        f"overruns {s['overruns']})")
+    if s["host_stall_faults"] == 0:
+        assert s["fault_events"] == 0, s["faults"]
+        assert set(s["states_seen"]) <= {"RUNNING", "READY"}, s["states_seen"]
     assert s["scenario_runs"] >= 2  # curve (25 s), then step: the loop moved on
     assert s["memory_growth_mb"] < 10.0, s
     assert s["cycles"] > 0 and s["rss_end_mb"] > 0

@@ -401,6 +401,9 @@ def run_processes(args: argparse.Namespace) -> SoakResult:
         system.link.on_event = probe.on_payload
         sequencer = ProcessSequencer(system, FIRST_SCENARIO, say=log.info)
         link = system.link
+        deadline = time.monotonic() + 10.0  # the first sample once its status says RUNNING
+        while (link.status or {}).get("state") != "RUNNING" and time.monotonic() < deadline:
+            time.sleep(0.05)
 
         def sample(t_s: float) -> Sample:
             status = dict(link.status or {})

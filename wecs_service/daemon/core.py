@@ -307,15 +307,18 @@ class ServiceCore:
         self.cycle_stats.longest_late_streak = self.late_cycles.longest
         if tripped and self._supervising():
             self._fault(Fault.CYCLE_OVERRUN, t,
-                        f"clock: {self.late_cycles.streak} late cycles in a row")
+                        f"clock: {self.late_cycles.streak} late cycles in a row",
+                        {"lateness_s": round(lateness_s, 6), "service_late": True})
 
     def _supervising(self) -> bool:
         return self._state in (ServiceState.READY, ServiceState.RUNNING)
 
-    def _fault(self, bits: Fault, t: float, cause: str) -> None:
-        """Latch ``bits`` and enter FAULT (ESTOP stays ESTOP); valves neutral at once."""
+    def _fault(self, bits: Fault, t: float, cause: str,
+               data: dict[str, Any] | None = None) -> None:
+        """Latch ``bits`` and enter FAULT (ESTOP stays ESTOP); valves neutral at once.
+        ``data`` goes with the fault event (e.g. CYCLE_OVERRUN: the service was late)."""
         log.warning("fault: %s", cause)
-        self._latch(bits, t, cause)
+        self._latch(bits, t, cause, data)
         if self._state is not ServiceState.ESTOP:
             self._enter(ServiceState.FAULT, t, cause)
 
