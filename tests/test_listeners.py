@@ -7,7 +7,8 @@
   file) and is logged as a WARNING naming the address (checked on the functions the tools
   call; no socket is opened on such an address);
 - the real thing: ``wecs-demo`` on free ports; every TCP socket in LISTEN and every bound
-  UDP socket of the demo and of its dashboard child, read from ``/proc``, is on loopback,
+  UDP socket of the demo and of its children (CAN server, service, vehicle, dashboard),
+  read from ``/proc``, is on loopback,
   and the two expected listeners (page, router) are among them. About 10 s.
 """
 
@@ -175,7 +176,9 @@ def test_demo_listens_on_loopback_only(tmp_path: Path) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
-    assert len(found) == 2, found  # the demo and its dashboard child
+    # the demo, the CAN server (python-can-remote where there is no vcan0), the service,
+    # the vehicle and the dashboard
+    assert len(found) == (4 if Path("/sys/class/net/vcan0").exists() else 5), found
     every = [item for items in found.values() for item in items]
     assert ("tcp", "127.0.0.1", zport) in found[proc.pid], found
     assert any(port == web for _, _, port in every), found
