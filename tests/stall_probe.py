@@ -1,8 +1,8 @@
 """How long this host stalls a process: one sleeper per CPU, each sleeping to 1 ms slots.
 
 Each sleeper (a process pinned to its CPU, under ``SCHED_FIFO`` when allowed, as the
-demo's real-time children) sleeps to the next 1 ms slot for ``--duration`` s and records
-every wake-up later than ``--threshold-ms``. The output (one JSON object) gives, per CPU,
+demo's real-time children; ``--no-rt``: normal scheduling) sleeps to the next 1 ms slot
+for ``--duration`` s and records every wake-up later than ``--threshold-ms``. The output (one JSON object) gives, per CPU,
 the number of sleeps, how many overslept past 5, 10 and 20 ms, the longest, and how many
 of the stalls > 10 ms of one CPU overlapped one of another CPU (a stall of the whole
 machine) rather than that CPU alone (e.g. one virtual CPU descheduled by the hypervisor)::
@@ -21,13 +21,14 @@ import time
 from typing import Any
 
 
-def sleeper(cpu: int, duration_s: float, threshold_s: float, out: Any) -> None:
+def sleeper(cpu: int, duration_s: float, threshold_s: float, out: Any, rt: bool) -> None:
     """Sleep to 1 ms slots on ``cpu``; send (sleeps, [(t_wake, late_s), ...]) to ``out``."""
     os.sched_setaffinity(0, {cpu})
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
-    except OSError:
-        pass
+    if rt:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+        except OSError:
+            pass
     stalls: list[tuple[float, float]] = []
     t_end = time.monotonic() + duration_s
     due = time.monotonic()
@@ -50,19 +51,22 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=60.0)
     parser.add_argument("--threshold-ms", type=float, default=5.0)
+    parser.add_argument("--no-rt", dest="rt", action="store_false",
+                        help="normal scheduling instead of SCHED_FIFO")
     args = parser.parse_args()
     cpus = sorted(os.sched_getaffinity(0))
     pipes, procs = [], []
     for cpu in cpus:
         recv, send = mp.Pipe(duplex=False)
-        p = mp.Process(target=sleeper, args=(cpu, args.duration, args.threshold_ms / 1e3, send))
+        p = mp.Process(target=sleeper, args=(cpu, args.duration, args.threshold_ms / 1e3, send,
+                                                     args.rt))
         p.start()
         pipes.append(recv)
         procs.append(p)
     results = [pipe.recv() for pipe in pipes]
     for p in procs:
         p.join()
-    report: dict[str, Any] = {"duration_s": args.duration, "cpus": {}}
+    report: dict[str, Any] = {"duration_s": args.duration, "sched_fifo": args.rt, "cpus": {}}
     for cpu, (n, stalls) in zip(cpus, results, strict=True):
         others = [s for c, (_, ss) in zip(cpus, results, strict=True) if c != cpu for s in ss]
         big = [(t, d) for t, d in stalls if d > 0.010]
