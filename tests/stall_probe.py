@@ -2,10 +2,11 @@
 
 Each sleeper (a process pinned to its CPU, under ``SCHED_FIFO`` when allowed, as the
 demo's real-time children; ``--no-rt``: normal scheduling) sleeps to the next 1 ms slot
-for ``--duration`` s and records every wake-up later than ``--threshold-ms``. The output (one JSON object) gives, per CPU,
-the number of sleeps, how many overslept past 5, 10 and 20 ms, the longest, and how many
-of the stalls > 10 ms of one CPU overlapped one of another CPU (a stall of the whole
-machine) rather than that CPU alone (e.g. one virtual CPU descheduled by the hypervisor)::
+for ``--duration`` s and records every wake-up later than ``--threshold-ms``. The output
+(one JSON object) gives, per CPU, the number of sleeps, how many overslept past 5, 10 and
+20 ms, the longest, and how many of the stalls > 10 ms of one CPU overlapped one of
+another CPU (a stall of the whole machine) rather than that CPU alone (e.g. one virtual
+CPU descheduled by the hypervisor)::
 
     python tests/stall_probe.py --duration 60
 """
