@@ -87,18 +87,27 @@ def realtime_allowed() -> bool:
 
 
 def rt_priorities(priority: int) -> dict[str, int]:
-    """The SCHED_FIFO priority of each real-time child for the demo's ``priority``: the
-    service at ``priority``, the CAN server one below, the vehicle two below (at least 1).
-    Strictly ordered, because threads of one FIFO priority never preempt each other: a
-    vehicle spinning for its next tick or the server relaying a burst would otherwise
-    hold the CPU the service's cycle is due on (on the machine the vehicle is another
-    computer and the bus is hardware). Every thread of each child runs at its priority:
-    with only the loop thread real-time, another thread of the process (telemetry, a
-    vehicle reset) holding the GIL could be preempted by any other load on the machine
-    while the loop thread waits for it — a stall of the 1 kHz loop by priority
-    inversion."""
-    return {"wecs-service": priority, "can-server": max(1, priority - 1),
-            "wecs-sim": max(1, priority - 2)}
+    """The SCHED_FIFO priorities of the demo for its ``priority`` (at least 4):
+
+    - ``wecs-service``: its control thread (``--rt-priority``), ``priority``;
+    - ``wecs-sim``: its tick thread (``--rt-priority``), one below;
+    - ``can-server``: every thread of the CAN server, two below;
+    - ``process``: every other thread of the service and the vehicle (telemetry, zenoh,
+      a vehicle reset), three below.
+
+    Strictly ordered, because threads of one FIFO priority never preempt each other: the
+    vehicle's tick or the server relaying a burst must not hold the CPU the service's
+    cycle is due on (on the machine the vehicle is another computer and the bus is
+    hardware), and no helper thread (zenoh's runtime, the publishers) may keep a loop
+    thread from its CPU. The helpers are real-time all the same, below the loops: a
+    helper under normal scheduling that holds the GIL would be preempted by any other
+    load on the machine while the loop thread of its process waits for that GIL (a stall
+    of the 1 kHz loop by priority inversion)."""
+    if priority < 4:
+        raise LaunchError(f"rt priority {priority}: at least 4 (three levels below it are "
+                          "used too)")
+    return {"wecs-service": priority, "wecs-sim": priority - 1, "can-server": priority - 2,
+            "process": priority - 3}
 
 
 class LaunchError(RuntimeError):
@@ -364,9 +373,9 @@ class DemoProcesses:
         """Describe the children; nothing starts yet. ``scenarios``: the first one runs
         first, a vehicle reset moves to the next (cycled). ``dashboard_args``: the
         ``wecs-dashboard`` flags (None: no dashboard). ``rt_priority``: the service, the
-        CAN server and the vehicle run under SCHED_FIFO (:func:`rt_priorities`), every
-        thread of each (as ``chrt -f``; the service and the vehicle also get
-        ``--rt-priority``). ``say`` gets the lines for the
+        CAN server and the vehicle run under SCHED_FIFO (:func:`rt_priorities`: every
+        thread of each as ``chrt -f`` would start it, the loop threads of the service and
+        the vehicle higher through their ``--rt-priority``). ``say`` gets the lines for the
         operator. Raises ``ValueError`` (``ZenohConfigError``, :class:`LaunchError`)."""
         check_endpoint(zenoh_listen)
         self.zenoh_listen, self.robot_id, self.token = zenoh_listen, robot_id, token
@@ -403,9 +412,9 @@ class DemoProcesses:
             self.children["can-server"] = Child("can-server", self.transport.server_argv,
                                                 rt_priority=prio.get("can-server"))
         self.children["wecs-service"] = Child("wecs-service", service, on_line=self._line,
-                                              rt_priority=prio.get("wecs-service"))
+                                              rt_priority=prio.get("process"))
         self.children["wecs-sim"] = Child("wecs-sim", sim, on_line=self._line,
-                                          rt_priority=prio.get("wecs-sim"))
+                                          rt_priority=prio.get("process"))
         self.url: str | None = None
         self._url_seen = threading.Event()
         if dashboard_args is not None:
