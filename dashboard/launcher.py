@@ -445,14 +445,18 @@ class DemoProcesses:
     # -- start -------------------------------------------------------------------------
 
     def start(self, up_timeout_s: float = SERVICE_UP_S) -> None:
-        """Open the router, start the CAN server, the service, the vehicle, the dashboard;
-        return when the service is READY or RUNNING (and the page printed its URL).
+        """Open the router, start the dashboard (its start overlaps the rest), the CAN
+        server, the service, the vehicle; return when the service is READY or RUNNING and
+        the page printed its URL.
         Raises :class:`LaunchError` (then :meth:`stop` cleans up)."""
         try:
             self.router = zenoh.open(self.router_conf)
         except Exception as exc:  # noqa: BLE001 - zenoh raises ZError
             raise LaunchError(f"cannot listen on {self.zenoh_listen}: {exc}") from None
         self.link = ServiceLink(self.router, self.robot_id, self.token)
+        dashboard = self.children.get("wecs-dashboard")
+        if dashboard is not None:  # it needs nothing but the router: its start overlaps
+            dashboard.start()
         server = self.children.get("can-server")
         if server is not None:
             server.start()
@@ -465,9 +469,7 @@ class DemoProcesses:
         self._wait(sim, lambda: self.link is not None and self.link.state in
                    ("READY", "RUNNING", "FAULT", "ESTOP"), up_timeout_s,
                    "the service READY on its sensors")
-        dashboard = self.children.get("wecs-dashboard")
         if dashboard is not None:
-            dashboard.start()
             self._wait(dashboard, self._url_seen.is_set, up_timeout_s, "its URL")
 
     def _wait(self, child: Child, done: Callable[[], bool], timeout_s: float,
