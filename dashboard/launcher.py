@@ -439,7 +439,10 @@ class DemoProcesses:
             self.url = line.split()[1]
             self._url_seen.set()
             return
-        if any(word in line for word in ("WARNING", "ERROR", "Traceback", "error:")):
+        # the children log at the demo's --log-level already; the CAN server (not ours)
+        # logs its connections at INFO whatever it is told, so only its problems are shown
+        if child.name != "can-server" or any(
+                word in line for word in ("WARNING", "ERROR", "Traceback", "rror")):
             sys.stderr.write(f"[{child.name}] {line}\n")
 
     # -- start -------------------------------------------------------------------------

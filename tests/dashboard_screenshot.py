@@ -45,11 +45,13 @@ def main() -> int:
     parser.add_argument("--out", default="docs/dashboard.png")
     parser.add_argument("--wait", type=float, default=20.0, help="s after the page loads")
     parser.add_argument("--size", default="1600x960")
+    parser.add_argument("demo_args", nargs="*", help="more wecs-demo flags (after --)")
     args = parser.parse_args()
     width, height = (int(v) for v in args.size.split("x"))
     script = Path(sys.executable).with_name("wecs-demo")
     demo = subprocess.Popen([str(script), "--port", str(free_port()), "--zenoh-listen",
-                             f"tcp/127.0.0.1:{free_port()}", "--duration", "300"],
+                             f"tcp/127.0.0.1:{free_port()}", "--duration", "300",
+                             *args.demo_args],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         assert demo.stdout is not None
