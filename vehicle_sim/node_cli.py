@@ -16,7 +16,16 @@ read by the service's own loader, so one file describes the machine for both: th
 simulator takes the bus (``interface``, ``channel``, ``bitrate``), ``scenario``,
 ``robot_id``, ``telemetry``, the ``zenoh_*`` keys and the ``[machine]`` table (the
 vehicle's nominal parameters; a scenario's ``[plant]`` scales make the true plant of them)
-and ignores the service-only keys. Only the bus options set are passed to ``can.Bus``, so
+and ignores the service-only keys.
+
+``SIGUSR1`` resets the vehicle: a fresh one of the next scenario of ``--reset-cycle``
+(comma-separated names or files, in turn; default: ``--scenario`` again), at rest where its
+path begins, swapped in between two ticks (the node, its E2E counters and the bus stay); it
+prints ``wecs-sim: reset: scenario NAME`` on stdout when done. ``wecs-demo`` uses it
+between two scenarios while the service is READY (valves neutral). Injected faults are
+not carried over to the fresh vehicle.
+
+Only the bus options set are passed to ``can.Bus``, so
 python-can's configuration file and ``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_BITRATE``
 environment variables fill in the rest.
 Exit status: 0 on the end of ``--duration``, SIGINT or SIGTERM; 2 on a bad argument (a
@@ -27,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import itertools
 import logging
 import signal
 import sys
@@ -41,6 +51,7 @@ from vehicle_sim.faults import GRAMMAR, FaultSpecError, InjectedFault, parse_fau
 from vehicle_sim.node import VehicleNode
 from vehicle_sim.node_runtime import NodeRuntime
 from vehicle_sim.params import PlantParams
+from vehicle_sim.vehicle import Vehicle
 from wecs_service.daemon.config import (
     ConfigError,
     ServiceConfig,
@@ -95,8 +106,15 @@ def build_parser() -> argparse.ArgumentParser:
         "crc:Attitude@1.0=4, freeze:MotorSpeeds@2, delay:LoadPressures@0=20ms, "
         "stick:left@3.0=0.4",
     )
+    parser.add_argument(
+        "--reset-cycle", metavar="NAMES",
+        help="scenarios a SIGUSR1 resets the vehicle to, in turn (comma-separated; "
+        "default: --scenario again)")
     parser.add_argument("--duration", type=float, metavar="S",
                         help="stop after S seconds (default: run until SIGINT/SIGTERM)")
+    parser.add_argument("--rt-priority", type=int, metavar="1..99",
+                        help="run the tick thread under SCHED_FIFO (Linux, root/CAP_SYS_NICE), "
+                        "as wecs-service --rt-priority")
     add_log_level_arg(parser)
     parser.add_argument("--robot-id", help="robot name in the zenoh keys (default: wecs-1)")
     tel = add_zenoh_args(parser)
@@ -142,10 +160,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         config = sim_config(args)
         faults: list[InjectedFault] = [parse_fault(spec) for spec in args.fault]
         scenario = load_scenario(config.scenario)
+        reset_names = [n.strip() for n in (args.reset_cycle or "").split(",") if n.strip()]
+        resets = [load_scenario(n) for n in reset_names] or [scenario]
     except (LogLevelError, ConfigError, FaultSpecError, ScenarioError) as exc:
         return _error(str(exc), 2)
     if args.duration is not None and not args.duration > 0:
         return _error(f"--duration must be > 0, got {args.duration!r}", 2)
+    if args.rt_priority is not None and not 1 <= args.rt_priority <= 99:
+        return _error(f"--rt-priority must be 1..99, got {args.rt_priority}", 2)
     params = PlantParams.from_machine(config.machine)
     truth = None
     if config.telemetry:
@@ -163,13 +185,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as exc:  # noqa: BLE001 -- any backend failure is a one-line error
         return _error(f"cannot open CAN bus {config.bus_kwargs()}: {exc}", 1)
     stop = threading.Event()
+    reset_asked = threading.Event()
 
     def on_signal(signum: int, _frame: FrameType | None) -> None:
         log.info("signal %d: stopping", signum)
         stop.set()
 
+    def on_reset(_signum: int, _frame: FrameType | None) -> None:
+        reset_asked.set()
+
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    runtime = NodeRuntime(node, bus, duration_s=args.duration,
+    previous[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, on_reset)
+    next_reset = itertools.cycle(resets)
+    runtime = NodeRuntime(node, bus, duration_s=args.duration, rt_priority=args.rt_priority,
                           on_step=truth.on_step if truth is not None else None)
     if truth is not None:
         truth.start()
@@ -180,7 +208,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         gc.freeze()  # setup objects out of the collector's way: shorter GC pauses in the loop
         runtime.start()
         while not stop.is_set() and not runtime.wait(0.1):
-            pass
+            if reset_asked.is_set():
+                reset_asked.clear()
+                fresh = next(next_reset)
+                # the tick thread reads node.vehicle afresh every step; the configured
+                # machine scaled by the fresh scenario (as VehicleNode builds it)
+                node.vehicle = Vehicle(fresh, params)
+                sys.stdout.write(f"wecs-sim: reset: scenario {fresh.name}\n")
+                sys.stdout.flush()
         runtime.join(2.0)
     finally:
         if truth is not None:

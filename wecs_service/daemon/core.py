@@ -75,7 +75,13 @@ from wecs_service.daemon.output import (
     ValveOutput,
     limit_spool,
 )
-from wecs_service.daemon.sensors import SENSOR_MESSAGES, SLACK_S, TIMEOUT_FAULTS, SensorInputs
+from wecs_service.daemon.sensors import (
+    SENSOR_MESSAGES,
+    SLACK_S,
+    TIMEOUT_FAULTS,
+    CycleLateness,
+    SensorInputs,
+)
 from wecs_service.daemon.states import (
     COMMAND_EVENTS,
     TRANSITIONS,
@@ -178,6 +184,7 @@ class ServiceCore:
         self._next_status: float | None = None
         self._output = NEUTRAL
         self._ref: ReferenceSample | None = None
+        self.lateness = CycleLateness(self.sensors)
         self.on_event: Callable[[ServiceEvent], None] | None = None
         """Called with every state change and fault change (from the calling thread;
         must not block, e.g. ``TelemetryPublisher.push_event``)."""
@@ -248,34 +255,42 @@ class ServiceCore:
             self._fault(Fault.BUS_ERROR, t,
                         f"bus: {self.failed_sends.streak} cycles in a row with a failed send")
 
-    def report_cycle_timing(self, late: bool, t: float) -> None:
+    def report_cycle_timing(self, late: bool, t: float, lateness_s: float = 0.0) -> None:
         """Whether the cycle at ``t`` s started late (runtime); call before :meth:`cycle`.
 
         ``late_cycles_fault`` late cycles in a row → CYCLE_OVERRUN, FAULT (in
         READY/RUNNING); isolated late cycles are only counted (``cycle_stats``).
+        ``lateness_s``: how late the cycle started against its slot, s; kept for the
+        ``data`` of a timeout fault's event (:class:`CycleLateness`).
         """
+        self.lateness.update(lateness_s, t)
         tripped = self.late_cycles.update(late)
         self.cycle_stats.longest_late_streak = self.late_cycles.longest
         if tripped:
             self._fault(Fault.CYCLE_OVERRUN, t,
-                        f"clock: {self.late_cycles.streak} late cycles in a row")
+                        f"clock: {self.late_cycles.streak} late cycles in a row",
+                        {"lateness_s": round(lateness_s, 6), "service_late": True})
 
-    def _event(self, event: Event, t: float, cause: str, bits: Fault = Fault.NONE) -> Transition:
+    def _event(self, event: Event, t: float, cause: str, bits: Fault = Fault.NONE,
+               data: dict[str, Any] | None = None) -> Transition:
         """Do what :data:`TRANSITIONS` says for ``event`` in the current state: latch ``bits``
-        (:attr:`Action.LATCH`) and enter the next state. Returns the table's entry."""
+        (:attr:`Action.LATCH`, the fault event carrying ``data``) and enter the next state.
+        Returns the table's entry."""
         tr = TRANSITIONS[(self._state, event)]
         if tr.action is Action.LATCH:
-            self._latch(bits, t, cause)
+            self._latch(bits, t, cause, data)
         if tr.target is not None:
             self._enter(tr.target, t, cause)
         return tr
 
-    def _fault(self, bits: Fault, t: float, cause: str) -> None:
+    def _fault(self, bits: Fault, t: float, cause: str,
+               data: dict[str, Any] | None = None) -> None:
         """A fault detector tripped with ``bits``: in READY/RUNNING latch them and enter FAULT
-        (valves neutral at once); elsewhere the table ignores it."""
+        (valves neutral at once); elsewhere the table ignores it. ``data`` goes with the
+        fault event (e.g. CYCLE_OVERRUN: the service was late)."""
         if TRANSITIONS[(self._state, Event.FAULT)].action is Action.LATCH:
             log.warning("fault: %s", cause)
-        self._event(Event.FAULT, t, cause, bits)
+        self._event(Event.FAULT, t, cause, bits, data)
 
     def _accept(self, result: Any, t: float) -> None:
         rejected = isinstance(result, Rejection)
@@ -371,15 +386,18 @@ class ServiceCore:
             return ""
         return f"unknown command {name!r}"
 
-    def _latch(self, bits: Fault, t: float, cause: str) -> None:
-        """Latch fault ``bits`` and report the change."""
+    def _latch(self, bits: Fault, t: float, cause: str,
+               data: dict[str, Any] | None = None) -> None:
+        """Latch fault ``bits`` and report the change (with ``data``, if given)."""
         old = self._faults
         self._faults |= bits
-        self._emit_faults(old, self._faults, t, cause)
+        self._emit_faults(old, self._faults, t, cause, data)
 
-    def _emit_faults(self, old: Fault, new: Fault, t: float, cause: str) -> None:
+    def _emit_faults(self, old: Fault, new: Fault, t: float, cause: str,
+                     data: dict[str, Any] | None = None) -> None:
         if old != new:
-            self._emit(ServiceEvent(t, "fault", fault_names(old), fault_names(new), cause))
+            self._emit(ServiceEvent(t, "fault", fault_names(old), fault_names(new), cause,
+                                    data))
 
     def _warn_infeasible(self) -> None:
         """One warning line per path segment of the scenario faster than the machine can
@@ -445,7 +463,8 @@ class ServiceCore:
                     if lost & bit:
                         self.validator.resync(name)
                 log.warning("watchdog: %s", lost.name or int(lost))
-                self._event(Event.FAULT, t, f"watchdog: {lost.name or int(lost)}", lost)
+                self._event(Event.FAULT, t, f"watchdog: {lost.name or int(lost)}", lost,
+                            self.lateness.timeout_data(t, lost))
             over = self.sensors.limits()
             if over and over & ~self._faults:
                 self._fault(over, t, f"limit: {fault_names(over)}")

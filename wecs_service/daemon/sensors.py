@@ -9,7 +9,7 @@ limit rules are in ``docs/service.md`` ("Watchdogs and limits") and ``docs/fault
 from __future__ import annotations
 
 import math
-from typing import Final
+from typing import Any, Final
 
 from wecs_service.control.walking import Measurement
 from wecs_service.daemon.config import ServiceConfig
@@ -106,3 +106,41 @@ class SensorInputs:
             if bit:  # no Flag arithmetic at all in a healthy cycle: it costs more than a test
                 over |= bit
         return over
+
+
+class CycleLateness:
+    """How late the service's own cycles started: what a timeout fault's event carries
+    besides its cause (docs/faults.md), so that a host that stalled every process (the
+    service too) is told from a sensor that went silent while the service kept its slots."""
+
+    def __init__(self, sensors: SensorInputs) -> None:
+        self.sensors = sensors
+        self.lateness_s = 0.0
+        """The last cycle's start delay against its slot, s."""
+        self._peak_s, self._peak_t = 0.0, -math.inf
+        self._span_s = max(sensors.timeout(name) for name in TIMEOUT_FIELDS)
+
+    def update(self, lateness_s: float, t: float) -> None:
+        """The cycle at ``t`` s started ``lateness_s`` s after its slot."""
+        self.lateness_s = lateness_s
+        if lateness_s >= self._peak_s or t - self._peak_t > self._span_s:
+            self._peak_s, self._peak_t = lateness_s, t
+
+    def timeout_data(self, t: float, lost: Fault) -> dict[str, Any]:
+        """The event data of the timeout fault ``lost`` found at ``t``.
+
+        ``lateness_s``: this cycle's start delay, s; ``peak_lateness_s``: the largest start
+        delay since at least the longest sensor timeout ago (a running maximum renewed
+        after that span), s; ``service_late``: the larger of the two is at least half the
+        shortest timeout exceeded, i.e. the service itself lost that much of the
+        watchdog's span to not being scheduled; ``age_s``: each timed sensor's age, s
+        (null: none yet).
+        """
+        sensors = self.sensors
+        threshold = 0.5 * min((sensors.timeout(name) for name, bit in TIMEOUT_FAULTS.items()
+                               if lost & bit), default=sensors.config.speed_timeout_s)
+        peak = self._peak_s if t - self._peak_t <= self._span_s else self.lateness_s
+        ages = {name: sensors.age(name, t) for name in TIMEOUT_FIELDS}
+        return {"lateness_s": round(self.lateness_s, 6), "peak_lateness_s": round(peak, 6),
+                "service_late": max(self.lateness_s, peak) >= threshold,
+                "age_s": {k: None if math.isinf(v) else round(v, 6) for k, v in ages.items()}}

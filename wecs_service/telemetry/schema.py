@@ -111,6 +111,8 @@ class ServiceEvent(NamedTuple):
     the origin ``remote`` and the command text; for ``limit``: ``free`` and
     ``speed limited (valve)``, the supervisor holding the walking speed down or not).
     cause: why (free text, never a secret).
+    data: details of the cause as JSON-able values, or None (a timeout fault's
+    ``lateness_s``, ``peak_lateness_s``, ``service_late``, ``age_s``: ``docs/telemetry.md``).
     """
 
     t: float
@@ -118,6 +120,7 @@ class ServiceEvent(NamedTuple):
     old: str
     new: str
     cause: str
+    data: dict[str, Any] | None = None
 
 
 def valid_robot_id(robot_id: str) -> bool:
