@@ -15,9 +15,12 @@ instants and drift apart when the simulator skips wall time under load, so truth
 the service's time axis through the ``wall_time`` (unix s) each batch carries: a
 :class:`ClockOffset` per stream estimates ``wall_time − t`` (the minimum over recent
 batches: publication latency only adds), and a truth sample at ``t`` is compared with the
-reference at ``t + offset_truth − offset_state``. Without ``wall_time`` the clocks are
-taken as one. ``now`` arguments are the dashboard's monotonic clock
-(:func:`time.monotonic`), s, used only for staleness.
+reference at ``t + offset_truth − offset_state``. Schema version 2 carries each sample's
+acquisition time (``time_ns``, Unix ns): the offset then comes from the last sample's
+``time_ns`` instead of ``wall_time`` (:func:`batch_wall_time`) and is exact up to the
+jitter of reading the clock. Without either the clocks are taken as one. ``now``
+arguments are the dashboard's monotonic clock (:func:`time.monotonic`), s, used only for
+staleness.
 
 Running metrics (:class:`RunningMetrics`) use the definitions of
 :mod:`wecs_experiments.metrics` (DESIGN.md §6), evaluated online from the speed step (the
@@ -46,7 +49,7 @@ from dashboard.buffers import (
     rows_from_samples,
 )
 from wecs_experiments.metrics import SETTLING_BAND, SETTLING_WINDOW_S, track_errors
-from wecs_service.telemetry.schema import STATE_COLUMNS, TRUTH_COLUMNS
+from wecs_service.telemetry.schema import STATE_COLUMNS, TIME_COLUMN, TRUTH_COLUMNS
 
 __all__ = ["STATE_COLUMNS", "TRUTH_COLUMNS", "FleetModel", "RobotModel", "RunningMetrics",
            "is_stale", "parse_key"]
@@ -363,6 +366,17 @@ class RobotModel:
                 float(state[c["heading_ref"]]), "reference")
 
 
+def batch_wall_time(message: Mapping[str, Any]) -> Any:
+    """The Unix time, s, of a batch's last sample: its acquisition time ``time_ns``
+    (schema version 2, exact), else the batch's ``wall_time`` (version 1: when it was put,
+    an upper bound); None if neither is there."""
+    samples = message.get("samples")
+    times = samples.get(TIME_COLUMN) if isinstance(samples, Mapping) else None
+    if isinstance(times, list) and times and isinstance(times[-1], int):
+        return times[-1] * 1e-9
+    return message.get("wall_time")
+
+
 class FleetModel:
     """All robots seen on zenoh, keyed by robot id, behind one lock."""
 
@@ -393,9 +407,9 @@ class FleetModel:
             robot.last_rx[topic] = now
             try:
                 if topic == "telemetry/state":
-                    robot.add_state(message["samples"], message.get("wall_time"))
+                    robot.add_state(message["samples"], batch_wall_time(message))
                 elif topic == "sim/truth":
-                    robot.add_truth(message["samples"], message.get("wall_time"))
+                    robot.add_truth(message["samples"], batch_wall_time(message))
                 elif topic == "status":
                     robot.set_status(message)
                 else:

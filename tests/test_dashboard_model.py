@@ -290,6 +290,36 @@ def test_truth_on_another_clock_is_aligned_through_wall_time() -> None:
     assert_allclose(view.plots["errors"][2], 20.0, atol=1e-6)
 
 
+def test_truth_on_another_clock_is_aligned_exactly_through_time_ns() -> None:
+    """Schema version 2: every sample carries its acquisition time (Unix ns). With it the
+    2 ms later publication of the truth batches no longer biases the alignment: the errors
+    are the true 10 mm / 20 mm offsets (the wall_time estimate above is 0.4 mm off)."""
+    fleet = FleetModel()
+    t = np.arange(0, 4.0, 1e-3)
+    wall0_ns = 1_700_000_000_000_000_000
+    x_ref = 0.2 * t
+    for i in range(0, t.shape[0], 20):
+        sl = slice(i, i + 20)
+        n = t[sl].shape[0]
+        stamps = [wall0_ns + round(v * 1e9) for v in t[sl]]  # one clock for both streams
+        state = {name: np.zeros(n).tolist() for name in STATE_COLUMNS}
+        state |= {"t": t[sl].tolist(), "x_ref": x_ref[sl].tolist(),
+                  "speed_ref": np.full(n, 0.2).tolist(), "time_ns": stamps}
+        truth = {name: np.zeros(n).tolist() for name in TRUTH_COLUMNS}
+        truth |= {"t": (t[sl] + 3.7).tolist(), "x": (x_ref[sl] - 0.01).tolist(),
+                  "y": np.full(n, 0.02).tolist(), "speed": np.full(n, 0.2).tolist(),
+                  "time_ns": stamps}
+        wall = wall0_ns * 1e-9 + float(t[sl][-1]) + 0.004
+        fleet.ingest("wecs/r1/telemetry/state", {"samples": state, "wall_time": wall}, 0.0)
+        fleet.ingest("wecs/r1/sim/truth", {"samples": truth, "wall_time": wall + 0.002}, 0.0)
+        fleet.update()
+    robot = fleet.robot("r1")
+    assert robot is not None
+    assert robot.truth_shift() == pytest.approx(-3.7, abs=1e-6)
+    assert robot.metrics.mae_x_mm == pytest.approx(10.0, abs=1e-3)
+    assert robot.metrics.mae_y_mm == pytest.approx(20.0, abs=1e-6)
+
+
 # -- scene geometry and commands (pure helpers of the app) -------------------------------------
 
 

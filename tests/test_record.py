@@ -21,6 +21,7 @@ process test.
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import signal
@@ -307,7 +308,10 @@ def test_telemetry_recorder_writes_the_publishers_payloads(tmp_path: Path) -> No
 
     core = ServiceCore(ServiceConfig(robot_id="rec-1"))
     path = tmp_path / TELEMETRY_FILE
-    rec = TelemetryRecorder("rec-1", path, batch_period_s=0.02, flush_period_s=0.05)
+    t0_ns = 1_797_000_000_000_000_000
+    clock = itertools.count(t0_ns, 1_000_000)  # 1 ms a reading: one per cycle, one per event
+    rec = TelemetryRecorder("rec-1", path, batch_period_s=0.02, flush_period_s=0.05,
+                            wall_ns=lambda: next(clock))
     rec.start()
     for k in range(120):
         core.cycle(k * 1e-3)
@@ -327,8 +331,12 @@ def test_telemetry_recorder_writes_the_publishers_payloads(tmp_path: Path) -> No
     samples = [t for b in by_key["wecs/rec-1/telemetry/state"]
                for t in b["samples"]["t"]]  # type: ignore[index]
     assert len(samples) == 120 and rec.drops == 0 and rec.write_errors == 0
+    stamps = [ns for b in by_key["wecs/rec-1/telemetry/state"]
+              for ns in b["samples"]["time_ns"]]  # type: ignore[index]
+    assert stamps == [t0_ns + k * 1_000_000 for k in range(120)]  # read once per cycle
     assert by_key["wecs/rec-1/events"] == [
-        {"schema": schema.EVENT_SCHEMA, "robot_id": "rec-1", "t": 0.05, "kind": "command",
+        {"schema": schema.EVENT_SCHEMA, "robot_id": "rec-1", "t": 0.05,
+         "time_ns": t0_ns + 120 * 1_000_000, "kind": "command",
          "from": "remote", "to": "start", "cause": "refused: token"}]
     for key, payloads in by_key.items():
         kind = key.rsplit("/", 1)[1]
@@ -336,6 +344,7 @@ def test_telemetry_recorder_writes_the_publishers_payloads(tmp_path: Path) -> No
     assert lines[-1]["key"] == "wecs/rec-1/status"
     # the status is copied every 50 cycles (the publisher's status_every): the 100th
     assert lines[-1]["payload"]["cycles"] == 100  # type: ignore[index]
+    assert lines[-1]["payload"]["time_ns"] == t0_ns + 99 * 1_000_000  # type: ignore[index]
 
 
 def test_demo_system_records_can_and_telemetry(tmp_path: Path) -> None:

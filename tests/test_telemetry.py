@@ -167,8 +167,24 @@ def test_columns_and_validator() -> None:
     rows: list[tuple[Any, ...]] = [(0.1, *[nan] * n), (0.2, *[1.0] * n)]
     cols = schema.columns(rows, schema.STATE_COLUMNS)
     assert cols["t"] == [0.1, 0.2] and cols["x_ref"] == [None, 1.0]
-    payload = {"schema": schema.STATE_SCHEMA, "robot_id": "r1", "seq": 1, "samples": cols}
+    payload = {"schema": schema.STATE_SCHEMA, "robot_id": "r1", "seq": 1,
+               "samples": {**cols, "time_ns": [1_797_000_000_000_000_000,
+                                               1_797_000_000_001_000_000]}}
     assert schema.validate("state", json.loads(json.dumps(payload, allow_nan=False))) == []
+    # version 2 needs the acquisition times; version 1 (old records) did not have them
+    untimed = {**payload, "samples": cols}
+    assert schema.validate("state", untimed) == ["missing column 'time_ns'"]
+    assert schema.validate("state", {**untimed, "schema": "wecs.telemetry.state/1"}) == []
+    floats = {**payload, "samples": {**cols, "time_ns": [1.5, 2.5]}}
+    assert schema.validate("state", floats) == [
+        "column 'time_ns' must hold integers >= 0 (Unix ns)"]
+    short = {**payload, "samples": {**cols, "time_ns": [1]}}
+    assert schema.validate("state", short) == ["column 'time_ns' has 1 values, 't' 2"]
+    event = {"schema": schema.EVENT_SCHEMA, "robot_id": "r1", "t": 1.0, "kind": "state",
+             "from": "READY", "to": "RUNNING", "cause": "autostart"}
+    assert schema.validate("events", event) == ["missing field 'time_ns'"]
+    assert schema.validate("events", {**event, "time_ns": 5}) == []
+    assert schema.validate("events", {**event, "schema": "wecs.event/1"}) == []
     broken = {**payload, "samples": {**cols, "u_left": [1.0]}}
     assert any("different lengths" in p for p in schema.validate("state", broken))
     missing = {k: v for k, v in payload.items() if k != "seq"}
@@ -235,6 +251,7 @@ def test_zenoh_config_rules(tmp_path: Path) -> None:
 def test_state_status_events_arrive_valid_and_complete(hub: tuple[zenoh.Session, str]) -> None:
     session, endpoint = hub
     collector = Collector(session)
+    t_before_ns = time.time_ns()
     with Service(endpoint) as svc:
         assert svc.publisher is not None
         wait_for(svc.publisher.connected.is_set)
@@ -264,6 +281,15 @@ def test_state_status_events_arrive_valid_and_complete(hub: tuple[zenoh.Session,
     times = [t for m in states for t in m["samples"]["t"]]
     assert publisher.drops == 0 and len(times) == pushed  # every 1 kHz sample, once
     assert times == sorted(times)
+    # acquisition times (Unix ns, system clock) beside the run time: one per sample, taken
+    # in the cycle (before its batch was put), advancing with the run time (1 kHz cycles:
+    # their differences agree to the scheduling jitter, never run backwards here)
+    stamps = [ns for m in states for ns in m["samples"]["time_ns"]]
+    assert len(stamps) == len(times)
+    assert all(m["samples"]["time_ns"][-1] <= m["wall_time"] * 1e9 + 1e6 for m in states)
+    span_ns = stamps[-1] - stamps[0]
+    assert abs(span_ns * 1e-9 - (times[-1] - times[0])) < 0.05
+    assert t_before_ns <= stamps[0] and stamps[-1] <= time.time_ns()
     running = [i for m in states for i, x in enumerate(m["samples"]["x_ref"]) if x is not None]
     assert running  # the reference columns are filled while RUNNING
 
@@ -276,6 +302,8 @@ def test_state_status_events_arrive_valid_and_complete(hub: tuple[zenoh.Session,
     assert last["loop_rate_hz"] > 0 and last["cycle_time_us_p99"] > 0
     assert last["remote_control"] is False
 
+    assert all(t_before_ns <= s["time_ns"] <= time.time_ns() for s in status)
+    assert all(t_before_ns <= e["time_ns"] <= time.time_ns() for e in collector.of("events"))
     events = [(e["kind"], e["from"], e["to"]) for e in collector.of("events")]
     assert ("state", "INIT", "READY") in events
     assert ("state", "READY", "RUNNING") in events
@@ -404,10 +432,12 @@ def test_truth_batches_and_disturbance_definition(hub: tuple[zenoh.Session, str]
     wait_for(truth.connected.is_set)
     node = VehicleNode(load_scenario("step"))
     n = 600
+    t_before_ns = time.time_ns()
     for k in range(n):  # stepped here, not in real time: the queue takes it all
         node.step(k * node.period_s)
         truth.on_step(node, (k + 1) * node.period_s)
     last = node.truth()
+    t_after_ns = time.time_ns()
     truth.stop()
     wait_for(lambda: sum(len(m["samples"]["t"]) for m in collector.of("sim/truth")) >= n)
     batches = collector.of("sim/truth")
@@ -415,6 +445,9 @@ def test_truth_batches_and_disturbance_definition(hub: tuple[zenoh.Session, str]
     assert all(e.startswith("application/json") for _, _, e, _ in collector.items)
     cols = {c: [v for m in batches for v in m["samples"][c]] for c in schema.TRUTH_COLUMNS}
     assert len(cols["t"]) == n and truth.drops == 0
+    stamps = [ns for m in batches for ns in m["samples"]["time_ns"]]  # read in on_step
+    assert len(stamps) == n and stamps == sorted(stamps)
+    assert t_before_ns <= stamps[0] and stamps[-1] <= t_after_ns
     j = common_mode_inertia(PlantParams())
     assert cols["disturbance_left"][-1] == pytest.approx(-last.load_torque_left / j)
     assert cols["x"][-1] == pytest.approx(last.x_m)

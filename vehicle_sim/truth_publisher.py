@@ -4,7 +4,8 @@ The node's tick thread calls :meth:`TruthPublisher.on_step` after every step (a
 :class:`~vehicle_sim.node_runtime.NodeRuntime` ``on_step`` hook): it appends one
 :class:`~wecs_service.telemetry.schema.TruthSample` to a bounded queue (drop-oldest,
 counted) and never blocks; the publisher thread puts the samples every 20 ms as one
-columnar JSON batch (schema ``wecs.sim.truth/1``, encoding ``application/json``) and holds
+columnar JSON batch (schema ``wecs.sim.truth/2``, encoding ``application/json``; each
+sample with its acquisition time ``time_ns``, Unix ns, read in :meth:`on_step`) and holds
 the liveliness token ``wecs/<id>/alive/sim`` while its session is open.
 
 The disturbance columns are the true lumped disturbance in the units of the speed
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Final
 
 import zenoh
@@ -52,15 +54,19 @@ class TruthPublisher(SessionWorker):
 
     def __init__(self, robot_id: str, conf: zenoh.Config, *, params: PlantParams | None = None,
                  max_samples: int = MAX_SAMPLES, batch_period_s: float = BATCH_PERIOD_S,
-                 retry_period_s: float = 1.0) -> None:
-        """Publish under ``robot_id``; ``params``: the plant's (for J), default nominal."""
+                 retry_period_s: float = 1.0, wall_ns: Callable[[], int] = time.time_ns,
+                 ) -> None:
+        """Publish under ``robot_id``; ``params``: the plant's (for J), default nominal.
+        ``wall_ns``: the clock of the acquisition times, Unix ns (the service's too)."""
         self.robot_id = robot_id
         self.key = schema.key(robot_id, schema.TOPICS["truth"])
         super().__init__(conf, name=f"wecs-sim-truth-{robot_id}",
                          liveliness_key=schema.key(robot_id, schema.TOPICS["alive_sim"]),
                          period_s=batch_period_s, retry_period_s=retry_period_s)
         self.inv_inertia = 1.0 / common_mode_inertia(params or PlantParams())
-        self.samples: DropQueue[TruthSample] = DropQueue(max_samples)
+        self.samples: DropQueue[tuple[TruthSample, int]] = DropQueue(max_samples)
+        """Each step's truth with its acquisition time, Unix ns."""
+        self.wall_ns = wall_ns
         self.published = 0
         """Batches put."""
         self.unsent = 0
@@ -75,21 +81,24 @@ class TruthPublisher(SessionWorker):
         """Queue the node's truth at node time ``t`` s (tick thread; never blocks)."""
         tr = node.truth()
         inv_j = self.inv_inertia
-        self.samples.push(TruthSample(
+        self.samples.push((TruthSample(
             t, tr.x_m, tr.y_m, tr.heading_rad, tr.speed_mps, tr.track_speed_left_mps,
             tr.track_speed_right_mps, -tr.load_torque_left * inv_j,
-            -tr.load_torque_right * inv_j))
+            -tr.load_torque_right * inv_j), self.wall_ns()))
 
     def work(self, session: zenoh.Session | None) -> None:
         """Put what is queued as one batch (publisher thread)."""
-        rows = self.samples.drain()
-        if not rows:
+        timed = self.samples.drain()
+        if not timed:
             return
         if session is None:
-            self.unsent += len(rows)
+            self.unsent += len(timed)
             return
+        rows = [row for row, _ in timed]
+        samples = schema.columns(rows, schema.TRUTH_COLUMNS)
+        samples[schema.TIME_COLUMN] = [ns for _, ns in timed]
         batch = {"schema": schema.TRUTH_SCHEMA, "robot_id": self.robot_id,
-                 "wall_time": time.time(), "samples": schema.columns(rows, schema.TRUTH_COLUMNS)}
+                 "wall_time": time.time(), "samples": samples}
         if self.put(session, self.key, batch):
             self.published += 1
         else:

@@ -139,11 +139,13 @@ class TelemetryRecorder(TelemetryPublisher):
 
     def __init__(self, robot_id: str, path: Path, *, batch_period_s: float = BATCH_PERIOD_S,
                  flush_period_s: float = FLUSH_PERIOD_S, max_samples: int = 8192,
-                 max_events: int = 1024, remote_control: bool = False) -> None:
-        """Record for ``robot_id`` into ``path`` (created now; raises ``OSError``)."""
+                 max_events: int = 1024, remote_control: bool = False,
+                 wall_ns: Callable[[], int] = time.time_ns) -> None:
+        """Record for ``robot_id`` into ``path`` (created now; raises ``OSError``).
+        ``wall_ns``: the clock of the samples' acquisition times, Unix ns."""
         super().__init__(robot_id, make_config(), max_samples=max_samples,
                          max_events=max_events, batch_period_s=batch_period_s,
-                         remote_control=remote_control)
+                         remote_control=remote_control, wall_ns=wall_ns)
         self.path = path
         self.flush_period_s = flush_period_s
         self.lines = 0

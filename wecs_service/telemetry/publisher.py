@@ -242,6 +242,7 @@ class StatusSnap(NamedTuple):
     """What the control thread copies for the status message (cheap, every few cycles)."""
 
     t: float
+    time_ns: int
     state: str
     faults: int
     controller: str
@@ -259,17 +260,21 @@ class TelemetryPublisher(SessionWorker):
                  max_events: int = 1024, batch_period_s: float = BATCH_PERIOD_S,
                  status_period_s: float = STATUS_PERIOD_S,
                  retry_period_s: float = RETRY_PERIOD_S, remote_control: bool = False,
-                 status_every: int = 50) -> None:
+                 status_every: int = 50, wall_ns: Callable[[], int] = time.time_ns) -> None:
         """Publish for ``robot_id``. ``max_samples``/``max_events``: queue bounds.
-        ``status_every``: cycles between two status copies on the control thread."""
+        ``status_every``: cycles between two status copies on the control thread.
+        ``wall_ns``: the clock of the acquisition times (``time_ns``), Unix ns."""
         self.robot_id = robot_id
         self.keys = {kind: schema.key(robot_id, topic) for kind, topic in schema.TOPICS.items()}
         super().__init__(conf, name=f"wecs-telemetry-{robot_id}",
                          liveliness_key=self.keys["alive_service"], period_s=batch_period_s,
                          retry_period_s=retry_period_s)
-        self.samples: DropQueue[CycleSample] = DropQueue(max_samples)
+        self.samples: DropQueue[tuple[CycleSample, int]] = DropQueue(max_samples)
+        """Each cycle's sample with its acquisition time, Unix ns."""
         self.exec_times: DropQueue[float] = DropQueue(max_samples)
-        self.events: DropQueue[ServiceEvent] = DropQueue(max_events)
+        self.events: DropQueue[tuple[ServiceEvent, int]] = DropQueue(max_events)
+        """Each event with the time it was pushed, Unix ns."""
+        self.wall_ns = wall_ns
         self.status_period_s = status_period_s
         self.status_every = max(1, status_every)
         self.remote_control = remote_control
@@ -290,9 +295,11 @@ class TelemetryPublisher(SessionWorker):
     def on_cycle(self, core: ServiceCore, t: float, exec_s: float) -> None:
         """The runtime's per-cycle hook: queue this cycle's sample (never blocks).
 
-        ``exec_s``: execution time of the previous cycle, s (NaN if none).
+        ``exec_s``: execution time of the previous cycle, s (NaN if none). The sample's
+        acquisition time (``time_ns``) is read here, right after the cycle that made it.
         """
-        self.samples.push(core.telemetry_sample())
+        ns = self.wall_ns()
+        self.samples.push((core.telemetry_sample(), ns))
         if exec_s == exec_s:
             self.exec_times.push(exec_s)
         self._k += 1
@@ -300,14 +307,15 @@ class TelemetryPublisher(SessionWorker):
             self._k = 0
             stats = core.cycle_stats
             self._snap = StatusSnap(  # fault names are looked up later (Flag ops are slow)
-                t, core.state.name, int(core.faults), core.controller_name,
+                t, ns, core.state.name, int(core.faults), core.controller_name,
                 core.scenario.name, stats.count, stats.late, stats.overruns,
                 {name: {"received": s.received, "invalid": s.rejected_total}
                  for name, s in core.stats.items()})
 
     def push_event(self, event: ServiceEvent) -> None:
-        """Queue an event (any thread; never blocks): ``core.on_event = pub.push_event``."""
-        self.events.push(event)
+        """Queue an event (any thread; never blocks): ``core.on_event = pub.push_event``.
+        Its acquisition time (``time_ns``) is the time of this call."""
+        self.events.push((event, self.wall_ns()))
 
     @property
     def drops(self) -> int:
@@ -318,24 +326,27 @@ class TelemetryPublisher(SessionWorker):
 
     def work(self, session: zenoh.Session | None) -> None:
         """Put the queued samples as one batch, the events, and the status when due."""
-        rows = self.samples.drain()
+        timed = self.samples.drain()
         self._window.extend(self.exec_times.drain())
         events = self.events.drain()
         if session is None:
-            self.unsent += len(rows) + len(events)
+            self.unsent += len(timed) + len(events)
             return
-        if rows:
+        if timed:
             self.seq += 1
+            rows = [row for row, _ in timed]
+            samples = schema.columns(rows, schema.STATE_COLUMNS)
+            samples[schema.TIME_COLUMN] = [ns for _, ns in timed]
             batch = {"schema": schema.STATE_SCHEMA, "robot_id": self.robot_id,
-                     "seq": self.seq, "wall_time": time.time(),
-                     "samples": schema.columns(rows, schema.STATE_COLUMNS)}
+                     "seq": self.seq, "wall_time": time.time(), "samples": samples}
             if self.put(session, self.keys["state"], batch):
                 self.published["state"] += 1
             else:
                 self.unsent += len(rows)
-        for ev in events:
+        for ev, ns in events:
             message = {"schema": schema.EVENT_SCHEMA, "robot_id": self.robot_id, "t": ev.t,
-                       "kind": ev.kind, "from": ev.old, "to": ev.new, "cause": ev.cause}
+                       schema.TIME_COLUMN: ns, "kind": ev.kind, "from": ev.old, "to": ev.new,
+                       "cause": ev.cause}
             if self.put(session, self.keys["events"], message):
                 self.published["events"] += 1
             else:
@@ -362,7 +373,7 @@ class TelemetryPublisher(SessionWorker):
             p99 = ordered[min(len(ordered) - 1, math.ceil(0.99 * len(ordered)) - 1)] * 1e6
         return {
             "schema": schema.STATUS_SCHEMA, "robot_id": self.robot_id, "t": snap.t,
-            "wall_time": time.time(), "state": snap.state,
+            schema.TIME_COLUMN: snap.time_ns, "wall_time": time.time(), "state": snap.state,
             "faults": [f.name or "" for f in Fault if f & snap.faults],
             "controller": snap.controller, "scenario": snap.scenario, "loop_rate_hz": rate,
             "cycle_time_us_p99": p99, "cycles": snap.cycles, "overruns": snap.overruns,

@@ -1,4 +1,4 @@
-"""Telemetry schema, version 1: key expressions, payload layouts and a validator.
+"""Telemetry schema, version 2: key expressions, payload layouts and a validator.
 
 Pure (no zenoh, no I/O): the service's core imports :class:`CycleSample` and
 :class:`ServiceEvent` from here, the publishers build payloads with these names, the
@@ -10,6 +10,13 @@ Every payload is one JSON object (UTF-8, zenoh encoding ``application/json``) ca
 are sent as ``null`` (strict JSON has no NaN): e.g. the reference columns before the first
 START. Consumers must ignore fields they do not know (fields may be *added* within a
 version; renaming or removing one makes a new version).
+
+Version 2 (``docs/telemetry.md``, "Absolute time") adds the acquisition time of every
+sample on one clock: :data:`TIME_COLUMN` (``time_ns``, Unix time in integer nanoseconds of
+the system clock, ``time.time_ns()``) as a column of the state and truth batches and as a
+field of every event and status. The version-1 fields stay for one version (``t``,
+``wall_time``); :func:`validate` accepts version-1 payloads (:data:`V1_SCHEMAS`) for old
+records.
 """
 
 from __future__ import annotations
@@ -19,12 +26,18 @@ import re
 from collections.abc import Mapping, Sequence
 from typing import Any, Final, NamedTuple
 
-SCHEMA_VERSION: Final = 1
+SCHEMA_VERSION: Final = 2
 KEY_PREFIX: Final = "wecs"
-STATE_SCHEMA: Final = "wecs.telemetry.state/1"
-STATUS_SCHEMA: Final = "wecs.status/1"
-EVENT_SCHEMA: Final = "wecs.event/1"
-TRUTH_SCHEMA: Final = "wecs.sim.truth/1"
+STATE_SCHEMA: Final = "wecs.telemetry.state/2"
+STATUS_SCHEMA: Final = "wecs.status/2"
+EVENT_SCHEMA: Final = "wecs.event/2"
+TRUTH_SCHEMA: Final = "wecs.sim.truth/2"
+V1_SCHEMAS: Final = {"state": "wecs.telemetry.state/1", "status": "wecs.status/1",
+                     "events": "wecs.event/1", "truth": "wecs.sim.truth/1"}
+"""The version-1 names (no ``time_ns``), still accepted by :func:`validate` and the readers."""
+TIME_COLUMN: Final = "time_ns"
+"""Acquisition time, Unix ns (``time.time_ns()``): a column of the state and truth batches
+(one per sample, beside ``t``) and a field of events and status (version 2)."""
 ENCODING: Final = "application/json"
 """Zenoh encoding set on every put and reply."""
 
@@ -190,6 +203,21 @@ def _check_columns(samples: Any, names: tuple[str, ...]) -> list[str]:
     return problems
 
 
+def _check_time_column(samples: Any) -> list[str]:
+    """``samples[TIME_COLUMN]``: one non-negative int per sample."""
+    if not isinstance(samples, Mapping):
+        return []
+    times = samples.get(TIME_COLUMN)
+    if not isinstance(times, list):
+        return [f"missing column {TIME_COLUMN!r}"]
+    if not all(_int(v) for v in times):
+        return [f"column {TIME_COLUMN!r} must hold integers >= 0 (Unix ns)"]
+    t = samples.get("t")
+    if isinstance(t, list) and len(t) != len(times):
+        return [f"column {TIME_COLUMN!r} has {len(times)} values, 't' {len(t)}"]
+    return []  # not checked for order: the system clock may be stepped (NTP)
+
+
 def _str(value: Any) -> bool:
     return isinstance(value, str)
 
@@ -226,7 +254,8 @@ def validate(key_kind: str, payload: Any) -> list[str]:
     """Problems of ``payload`` (decoded JSON) as a ``key_kind`` payload; [] if it is valid.
 
     ``key_kind``: ``state``, ``status``, ``events`` (or ``event``), ``truth``, ``command``
-    (an operator query) or ``reply`` (the answer to one). Extra fields are allowed.
+    (an operator query) or ``reply`` (the answer to one). Extra fields are allowed. A
+    version-1 payload (:data:`V1_SCHEMAS`) is checked without :data:`TIME_COLUMN`.
     """
     if key_kind not in KINDS and key_kind != "event":
         raise ValueError(f"unknown payload kind {key_kind!r}; choose from {', '.join(KINDS)}")
@@ -242,8 +271,11 @@ def validate(key_kind: str, payload: Any) -> list[str]:
         return _check_fields(payload, _REPLY)
     problems = _check_fields(payload, _COMMON)
     expected = _SCHEMAS[key_kind]
-    if payload.get("schema") != expected:
-        problems.append(f"schema is {payload.get('schema')!r}, expected {expected!r}")
+    v1 = V1_SCHEMAS["events" if key_kind == "event" else key_kind]
+    if payload.get("schema") not in (expected, v1):
+        problems.append(f"schema is {payload.get('schema')!r}, expected {expected!r} "
+                        f"(or {v1!r})")
+    timed = payload.get("schema") != v1  # version 2: acquisition times in Unix ns
     if key_kind == "state":
         problems += _check_fields(payload, {"seq": _int})
         problems += _check_columns(payload.get("samples"), STATE_COLUMNS)
@@ -253,4 +285,8 @@ def validate(key_kind: str, payload: Any) -> list[str]:
         problems += _check_fields(payload, _STATUS)
     else:
         problems += _check_fields(payload, _EVENT)
+    if timed and key_kind in ("state", "truth"):
+        problems += _check_time_column(payload.get("samples"))
+    elif timed:
+        problems += _check_fields(payload, {TIME_COLUMN: _int})
     return problems
