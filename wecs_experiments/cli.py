@@ -165,6 +165,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run the real service core and vehicle node over a python-can "
                         "'virtual' bus in lockstep instead of calling them directly")
     p.add_argument("--no-figures", action="store_true", help="do not write the PNG figures")
+    p.add_argument("--trace", choices=("mcap", "csv"),
+                   help="also write each controller's run (the trace at the control rate) as "
+                        "DIR/trace.<controller>.mcap or .csv (wecs_experiments/trace_files.py)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument("--tune", choices=("pid",),
                    help="instead of comparing: tune the pid-tuned gains on the scenarios and "
@@ -341,7 +344,8 @@ def run_scenario(scenario: Scenario, controllers: Sequence[str],
 
 def _write_scenario(scenario: Scenario, out_dir: pathlib.Path, traces: dict[str, Trace],
                     metrics: dict[str, Metrics], *, figures: bool,
-                    command: str) -> tuple[list[pathlib.Path], str | None]:
+                    command: str, trace: str | None = None,
+                    ) -> tuple[list[pathlib.Path], str | None]:
     """Write results.json, the figures and report.md of one scenario; return the paths and
     the comparison figure's file name (or None)."""
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -353,6 +357,11 @@ def _write_scenario(scenario: Scenario, out_dir: pathlib.Path, traces: dict[str,
                            command=command, figures=names)
     written.append(atomic_write_text(out_dir / "report.md", report))
     written += pngs
+    if trace is not None:
+        from wecs_experiments.trace_files import write_trace
+
+        written += [write_trace(tr, name, scenario.name, out_dir, trace)
+                    for name, tr in traces.items()]
     combined = next((n for n in names if n.endswith("_comparison.png")), None)
     return written, combined
 
@@ -366,7 +375,8 @@ def _compare(p: Plan, args: argparse.Namespace, command: str) -> int:
         traces, metrics = run_scenario(scenario, p.controllers, p.tuned, quiet=args.quiet,
                                        via_can=args.via_can)
         paths, combined = _write_scenario(scenario, out_dir, traces, metrics,
-                                          figures=not args.no_figures, command=command)
+                                          figures=not args.no_figures, command=command,
+                                          trace=args.trace)
         written += paths
         entries.append(IndexEntry(scenario.name, out_dir.name, scenario.duration_s,
                                   scenario.seed, metrics, combined))
