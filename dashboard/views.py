@@ -132,9 +132,19 @@ def _state_html(robot: RobotModel, stale: bool) -> str:
     colour = "#868e96" if stale else STATE_COLOURS.get(state, "#868e96")
     faults = status.get("faults") or []
     fault_text = ", ".join(html.escape(str(f)) for f in faults) if faults else "none"
+    replay = status.get("replay")
+    tag = ""
+    if replay:  # the status of a played-back record (wecs-replay adds the field)
+        speed = replay.get("speed") if isinstance(replay, dict) else None
+        title = html.escape(f"played back from {replay.get('source', '?')}"
+                            if isinstance(replay, dict) else "played back")
+        tag = (f'<span id="wecs-replay" title="{title}" style="margin-left:0.6em;'
+               'background:#7048e8;color:white;font-weight:700;padding:2px 8px;'
+               'border-radius:6px;font-size:0.85em">replay'
+               f"{f' ×{speed:g}' if isinstance(speed, (int, float)) else ''}</span>")
     return (f'<div style="padding:0 0.6em 0.4em"><span id="wecs-state" '
             f'style="background:{colour};color:white;font-weight:800;padding:4px 12px;'
-            f'border-radius:6px;font-size:1.15em">{html.escape(state)}</span>'
+            f'border-radius:6px;font-size:1.15em">{html.escape(state)}</span>{tag}'
             f'<span style="margin-left:0.8em;font-size:0.85em">faults: '
             f'<span id="wecs-faults">{fault_text}</span></span></div>')
 
