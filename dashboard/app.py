@@ -165,7 +165,8 @@ class Dashboard:
         return self.commander.send(robot_id, command, token, value)
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
-        panel = ClientPanel(client, self._send, self.controllers, self.scenarios)
+        panel = ClientPanel(client, self._send, self.controllers, self.scenarios,
+                            window_s=self.window_s)
         with self._panels_lock:
             self._panels[client.client_id] = panel
         log.info("client %d connected", client.client_id)
@@ -217,17 +218,19 @@ class Dashboard:
             panels = list(self._panels.values())
         for panel in panels:
             panel.set_robots(robot_ids)
-        wanted = {p.selected for p in panels if p.selected is not None}
-        views: dict[str, RobotView] = {}
+        wanted = {(p.selected, p.window_s) for p in panels if p.selected is not None}
+        selected = {robot_id for robot_id, _ in wanted}
+        views: dict[tuple[str, float], RobotView] = {}
         scene_data = {}
         with self.model.lock:
             for robot_id in robot_ids:
                 robot = self.model.robot(robot_id)
                 if robot is None:
                     continue
-                if robot_id in wanted:
-                    views[robot_id] = build_view(robot, now, window_s=self.window_s,
-                                                 stale_after_s=self.stale_after_s)
+                for want, window_s in wanted:
+                    if want == robot_id:
+                        views[(robot_id, window_s)] = build_view(
+                            robot, now, window_s=window_s, stale_after_s=self.stale_after_s)
                 if now >= self._next_scene:
                     scene_data[robot_id] = (robot.pose(), robot.path.points(),
                                             robot.path.version, robot.trail.points(),
@@ -245,12 +248,15 @@ class Dashboard:
                 scene = self._scenes[robot_id] = RobotScene(self.server.scene, robot_id)
             xyh = (0.0, 0.0, 0.0) if pose is None else pose[:3]
             scene.set_pose(*xyh)
+            scene.set_highlight(robot_id in selected)
             scene.set_path(path, path_v, xyh, now)
             scene.set_trail(trail, trail_v, now)
+        by_robot = {robot_id: view for (robot_id, _), view in views.items()}
         for panel in panels:
             try:
-                view = views.get(panel.selected) if panel.selected else None
-                panel.show(view, banner_html(self._banner(robot_ids, views, panel.selected)),
+                view = views.get((panel.selected, panel.window_s)) if panel.selected else None
+                panel.show(view, banner_html(self._banner(robot_ids, by_robot,
+                                                          panel.selected)),
                            follow=scene_due)
             except Exception:  # noqa: BLE001 - a closing page must not stop the others
                 log.debug("panel update failed", exc_info=True)

@@ -20,13 +20,25 @@ from typing import Any, Final, cast
 import numpy as np
 import viser
 
-from dashboard.views import NO_ROBOT, PLOTS, RobotView, banner_html, placeholder
+from dashboard.views import (
+    NO_ROBOT,
+    PLOTS,
+    WINDOW_S,
+    RobotView,
+    banner_html,
+    placeholder,
+    window_csv,
+)
 from dashboard.zenoh_io import CommandResult
 
 log = logging.getLogger(__name__)
 
 CAMERA_OFFSET: Final = np.array([-9.0, -7.0, 7.0])
 """Initial camera position relative to the followed robot, m."""
+MIN_WINDOW_S: Final = 2.0
+"""Shortest plot window a page can choose, s."""
+MAX_WINDOW_S: Final = 60.0
+"""Longest plot window, s (the model's rings hold 65 536 samples: 65 s at 1 kHz)."""
 Sender = Callable[[str, str, str, Any], CommandResult]
 """``send(robot_id, command, token, value)`` → the service's reply."""
 
@@ -53,9 +65,14 @@ class ClientPanel:
     """The GUI of one connected client (see module docstring)."""
 
     def __init__(self, client: viser.ClientHandle, send: Sender, controllers: Sequence[str],
-                 scenarios: Sequence[str]) -> None:
-        """Build the GUI of ``client``; commands go through ``send`` (blocking, ≤ timeout)."""
+                 scenarios: Sequence[str], window_s: float = WINDOW_S) -> None:
+        """Build the GUI of ``client``; commands go through ``send`` (blocking, ≤ timeout).
+        ``window_s``: the plot window to start with, s."""
         self.client = client
+        self.plotted: RobotView | None = None
+        """The view whose plots are on the page (frozen while paused; what is exported)."""
+        self.exports = 0
+        """CSV files sent to this client."""
         self._send = send
         self.selected: str | None = None
         self._robot_ids: tuple[str, ...] = ()
@@ -94,6 +111,16 @@ class ClientPanel:
         self.plots: dict[str, viser.GuiUplotHandle] = {}
         with self.plot_panel.add_tab("Live plots", viser.Icon.CHART_LINE):
             self.samples_html = gui.add_html("")
+            self.pause = gui.add_checkbox(
+                "Pause plots", False, hint="Freeze the plots (data keeps arriving); untick "
+                "to follow the robot again")
+            start = float(min(MAX_WINDOW_S, max(MIN_WINDOW_S, window_s)))
+            self.window = gui.add_slider("Window, s", min=MIN_WINDOW_S, max=MAX_WINDOW_S,
+                                         step=1.0, initial_value=start,
+                                         hint="Time span of the plots, s")
+            self.export_btn = gui.add_button(
+                "Export visible window (CSV)", icon=viser.Icon.DOWNLOAD,
+                hint="Download the plotted window at full rate (not decimated) as CSV")
             for spec in PLOTS:
                 empty = tuple(np.ascontiguousarray(c) for c in placeholder(len(spec.series)).T)
                 self.plots[spec.key] = gui.add_uplot(
@@ -114,6 +141,10 @@ class ClientPanel:
         self.controller_btn.on_click(lambda _: self._command("controller",
                                                              self.controller.value))
         self.scenario_btn.on_click(lambda _: self._command("scenario", self.scenario.value))
+
+        @self.export_btn.on_click
+        def _(_: Any) -> None:
+            self.export_csv()
 
         @self.robot.on_update
         def _(_: Any) -> None:
@@ -148,6 +179,37 @@ class ClientPanel:
             self.client.add_notification(f"{what} {verdict}", result.reason or verdict,
                                          auto_close_seconds=6.0,
                                          color="green" if result.accepted else "red")
+        except Exception:  # noqa: BLE001 - the client may have gone
+            log.debug("notification not shown", exc_info=True)
+
+    @property
+    def window_s(self) -> float:
+        """The plot window this page asks for, s."""
+        return float(self.window.value)
+
+    @property
+    def paused(self) -> bool:
+        """True while the plots are frozen."""
+        return bool(self.pause.value)
+
+    def export_csv(self) -> str | None:
+        """Send the plotted window (:attr:`plotted`) to the browser as a CSV download;
+        return the file name (None, with a notification, if nothing is plotted)."""
+        view = self.plotted
+        if view is None or not view.raw:
+            self._notify("Nothing to export", "no plotted data yet", "yellow")
+            return None
+        text = window_csv(view.raw)
+        t0, t1 = view.t_end - view.window_s, view.t_end
+        name = f"wecs-{view.robot_id}-{max(t0, 0.0):.1f}-{t1:.1f}s.csv"
+        self.client.send_file_download(name, text.encode(), save_immediately=True)
+        self.exports += 1
+        return name
+
+    def _notify(self, title: str, body: str, color: str) -> None:
+        try:
+            self.client.add_notification(title, body, auto_close_seconds=6.0,
+                                         color=cast(Any, color))
         except Exception:  # noqa: BLE001 - the client may have gone
             log.debug("notification not shown", exc_info=True)
 
@@ -186,8 +248,10 @@ class ClientPanel:
         if self._shown.get("events") != view.events_md:
             self._shown["events"] = view.events_md
             self.events_md.content = view.events_md
-        if self._shown.get("plot_version") != view.plot_version:
-            self._shown["plot_version"] = view.plot_version
+        if not self.paused and self._shown.get("plot_version") != (view.plot_version,
+                                                                    view.window_s):
+            self._shown["plot_version"] = (view.plot_version, view.window_s)
+            self.plotted = view
             for key, data in view.plots.items():
                 self.plots[key].data = data
         if follow and view.pose is not None and self.follow.value:

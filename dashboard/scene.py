@@ -5,7 +5,8 @@ metres; heading φ counter-clockwise about z. Per robot ``<id>`` the scene holds
 
 - ``/robots/<id>``: a frame posed (x, y, φ) from sim truth when present, else from the
   reference; under it the chassis (box), the two tracks (boxes at y = ±B/2), the drill
-  mast and a heading arrow;
+  mast, a heading arrow, the robot id as a label and a green plate under the tracks,
+  shown while the robot is selected on a page (every robot is drawn, the fleet at once);
 - ``/paths/<id>``: the reference path (polyline of x_ref, y_ref), blue;
 - ``/trails/<id>``: the driven trail (polyline of the true x, y), orange, bounded;
 - ``/roadway/<id>``: the roadway along the reference path, :data:`ROADWAY_WIDTH_M` wide:
@@ -57,6 +58,8 @@ BODY_COLOR: Final = (230, 190, 40)
 TRACK_COLOR: Final = (50, 50, 55)
 WALL_COLOR: Final = (120, 105, 90)
 FLOOR_COLOR: Final = (70, 70, 75)
+HIGHLIGHT_COLOR: Final = (47, 158, 68)
+"""The plate under the selected robot(s)."""
 
 
 def node_name(robot_id: str) -> str:
@@ -185,11 +188,23 @@ class RobotScene:
                          head_length=0.35)
         self.label = scene.add_label(f"{self.root}/label", robot_id,
                                      position=(0.0, 0.0, top + 2.4))
+        self.highlight = scene.add_box(  # a plate under the robot, shown while selected
+            f"{self.root}/highlight", color=HIGHLIGHT_COLOR,
+            dimensions=(TRACK_LENGTH_M + 0.8, TRACK_GAUGE_M + TRACK_WIDTH_M + 0.8, 0.03),
+            position=(0.0, 0.0, 0.015), cast_shadow=False, receive_shadow=False,
+            visible=False)
+        self.highlighted = False
         self._path_version = self._trail_version = -1
         self._path_count = self._trail_count = self._road_count = -1
         self._path_drawn = self._trail_drawn = -math.inf
         self._path_handle: viser.LineSegmentsHandle | None = None
         self._trail_handle: viser.LineSegmentsHandle | None = None
+
+    def set_highlight(self, on: bool) -> None:
+        """Show the highlight plate (the robot is selected on some page) or hide it."""
+        if on != self.highlighted:
+            self.highlighted = on
+            self.highlight.visible = on
 
     def set_pose(self, x: float, y: float, heading: float) -> None:
         """Place the robot at (x, y) m with heading ``heading`` rad."""

@@ -52,23 +52,78 @@ def _s(label: str, colour: str, dash: bool = False, scale: str = "y") -> dict[st
 
 
 _X: Final = {"label": "t, s"}
+_T_AXIS: Final = {"label": "service run time t, s", "labelSize": 18, "size": 36}
+
+
+def _axes(unit: str) -> tuple[dict[str, Any], ...]:
+    """uPlot axes: the time axis and one value axis labelled with ``unit``."""
+    return (_T_AXIS, {"label": unit, "labelSize": 18, "size": 56})
+
+
 PLOTS: Final = (
     PlotSpec("speeds", "Motor speed vs reference, rad/s",
              (_X, _s("ω left", "#1c7ed6"), _s("ω_ref left", "#1c7ed6", True),
-              _s("ω right", "#e8590c"), _s("ω_ref right", "#e8590c", True))),
+              _s("ω right", "#e8590c"), _s("ω_ref right", "#e8590c", True)),
+             axes=_axes("ω, rad/s")),
     PlotSpec("heading", "Heading vs reference, rad",
-             (_X, _s("φ", "#2f9e44"), _s("φ_ref", "#2f9e44", True))),
+             (_X, _s("φ", "#2f9e44"), _s("φ_ref", "#2f9e44", True)), axes=_axes("φ, rad")),
     PlotSpec("errors", "Tracking error (sim truth), mm",
-             (_X, _s("along-track e_s", "#7048e8"), _s("cross-track e_d", "#d6336c"))),
+             (_X, _s("along-track e_s", "#7048e8"), _s("cross-track e_d", "#d6336c")),
+             axes=_axes("error, mm")),
     PlotSpec("valves", "Valve commands u",
-             (_X, _s("u left", "#1c7ed6"), _s("u right", "#e8590c"))),
+             (_X, _s("u left", "#1c7ed6"), _s("u right", "#e8590c")),
+             axes=_axes("u, fraction of stroke")),
     PlotSpec("observer", "Observer F̂ (left axis) vs true disturbance (right axis)",
              (_X, _s("F̂ left", "#1c7ed6"), _s("F̂ right", "#e8590c"),
               _s("dist. left", "#1c7ed6", True, "d"), _s("dist. right", "#e8590c", True, "d")),
              scales={"x": {"time": False}, "y": {"auto": True}, "d": {"auto": True}},
-             axes=({}, {"scale": "y"}, {"scale": "d", "side": 1, "grid": {"show": False}})),
+             axes=(_T_AXIS, {"scale": "y", "label": "F̂, rad/s²", "labelSize": 18, "size": 56},
+                   {"scale": "d", "side": 1, "grid": {"show": False},
+                    "label": "disturbance, rad/s²", "labelSize": 18, "size": 56})),
 )
 """The live plots, in page order."""
+
+
+CSV_COLUMNS: Final = {
+    "speeds": ("omega_left [rad/s]", "omega_ref_left [rad/s]", "omega_right [rad/s]",
+               "omega_ref_right [rad/s]"),
+    "heading": ("heading [rad]", "heading_ref [rad]"),
+    "valves": ("u_left [1]", "u_right [1]"),
+    "observer": ("f_hat_left [rad/s^2]", "f_hat_right [rad/s^2]",
+                 "disturbance_left [rad/s^2]", "disturbance_right [rad/s^2]"),
+    "errors": ("along_track_error [mm]", "cross_track_error [mm]"),
+}
+"""Columns of "export the visible window as CSV", per plot (after ``t [s]``)."""
+
+
+def window_csv(tables: dict[str, FloatArray]) -> str:
+    """The raw (not decimated) plot windows as one CSV: ``t [s]`` (service run time) and
+    every series of :data:`CSV_COLUMNS` with its unit; the tracking errors (on the truth
+    samples' times) are interpolated onto those times, empty outside their span."""
+    state_keys = [k for k in ("speeds", "heading", "valves", "observer") if k in tables]
+    if not state_keys:
+        return "t [s]\n"
+    n = min(tables[k].shape[0] for k in state_keys)
+    t = tables[state_keys[0]][:n, 0]
+    cols: list[FloatArray] = [t]
+    header = ["t [s]"]
+    for key in state_keys:
+        cols += [tables[key][:n, i] for i in range(1, tables[key].shape[1])]
+        header += CSV_COLUMNS[key][:tables[key].shape[1] - 1]
+    errors = tables.get("errors")
+    if errors is not None:
+        for i in (1, 2):
+            if errors.shape[0] >= 2:
+                cols.append(np.interp(t, errors[:, 0], errors[:, i], left=np.nan,
+                                      right=np.nan))
+            else:
+                cols.append(np.full(t.shape, np.nan))
+        header += CSV_COLUMNS["errors"]
+    table = np.column_stack(cols) if n else np.zeros((0, len(cols)))
+    lines = [",".join(header)]
+    for row in table:
+        lines.append(",".join("" if not math.isfinite(v) else repr(float(v)) for v in row))
+    return "\n".join(lines) + "\n"
 
 
 @dataclass
@@ -94,9 +149,12 @@ class RobotView:
     """The raw windows (rows: t, series...) copied under the lock, before decimation."""
     t_end: float = 0.0
     window_s: float = WINDOW_S
+    raw: dict[str, FloatArray] = field(default_factory=dict, repr=False)
+    """The raw windows kept after :meth:`finish` ("export the visible window as CSV")."""
 
     def finish(self, max_points: int = MAX_POINTS) -> RobotView:
         """Decimate :attr:`tables` into :attr:`plots` (outside the fleet lock)."""
+        self.raw = self.tables
         for key, table in self.tables.items():
             table = decimate(_hold_gaps(table[np.isfinite(table[:, 0])]), max_points)
             if table.shape[0] < 2 or not table[-1, 0] > table[0, 0]:

@@ -129,6 +129,22 @@ def test_pace_speed_from_and_loop() -> None:
         replay_plan(lines, robot_id="bad id")
 
 
+def test_pace_follows_the_acquisition_times(record: Path) -> None:
+    """A version-2 record is paced by its data's own clock (``time_ns``), not by when the
+    lines were written: the lockstep record spans its 3 simulated s, however long the CPU
+    took to write it."""
+    lines = read_telemetry(record / TELEMETRY_FILE)
+    plan = replay_plan(lines)
+    offsets = [p.offset_s for p in plan]
+    assert offsets == sorted(offsets)
+    assert 2.8 <= offsets[-1] <= 3.0  # last state sample at t = 2.999 s, first batch ~0.1 s
+    state = [(p.offset_s, json.loads(p.payload)) for p in plan
+             if p.key.endswith("/telemetry/state")]
+    t_first = state[0][1]["samples"]["t"][-1]
+    for offset, payload in state:
+        assert offset == pytest.approx(payload["samples"]["t"][-1] - t_first, abs=1e-6)
+
+
 def test_truncated_record_plays_what_is_whole(record: Path, tmp_path: Path,
                                               hub: tuple[zenoh.Session, str],
                                               capsys: pytest.CaptureFixture[str]) -> None:
@@ -171,3 +187,26 @@ def test_dashboard_tags_a_replayed_robot(record: Path) -> None:
         live.ingest(line["key"], line["payload"], 0.0)
     robot = live.robot(ROBOT)
     assert robot is not None and 'id="wecs-replay"' not in build_view(robot, 0.0).state_html
+
+
+def test_window_csv_holds_the_plotted_window_at_full_rate(record: Path) -> None:
+    """"Export the visible window as CSV": every state sample of the window, with units."""
+    from dashboard.views import window_csv
+
+    fleet = FleetModel()
+    for line in read_telemetry(record / TELEMETRY_FILE):
+        fleet.ingest(line["key"], line["payload"], 0.0)
+    robot = fleet.robot(ROBOT)
+    assert robot is not None
+    view = build_view(robot, 0.0, window_s=2.0).finish(max_points=100)
+    rows = window_csv(view.raw).splitlines()
+    header = rows[0].split(",")
+    assert header[:2] == ["t [s]", "omega_left [rad/s]"]
+    assert header[-2:] == ["along_track_error [mm]", "cross_track_error [mm]"]
+    t = [float(r.split(",")[0]) for r in rows[1:]]
+    assert len(t) == 2000 and t[0] == pytest.approx(1.0) and t[-1] == pytest.approx(2.999)
+    assert len(view.plots["speeds"][0]) <= 100  # the page shows decimated data
+    column = header.index("u_left [1]")
+    u = robot.state.since(view.t_end - 2.0, columns=("u_left",))[:, 0]
+    assert [float(r.split(",")[column]) for r in rows[1:]] == pytest.approx(u.tolist())
+    assert all(r.split(",")[-1] == "" for r in rows[1:])  # no truth: no tracking error

@@ -1,8 +1,10 @@
 """Playing a record's telemetry back onto zenoh: :func:`replay_plan`, :class:`Replayer`.
 
 The record's ``telemetry.jsonl`` lines are put again on their keys, with their payloads
-unchanged (``docs/telemetry.md``), at the pace they were written: line *i* goes out
-``(recorded_at_i − recorded_at_0) / speed`` s after the start. Two changes only:
+unchanged (``docs/telemetry.md``), at the pace of their data: line *i* goes out
+``(T_i − T_0) / speed`` s after the start, ``T_i`` its payload's acquisition time
+(:func:`pace_times`: ``time_ns``, the last sample's for a batch; ``recorded_at``, when
+the line was written, for version-1 records). Two changes only:
 
 - ``--as ID``: the key's robot id and the payload's ``robot_id`` become ``ID``;
 - every ``status`` payload gets ``"replay": {"source": DIR, "speed": X}`` (an added field,
@@ -43,6 +45,42 @@ def _rename(key: str, robot_id: str | None) -> str:
     return key
 
 
+def _acquired_s(item: Mapping[str, Any]) -> float | None:
+    """The acquisition time of a record line's payload, Unix s (its last sample's), or None
+    (a version-1 payload)."""
+    payload = item.get("payload")
+    if not isinstance(payload, Mapping):
+        return None
+    samples = payload.get("samples")
+    if isinstance(samples, Mapping):
+        stamps = samples.get(schema.TIME_COLUMN)
+        if isinstance(stamps, list) and stamps and isinstance(stamps[-1], int):
+            return stamps[-1] * 1e-9
+        return None
+    when = payload.get(schema.TIME_COLUMN)
+    return when * 1e-9 if isinstance(when, int) else None
+
+
+def pace_times(telemetry: Sequence[Mapping[str, Any]]) -> list[float]:
+    """When each line is due, Unix s, non-decreasing: the acquisition time of its payload
+    (``time_ns``; the last sample's for a batch), else when it was written
+    (``recorded_at``, version 1). The data's own clock sets the pace, also for a record
+    written slower or faster than real time (e.g. a lockstep run)."""
+    acquired = [_acquired_s(item) for item in telemetry]
+    timed = sum(a is not None for a in acquired) > len(acquired) // 2
+    out: list[float] = []
+    last = -float("inf")
+    for item, when in zip(telemetry, acquired, strict=True):
+        if not timed or when is None:
+            recorded = item.get("recorded_at")
+            when = float(recorded) if isinstance(recorded, (int, float)) else last
+        last = max(last, when)
+        out.append(last)
+    if out and out[0] == -float("inf"):
+        out = [0.0 if v == -float("inf") else v for v in out]
+    return out
+
+
 def replay_plan(telemetry: Sequence[Mapping[str, Any]], *, robot_id: str | None = None,
                 from_s: float = 0.0, source: str = "", speed: float = 1.0,
                 ) -> list[PlanItem]:
@@ -53,7 +91,7 @@ def replay_plan(telemetry: Sequence[Mapping[str, Any]], *, robot_id: str | None 
     if robot_id is not None and not schema.valid_robot_id(robot_id):
         raise ValueError(f"robot id {robot_id!r} is not a valid key chunk "
                          "(1..64 of letters, digits, '_', '.', '-')")
-    times = [float(item.get("recorded_at") or 0.0) for item in telemetry]
+    times = pace_times(telemetry)
     if not times:
         return []
     start = times[0] + from_s
