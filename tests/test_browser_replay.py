@@ -8,7 +8,8 @@ is tagged "replay", the plots have data and labelled axes, "Pause plots" freezes
 charts while the sample counter goes on, "Export visible window (CSV)" downloads the frozen
 window (header with units, the rows of the window at full rate, t increasing within the
 window; the same file twice while paused), and the plots move again after resuming.
-Screenshot: ``test-artifacts/dashboard-replay.png``.
+Screenshot (paused, 5 s or more into the run): ``test-artifacts/dashboard-replay.png``
+(the README's ``docs/after-run.png``).
 """
 
 from __future__ import annotations
@@ -171,10 +172,8 @@ def test_dashboard_on_a_replay_pause_and_export_csv(replay_page: str) -> None:
             labels = page.evaluate(AXIS_LABELS)
             assert all(ax[0] == "service run time t, s" for ax in labels), labels
             assert ["ω, rad/s" in ax for ax in labels].count(True) == 1, labels
-            time.sleep(2.0)  # the scene and plots settle for the screenshot
-            page.evaluate("""() => document.querySelectorAll('.mantine-Notification-root')
-                .forEach(n => n.remove())""")  # viser's "software WebGL" notice
-            page.screenshot(path=str(ARTIFACTS / "dashboard-replay.png"))
+            _wait("5 s of the run on the charts", lambda: max(
+                c[1] for c in page.evaluate(CHART_X) if c) > 5.0, 30)
 
             # pause: the charts freeze while the samples keep arriving
             page.get_by_label("Pause plots").check(force=True)
@@ -184,6 +183,11 @@ def test_dashboard_on_a_replay_pause_and_export_csv(replay_page: str) -> None:
             _wait("new samples while paused",
                   lambda: int(_text(page, "wecs-samples-state") or 0) > n0 + 500, 20)
             assert page.evaluate(CHART_X) == frozen
+            page.evaluate("""() => document.querySelectorAll('.mantine-Notification-root')
+                .forEach(n => n.remove())""")  # viser's "software WebGL" notice
+            page.mouse.move(760, 700)  # no tooltip over the panel
+            time.sleep(0.5)
+            page.screenshot(path=str(ARTIFACTS / "dashboard-replay.png"), timeout=60_000)
 
             # export the visible (frozen) window
             first = _download(page)
