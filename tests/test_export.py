@@ -238,3 +238,19 @@ def test_experiment_trace_files_hold_each_controllers_run(
             assert [int(r["log_time_ns"]) for r in table] == [round(t * 1e9) for t in direct.t]
             x = [float(r["x"]) for r in table]
         assert x == pytest.approx(direct.x.tolist(), abs=0, rel=1e-15)
+
+
+def test_rotated_parts_are_read_in_time_order(record: Path, tmp_path: Path) -> None:
+    """A record split into rotated parts (``telemetry.jsonl.1`` + ``telemetry.jsonl``,
+    ``can.log.1`` + ``can.log``) reads as the whole, in the order of the parts' times."""
+    split = tmp_path / "split"
+    split.mkdir()
+    for name in (TELEMETRY_FILE, CAN_FILE):
+        lines = (record / name).read_text().splitlines(keepends=True)
+        half = len(lines) // 2
+        (split / f"{name}.1").write_text("".join(lines[:half]))  # the older part
+        (split / name).write_text("".join(lines[half:]))
+    whole, parts = load_record(record), load_record(split)
+    assert parts.telemetry == whole.telemetry and not parts.stopped
+    assert [(f.timestamp, f.arbitration_id, bytes(f.data)) for f in parts.frames] == [
+        (f.timestamp, f.arbitration_id, bytes(f.data)) for f in whole.frames]
