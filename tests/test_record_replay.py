@@ -137,12 +137,14 @@ def test_pace_follows_the_acquisition_times(record: Path) -> None:
     plan = replay_plan(lines)
     offsets = [p.offset_s for p in plan]
     assert offsets == sorted(offsets)
-    assert 2.8 <= offsets[-1] <= 3.0  # last state sample at t = 2.999 s, first batch ~0.1 s
+    # (the first line is the first state batch, which holds however many samples the
+    # recorder's writer thread found queued: the offsets count from its last sample)
     state = [(p.offset_s, json.loads(p.payload)) for p in plan
              if p.key.endswith("/telemetry/state")]
     t_first = state[0][1]["samples"]["t"][-1]
     for offset, payload in state:
         assert offset == pytest.approx(payload["samples"]["t"][-1] - t_first, abs=1e-6)
+    assert state[-1][1]["samples"]["t"][-1] == pytest.approx(2.999)
 
 
 def test_truncated_record_plays_what_is_whole(record: Path, tmp_path: Path,

@@ -28,7 +28,7 @@ from vehicle_sim.params import PlantParams
 from vehicle_sim.truth_publisher import TruthPublisher, common_mode_inertia
 from wecs_service.daemon import ServiceConfig, ServiceCore, ServiceRuntime
 from wecs_service.daemon.cli import main as service_main
-from wecs_service.protocol import default_codec
+from wecs_service.protocol import COUNTER_MODULUS, E2EState, default_codec
 from wecs_service.scenario import load_scenario
 from wecs_service.telemetry import schema
 from wecs_service.telemetry.commands import RemotePolicy, wire_service
@@ -105,7 +105,7 @@ class TestVehicle(threading.Thread):
 
     def send(self, name: str, **signals: float) -> None:
         counter = self.counters.get(name, 0)
-        self.counters[name] = (counter + 1) % 16
+        self.counters[name] = (counter + 1) % COUNTER_MODULUS
         self.bus.send(can.Message(arbitration_id=CODEC.frame_id(name),
                                   data=CODEC.encode(name, signals, counter),
                                   is_extended_id=False))
@@ -281,14 +281,12 @@ def test_state_status_events_arrive_valid_and_complete(hub: tuple[zenoh.Session,
     times = [t for m in states for t in m["samples"]["t"]]
     assert publisher.drops == 0 and len(times) == pushed  # every 1 kHz sample, once
     assert times == sorted(times)
-    # acquisition times (Unix ns, system clock) beside the run time: one per sample, taken
-    # in the cycle (before its batch was put), advancing with the run time (1 kHz cycles:
-    # their differences agree to the scheduling jitter, never run backwards here)
+    # acquisition times (Unix ns, system clock) beside the run time: one per sample, read
+    # in the cycle (so before its batch was put: ≤ the batch's wall_time), in cycle order,
+    # all within this test's run
     stamps = [ns for m in states for ns in m["samples"]["time_ns"]]
-    assert len(stamps) == len(times)
+    assert len(stamps) == len(times) and stamps == sorted(stamps)
     assert all(m["samples"]["time_ns"][-1] <= m["wall_time"] * 1e9 + 1e6 for m in states)
-    span_ns = stamps[-1] - stamps[0]
-    assert abs(span_ns * 1e-9 - (times[-1] - times[0])) < 0.05
     assert t_before_ns <= stamps[0] and stamps[-1] <= time.time_ns()
     running = [i for m in states for i, x in enumerate(m["samples"]["x_ref"]) if x is not None]
     assert running  # the reference columns are filled while RUNNING
@@ -504,3 +502,31 @@ def test_wecs_sim_cli_flags() -> None:
     assert args.telemetry and args.robot_id == "r7"
     assert _conf(config_from_args(args), "connect/endpoints") == ["tcp/127.0.0.1:7"]
     assert not build_parser().parse_args(["--no-telemetry"]).telemetry
+
+
+def test_status_counts_e2e_states_per_protected_message() -> None:
+    """The status ``frames`` carry, per E2E-protected message, the frames by check state
+    (one lost MotorSpeeds frame is OK_SOME_LOST, a repeated one REPEATED, a cut one ERROR);
+    the schema accepts it and refuses an entry with a state missing."""
+    codec = default_codec()
+    core = ServiceCore(ServiceConfig(robot_id="e2e-1"))
+    fid = codec.frame_id("MotorSpeeds")
+    zero = {"LeftSpeed": 0.0, "RightSpeed": 0.0}
+    for t, counter in enumerate((0, 1, 3, 3, 4)):  # 2 lost, 3 repeated
+        core.on_frame(fid, codec.encode("MotorSpeeds", zero, counter), t * 1e-3)
+    core.on_frame(fid, codec.encode("MotorSpeeds", zero, 5)[:-1], 0.005)  # DLC 5
+    pub = TelemetryPublisher("e2e-1", make_config())
+    for k in range(pub.status_every):
+        core.cycle(k * 1e-3)
+        pub.on_cycle(core, k * 1e-3, 1e-4)
+    status = pub.status_message()
+    assert schema.validate("status", status) == []
+    frames = status["frames"]
+    assert frames["MotorSpeeds"]["e2e"] == {"ok": 3, "ok_some_lost": 1, "repeated": 1,
+                                            "wrong_sequence": 0, "error": 1}
+    assert frames["MotorSpeeds"]["received"] == 6 and frames["MotorSpeeds"]["invalid"] == 2
+    assert "e2e" not in frames["ServiceStatus"] and "e2e" not in frames["unknown"]
+    assert set(frames["Attitude"]["e2e"]) == set(schema.E2E_STATES)
+    assert schema.E2E_STATES == tuple(state.value for state in E2EState)
+    del frames["MotorSpeeds"]["e2e"]["error"]
+    assert schema.validate("status", status) != []

@@ -19,7 +19,8 @@ Equations (paper numbers, with DESIGN §4's corrections noted where they apply):
   as T_m = F_i·r/(n_m·η);
 - chassis dynamics, eq. 4–5, with the motion constrained by the tracks: the track forces
   accelerate the mass M and the yaw inertia I_z and overcome the rolling resistance
-  R_i = f·(W/2)·sgn(V_i), the steering resistance moment
+  R_i = f_i·N_i·sgn(V_i) (f·W/2 on a level, even floor; the cross slope and the
+  resistance asymmetry of docs/model.md change N_i and f_i), the steering resistance moment
   M_r = μ_t·(W·L/4)·(1 − (2x_0/L)²) with μ_t = μ_max/(0.925 + 0.15·R_turn/B) (Wong), and
   the roadway grade (W/2)·dh/ds under each track (``roadway``). The vehicle's inertia so
   reaches the motors through the reducer (DESIGN §4 item 4) as a 2×2 mass matrix;
@@ -29,7 +30,8 @@ Equations (paper numbers, with DESIGN §4's corrections noted where they apply):
   v_x = (V_R y_L − V_L y_R)/(y_L − y_R), ω_z = (V_R − V_L)/(y_L − y_R),
   v_y = −ω_z·x_0, the turning centre shifted by x_0 = F_c L/(2 μ_t W) under the
   centrifugal force F_c = M v_x ω_z. Track speeds on the ground carry the longitudinal
-  slip V_i·(1 − k_s·F_i/(W/2)).
+  slip V_i·(1 − k_s·F_i/N_i); a cross slope θ adds the lateral creep −k_s tan θ·|v_x|
+  (``plant_kernel.ground_motion``, docs/model.md "Cross slope").
 
 Integration: classic RK4 at a fixed sub-step (default 0.5 ms, two per 1 ms control
 period; the stiffest terms — the smoothed resistances at standstill, ≈ 700 1/s — give
@@ -55,6 +57,7 @@ from vehicle_sim.plant_kernel import ORIFICE_LINEAR_DP as ORIFICE_LINEAR_DP
 from vehicle_sim.plant_kernel import RELIEF_GAIN as RELIEF_GAIN
 from vehicle_sim.plant_kernel import RELIEF_PRESSURE as RELIEF_PRESSURE
 from vehicle_sim.roadway import Roadway, slip_factor, step_load_torque
+from wecs_service.machine import track_normal_loads, track_rolling_resistances
 from wecs_service.scenario import DisturbanceSpec
 
 # indices into the state vector
@@ -131,6 +134,11 @@ class Plant:
         kernel.load()  # the compiled equations, ready before the first step
 
     # ------------------------------------------------------------------ parameters
+    def place(self, x_m: float, y_m: float, heading_rad: float) -> None:
+        """Put the machine at pose (x m, y m, heading rad) in the roadway frame (before
+        the first step: the pose feeds back into nothing but the heading sensor)."""
+        self.state[X], self.state[Y], self.state[PHI] = x_m, y_m, heading_rad
+
     def _precompute(self) -> None:
         """Constants of the equations, computed once from the parameters.
 
@@ -172,9 +180,18 @@ class Plant:
         c[kernel.LEAK] = p.leakage
         c[kernel.BM] = p.viscous_damping
         # resistances
-        c[kernel.WEIGHT] = w
         c[kernel.HALF_W] = self._half_w
-        c[kernel.ROLL] = p.rolling_coeff * 0.5 * w  # f·(W/2)
+        # the floor (docs/model.md "Cross slope"): normal loads N_L,R (load transfer),
+        # rolling resistances f_L,R·N_L,R; f·(W/2) and W/2 each on a level, even floor
+        dist = self.disturbance
+        theta = dist.cross_slope_rad
+        n_l, n_r = track_normal_loads(p, theta)
+        c[kernel.ROLL_L], c[kernel.ROLL_R] = track_rolling_resistances(
+            p, theta, dist.resistance_asymmetry)
+        c[kernel.LOAD_L], c[kernel.LOAD_R] = n_l, n_r
+        c[kernel.WEIGHT] = n_l + n_r  # W cos θ, the steering resistance's load (= W level)
+        c[kernel.TAN_CROSS] = math.tan(theta)
+        self._tan_cross = c[kernel.TAN_CROSS]
         c[kernel.EPS] = p.smoothing_speed
         c[kernel.TWO_EPS] = 2.0 * p.smoothing_speed
         c[kernel.ICR_SPACING] = spacing
@@ -190,6 +207,7 @@ class Plant:
         p = self.p
         self._slip = factor
         self._c[kernel.SLIP_GAIN] = p.slip_per_traction * factor  # k_s
+        self._c[kernel.CREEP] = self._c[kernel.SLIP_GAIN] * self._c[kernel.TAN_CROSS]
         # χB of the ground speeds
         self._c[kernel.GROUND_SPACING] = (1.0 + (p.icr_expansion - 1.0) * factor) * p.track_gauge
 
@@ -286,7 +304,8 @@ class Plant:
             (road.height(0, sl + half_l) - road.height(0, sl - half_l))
             + (road.height(1, sr + half_l) - road.height(1, sr - half_l))
         ) / self._length
-        roll = (road.height(1, sr) - road.height(0, sl)) / self._gauge
+        # the cross slope θ (+ = left side higher) rolls the chassis the other way
+        roll = (road.height(1, sr) - road.height(0, sl)) / self._gauge - self._tan_cross
         return math.atan(pitch), math.atan(roll)
 
     def pose(self) -> Pose:

@@ -60,7 +60,16 @@ class ServiceConfig:
     autostart: bool = False
     """START by itself the first time READY is reached (not again after STOP or RESET)."""
     log_can: str | None = None
-    """Record every frame received and sent to this file (.asc, .blf, .log, .csv, ...)."""
+    """Record every frame received and sent to this file (.asc, .blf, .log, .csv, ...);
+    one file, overwritten at each start: for development (the robot uses ``record_dir``)."""
+    record_dir: str | None = None
+    """Flight recorder (``--record``): each start writes a new run directory here, named by
+    its start time (UTC), CAN and telemetry in rotating parts (``docs/recording.md``)."""
+    record_file_mb: float = 64.0
+    """A record part is closed and the next one begun once it holds this much, MB."""
+    record_total_mb: float = 4096.0
+    """All record parts under ``record_dir`` together are kept within this, MB (oldest
+    parts deleted first; at least 2 × ``record_file_mb``)."""
     robot_id: str = "wecs-1"
     """Name of this robot, for telemetry."""
     cycle_period_s: float = 0.001
@@ -97,6 +106,9 @@ class ServiceConfig:
     within ``e2e_window_s`` → E2E_ERROR (latched FAULT); single bad frames are dropped."""
     e2e_window_s: float = 0.1
     """Sliding window of the E2E error count, s."""
+    max_delta_counter: int = 2
+    """Largest accepted E2E counter step, 1..14 (``docs/protocol.md``): 2 accepts a frame
+    after one lost frame (OK_SOME_LOST); a larger step is WRONG_SEQUENCE (rejected)."""
     speed_limit_radps: float = 10.0
     """|motor speed| above this → SPEED_LIMIT, rad/s (the valve's flow allows ≈ 6.3 rad/s
     unloaded and 8.8 rad/s overrun at full stroke)."""
@@ -151,18 +163,20 @@ class ServiceConfig:
 
 FIELD_TYPES: Final[dict[str, type]] = {
     "interface": str, "channel": str, "bitrate": int, "controller": str, "scenario": str,
-    "autostart": bool, "log_can": str, "robot_id": str, "rt_priority": int,
+    "autostart": bool, "log_can": str, "record_dir": str, "robot_id": str, "rt_priority": int,
     "cycle_trigger": str,
     "telemetry": bool, "zenoh_connect": str, "zenoh_listen": str, "zenoh_config": str,
     "allow_remote_control": bool, "remote_token_file": str,
     "late_cycles_fault": int, "send_fail_cycles_fault": int, "e2e_error_count": int,
+    "max_delta_counter": int,
 }
 """Type of each non-float field; every other field is a float (times and rates)."""
-OPTIONAL_FIELDS: Final = frozenset({"interface", "channel", "bitrate", "log_can", "rt_priority",
+OPTIONAL_FIELDS: Final = frozenset({"interface", "channel", "bitrate", "log_can", "record_dir",
+                                    "rt_priority",
                                     "zenoh_connect", "zenoh_listen", "zenoh_config",
                                     "remote_token_file"})
 COUNT_FIELDS: Final = {"late_cycles_fault": 1, "send_fail_cycles_fault": 1,
-                       "e2e_error_count": 0}
+                       "e2e_error_count": 0, "max_delta_counter": 1}
 """Integer count fields → their smallest allowed value."""
 FIELD_NAMES: Final = tuple(f.name for f in fields(ServiceConfig))
 
@@ -193,6 +207,8 @@ def check_field(name: str, value: Any) -> str | None:
         return f"must be >= {COUNT_FIELDS[name]}, got {value!r}"
     if name == "rt_priority" and isinstance(value, int) and not 1 <= value <= 99:
         return f"must be 1..99, got {value!r}"
+    if name == "max_delta_counter" and isinstance(value, int) and value > 14:
+        return f"must be 1..14 (the E2E counter counts 0..14), got {value!r}"
     if name == "cycle_trigger" and value not in CYCLE_TRIGGERS:
         return f"unknown cycle trigger {value!r} (choose from {', '.join(CYCLE_TRIGGERS)})"
     if name == "controller" and value not in CONTROLLERS:
@@ -203,8 +219,8 @@ def check_field(name: str, value: Any) -> str | None:
         valid = sorted(can.VALID_INTERFACES)
         if value not in valid:
             return f"unknown python-can interface {value!r} (choose from {', '.join(valid)})"
-    if name in ("channel", "scenario", "robot_id", "log_can", "interface", "zenoh_config",
-                "remote_token_file") and not value:
+    if name in ("channel", "scenario", "robot_id", "log_can", "record_dir", "interface",
+                "zenoh_config", "remote_token_file") and not value:
         return "must not be empty"
     if name == "robot_id":
         from wecs_service.telemetry.schema import valid_robot_id

@@ -27,10 +27,12 @@ from dataclasses import dataclass
 from typing import Final, NamedTuple, Protocol
 
 from wecs_service.angles import wrap_angle
+from wecs_service.control.valve import orifice_flow
 from wecs_service.protocol import Fault, RejectReason
 
 E2E_REASONS: Final = frozenset({RejectReason.BAD_CRC, RejectReason.REPEATED_COUNTER,
-                                RejectReason.COUNTER_JUMP, RejectReason.BAD_DLC})
+                                RejectReason.COUNTER_JUMP, RejectReason.BAD_DLC,
+                                RejectReason.BAD_COUNTER})
 """Rejections that count for ``E2E_ERROR``: the frame's protection failed (CRC, counter) or
 it cannot be checked (wrong DLC). Out-of-range and non-finite values of a frame whose CRC
 was valid are dropped and counted by the validator but not here: that is the sender's
@@ -75,7 +77,7 @@ class E2EMonitor:
         is missing from the sequence) and is not counted again. True if the rate is too high.
         """
         unseen = name in self._unseen
-        if reason in (RejectReason.BAD_CRC, RejectReason.BAD_DLC):
+        if reason in (RejectReason.BAD_CRC, RejectReason.BAD_DLC, RejectReason.BAD_COUNTER):
             self._unseen.add(name)
         else:
             self._unseen.discard(name)
@@ -199,12 +201,10 @@ def expected_speed(params: ValveParams, spool: float, pressure_mpa: float) -> fl
     ``q = Q_rated·x·sqrt((P_s − sgn(x)·p)/P_s)`` (0 once the load pressure reaches the
     supply), ``ω = q/D_m``; ``spool`` is the fraction of full stroke, ``pressure_mpa`` the
     load pressure in MPa. Leakage and compressibility are left out (a few % of the flow).
+    The law is :func:`wecs_service.control.valve.orifice_flow`, shared with the
+    speed–curvature envelope.
     """
-    ps = params.supply_pressure
-    p = pressure_mpa * 1e6
-    dp = ps - p if spool >= 0.0 else ps + p
-    root = math.sqrt(dp / ps) if dp > 0.0 else 0.0
-    return params.rated_flow * spool * root / params.motor_displacement
+    return orifice_flow(params, spool, pressure_mpa * 1e6) / params.motor_displacement
 
 
 @dataclass

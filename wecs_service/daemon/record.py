@@ -1,23 +1,39 @@
-"""``--record DIR``: a recording of the CAN traffic and the telemetry that survives a crash.
+"""The service's flight recorder (``record_dir`` / ``--record DIR``): CAN traffic and
+telemetry in files that survive a crash and a restart (``docs/recording.md``). The file
+layer — line files, rotation, the cap, run names, the readers — is
+:mod:`wecs_service.daemon.record_files`; its names are re-exported here.
 
-Two files in ``DIR`` (``docs/recording.md``):
+Each start of the service makes a **new run directory** under the record directory, named
+by its start time in UTC (``20261221T120305Z``; a second start within the same second gets
+``20261221T120305Z-001``, …): names sort in start order, a restart never fails because an
+earlier record exists and never overwrites one (the directory is made with ``mkdir``, each
+file opened with ``O_EXCL``). A run directory holds two series of **parts**:
 
-- ``can.log`` — every frame the service receives (``R``) and sends (``T``), python-can's
-  ``candump -L`` text format (:class:`can.CanutilsLogWriter`), absolute wall-clock
-  timestamps, s. Written by the runtime's :class:`~wecs_service.daemon.runtime.FrameRecorder`
-  thread, which flushes every 0.5 s;
-- ``telemetry.jsonl`` — one JSON object per line, ``{"key": KEY, "recorded_at": WALL_S,
-  "payload": PAYLOAD}``: the same payloads the zenoh publisher puts on ``KEY`` (state
-  batches, status, events; ``docs/telemetry.md``), written by a thread of
+- ``can-0000.log``, ``can-0001.log``, … — every frame the service receives (``R``) and
+  sends (``T``), python-can's ``candump -L`` text format (:class:`can.CanutilsLogWriter`),
+  absolute wall-clock timestamps, s. Written by the runtime's
+  :class:`~wecs_service.daemon.runtime.FrameRecorder` thread, which flushes every 0.5 s;
+- ``telemetry-0000.jsonl``, … — one JSON object per line, ``{"key": KEY, "recorded_at":
+  WALL_S, "payload": PAYLOAD}``: the same payloads the zenoh publisher puts on ``KEY``
+  (state batches, status, events; ``docs/telemetry.md``), written by a thread of
   :class:`TelemetryRecorder` (its own bounded queues, drops counted) and flushed at least
   every :data:`FLUSH_PERIOD_S`. It does not need zenoh (``--no-telemetry`` still records).
 
-Both files go through a :class:`LineFile`: text is held in memory and written to the file
-only as whole lines, one ``os.write`` per flush, so a process killed (SIGKILL) at any point
-leaves files of complete lines, up to the last flush (≤ 1 s before the kill). The readers
-(:func:`read_can`, :func:`read_telemetry`) also ignore a last line without its newline.
-Nothing here runs on the control thread except :meth:`TelemetryRecorder.on_cycle` and
-``push_event`` (a ``deque.append`` each).
+**Rotation and cap.** A part is closed and the next one opened at the first flush after it
+reached ``record_file_mb`` (:class:`RotatingLineFile`, the line-file equivalent of
+python-can's ``SizedRotatingLogger``); after each rotation and at each start, whole parts
+are deleted, oldest first (by run, then part number), while all parts under the record
+directory together exceed ``record_total_mb`` (:class:`RecordBudget`; the parts being
+written are never deleted). Nothing but run directories and parts of this naming is
+touched.
+
+Every part goes through a :class:`LineFile`: text is held in memory and written to the
+file only as whole lines, one ``os.write`` per flush, so a process killed (SIGKILL) at any
+point leaves parts of complete lines, up to the last flush (≤ 1 s before the kill). The
+readers (:func:`read_can`, :func:`read_telemetry`: a part or a whole run directory;
+:func:`list_runs`) also ignore a last line without its newline. Nothing here runs on the
+control thread except :meth:`TelemetryRecorder.on_cycle` and ``push_event`` (a
+``deque.append`` each).
 """
 
 from __future__ import annotations
@@ -26,15 +42,38 @@ import io
 import json
 import logging
 import os
+import shutil
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
+from datetime import datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final, TextIO, cast
 
 import can
 import zenoh
 
+from wecs_service.daemon.record_files import (
+    CAN_FILE,
+    CAN_PART,
+    FILE_MB_DEFAULT,
+    MAX_SAME_SECOND,
+    RUN_TIME_FORMAT,
+    TELEMETRY_FILE,
+    TELEMETRY_PART,
+    TOTAL_MB_DEFAULT,
+    LineFile,
+    RecordBudget,
+    RecordError,
+    RotatingLineFile,
+    keys_of,
+    list_runs,
+    new_run_dir,
+    parts,
+    read_can,
+    read_telemetry,
+    run_name,
+)
 from wecs_service.telemetry.publisher import TelemetryPublisher
 from wecs_service.telemetry.schema import ServiceEvent
 from wecs_service.telemetry.zconfig import make_config
@@ -45,87 +84,54 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-CAN_FILE: Final = "can.log"
-"""The CAN record's file name in the record directory."""
-TELEMETRY_FILE: Final = "telemetry.jsonl"
-"""The telemetry record's file name in the record directory."""
+__all__ = [
+    "BATCH_PERIOD_S",
+    "CAN_FILE",
+    "CAN_PART",
+    "FILE_MB_DEFAULT",
+    "FLUSH_PERIOD_S",
+    "MAX_SAME_SECOND",
+    "RUN_TIME_FORMAT",
+    "TELEMETRY_FILE",
+    "TELEMETRY_PART",
+    "TOTAL_MB_DEFAULT",
+    "LineFile",
+    "RecordBudget",
+    "RecordError",
+    "Recording",
+    "RotatingLineFile",
+    "TelemetryRecorder",
+    "can_writer",
+    "keys_of",
+    "list_runs",
+    "new_run_dir",
+    "parts",
+    "read_can",
+    "read_telemetry",
+    "run_name",
+    "tee_cycle",
+    "tee_event",
+]
+"""The writers here, and the file layer of :mod:`wecs_service.daemon.record_files` (its
+readers included), so ``from wecs_service.daemon.record import read_can`` keeps working."""
+
 BATCH_PERIOD_S: Final = 0.1
 """Telemetry record batch period, s (10 state lines per second, same layout as zenoh's)."""
 FLUSH_PERIOD_S: Final = 0.5
 """Telemetry record flush period, s (the issue asks ≥ once a second)."""
 
 
-class RecordError(ValueError):
-    """The record directory cannot be used (one line naming the directory)."""
 
-
-class LineFile(io.TextIOBase):
-    """A write-only text file that reaches the disk only in whole lines, at :meth:`flush`.
-
-    ``write`` appends to memory; ``flush`` writes every complete line held (one
-    ``os.write`` call on an unbuffered descriptor, so a SIGKILL leaves no partial line);
-    ``close`` writes the rest. One writer thread (not thread-safe).
-    """
-
-    def __init__(self, path: Path) -> None:
-        """Create (truncate) ``path``; raises ``OSError``."""
-        super().__init__()
-        self.path = path
-        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        self._parts: list[str] = []
-        self._size = 0
-
-    def writable(self) -> bool:
-        """True (write-only)."""
-        return True
-
-    def write(self, text: str) -> int:
-        """Hold ``text`` until the next flush; return its length."""
-        if self.closed:
-            raise ValueError("write to a closed LineFile")
-        self._parts.append(text)
-        return len(text)
-
-    def tell(self) -> int:
-        """Bytes written to the file so far."""
-        return self._size
-
-    def flush(self) -> None:
-        """Write every complete line held; keep a trailing partial line in memory."""
-        if self.closed or not self._parts:
-            return
-        text = "".join(self._parts)
-        cut = text.rfind("\n") + 1
-        self._parts = [text[cut:]] if cut < len(text) else []
-        self._write(text[:cut])
-
-    def _write(self, text: str) -> None:
-        data = memoryview(text.encode())
-        while data:
-            n = os.write(self._fd, data)
-            data = data[n:]
-            self._size += n
-
-    def close(self) -> None:
-        """Write everything held (a partial line too) and close the file."""
-        if self.closed:
-            return
-        try:
-            self._write("".join(self._parts))
-            self._parts = []
-        finally:
-            os.close(self._fd)
-            super().close()
-
-
-def can_writer(path: Path, channel: str | None = None) -> can.Listener:
-    """A python-can ``candump -L`` writer of ``path`` through a :class:`LineFile`.
+def can_writer(out: Path | io.TextIOBase, channel: str | None = None) -> can.Listener:
+    """A python-can ``candump -L`` writer of ``out``: a new file (through a
+    :class:`LineFile`) or an open line file such as a :class:`RotatingLineFile`.
 
     ``channel``: the name written for frames that carry none (the frames the service
     sends), e.g. the bus channel; ``vcan0`` if None or not one word.
     """
     name = channel if channel and len(channel.split()) == 1 else "vcan0"
-    return can.CanutilsLogWriter(cast(TextIO, LineFile(path)), channel=name)
+    file = LineFile(out) if isinstance(out, Path) else out
+    return can.CanutilsLogWriter(cast(TextIO, file), channel=name)
 
 
 class TelemetryRecorder(TelemetryPublisher):
@@ -137,27 +143,33 @@ class TelemetryRecorder(TelemetryPublisher):
     every ``flush_period_s``. No zenoh session is ever opened.
     """
 
-    def __init__(self, robot_id: str, path: Path, *, batch_period_s: float = BATCH_PERIOD_S,
+    def __init__(self, robot_id: str, out: Path | LineFile | RotatingLineFile, *,
+                 batch_period_s: float = BATCH_PERIOD_S,
                  flush_period_s: float = FLUSH_PERIOD_S, max_samples: int = 8192,
                  max_events: int = 1024, remote_control: bool = False,
                  wall_ns: Callable[[], int] = time.time_ns) -> None:
-        """Record for ``robot_id`` into ``path`` (created now; raises ``OSError``).
+        """Record for ``robot_id`` into ``out``: a new file (created now, raises
+        ``OSError``) or an open line file (e.g. a :class:`RotatingLineFile`).
         ``wall_ns``: the clock of the samples' acquisition times, Unix ns."""
         super().__init__(robot_id, make_config(), max_samples=max_samples,
                          max_events=max_events, batch_period_s=batch_period_s,
                          remote_control=remote_control, wall_ns=wall_ns)
-        self.path = path
+        self._file = LineFile(out) if isinstance(out, Path) else out
         self.flush_period_s = flush_period_s
         self.lines = 0
         """Lines written."""
         self.write_errors = 0
         """Payloads that could not be encoded or written (counted in ``unsent`` too)."""
-        self._file = LineFile(path)
         self._sink = cast(zenoh.Session, object())  # work() needs a "session"; put ignores it
         self._halt = threading.Event()
         self._done = False
         self._rec_thread = threading.Thread(target=self._record_loop,
                                             name=f"wecs-record-{robot_id}", daemon=True)
+
+    @property
+    def path(self) -> Path:
+        """The file (part) being written."""
+        return self._file.path
 
     def start(self) -> None:
         """Start the writer thread."""
@@ -256,51 +268,62 @@ def tee_event(*sinks: Callable[[ServiceEvent], None] | None,
 
 
 class Recording:
-    """The two files of a record directory; see the module docstring.
+    """One run's record: a new run directory with its CAN and telemetry parts; see the
+    module docstring.
 
-    Use: ``rec = Recording.create(dir, robot_id)`` (before the runtime, which takes
+    Use: ``rec = Recording.create(record_dir, robot_id)`` (before the runtime, which takes
     ``rec.can_writer`` among its ``log_writers``), ``rec.attach(runtime)`` after any
     telemetry wiring, ``rec.start()``; after ``runtime.stop()`` (which closes the CAN
-    writer), ``rec.stop()``.
+    writer), ``rec.stop()``. ``rec.directory`` is the run directory.
     """
 
     def __init__(self, directory: Path, can_writer: can.Listener,
-                 telemetry: TelemetryRecorder) -> None:
+                 telemetry: TelemetryRecorder, budget: RecordBudget | None = None) -> None:
         """Use :meth:`create`."""
         self.directory = directory
         self.can_writer = can_writer
         self.telemetry = telemetry
+        self.budget = budget
 
     @classmethod
-    def create(cls, directory: str | os.PathLike[str], robot_id: str,
-               channel: str | None = None) -> Recording:
-        """Make ``directory`` (parents too) and its two files (``channel``: see
-        :func:`can_writer`).
+    def create(cls, record_dir: str | os.PathLike[str], robot_id: str,
+               channel: str | None = None, *, file_mb: float = FILE_MB_DEFAULT,
+               total_mb: float = TOTAL_MB_DEFAULT, now: datetime | None = None,
+               ) -> Recording:
+        """Make ``record_dir`` (parents too) if needed, a new run directory in it named by
+        ``now`` (default: the current time, UTC) and the first part of each record
+        (``channel``: see :func:`can_writer`); parts rotate at ``file_mb`` MB, all parts
+        under ``record_dir`` are capped at ``total_mb`` MB (oldest deleted, now and at
+        each rotation).
 
-        Raises :class:`RecordError` (one line) if it cannot be made or written, or already
-        holds a recording (a previous run's files are never overwritten).
+        Raises :class:`RecordError` (one line naming the directory) if it cannot be made
+        or written, or if ``total_mb`` cannot hold two parts of each record being written.
         """
-        path = Path(directory)
+        root = Path(record_dir)
+        if not (file_mb > 0 and total_mb >= 2 * file_mb):
+            raise RecordError(f"record_dir {record_dir}: record_total_mb ({total_mb:g}) must "
+                              f"be at least 2 × record_file_mb ({file_mb:g})")
         try:
-            path.mkdir(parents=True, exist_ok=True)
+            root.mkdir(parents=True, exist_ok=True)
+            run = new_run_dir(root, now)
         except OSError as exc:
-            raise RecordError(f"--record {directory}: cannot create the directory: "
+            raise RecordError(f"record_dir {record_dir}: cannot create a run directory: "
                               f"{exc.strerror or exc}") from None
-        for name in (CAN_FILE, TELEMETRY_FILE):
-            if (path / name).exists():
-                raise RecordError(f"--record {directory}: already holds a recording "
-                                  f"({name}); give a new directory")
-        made: list[Path] = []
+        budget = RecordBudget(root, total_mb * 1e6)
+        made: list[RotatingLineFile] = []
         try:
-            writer = can_writer(path / CAN_FILE, channel)
-            made.append(path / CAN_FILE)
-            telemetry = TelemetryRecorder(robot_id, path / TELEMETRY_FILE)
+            made.append(RotatingLineFile(run, CAN_PART, file_mb * 1e6, budget))
+            made.append(RotatingLineFile(run, TELEMETRY_PART, file_mb * 1e6, budget))
         except OSError as exc:
             for file in made:
-                file.unlink(missing_ok=True)
-            raise RecordError(f"--record {directory}: cannot write there: "
+                file.close()
+            shutil.rmtree(run, ignore_errors=True)
+            raise RecordError(f"record_dir {record_dir}: cannot write there: "
                               f"{exc.strerror or exc}") from None
-        return cls(path, writer, telemetry)
+        budget.enforce()  # room for this run, from the oldest ones
+        writer = can_writer(made[0], channel)
+        telemetry = TelemetryRecorder(robot_id, made[1])
+        return cls(run, writer, telemetry, budget)
 
     def attach(self, runtime: ServiceRuntime, *more_event_sources: Any) -> None:
         """Add the telemetry record to ``runtime.cycle_hook`` and ``runtime.core.on_event``
@@ -317,50 +340,11 @@ class Recording:
         self.telemetry.start()
 
     def stop(self) -> None:
-        """Finish the telemetry file (the runtime's stop closes the CAN file)."""
+        """Finish the telemetry record (the runtime's stop closes the CAN record)."""
         self.telemetry.stop()
 
     def discard(self) -> None:
-        """Close and delete both files, e.g. when the run never started."""
+        """Close the files and delete the run directory, e.g. when the run never started."""
         self.telemetry.stop()
         self.can_writer.stop()
-        for name in (CAN_FILE, TELEMETRY_FILE):
-            (self.directory / name).unlink(missing_ok=True)
-
-
-def _complete_lines(path: str | os.PathLike[str]) -> list[str]:
-    """The lines of ``path`` that end with a newline (a cut last line is left out)."""
-    text = Path(path).read_text(encoding="utf-8", errors="replace")
-    lines = text.split("\n")
-    return lines[:-1]  # the part after the last "\n" ("" if complete) is dropped
-
-
-def read_can(path: str | os.PathLike[str]) -> list[can.Message]:
-    """The frames of a ``can.log`` record (python-can's reader; a cut last line ignored)."""
-    lines = [line for line in _complete_lines(path) if line.strip()]
-    return list(can.CanutilsLogReader(io.StringIO("\n".join(lines) + "\n")))
-
-
-def read_telemetry(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
-    """The ``{"key", "recorded_at", "payload"}`` objects of a ``telemetry.jsonl`` record.
-
-    A last line without its newline (the process was killed while writing) is ignored;
-    any other line that is not a JSON object raises ``ValueError`` naming its number.
-    """
-    out: list[dict[str, Any]] = []
-    for number, line in enumerate(_complete_lines(path), 1):
-        if not line.strip():
-            continue
-        try:
-            item = json.loads(line)
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path}:{number}: not JSON: {exc}") from None
-        if not isinstance(item, dict) or "key" not in item or "payload" not in item:
-            raise ValueError(f"{path}:{number}: not a record line (key, payload)")
-        out.append(item)
-    return out
-
-
-def keys_of(records: Iterable[dict[str, Any]]) -> set[str]:
-    """The keys found in telemetry records (e.g. to check all three topics are there)."""
-    return {str(r["key"]) for r in records}
+        shutil.rmtree(self.directory, ignore_errors=True)
