@@ -11,7 +11,7 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[sim,dashboard,experiments,test]'
+	$(BIN)/pip install --quiet -e '.[sim,dashboard,experiments,records,test]'
 	touch $(STAMP)
 
 # The main job: the live demo (service + simulated vehicle + dashboard on 127.0.0.1:8080).

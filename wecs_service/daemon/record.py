@@ -146,12 +146,14 @@ class TelemetryRecorder(TelemetryPublisher):
     def __init__(self, robot_id: str, out: Path | LineFile | RotatingLineFile, *,
                  batch_period_s: float = BATCH_PERIOD_S,
                  flush_period_s: float = FLUSH_PERIOD_S, max_samples: int = 8192,
-                 max_events: int = 1024, remote_control: bool = False) -> None:
+                 max_events: int = 1024, remote_control: bool = False,
+                 wall_ns: Callable[[], int] = time.time_ns) -> None:
         """Record for ``robot_id`` into ``out``: a new file (created now, raises
-        ``OSError``) or an open line file (e.g. a :class:`RotatingLineFile`)."""
+        ``OSError``) or an open line file (e.g. a :class:`RotatingLineFile`).
+        ``wall_ns``: the clock of the samples' acquisition times, Unix ns."""
         super().__init__(robot_id, make_config(), max_samples=max_samples,
                          max_events=max_events, batch_period_s=batch_period_s,
-                         remote_control=remote_control)
+                         remote_control=remote_control, wall_ns=wall_ns)
         self._file = LineFile(out) if isinstance(out, Path) else out
         self.flush_period_s = flush_period_s
         self.lines = 0
