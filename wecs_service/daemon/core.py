@@ -111,9 +111,6 @@ from wecs_service.telemetry.schema import CycleSample, ServiceEvent
 
 log = logging.getLogger(__name__)
 
-SPEED_LIMITED: Final = "speed limited (valve)"
-"""The ``limit`` event's state while the supervisor holds the walking speed down."""
-
 CONTROLLER_IDS: Final[dict[str, ControllerId]] = dict(zip(CONTROLLERS, ControllerId, strict=True))
 """Controller name → ``ControllerId`` on the bus."""
 _FRESH_CHECKED: Final = states_where(Event.SENSORS_FRESH)
@@ -400,8 +397,7 @@ class ServiceCore:
                                     data))
 
     def _warn_infeasible(self) -> None:
-        """One warning line per path segment of the scenario faster than the machine can
-        drive at its curvature (the speed–curvature envelope, docs/model.md)."""
+        """A warning per path segment faster than the machine can drive (docs/model.md)."""
         for line in scenario_warnings(self.machine, self.scenario):
             log.warning("%s", line)
 
@@ -412,13 +408,10 @@ class ServiceCore:
         return self._ref
 
     def _emit_limit(self, t: float) -> None:
-        """The event of the supervisor starting or ending a speed limit (docs/guidance.md)."""
-        new = SPEED_LIMITED if self._speed_limited else "free"
-        old = "free" if self._speed_limited else SPEED_LIMITED
-        scale = self.controller.diag.speed_scale
-        log.info("walking speed %s at t=%.3f s (scale %.3f)", new, t, scale)
-        self._emit(ServiceEvent(t, "limit", old, new,
-                                f"speed scale {scale:.3f} (valve capacity)"))
+        """The supervisor started or ended a speed limit (docs/guidance.md)."""
+        event = views.limit_event(t, self._speed_limited, self.controller.diag.speed_scale)
+        log.info("walking speed %s at t=%.3f s (%s)", event.new, t, event.cause)
+        self._emit(event)
 
     def _emit(self, event: ServiceEvent) -> None:
         if self.on_event is not None:

@@ -8,14 +8,24 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Final
 
 from wecs_service.daemon.sensors import SENSOR_MESSAGES
 from wecs_service.protocol import Fault, ServiceState
-from wecs_service.telemetry.schema import CycleSample
+from wecs_service.telemetry.schema import CycleSample, ServiceEvent
 
 if TYPE_CHECKING:
     from wecs_service.daemon.core import ServiceCore
+
+SPEED_LIMITED: Final = "speed limited (valve)"
+"""The ``limit`` event's state while the supervisor holds the walking speed down."""
+
+
+def limit_event(t: float, limited: bool, scale: float) -> ServiceEvent:
+    """The ``limit`` event at ``t`` s: the supervisor started (``limited``) or ended
+    holding the walking speed down, at speed scale ``scale`` (docs/guidance.md)."""
+    old, new = ("free", SPEED_LIMITED) if limited else (SPEED_LIMITED, "free")
+    return ServiceEvent(t, "limit", old, new, f"speed scale {scale:.3f} (valve capacity)")
 
 
 def snapshot(core: ServiceCore, t: float | None = None) -> dict[str, Any]:
