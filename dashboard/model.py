@@ -23,7 +23,7 @@ arguments are the dashboard's monotonic clock (:func:`time.monotonic`), s, used 
 staleness.
 
 Running metrics (:class:`RunningMetrics`) use the definitions of
-:mod:`wecs_experiments.metrics` (DESIGN.md §6), evaluated online from the speed step (the
+:mod:`wecs_experiments.metrics` (their docstring), evaluated online from the speed step (the
 first sample with a non-zero ``speed_ref``) to the latest sample: mean absolute X, Y and
 heading error, along-track ``e_s`` and cross-track ``e_d`` error, and the settling time of
 the walking speed (trailing :data:`~wecs_experiments.metrics.SETTLING_WINDOW_S` mean inside
@@ -84,7 +84,9 @@ def is_stale(last_rx: float | None, now: float, timeout_s: float = STALE_AFTER_S
 
 @dataclass
 class RunningMetrics:
-    """Errors of the true pose against the reference, accumulated online (DESIGN.md §6).
+    """Errors of the true pose against the reference, accumulated online.
+
+    The definitions are :mod:`wecs_experiments.metrics`'s.
 
     Only samples at or after the speed step (first non-zero ``speed_ref``) count. Means are
     of absolute errors: X, Y, along-track and cross-track in mm, heading in rad.

@@ -42,7 +42,7 @@ ROAD_REBUILD_M: Final = 1.0
 WALL_SPACING_M: Final = 0.25
 """Wall vertices are at least this far apart along the path, m."""
 TRACK_GAUGE_M: Final = 1.6
-"""Track centre distance B, m (DESIGN.md §4)."""
+"""Track centre distance B, m (``MachineParams.track_gauge``; docs/model.md, Parameters)."""
 TRACK_LENGTH_M: Final = 2.9
 """Overall track length (contact length 2.4 m plus sprocket and idler), m."""
 TRACK_WIDTH_M: Final = 0.45

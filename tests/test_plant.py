@@ -1,6 +1,6 @@
 """The simulated vehicle (vehicle_sim.params, plant, roadway) against physics.
 
-Every expected value is derived in a comment from the equations of DESIGN.md §4 and the
+Every expected value is derived in a comment from the equations of docs/model.md and the
 paper (eq. 6–14); the plant is driven open loop (constant valve commands, roughness 0
 unless the test is about the roadway). Plant time per test stays at a few seconds.
 """
@@ -45,7 +45,7 @@ def _orifice_slope(p: PlantParams, x: float, pres: float) -> float:
 
 def test_hydraulic_frequency_and_damping_formulas_by_hand() -> None:
     p = PlantParams()
-    # common-mode inertia (DESIGN §4 item 4): J = J_m + (M/2)(r/n_m)²/η
+    # common-mode inertia (docs/model.md, slip 4): J = J_m + (M/2)(r/n_m)²/η
     #   = 1.28 + 7500·(0.28/5)²/0.9 = 1.28 + 7500·0.003136/0.9 = 1.28 + 26.1333 = 27.4133
     j_cm = 1.28 + 0.5 * 15_000.0 * (0.28 / 5.0) ** 2 / 0.9
     assert j_cm == pytest.approx(27.41333, rel=1e-5)
@@ -72,8 +72,8 @@ def test_hydraulic_frequency_and_damping_formulas_by_hand() -> None:
 
 def test_plant_inertia_matrix_reaches_the_motors() -> None:
     """At rest (no resistance: tanh(0) = 0) a pressure p₀ on both motors accelerates each
-    by ω̇ = D_m p₀/J_common, and ∓p₀ (steering) by ω̇ = D_m p₀/J_steering (DESIGN §4 item 4):
-    the vehicle's mass and yaw inertia are in the motors' dynamics."""
+    by ω̇ = D_m p₀/J_common, and ∓p₀ (steering) by ω̇ = D_m p₀/J_steering (docs/model.md,
+    slip 4): the vehicle's mass and yaw inertia are in the motors' dynamics."""
     p = PlantParams()
     plant = Plant(p, FLAT)
     p0 = 1e6
@@ -253,7 +253,7 @@ def _circle_radius(x: np.ndarray, y: np.ndarray) -> float:
 
 
 def test_speed_difference_gives_differential_drive_radius() -> None:
-    """χ = 1, no slip: ω_z = (V_R − V_L)/B exactly (eq. 2–3 / DESIGN §4 item 3), and the
+    """χ = 1, no slip: ω_z = (V_R − V_L)/B exactly (eq. 2–3 / docs/model.md, slip 3), and the
     centre path is a circle of radius |v|/ω_z ≈ v_x/ω_z = (B/2)(V_R + V_L)/(V_R − V_L)
     (the side slip v_y = −ω_z x₀ changes |v| by (v_y/v_x)²/2 ≈ 1e-8 here). With 4 V / 6 V the
     tracks settle at ≈ 0.152 / 0.163 m/s (the steering resistance couples them), R ≈ 23 m.

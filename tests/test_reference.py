@@ -140,7 +140,7 @@ def test_expected_track_speeds_differential_drive() -> None:
     assert (v_left, v_right) == pytest.approx((0.2 - 0.04, 0.2 + 0.04))
     # χ = 1: differential drive, turn radius R = s/2·(V_R + V_L)/(V_R − V_L) = v/ω
     assert s / 2 * (v_right + v_left) / (v_right - v_left) == pytest.approx(v / omega)
-    # DESIGN §4 item 3 forward map recovers the inputs (y_L = +s/2, y_R = −s/2)
+    # docs/model.md slip 3's forward map recovers the inputs (y_L = +s/2, y_R = −s/2)
     y_l, y_r = s / 2, -s / 2
     assert (v_right - v_left) / (y_l - y_r) == pytest.approx(omega)
     assert (v_right * y_l - v_left * y_r) / (y_l - y_r) == pytest.approx(v)

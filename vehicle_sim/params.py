@@ -41,7 +41,7 @@ class PlantParams(MachineParams):
 
 
 def common_mode_inertia(p: PlantParams) -> float:
-    """Inertia one motor sees when both tracks drive alike, kg·m² (DESIGN §4 item 4).
+    """Inertia one motor sees when both tracks drive alike, kg·m² (docs/model.md, slip 4).
 
     J_m + (M/2)·(r/n_m)²/η: half the vehicle mass referred through reducer and track.
     """
@@ -49,7 +49,7 @@ def common_mode_inertia(p: PlantParams) -> float:
 
 
 def steering_mode_inertia(p: PlantParams) -> float:
-    """Inertia one motor sees when the tracks drive opposite, kg·m² (DESIGN §4 item 4).
+    """Inertia one motor sees when the tracks drive opposite, kg·m² (docs/model.md, slip 4).
 
     J_m + 2·I_z/(χ·B²)·(r/n_m)²/η: the yaw inertia, with the force acting at ±B/2 and
     the track speeds at the instantaneous centres ±χB/2.
@@ -63,7 +63,7 @@ def steering_mode_inertia(p: PlantParams) -> float:
 
 
 def hydraulic_natural_frequency(p: PlantParams, inertia: float) -> float:
-    """ω_h = sqrt(4 β_e D_m² / (V_t J)), rad/s — eq. 9 corrected (DESIGN §4 item 1).
+    """ω_h = sqrt(4 β_e D_m² / (V_t J)), rad/s — eq. 9 corrected (docs/model.md, slip 1).
 
     The paper writes J² under the root, which breaks the units; J appears to the first
     power in the standard valve-controlled-motor result.

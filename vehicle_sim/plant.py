@@ -3,14 +3,16 @@
 Per side i ∈ {L, R} the states are the spool position x_i (normalised, ±1 = full
 stroke), its rate, the load pressure p_i (Pa), the motor speed ω_i (rad/s) and angle
 θ_i (rad); the chassis carries its pose X, Y (m), φ (rad) in the roadway frame.
-Signs (DESIGN §4): body x forward, y left, φ counter-clockwise; a left turn has ω_z > 0.
+Signs (docs/model.md, Conventions): body x forward, y left, φ counter-clockwise; a left
+turn has ω_z > 0.
 
-Equations (paper numbers, with DESIGN §4's corrections noted where they apply):
+Equations (paper numbers, with the corrections of docs/model.md's "paper's slips"
+noted where they apply):
 
 - valve, second order: ẍ = ω_v²(u − x) − 2ζ_v ω_v ẋ, stroke limited to ±1 (eq. 7 with
   the spool dynamics the paper leaves out);
 - orifice flow, nonlinear: q = K_u·x·sqrt((P_s − sgn(x)·p)/P_s). K_c of eq. 6 is the
-  slope of this law and is *not* added again as a leak (DESIGN §4);
+  slope of this law and is *not* added again as a leak (docs/model.md, slip 2);
 - continuity, eq. 6: ṗ = (4β_e/V_t)(q − D_m ω − C_m p − q_relief), with the safety
   relief valve of the paper's Fig. 2 opening above ``RELIEF_PRESSURE``;
 - motor, eq. 6: J_m ω̇ = D_m p − B_m ω − T_m, with G_m = 0 (a travel motor turns without
@@ -23,8 +25,8 @@ Equations (paper numbers, with DESIGN §4's corrections noted where they apply):
   resistance asymmetry of docs/model.md change N_i and f_i), the steering resistance moment
   M_r = μ_t·(W·L/4)·(1 − (2x_0/L)²) with μ_t = μ_max/(0.925 + 0.15·R_turn/B) (Wong), and
   the roadway grade (W/2)·dh/ds under each track (``roadway``). The vehicle's inertia so
-  reaches the motors through the reducer (DESIGN §4 item 4) as a 2×2 mass matrix;
-- kinematics, eq. 1–3, in the world-frame form (DESIGN §4 item 3, the paper's rotation
+  reaches the motors through the reducer (docs/model.md, slip 4) as a 2×2 mass matrix;
+- kinematics, eq. 1–3, in the world-frame form (docs/model.md, slip 3: the paper's rotation
   matrix is transposed): Ẋ = v_x cos φ − v_y sin φ, Ẏ = v_x sin φ + v_y cos φ, φ̇ = ω_z,
   with the track instantaneous centres y_L = +χB/2, y_R = −χB/2 (Martínez et al. 2005):
   v_x = (V_R y_L − V_L y_R)/(y_L − y_R), ω_z = (V_R − V_L)/(y_L − y_R),
@@ -218,7 +220,7 @@ class Plant:
         return kernel.track_motion(self._c, vl, vr)
 
     def _flow(self, x: float, pres: float) -> float:
-        """Valve flow to the motor, m³/s (nonlinear orifice law, DESIGN §4)."""
+        """Valve flow to the motor, m³/s (nonlinear orifice law, docs/model.md)."""
         c = self._c
         return kernel.orifice_flow(
             x, pres, c[kernel.SUPPLY], c[kernel.RATED_FLOW], c[kernel.LINEAR_ROOT])

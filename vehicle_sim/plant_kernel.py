@@ -107,7 +107,7 @@ def track_motion(c: np.ndarray, vl: float,
     v_x, v_y (m/s), ω_z (rad/s). Resistances (Wong): rolling f_i·N_i on each track's
     normal load, steering with the turning-centre shift x_0 on the total W cos θ; then
     :func:`ground_motion`: the ground speed of each track with the longitudinal slip
-    V·(1 − k_s·F/N_i), the ICR form with y_L,R = ±χB/2 (DESIGN §4 item 3), the side
+    V·(1 − k_s·F/N_i), the ICR form with y_L,R = ±χB/2 (docs/model.md, slip 3), the side
     slip −ω_z·x_0 (eq. 1–3) and the cross slope's creep (docs/model.md).
     """
     eps = c[EPS]

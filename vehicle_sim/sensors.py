@@ -19,7 +19,7 @@ from typing import NamedTuple
 
 from wecs_service.angles import wrap_angle
 
-#: Encoder counts per motor revolution (DESIGN §4).
+#: Encoder counts per motor revolution (docs/model.md, Parameters).
 ENCODER_COUNTS = 4096
 #: Edge-timer resolution of the M/T method, s.
 TIMER_RESOLUTION_S = 1e-6

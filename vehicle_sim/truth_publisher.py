@@ -15,7 +15,7 @@ observer's F̂ (rad/s²)::
 
 with T_ext,i the external load torque at motor i beyond the nominal model
 (``Truth.load_torque_left/right``: roadway grade and step loads, N·m) and J the nominal
-common-mode inertia the controller's model uses (DESIGN §4 item 4). The track resistances
+common-mode inertia the controller's model uses (docs/model.md, slip 4). The track resistances
 (rolling, steering) are not in T_ext, so F̂ = d + (their share) + model error: compare
 changes of F̂ with changes of the disturbance, not the absolute values.
 """

@@ -1,4 +1,4 @@
-"""Run metrics, defined once (DESIGN.md §6).
+"""Run metrics, defined once: this docstring is their definition (docs/results.md).
 
 All error statistics are taken over the samples with ``t >= step_time_s`` (the speed step)
 to the end of the run. With ``dx = x − x_ref``, ``dy = y − y_ref`` (inertial frame) and

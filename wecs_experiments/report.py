@@ -109,8 +109,9 @@ def _paper_rows(**rows: tuple[float, float, float, float]) -> dict[str, dict[str
     return {names[c]: dict(zip(PAPER_METRICS, v, strict=True)) for c, v in rows.items()}
 
 
-#: The paper's own figures (DESIGN.md §6), keyed by our scenario name, then by ``"sim"``
-#: (the simulation, Fig. 6/7) or ``"exp"`` (the field experiment, Fig. 9/10).
+#: The paper's own figures (its mean absolute errors, Fig. 6, 7, 9, 10), keyed by our
+#: scenario name, then by ``"sim"`` (the simulation, Fig. 6/7) or ``"exp"`` (the field
+#: experiment, Fig. 9/10).
 PAPER_FIGURES: dict[str, dict[str, PaperFigure]] = {
     "step": {
         "sim": PaperFigure("Fig. 6", "simulation, straight walking with a speed step", _paper_rows(

@@ -29,31 +29,32 @@ class MachineParams:
     #: motor displacement D_m, m³/rad (Table 1)
     motor_displacement: float = 1.6e-4
     #: motor + reducer inertia J_m, kg·m² (Table 1; the vehicle's inertia is added
-    #: separately through the reducer and track, DESIGN §4 item 4)
+    #: separately through the reducer and track, docs/model.md, slip 4)
     motor_inertia: float = 1.28
     #: viscous damping B_m, N·m·s/rad (Table 1)
     viscous_damping: float = 0.353
     #: torsional stiffness G_m, N·m/rad. Table 1 gives 1.2, but a travel motor turns
-    #: without bound, so G_m·θ would grow without limit: the plant uses 0 (DESIGN §4).
+    #: without bound, so G_m·θ would grow without limit: the plant uses 0
+    #: (docs/model.md, slip 5).
     torsional_stiffness: float = 0.0
     #: effective bulk modulus β_e, Pa (Table 1)
     bulk_modulus: float = 1.7e9
     #: oil density ρ, kg/m³ (Table 1; enters only through the rated-flow sizing)
     oil_density: float = 900.0
-    #: total (motor) volume V_t, m³ — assumption (DESIGN §4)
+    #: total (motor) volume V_t, m³ — assumption (docs/model.md, Parameters)
     total_volume: float = 2e-3
-    #: total leakage coefficient C_m, m³/(s·Pa) — assumption (DESIGN §4)
+    #: total leakage coefficient C_m, m³/(s·Pa) — assumption (docs/model.md, Parameters)
     leakage: float = 1e-11
     #: flow-pressure gain K_c of the linearised valve, m³/(s·Pa). Table 1 writes
-    #: 4.6e-5 m³/(s·MPa) = 4.6e-11 m³/(s·Pa) (DESIGN §4 item 2). Used only by the
+    #: 4.6e-5 m³/(s·MPa) = 4.6e-11 m³/(s·Pa) (docs/model.md, slip 2). Used only by the
     #: controllers' nominal model: the nonlinear orifice law already contains it.
     flow_pressure_gain: float = 4.6e-11
 
     # --- proportional valve -------------------------------------------------------------
     #: rated flow at full spool stroke with the whole supply pressure across the valve
-    #: (no load), m³/s. Table 1's K_q carries a pressure-coefficient unit (DESIGN §4
-    #: item 2), so the flow gain is sized from a rated flow instead: 60 L/min, which
-    #: gives the no-load top speed of ≈ 0.35 m/s.
+    #: (no load), m³/s. Table 1's K_q carries a pressure-coefficient unit
+    #: (docs/model.md, slip 2), so the flow gain is sized from a rated flow instead:
+    #: 60 L/min, which gives the no-load top speed of ≈ 0.35 m/s.
     rated_flow: float = 60.0 / 60_000.0
     #: supply pressure P_s, Pa (assumption)
     supply_pressure: float = 20e6
@@ -61,7 +62,7 @@ class MachineParams:
     valve_natural_freq: float = 2.0 * math.pi * 20.0
     #: spool damping ratio ζ_v (assumption)
     valve_damping: float = 0.8
-    #: full-scale valve command, V (±10 V = full stroke; DESIGN §4 item 7)
+    #: full-scale valve command, V (±10 V = full stroke; docs/model.md, Conventions)
     command_full_scale_v: float = 10.0
 
     # --- reducer and track ---------------------------------------------------------------

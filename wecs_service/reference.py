@@ -1,4 +1,5 @@
-"""The time-parameterised walking reference (X_ref(t), Y_ref(t), φ_ref(t)) — DESIGN.md §5.
+"""The time-parameterised walking reference (X_ref(t), Y_ref(t), φ_ref(t)) (docs/model.md,
+"The controllers": Reference).
 
 Pure geometry and timing, no I/O. A :class:`Reference` is a path made of segments (straight
 lines and circular arcs) walked at a constant speed after an ideal speed step:
@@ -21,8 +22,8 @@ Paths (``ReferenceSpec.kind``):
   rounded with circular fillets of radius ``|radius_m|``, shrunk where a leg is too short
   (see :meth:`Reference.from_spec`). The path ends at the last waypoint.
 
-Signs follow DESIGN.md §4: x forward, y left, heading counter-clockwise. The heading is
-unwrapped (continuous, not wrapped to ±π).
+Signs follow docs/model.md (Conventions): x forward, y left, heading counter-clockwise.
+The heading is unwrapped (continuous, not wrapped to ±π).
 """
 
 from __future__ import annotations
@@ -289,7 +290,7 @@ def expected_track_speeds(speed_mps: float, yaw_rate_radps: float,
     yaw rate ``yaw_rate_radps`` (rad/s, + left) with the track ICRs ``icr_spacing_m`` (m)
     apart.
 
-    DESIGN.md §4 item 3 (ICR kinematics, Martínez et al. 2005): with y_L = +χB/2,
+    docs/model.md, slip 3 (ICR kinematics, Martínez et al. 2005): with y_L = +χB/2,
     y_R = −χB/2 (so ``icr_spacing_m`` = y_L − y_R = χB), ω_z = (V_R − V_L)/(y_L − y_R) and
     v_x = (V_R·y_L − V_L·y_R)/(y_L − y_R) = (V_L + V_R)/2. Inverting gives
     V_L = v − ω·χB/2, V_R = v + ω·χB/2. With χ = 1 this is the differential drive.

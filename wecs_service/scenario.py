@@ -222,7 +222,8 @@ TABLES: dict[str, type[Any]] = {
 }
 
 MAX_SPEED_MPS = 0.35
-"""No-load maximum walking speed, m/s (DESIGN.md §4): the upper bound of ``speed_mps``."""
+"""No-load maximum walking speed, m/s (docs/model.md, slip 2): the upper bound of
+``speed_mps``."""
 
 MIN_TURN_RADIUS_M = 1.0
 """Smallest |turn radius| the model supports, m (track gauge 1.6 m, ICR χ ≈ 1.2)."""

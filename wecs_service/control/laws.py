@@ -72,7 +72,7 @@ class SMCGains:
 
     The paper's §4.1: ε = 2, k₁ = 0.6, k₂ = 8, k₃ = 8 for both loops. ``boundary`` is the
     width Φ of the saturation function's boundary layer, in the units of s: the paper
-    writes sat(s) with no width (DESIGN §4 item 6); Φ is ours.
+    writes sat(s) with no width (docs/model.md, slip 7); Φ is ours.
     """
 
     k1: float = 0.6
@@ -99,7 +99,7 @@ class SlidingModeLaw:
 
     s = e + k₁∫e (eq. 21, 29). Without an observer (F̂ = 0) this is the paper's SMC
     with the saturated reaching law of eq. 24/32, where k₂s and k₃s of eq. 24 and 27
-    add up (DESIGN §4 item 6); with an :class:`RBFObserver` it is SMC-SO (eq. 37–38).
+    add up (docs/model.md, slip 7); with an :class:`RBFObserver` it is SMC-SO (eq. 37–38).
     The output is clamped to ±limit; the integral of e and the observer's weights are held
     while the output is saturated in the direction that would wind them up.
     """

@@ -1,4 +1,5 @@
-"""The controllers' nominal model of the machine (DESIGN §4 item 5, §5).
+"""The controllers' nominal model of the machine (docs/model.md, "The controllers": Nominal
+model).
 
 The control laws are derived on the reduced model of one valve-controlled motor,
 
@@ -7,8 +8,8 @@ The control laws are derived on the reduced model of one valve-controlled motor,
 obtained from eq. 6 with the pressure dynamics taken as fast (ṗ ≈ 0, so
 p = (K_q·x − D_m·ω)/K_ce) and x = u/U_fs (eq. 7). The load torque is *not* in the nominal
 model: it is what the observer has to learn. J is the common-mode inertia of one motor
-with half the vehicle referred through the reducer (DESIGN §4 item 4); K_q is the valve
-flow gain at zero load, sized from the rated flow (DESIGN §4 item 2); K_ce = K_c + C_m
+with half the vehicle referred through the reducer (docs/model.md, slip 4); K_q is the valve
+flow gain at zero load, sized from the rated flow (docs/model.md, slip 2); K_ce = K_c + C_m
 (eq. 11) with Table 1's K_c. The heading is driven through the differential motor speed
 Δ (ω_R = ω̄ + Δ, ω_L = ω̄ − Δ): φ̇ = g_φ·Δ with g_φ = 2·(r/n_m)/(χ·B) (eq. 2, 13–14).
 

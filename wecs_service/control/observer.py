@@ -16,12 +16,12 @@ to about ±1 by the caller so that distances mean something.
 - eq. 18: two centres closer than ``merge_distance`` (ω₁) merge into their midpoint
   with the summed weight (their joint output near them is preserved).
 
-Weight law (eq. 38, with DESIGN §5's sign): Ŵ̇ = Γ·(h·s − σ·Ŵ), with s clipped to
-±``learn_error_max`` in the law (a bounded-adaptation variant: see the field). With the control
-u = (… − F̂ …)/g the closed loop is ṡ = F − F̂ − …, so V = s²/2 + W̃ᵀW̃/(2Γ) decreases
-for Ŵ̇ = +Γ h s; the paper writes +F̂ in eq. 37, i.e. F with the other sign. The
-σ-modification (σ > 0) keeps the weights bounded without persistent excitation; each
-weight is also projected onto |w| ≤ ``max_weight``.
+Weight law (eq. 38, with the sign of docs/model.md, slip 8): Ŵ̇ = Γ·(h·s − σ·Ŵ), with s
+clipped to ±``learn_error_max`` in the law (a bounded-adaptation variant: see the field).
+With the control u = (… − F̂ …)/g the closed loop is ṡ = F − F̂ − …, so
+V = s²/2 + W̃ᵀW̃/(2Γ) decreases for Ŵ̇ = +Γ h s; the paper writes +F̂ in eq. 37, i.e. F
+with the other sign. The σ-modification (σ > 0) keeps the weights bounded without
+persistent excitation; each weight is also projected onto |w| ≤ ``max_weight``.
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """The walking controller: two motor-speed loops and one heading loop (paper §3.2–3.4).
 
-How the loops combine (DESIGN §5 asks us to say it): a cascade. The reference gives the
+How the loops combine: a cascade. The reference gives the
 walking speed v and yaw rate ω_z of the path; the expected track speeds follow from the
-kinematics (V_L,R = v ∓ ω_z·χB/2, DESIGN §4 item 3) and so the feed-forward motor speeds
+kinematics (V_L,R = v ∓ ω_z·χB/2, docs/model.md, slip 3) and so the feed-forward motor speeds
 ω̄_L,R = V_L,R·n_m/r (eq. 13–14). The heading (lateral) loop corrects them with a
 differential motor speed Δ: ω_ref,R = ω̄_R + Δ, ω_ref,L = ω̄_L − Δ, since the yaw rate
 is what a speed difference makes (φ̇ = g_φ·Δ). Each motor's speed (longitudinal) loop
@@ -51,7 +51,8 @@ __all__ = ["CONTROLLERS", "Measurement", "WalkingController", "wrap_angle"]
 CONTROLLERS = ("pid", "pid-tuned", "smc", "smc-so")
 
 #: The paper's PID gains (§4.1), read as V per rad/s for the speed loops and as
-#: rad/s of differential motor speed per rad for the heading loop (DESIGN §4 item 7).
+#: rad/s of differential motor speed per rad for the heading loop (docs/model.md, "Units
+#: of the paper's gains").
 PAPER_PID = PIDGains(kp=13.0, ki=8.0, kd=0.06)
 #: The paper's SMC/SMC-SO gains (§4.1), the same for both loops; Φ is ours.
 PAPER_SMC_SPEED = SMCGains(k1=0.6, k2=8.0, k3=8.0, eps=2.0, boundary=0.2)

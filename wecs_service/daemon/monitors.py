@@ -196,7 +196,7 @@ class ValveParams(Protocol):
 
 
 def expected_speed(params: ValveParams, spool: float, pressure_mpa: float) -> float:
-    """Steady motor speed the valve's flow implies, rad/s (DESIGN §4 orifice law).
+    """Steady motor speed the valve's flow implies, rad/s (orifice law, docs/model.md).
 
     ``q = Q_rated·x·sqrt((P_s − sgn(x)·p)/P_s)`` (0 once the load pressure reaches the
     supply), ``ω = q/D_m``; ``spool`` is the fraction of full stroke, ``pressure_mpa`` the
