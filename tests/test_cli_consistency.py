@@ -12,7 +12,7 @@ from typing import Any
 import pytest
 
 from dashboard import cli as dashboard_cli
-from dashboard import demo
+from dashboard import demo, inprocess_demo
 from vehicle_sim import node_cli
 from wecs_experiments import bench, soak
 from wecs_experiments import cli as experiment_cli
@@ -108,6 +108,6 @@ def test_sim_bad_environment_is_one_line_exit_2(monkeypatch: pytest.MonkeyPatch,
 
 def test_demo_hands_its_log_level_to_the_dashboard() -> None:
     args = demo.build_parser().parse_args(["--log-level", "debug"])
-    child = demo.DashboardProcess(args, "tcp/127.0.0.1:7447")
+    child = inprocess_demo.DashboardProcess(args, "tcp/127.0.0.1:7447")
     i = child.argv.index("--log-level")
     assert child.argv[i + 1] == "DEBUG"

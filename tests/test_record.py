@@ -5,7 +5,8 @@ The service and ``wecs-sim`` run as separate processes on python-can's ``udp_mul
 bus inside a private network namespace holding nothing but ``lo`` (the ``netns`` fixture of
 ``tests/conftest.py``; multicast never reaches the machine's own network). The service runs
 ``--no-telemetry`` (no zenoh in the namespace): the record does not need zenoh. It runs with
-the demo's relaxed watchdogs (``dashboard.demo.DEMO_WATCHDOGS``, in a ``--config`` file):
+the demo's relaxed watchdogs (``dashboard.inprocess_demo.DEMO_WATCHDOGS``, in a
+``--config`` file):
 what is tested is the record of a closed-loop run, and on this shared 2-core machine the
 20 ms speed watchdog would otherwise fault some runs early. After ~3 s of closed loop the
 service is killed (SIGKILL) or stopped (SIGTERM), then the run directory is read back with
@@ -41,7 +42,7 @@ from pathlib import Path
 import can
 import pytest
 
-from dashboard.demo import DEMO_WATCHDOGS
+from dashboard.inprocess_demo import DEMO_WATCHDOGS
 from wecs_service.daemon.cli import main as service_main
 from wecs_service.daemon.config import FIELD_NAMES
 from wecs_service.daemon.record import (
@@ -507,7 +508,7 @@ def test_demo_system_records_can_and_telemetry(tmp_path: Path) -> None:
     telemetry topics, the state events up to RUNNING and the shutdown."""
     import socket
 
-    from dashboard.demo import DemoSystem
+    from dashboard.inprocess_demo import DemoSystem
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

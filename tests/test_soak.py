@@ -19,15 +19,13 @@ import sys
 
 import pytest
 
-from wecs_experiments.soak import (
-    CycleProbe,
+from wecs_experiments.soak import CycleProbe, build_parser, warmup_s
+from wecs_experiments.soak_report import (
     Sample,
     SoakResult,
-    build_parser,
     markdown,
     percentile,
     slope_per_min,
-    warmup_s,
 )
 from wecs_service.telemetry.schema import ServiceEvent
 
@@ -158,7 +156,8 @@ def test_sequencer_recover_restarts_after_an_estop() -> None:
     the loop)."""
     import time
 
-    from dashboard.demo import FIRST_SCENARIO, DemoSystem, Sequencer
+    from dashboard.demo import FIRST_SCENARIO
+    from dashboard.inprocess_demo import DemoSystem, Sequencer
     from wecs_service.protocol import ServiceState
 
     system = DemoSystem(token="t0k", zenoh_listen=f"tcp/127.0.0.1:{_free_port()}")
