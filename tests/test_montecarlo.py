@@ -88,17 +88,24 @@ def test_percentile_counts_nan_as_infinite() -> None:
 
 
 def test_chunks_cover_every_robot_once() -> None:
-    for n, ctrls, workers in ((1, 4, 2), (8, 4, 2), (1000, 4, 2), (2500, 1, 3)):
-        chunks = montecarlo._chunks(n, ctrls, workers)
+    for n, ctrls, workers in ((1, 4, 2), (8, 4, 2), (1000, 4, 2), (2500, 1, 3),
+                              (100_000, 4, 64), (7, 4, 64)):
+        chunk = montecarlo.default_chunk(n, ctrls, workers)
+        chunks = montecarlo.chunk_ranges(n, chunk)
         assert [i for c in chunks for i in c] == list(range(n))
         assert all(len(c) * ctrls <= montecarlo.MAX_COLUMNS for c in chunks)
         assert len(chunks) >= min(n, workers)
+    assert montecarlo.default_chunk(1000, 4, 2) == 125  # 4 tasks per worker
+    assert montecarlo.default_chunk(1000, 4, 64) == 16  # one task per worker
+    assert montecarlo.default_chunk(100_000, 4, 64) == 391
+    assert montecarlo.default_chunk(100_000, 1, 2) == montecarlo.MAX_COLUMNS
+    assert [len(c) for c in montecarlo.chunk_ranges(10, 4)] == [4, 4, 2]
 
 
 def test_per_robot_metrics_are_the_batch_runs() -> None:
     """A worker's robots get exactly the metrics of a batch of those robots."""
     sc = replace(load_scenario("step"), duration_s=1.0)
-    res = montecarlo.run_montecarlo(sc, 3, ("smc",), workers=1)
+    res = montecarlo.run_montecarlo(sc, 3, ("smc",))
     direct = simulate(sc, ("smc",), 3, scales=res.samples.scales, seeds=res.samples.seeds)
     for key, value in direct.metrics["smc"].items():
         np.testing.assert_array_equal(res.metrics["smc"][key], value)
@@ -110,11 +117,21 @@ def test_cli_end_to_end(tmp_path: pathlib.Path, capsys: pytest.CaptureFixture[st
                    "--workers", "2", "--out", str(out), "--quiet"])
     assert rc == 0, capsys.readouterr().err
     doc = _strict_json(out / "montecarlo.json")
-    assert {"scenario", "n", "duration_s", "seed", "controllers", "metrics", "statistics",
-            "scale_ranges", "workers", "wall_time_s", "robot_seconds_per_s", "cpu_time_s",
-            "robot_seconds_per_cpu_s"} <= set(doc)
-    assert (doc["scenario"], doc["n"], doc["duration_s"], doc["workers"]) == ("curve", 8,
-                                                                             2.0, 2)
+    assert set(doc) == {"scenario", "n", "duration_s", "seed", "controllers", "metrics",
+                        "statistics", "scale_ranges"}
+    assert (doc["scenario"], doc["n"], doc["duration_s"]) == ("curve", 8, 2.0)
+    run = _strict_json(out / "run.json")
+    assert (run["scenarios"], run["n"], run["workers"], run["chunk"], run["tasks"]) == (
+        ["curve"], 8, 2, 4, 2)
+    assert run["cluster"] == "LocalCluster(2 processes × 1 thread, 127.0.0.1)"
+    assert run["robot_periods"] == 8 * len(CONTROLLERS) * 2000
+    assert run["wall_time_s"] > 0.0 and run["cpu_time_s"] > 0.0
+    assert run["robot_periods_per_cpu_s"] == pytest.approx(
+        run["robot_periods"] / run["cpu_time_s"])
+    rss = run["peak_rss_mib"]
+    assert len(rss["workers"]) == 2 and all(
+        a.startswith("tcp://127.0.0.1:") and m > 0.0 for a, m in rss["workers"].items())
+    assert rss["scheduler"] > 0.0 and rss["client"] > 0.0
     assert list(doc["controllers"]) == list(CONTROLLERS)
     for entry in doc["controllers"].values():
         assert entry["runs"] == 8 and 0.0 <= entry["stable_share"] <= 1.0
@@ -147,6 +164,20 @@ def test_cli_end_to_end(tmp_path: pathlib.Path, capsys: pytest.CaptureFixture[st
     (["--monte-carlo", "4", "--scenario", "step", "--scenario", "curve"], "exactly one"),
     (["--monte-carlo", "4", "--scenario", "step", "--via-can"], "does not combine"),
     (["--workers", "2", "--scenario", "step"], "--workers applies only"),
+    (["--chunk", "2", "--scenario", "step"], "--chunk applies only"),
+    (["--scheduler", "tcp://127.0.0.1:8786", "--scenario", "step"], "--scheduler applies"),
+    (["--suite", "--scenario", "step"], "--suite applies only"),
+    (["--monte-carlo", "4", "--scenario", "step", "--chunk", "0"], "--chunk: must be >= 1"),
+    (["--monte-carlo", "4", "--scenario", "step", "--scheduler", "127.0.0.1:8786"],
+     "--scheduler must be tcp://HOST:PORT"),
+    (["--monte-carlo", "4", "--scenario", "step", "--scheduler", "tcp://127.0.0.1:0"],
+     "PORT 1..65535"),
+    (["--monte-carlo", "4", "--scenario", "step", "--scheduler", "tcp://127.0.0.1:8786",
+      "--workers", "2"], "do not combine with --scheduler"),
+    (["--monte-carlo", "4", "--scenario", "step", "--dask-dashboard", "0"], "port 1..65535"),
+    (["--monte-carlo", "4", "--scenario", "step", "--suite", "step,curve"], "not both"),
+    (["--monte-carlo", "4", "--suite", "step,nope.toml"], "nope.toml"),
+    (["--monte-carlo", "4", "--suite", ","], "no scenario given"),
     (["--monte-carlo", "4", "--scenario", "nope.toml"], "nope.toml"),
 ])
 def test_bad_input_one_line_exit_2(argv: list[str], fragment: str, tmp_path: pathlib.Path,

@@ -5,8 +5,10 @@ Usage::
     wecs-experiment [--scenario step|curve|PATH.toml ...] [--controllers pid,smc,smc-so]
                     [--out DIR] [--seed N] [--duration S] [--no-figures] [--quiet]
     wecs-experiment --tune pid [--scenario ...] [--duration S] [--out DIR]
-    wecs-experiment --monte-carlo N --scenario step|curve|PATH.toml [--workers K]
-                    [--controllers ...] [--seed N] [--duration S] [--out DIR]
+    wecs-experiment --monte-carlo N (--scenario step|curve|PATH.toml | --suite [DIR|LIST])
+                    [--workers K | --scheduler tcp://HOST:PORT] [--chunk R]
+                    [--dask-dashboard [PORT]] [--controllers ...] [--seed N]
+                    [--duration S] [--out DIR]
 
 Every controller runs on every scenario, sequentially in this process (lockstep, no CAN;
 deterministic for a given seed). With one scenario the outputs go straight into ``DIR``
@@ -16,9 +18,11 @@ deterministic for a given seed). With one scenario the outputs go straight into 
 ``DIR/pid_tuned.json``, or, without ``--out``, to the shipped
 ``wecs_service/tuned/pid_tuned.json`` that ``pid-tuned`` loads. ``--monte-carlo N`` runs
 the robustness study of ``wecs_experiments.montecarlo`` instead (N robots with sampled
-plant scales and seeds, every controller on the same robots, the batch simulator on
-``--workers`` processes) and writes ``DIR/montecarlo.json``, ``DIR/report.md`` and box
-plots (docs/montecarlo.md).
+plant scales and seeds, every controller on the same robots, the batch simulator in
+chunks of ``--chunk`` robots as tasks on a dask cluster: a local one of ``--workers``
+processes on 127.0.0.1, or the one at ``--scheduler``) and writes ``DIR/montecarlo.json``,
+``DIR/run.json``, ``DIR/report.md`` and box plots; with ``--suite`` one such study per
+scenario of the suite, into ``DIR/<scenario>/``, and one table (docs/montecarlo.md).
 
 Bad input (unknown scenario or file, invalid TOML or key, bad ``--duration``/``--seed``,
 unknown controller, ``--out`` an existing file, ...) is reported as one line
@@ -42,6 +46,7 @@ import re
 import shlex
 import sys
 from collections.abc import Callable, Sequence
+from importlib import resources
 from typing import Any, NoReturn
 
 from tqdm import tqdm
@@ -73,6 +78,14 @@ TUNED_FILE = "pid_tuned.json"
 SHIPPED_TUNED = "wecs_service/tuned/pid_tuned.json"
 #: Output directory when ``--out`` is not given.
 DEFAULT_OUT = pathlib.Path("out")
+#: The scenario suite ``--suite`` defaults to.
+SUITE_DIR = pathlib.Path(str(resources.files("wecs_service") / "scenarios" / "suite"))
+SUITE_DIR_TEXT = "wecs_service/scenarios/suite"
+#: ``--dask-dashboard`` without a port.
+DEFAULT_DASHBOARD_PORT = 8787
+#: Options that only ``--monte-carlo`` takes (argparse dest → flag).
+_MC_ONLY = {"workers": "--workers", "scheduler": "--scheduler", "chunk": "--chunk",
+            "dask_dashboard": "--dask-dashboard", "suite": "--suite"}
 
 
 class UsageError(Exception):
@@ -130,6 +143,16 @@ def _seed(text: str) -> int:
     return value
 
 
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a port number, got {text!r}") from None
+    if not 1 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"must be a port 1..65535, got {value}")
+    return value
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
@@ -171,11 +194,26 @@ def build_parser() -> argparse.ArgumentParser:
                         f"write them to DIR/{TUNED_FILE} (without --out: to {SHIPPED_TUNED})")
     p.add_argument("--monte-carlo", type=_positive_int, metavar="N", dest="monte_carlo",
                    help="instead of comparing: a Monte Carlo robustness study of N robots "
-                        "(sampled plant scales and seeds) on one --scenario; writes "
-                        "DIR/montecarlo.json, DIR/report.md and box plots")
+                        "(sampled plant scales and seeds) on one --scenario or on every "
+                        "scenario of --suite; writes DIR/montecarlo.json, DIR/run.json, "
+                        "DIR/report.md and box plots")
+    p.add_argument("--suite", nargs="?", const="", metavar="DIR|LIST",
+                   help="with --monte-carlo: every scenario of a directory of *.toml files "
+                        "or of a comma-separated list of names/files (default: "
+                        f"{SUITE_DIR_TEXT}/)")
     p.add_argument("--workers", type=_positive_int, metavar="K",
-                   help="worker processes for --monte-carlo (default: the CPU count, at "
-                        "most 2)")
+                   help="--monte-carlo on a local dask cluster of K single-threaded worker "
+                        "processes on 127.0.0.1 (default: the cores of this machine)")
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                   help="--monte-carlo on the existing dask cluster of this scheduler (its "
+                        "workers need this package installed)")
+    p.add_argument("--chunk", type=_positive_int, metavar="R",
+                   help="--monte-carlo: robots per task (default: about 4 tasks per worker, "
+                        "25 to 4000/controllers robots)")
+    p.add_argument("--dask-dashboard", nargs="?", type=_port, const=DEFAULT_DASHBOARD_PORT,
+                   metavar="PORT", dest="dask_dashboard",
+                   help="--monte-carlo: serve the local cluster's dask dashboard on "
+                        f"127.0.0.1:PORT (default {DEFAULT_DASHBOARD_PORT}; needs bokeh)")
     return p
 
 
@@ -415,40 +453,90 @@ def _tune(p: Plan, args: argparse.Namespace) -> int:
     return 0
 
 
+def suite_sources(text: str) -> list[str]:
+    """``--suite``'s value → scenario sources: "" the default suite directory, a
+    directory its ``*.toml`` files (sorted by name), else a comma-separated list of
+    built-in names or files. Raises :class:`UsageError`."""
+    if text == "":
+        if not SUITE_DIR.is_dir():
+            raise UsageError(f"--suite: no suite directory {SUITE_DIR_TEXT}/ here; give "
+                             "--suite DIR or --suite NAME,FILE,...")
+        text = str(SUITE_DIR)
+    path = pathlib.Path(text)
+    if path.is_dir():
+        files = sorted(str(f) for f in path.glob("*.toml"))
+        if not files:
+            raise UsageError(f"--suite {text!r}: no *.toml scenario files in the directory")
+        return files
+    sources = [t.strip() for t in text.split(",") if t.strip()]
+    if not sources:
+        raise UsageError("--suite: no scenario given")
+    return sources
+
+
 def _check_monte_carlo_args(args: argparse.Namespace) -> None:
-    """--monte-carlo: exactly one scenario, not with --tune or --via-can."""
+    """--monte-carlo: exactly one scenario or a suite, not with --tune or --via-can; the
+    cluster options consistent. Resolves ``--suite`` into ``args.scenario``."""
+    from wecs_experiments import mc_cluster
+
     if args.tune is not None or args.via_can:
         raise UsageError("--monte-carlo does not combine with --tune or --via-can")
-    if not args.scenario or len(args.scenario) != 1:
-        raise UsageError("--monte-carlo needs exactly one --scenario (a built-in or a file)")
+    if args.suite is not None:
+        if args.scenario:
+            raise UsageError("--monte-carlo takes --scenario or --suite, not both")
+        args.scenario = suite_sources(args.suite)
+    elif not args.scenario or len(args.scenario) != 1:
+        raise UsageError("--monte-carlo needs exactly one --scenario (a built-in or a file) "
+                         "or --suite")
+    if args.scheduler is not None:
+        if args.workers is not None or args.dask_dashboard is not None:
+            raise UsageError("--workers and --dask-dashboard size and watch the local cluster; "
+                             "they do not combine with --scheduler")
+        try:
+            mc_cluster.check_scheduler_address(args.scheduler)
+        except mc_cluster.ClusterError as exc:
+            raise UsageError(str(exc)) from exc
+    if args.dask_dashboard is not None:
+        try:
+            mc_cluster.check_dashboard_available()
+        except mc_cluster.ClusterError as exc:
+            raise UsageError(str(exc)) from exc
 
 
 def _monte_carlo(p: Plan, args: argparse.Namespace, command: str) -> int:
-    """``--monte-carlo N``: run ``wecs_experiments.montecarlo`` and write its outputs."""
-    from wecs_experiments import montecarlo
+    """``--monte-carlo N``: run ``wecs_experiments.montecarlo`` on a dask cluster and write
+    its outputs (all at the end, or none)."""
+    from wecs_experiments import mc_cluster, montecarlo
 
     for w in p.warnings:
         print(f"{PROG}: warning: {w}", file=sys.stderr)
-    scenario = p.scenarios[0]
-    workers = args.workers if args.workers is not None else max(1, min(2, os.cpu_count() or 1))
     n = args.monte_carlo
-    with tqdm(total=n, desc=f"monte carlo {scenario.name}", unit="robot", disable=args.quiet,
-              file=sys.stderr, mininterval=0.2 if sys.stderr.isatty() else 1.0) as bar:
-        result = montecarlo.run_montecarlo(scenario, n, p.controllers, workers=workers,
-                                           tuned=p.tuned, progress=bar.update)
-    written = montecarlo.write_outputs(result, p.out, command=command,
-                                       figures=not args.no_figures)
-    summary = montecarlo.summarize(result)
-    per = summary["controllers"]
-    assert isinstance(per, dict)
-    print(f"\n{scenario.name}: {n} robots × {len(p.controllers)} controllers, "
-          f"{scenario.duration_s:g} s each, {result.wall_time_s:.1f} s wall on {workers} "
-          f"worker(s) ({result.robot_seconds_per_s:.0f} robot-s/s; "
-          f"{result.cpu_time_s:.1f} s CPU, {result.robot_seconds_per_cpu_s:.0f} robot-s/CPU-s)")
-    for name, entry in per.items():
-        print(f"  {name:10s} stable {100.0 * entry['stable_share']:5.1f} %  "
-              f"mae_x p50 {montecarlo._fmt(entry['mae_x_mm']['p50'])} mm  "
-              f"p95 {montecarlo._fmt(entry['mae_x_mm']['p95'])} mm")
+    suite = args.suite is not None
+    label = f"suite of {len(p.scenarios)}" if suite else p.scenarios[0].name
+    with mc_cluster.open_client(scheduler=args.scheduler, workers=args.workers,
+                                dashboard_port=args.dask_dashboard) as cluster:
+        if cluster.dashboard is not None:
+            print(f"{PROG}: dask dashboard at {cluster.dashboard}", file=sys.stderr)
+        with tqdm(total=n * len(p.scenarios), desc=f"monte carlo {label}", unit="robot",
+                  disable=args.quiet, file=sys.stderr,
+                  mininterval=0.2 if sys.stderr.isatty() else 1.0) as bar:
+            run = montecarlo.run_studies(p.scenarios, n, p.controllers, client=cluster.client,
+                                         chunk=args.chunk, tuned=p.tuned,
+                                         cluster=cluster.description, progress=bar.update)
+        run.startup_s = cluster.startup_s
+    dirnames = [slug(s.name) for s in p.scenarios] if suite else None
+    written = montecarlo.write_outputs(run, p.out, command=command,
+                                       figures=not args.no_figures, dirnames=dirnames)
+    for res in run.results:
+        per = montecarlo.summarize(res)["controllers"]
+        assert isinstance(per, dict)
+        print(f"\n{res.scenario.name}: {n} robots × {len(p.controllers)} controllers, "
+              f"{res.scenario.duration_s:g} s each")
+        for name, entry in per.items():
+            print(f"  {name:10s} stable {100.0 * entry['stable_share']:5.1f} %  "
+                  f"mae_x p50 {montecarlo._fmt(entry['mae_x_mm']['p50'])} mm  "
+                  f"p95 {montecarlo._fmt(entry['mae_x_mm']['p95'])} mm")
+    print("\n" + montecarlo.cost_text(run))
     print("\nwritten:")
     for path in written:
         print(f"  {path}")
@@ -469,8 +557,10 @@ def main(argv: list[str] | None = None) -> int:
             raise UsageError("--controllers does not apply to --tune")
         if args.monte_carlo is not None:
             _check_monte_carlo_args(args)
-        elif args.workers is not None:
-            raise UsageError("--workers applies only to --monte-carlo")
+        else:
+            for dest, flag in _MC_ONLY.items():
+                if getattr(args, dest) is not None:
+                    raise UsageError(f"{flag} applies only to --monte-carlo")
         p = plan(args)
         if args.tune is not None:
             return _tune(p, args)

@@ -3,11 +3,17 @@
 :func:`sample` draws N robots from a scenario — each of the five ``[plant]`` scales
 uniformly from its range (the scenario's ``[montecarlo]`` table, default the ``[plant]``
 value × (1 ± 30 %)) and a roadway/sensor seed per robot — deterministically from the
-scenario's seed. :func:`run_montecarlo` runs every controller on the *same* robots with
-the batch simulator (:mod:`wecs_experiments.batch`), split over worker processes, and
-:func:`summarize` reduces the per-robot metrics to p50 / p95 / max per controller and
-the share of stable runs. :func:`write_outputs` writes ``montecarlo.json``,
-``report.md`` and a box plot per metric (PNG).
+scenario's seed, up front and by robot index. :func:`run_studies` runs every controller
+on the *same* robots with the batch simulator (:mod:`wecs_experiments.batch`): chunks of
+robots are tasks on a ``dask.distributed`` cluster (:mod:`wecs_experiments.mc_cluster`)
+or, without a client, batches in this process; results are reduced as they arrive, into
+per-robot arrays by robot index. :func:`summarize` reduces the per-robot metrics to
+p50 / p95 / max per controller and the share of stable runs, in robot order, so the
+statistics do not depend on the cluster, the chunking or the order the tasks finish in.
+:func:`write_outputs` writes ``montecarlo.json`` (those statistics only), ``run.json``
+(what the run cost), ``robots.csv``, ``report.md`` and a box plot per metric (PNG); a
+suite writes one such directory per scenario plus ``suite.json`` and one table
+(docs/montecarlo.md).
 
 Statistics are taken over all N runs: a metric that is NaN for a run (a speed that never
 settles, an error that is not finite) counts as +∞ there, and a statistic that comes out
@@ -16,23 +22,31 @@ settles, an error that is not finite) counts as +∞ there, and a statistic that
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import math
+import os
 import pathlib
+import resource
+import secrets
+import shutil
 import time
-from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, fields
-from multiprocessing import get_context
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field, fields
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from wecs_experiments.batch import simulate
 from wecs_experiments.report import atomic_write_bytes, atomic_write_text
+from wecs_experiments.runner import CONTROL_PERIOD_S
 from wecs_service.control.laws import PIDGains
 from wecs_service.scenario import PlantScales, Scenario
+
+if TYPE_CHECKING:
+    from distributed import Client
 
 Array = NDArray[np.float64]
 
@@ -43,12 +57,21 @@ SUMMARY_METRICS = ("mae_x_mm", "mae_y_mm", "mae_heading_rad", "mae_lateral_mm",
 STATISTICS = ("p50", "p95", "max")
 #: The plant scales that are sampled (the fields of ``PlantScales``).
 SCALE_KEYS = tuple(f.name for f in fields(PlantScales))
-#: Largest batch (robots × controllers) one worker simulates at a time: numpy's per-call
-#: cost is spread over the batch, and ~4000 columns still stay in the L2 cache.
+#: Largest batch (robots × controllers) one task simulates: the per-call cost of the
+#: loop is spread over the batch, and ~4000 columns still stay in the L2 cache.
 MAX_COLUMNS = 4000
+#: Default tasks per worker thread: enough for the last tasks to even out the workers'
+#: finishing times and for the progress bar to move, few enough that a task's fixed cost
+#: (a few ms) stays small against its robots (≈ 0.1 s per robot of 25 s, 4 controllers).
+TASKS_PER_SLOT = 4
+#: Default chunks are no smaller than this many robots (unless there are fewer robots
+#: than worker threads × this): below it the per-block Python cost of the loop shows.
+MIN_CHUNK = 25
 OUTPUT_JSON = "montecarlo.json"
+OUTPUT_RUN = "run.json"
 OUTPUT_REPORT = "report.md"
 OUTPUT_ROBOTS = "robots.csv"
+OUTPUT_SUITE = "suite.json"
 
 
 @dataclass(frozen=True)
@@ -62,32 +85,80 @@ class Samples:
 
 @dataclass
 class MonteCarloResult:
-    """Per-robot metrics of every controller on the same samples, and the cost."""
+    """Per-robot metrics of every controller on the same samples (robot order)."""
 
     scenario: Scenario
     samples: Samples
     controllers: tuple[str, ...]
     metrics: dict[str, dict[str, Array]]
-    wall_time_s: float
-    workers: int
-    #: CPU time of the simulating processes, summed, s (immune to other load)
+    #: CPU time of the tasks of this study, summed, s (immune to other load)
     cpu_time_s: float = math.nan
+
+    @property
+    def n(self) -> int:
+        """Robots."""
+        return len(self.samples.seeds)
+
+    @property
+    def periods(self) -> int:
+        """Control periods of one run."""
+        return round(self.scenario.duration_s / CONTROL_PERIOD_S)
 
     @property
     def robot_seconds(self) -> float:
         """Simulated robot-seconds, all controllers."""
-        return self.scenario.duration_s * len(self.samples.seeds) * len(self.controllers)
+        return self.scenario.duration_s * self.n * len(self.controllers)
+
+    @property
+    def robot_periods(self) -> int:
+        """Simulated robot-periods (1 ms control periods), all controllers."""
+        return self.periods * self.n * len(self.controllers)
+
+
+@dataclass
+class StudyRun:
+    """One run of one or more studies (a suite) and what it cost."""
+
+    results: list[MonteCarloResult]
+    #: where it ran: ``"in-process"``, ``"LocalCluster ..."`` or the scheduler address
+    cluster: str
+    #: worker threads (slots) the tasks ran on
+    workers: int
+    #: robots per task
+    chunk: int
+    tasks: int
+    #: first task submitted → last result reduced, s
+    wall_time_s: float
+    #: opening the cluster (processes started, workers registered), s
+    startup_s: float = math.nan
+    #: peak resident set sizes, MiB: ``client``, ``scheduler``, ``workers`` {address: MiB}
+    peak_rss_mib: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def cpu_time_s(self) -> float:
+        """CPU time of all tasks, s."""
+        return float(sum(r.cpu_time_s for r in self.results))
+
+    @property
+    def robot_seconds(self) -> float:
+        """Simulated robot-seconds, all studies and controllers."""
+        return float(sum(r.robot_seconds for r in self.results))
+
+    @property
+    def robot_periods(self) -> int:
+        """Simulated robot-periods, all studies and controllers."""
+        return sum(r.robot_periods for r in self.results)
 
     @property
     def robot_seconds_per_s(self) -> float:
-        """Simulated robot-seconds (all controllers) per wall-clock second."""
+        """Simulated robot-seconds per wall-clock second."""
         return self.robot_seconds / self.wall_time_s if self.wall_time_s > 0.0 else math.nan
 
     @property
-    def robot_seconds_per_cpu_s(self) -> float:
-        """Simulated robot-seconds per CPU second of the simulating processes."""
+    def robot_periods_per_cpu_s(self) -> float:
+        """The cost model: simulated robot-periods per core-second of the tasks."""
         cpu = self.cpu_time_s
-        return self.robot_seconds / cpu if cpu > 0.0 else math.nan
+        return self.robot_periods / cpu if cpu > 0.0 else math.nan
 
 
 def scale_ranges(scenario: Scenario) -> dict[str, tuple[float, float]]:
@@ -124,60 +195,146 @@ def sample(scenario: Scenario, n: int) -> Samples:
     return Samples(scales, seeds, ranges)
 
 
-def _chunks(n: int, controllers: int, workers: int) -> list[range]:
-    """Robot index ranges: at least one per worker, each ≤ MAX_COLUMNS columns."""
-    per = max(1, MAX_COLUMNS // max(1, controllers))
-    count = max(workers, math.ceil(n / per))
-    count = min(count, n)
-    bounds = np.linspace(0, n, count + 1).round().astype(int)
-    return [range(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True)
-            if b > a]
+def default_chunk(n: int, controllers: int, slots: int) -> int:
+    """Robots per task by default: about :data:`TASKS_PER_SLOT` tasks per worker thread,
+    at least :data:`MIN_CHUNK` robots (or an even share of the threads if that is fewer),
+    at most :data:`MAX_COLUMNS` robot×controller columns."""
+    slots = max(1, slots)
+    most = max(1, MAX_COLUMNS // max(1, controllers))
+    least = min(MIN_CHUNK, math.ceil(n / slots))
+    return max(1, min(most, max(least, math.ceil(n / (TASKS_PER_SLOT * slots)))))
 
 
-def _run_chunk(scenario: Scenario, controllers: tuple[str, ...], scales: list[PlantScales],
-               seeds: list[int], tuned: dict[str, PIDGains] | None, threads: int | None = 1,
-               ) -> tuple[dict[str, dict[str, Array]], float]:
-    """One worker's share: every controller on these robots, in one batch (threads: see
-    ``batch.simulate``; 1 in worker processes, which already use every CPU); also the
-    CPU time it took, s."""
-    cpu = time.process_time()
+def chunk_ranges(n: int, chunk: int) -> list[range]:
+    """Robot index ranges of ``chunk`` robots each (the last may be shorter)."""
+    if chunk <= 0:
+        raise ValueError(f"chunk must be >= 1, got {chunk}")
+    return [range(a, min(n, a + chunk)) for a in range(0, n, chunk)]
+
+
+def run_chunk(scenario: Scenario, controllers: tuple[str, ...], scales: list[PlantScales],
+              seeds: list[int], tuned: dict[str, PIDGains] | None, threads: int | None = 1,
+              ) -> tuple[dict[str, dict[str, Array]], float]:
+    """One task: every controller on these robots, in one batch (threads: see
+    ``batch.simulate``; 1 in a task, whose worker thread is one core); also the CPU time
+    it took, s (of this thread when threads = 1, else of the process)."""
+    clock = time.thread_time if threads == 1 else time.process_time
+    cpu = clock()
     res = simulate(scenario, controllers, len(seeds), scales=scales, seeds=seeds, tuned=tuned,
                    threads=threads)
-    return res.metrics, time.process_time() - cpu
+    return res.metrics, clock() - cpu
+
+
+class _Reduction:
+    """The per-robot metrics of one study, filled chunk by chunk at the robots' indices."""
+
+    def __init__(self, scenario: Scenario, samples: Samples, controllers: tuple[str, ...]):
+        self.scenario, self.samples, self.controllers = scenario, samples, controllers
+        self.metrics: dict[str, dict[str, Array]] = {}
+        self.filled = np.zeros(len(samples.seeds), dtype=bool)
+        self.cpu_time_s = 0.0
+
+    def add(self, span: range, metrics: dict[str, dict[str, Array]], cpu_s: float) -> None:
+        n = self.filled.size
+        for name in self.controllers:
+            into = self.metrics.setdefault(name, {})
+            for key, values in metrics[name].items():
+                if key not in into:
+                    into[key] = np.full(n, np.nan)
+                into[key][span.start:span.stop] = values
+        self.filled[span.start:span.stop] = True
+        self.cpu_time_s += cpu_s
+
+    def result(self) -> MonteCarloResult:
+        if not self.filled.all():
+            raise RuntimeError(f"robots {np.flatnonzero(~self.filled)[:5].tolist()}... "
+                               "have no result")
+        return MonteCarloResult(self.scenario, self.samples, self.controllers, self.metrics,
+                                self.cpu_time_s)
+
+
+def _peak_rss_mib() -> float:
+    """This process's peak resident set size, MiB (Linux: ru_maxrss in KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def run_studies(scenarios: Sequence[Scenario], n: int, controllers: Sequence[str], *,
+                client: Client | None = None, chunk: int | None = None,
+                tuned: dict[str, PIDGains] | None = None, cluster: str = "",
+                progress: Callable[[int], None] | None = None) -> StudyRun:
+    """Sample n robots of each scenario and run every controller on all of them.
+
+    client: a ``dask.distributed`` client; every chunk of ``chunk`` robots (default
+    :func:`default_chunk`) of every scenario is one task, and results are reduced as they
+    arrive (into per-robot arrays; nothing else of a task is kept). Without a client the
+    chunks (default: all robots of a scenario at once) run one after the other in this
+    process. progress is called with the number of robots whose chunk finished. Ctrl-C
+    (KeyboardInterrupt) or a failed task cancels the remaining tasks and propagates.
+    """
+    if not scenarios:
+        raise ValueError("no scenario")
+    ctrls = tuple(controllers)
+    reductions = [_Reduction(sc, sample(sc, n), ctrls) for sc in scenarios]
+    slots = 1 if client is None else max(1, sum(client.nthreads().values()))
+    if chunk is None:
+        chunk = n if client is None else default_chunk(n, len(ctrls), slots)
+    spans = chunk_ranges(n, chunk)
+    start = time.perf_counter()
+    if client is None:
+        for red in reductions:
+            s = red.samples
+            for span in spans:
+                metrics, cpu = run_chunk(red.scenario, ctrls, s.scales[span.start:span.stop],
+                                         s.seeds[span.start:span.stop], tuned, threads=None)
+                red.add(span, metrics, cpu)
+                if progress is not None:
+                    progress(len(span))
+    else:
+        _run_on_cluster(client, reductions, spans, tuned, progress)
+    wall = time.perf_counter() - start
+    rss: dict[str, Any] = {"client": _peak_rss_mib()}
+    if client is not None:
+        rss["scheduler"] = client.run_on_scheduler(_peak_rss_mib)
+        rss["workers"] = dict(sorted(client.run(_peak_rss_mib).items()))
+    return StudyRun([r.result() for r in reductions], cluster or "in-process", slots, chunk,
+                    len(spans) * len(reductions), wall, peak_rss_mib=rss)
+
+
+def _run_on_cluster(client: Client, reductions: list[_Reduction], spans: list[range],
+                    tuned: dict[str, PIDGains] | None,
+                    progress: Callable[[int], None] | None) -> None:
+    """Submit every (study, span) as a task; reduce each result as it completes."""
+    from distributed import as_completed
+
+    pending: dict[Any, tuple[_Reduction, range]] = {}
+    try:
+        for red in reductions:
+            s = red.samples
+            for span in spans:
+                fut = client.submit(run_chunk, red.scenario, red.controllers,
+                                    s.scales[span.start:span.stop],
+                                    s.seeds[span.start:span.stop], tuned, 1, pure=False)
+                pending[fut] = (red, span)
+        for fut in as_completed(list(pending), loop=client.loop):
+            red, span = pending.pop(fut)
+            metrics, cpu = fut.result()
+            red.add(span, metrics, cpu)
+            del fut
+            if progress is not None:
+                progress(len(span))
+    except BaseException:
+        if pending:
+            client.cancel(list(pending), force=True)
+        raise
 
 
 def run_montecarlo(scenario: Scenario, n: int, controllers: Sequence[str], *,
-                   workers: int = 1, tuned: dict[str, PIDGains] | None = None,
+                   client: Client | None = None, chunk: int | None = None,
+                   tuned: dict[str, PIDGains] | None = None,
                    progress: Callable[[int], None] | None = None) -> MonteCarloResult:
-    """Sample n robots and run every controller on all of them.
-
-    workers: processes (1 = in this process). progress is called with the number of
-    robots whose batch finished.
-    """
-    samples = sample(scenario, n)
-    ctrls = tuple(controllers)
-    chunks = _chunks(n, len(ctrls), workers)
-    start = time.perf_counter()
-    parts: list[tuple[dict[str, dict[str, Array]], float]] = []
-    args = [(scenario, ctrls, [samples.scales[i] for i in c], [samples.seeds[i] for i in c],
-             tuned) for c in chunks]
-    if workers <= 1:
-        for a, c in zip(args, chunks, strict=True):
-            parts.append(_run_chunk(*a, threads=None))
-            if progress is not None:
-                progress(len(c))
-    else:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as ex:
-            futures = [ex.submit(_run_chunk, *a) for a in args]
-            for fut, c in zip(futures, chunks, strict=True):
-                parts.append(fut.result())
-                if progress is not None:
-                    progress(len(c))
-    wall = time.perf_counter() - start
-    metrics = {name: {key: np.concatenate([p[0][name][key] for p in parts])
-                      for key in parts[0][0][name]} for name in ctrls}
-    cpu = float(sum(p[1] for p in parts))
-    return MonteCarloResult(scenario, samples, ctrls, metrics, wall, workers, cpu)
+    """One study (:func:`run_studies` of one scenario); its per-robot metrics."""
+    return run_studies([scenario], n, controllers, client=client, chunk=chunk, tuned=tuned,
+                       progress=progress).results[0]
 
 
 def percentile(values: Array, q: float) -> float:
@@ -192,7 +349,8 @@ def percentile(values: Array, q: float) -> float:
 
 
 def summarize(result: MonteCarloResult) -> dict[str, object]:
-    """The JSON document of ``montecarlo.json`` (infinite statistics as ``None``)."""
+    """The JSON document of ``montecarlo.json`` (infinite statistics as ``None``): only
+    what the samples determine — the same bytes on any cluster and with any chunking."""
     sc = result.scenario
 
     def num(x: float) -> float | None:
@@ -220,12 +378,41 @@ def summarize(result: MonteCarloResult) -> dict[str, object]:
         "metrics": list(SUMMARY_METRICS),
         "statistics": list(STATISTICS),
         "scale_ranges": {k: list(v) for k, v in result.samples.ranges.items()},
-        "workers": result.workers,
-        "wall_time_s": result.wall_time_s,
-        "robot_seconds_per_s": result.robot_seconds_per_s,
-        "cpu_time_s": num(result.cpu_time_s),
-        "robot_seconds_per_cpu_s": num(result.robot_seconds_per_cpu_s),
     }
+
+
+def _num(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+def run_info(run: StudyRun) -> dict[str, object]:
+    """The JSON document of ``run.json``: where the run ran and what it cost."""
+    return {
+        "scenarios": [r.scenario.name for r in run.results],
+        "n": run.results[0].n,
+        "controllers": list(run.results[0].controllers),
+        "cluster": run.cluster,
+        "workers": run.workers,
+        "chunk": run.chunk,
+        "tasks": run.tasks,
+        "startup_s": _num(run.startup_s),
+        "wall_time_s": run.wall_time_s,
+        "cpu_time_s": run.cpu_time_s,
+        "robot_seconds": run.robot_seconds,
+        "robot_periods": run.robot_periods,
+        "robot_seconds_per_s": _num(run.robot_seconds_per_s),
+        "robot_periods_per_cpu_s": _num(run.robot_periods_per_cpu_s),
+        "peak_rss_mib": run.peak_rss_mib,
+    }
+
+
+def cost_text(run: StudyRun) -> str:
+    """One sentence: wall time, workers, throughput, the cost model's figure."""
+    return (f"Wall time {run.wall_time_s:.1f} s on {run.workers} worker(s) ({run.cluster}, "
+            f"{run.tasks} tasks of ≤ {run.chunk} robots): {run.robot_seconds_per_s:.0f} "
+            f"simulated robot-seconds per second; CPU time of the tasks "
+            f"{run.cpu_time_s:.1f} s, {run.robot_periods_per_cpu_s:.3g} robot-periods per "
+            f"core-second.")
 
 
 def _fmt(x: object) -> str:
@@ -235,7 +422,8 @@ def _fmt(x: object) -> str:
     return f"{x:.3g}"
 
 
-def render_report(summary: dict[str, object], command: str, figures: Sequence[str]) -> str:
+def render_report(summary: dict[str, object], command: str, figures: Sequence[str],
+                  cost: str = "") -> str:
     """``report.md``: one table, metrics × controllers, cells p50 / p95 / max."""
     per = summary["controllers"]
     assert isinstance(per, dict)
@@ -265,13 +453,7 @@ def render_report(summary: dict[str, object], command: str, figures: Sequence[st
     for key in SUMMARY_METRICS:
         cells = [" / ".join(_fmt(per[n][key][s]) for s in STATISTICS) for n in names]
         lines.append(f"| {key} | " + " | ".join(cells) + " |")
-    cpu = summary["cpu_time_s"]
-    cpu_text = "" if not isinstance(cpu, float) else (
-        f" (CPU time of the workers {cpu:.1f} s: "
-        f"{summary['robot_seconds_per_cpu_s']:.0f} robot-seconds per CPU second)")
-    lines += ["", f"Wall time {summary['wall_time_s']:.1f} s on {summary['workers']} "
-              f"worker(s): {summary['robot_seconds_per_s']:.0f} simulated robot-seconds "
-              f"per second{cpu_text}.", ""]
+    lines += ["", cost, ""] if cost else [""]
     lines += [f"![{f}]({f})" for f in figures]
     return "\n".join(lines) + "\n"
 
@@ -306,31 +488,128 @@ def plot_boxes(result: MonteCarloResult, out_dir: pathlib.Path) -> list[pathlib.
     return paths
 
 
-def robots_csv(result: MonteCarloResult) -> str:
-    """Every run: controller, robot index, seed, the five scales and every metric."""
+def robot_rows(result: MonteCarloResult) -> Iterator[str]:
+    """The lines of ``robots.csv`` (header first): every run — controller, robot index,
+    seed, the five scales and every metric."""
     keys = list(next(iter(result.metrics.values())))
-    lines = [",".join(["controller", "robot", "seed", *SCALE_KEYS, *keys])]
+    yield ",".join(["controller", "robot", "seed", *SCALE_KEYS, *keys])
     for name in result.controllers:
         m = result.metrics[name]
         for i, (sc, seed) in enumerate(zip(result.samples.scales, result.samples.seeds,
                                            strict=True)):
             row = [name, str(i), str(seed), *(repr(getattr(sc, k)) for k in SCALE_KEYS)]
             row += [repr(float(m[k][i])) for k in keys]
-            lines.append(",".join(row))
+            yield ",".join(row)
+
+
+def robots_csv(result: MonteCarloResult) -> str:
+    """``robots.csv`` as one string (:func:`robot_rows`)."""
+    return "\n".join(robot_rows(result)) + "\n"
+
+
+def _json_text(doc: object) -> str:
+    return json.dumps(doc, indent=2, allow_nan=False) + "\n"
+
+
+def _write_study(result: MonteCarloResult, run: StudyRun, out_dir: pathlib.Path, *,
+                 command: str, figures: bool, with_run: bool) -> list[pathlib.Path]:
+    """montecarlo.json, robots.csv, the box plots, report.md (and run.json) of one study."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary = summarize(result)
+    written = [atomic_write_text(out_dir / OUTPUT_JSON, _json_text(summary))]
+    if with_run:
+        written.append(atomic_write_text(out_dir / OUTPUT_RUN, _json_text(run_info(run))))
+    with open(out_dir / OUTPUT_ROBOTS, "w", encoding="utf-8") as f:  # staged: not visible
+        for line in robot_rows(result):
+            f.write(line + "\n")
+    written.append(out_dir / OUTPUT_ROBOTS)
+    pngs = plot_boxes(result, out_dir) if figures else []
+    cost = cost_text(run) if with_run else ""
+    written.append(atomic_write_text(out_dir / OUTPUT_REPORT, render_report(
+        summary, command, [p.name for p in pngs], cost)))
+    return written + pngs
+
+
+def render_suite_report(run: StudyRun, dirnames: Sequence[str], command: str) -> str:
+    """The suite's ``report.md``: one table, a row per scenario and controller, cells
+    p50 / p95, each scenario linked to its own report."""
+    names = list(run.results[0].controllers)
+    r0 = run.results[0]
+    lines = [f"# Monte Carlo suite: {len(run.results)} scenarios × {r0.n} robots", "",
+             f"`{command}`", "",
+             f"{r0.n} robots per scenario (plant scales and seeds sampled from each "
+             f"scenario's own seed) × {len(names)} controllers. Each metric cell: "
+             "p50 / p95 over all runs (\"never\": includes a run whose speed never "
+             "settled or whose error is not finite).", "",
+             "| scenario | controller | stable | settled | "
+             + " | ".join(SUMMARY_METRICS) + " |",
+             "|:---|:---|" + "---:|" * (2 + len(SUMMARY_METRICS))]
+    for res, d in zip(run.results, dirnames, strict=True):
+        per = summarize(res)["controllers"]
+        assert isinstance(per, dict)
+        for name in names:
+            e = per[name]
+            cells = [" / ".join(_fmt(e[key][st]) for st in ("p50", "p95"))
+                     for key in SUMMARY_METRICS]
+            lines.append(f"| [{res.scenario.name}]({d}/{OUTPUT_REPORT}) | `{name}` | "
+                         f"{100.0 * e['stable_share']:.1f} % | "
+                         f"{100.0 * e['settled_share']:.1f} % | " + " | ".join(cells) + " |")
+    lines += ["", cost_text(run), ""]
     return "\n".join(lines) + "\n"
 
 
-def write_outputs(result: MonteCarloResult, out_dir: pathlib.Path, *, command: str,
-                  figures: bool = True) -> list[pathlib.Path]:
-    """Write montecarlo.json, robots.csv, the box plots and report.md into out_dir; return
-    the paths."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    summary = summarize(result)
-    written = [atomic_write_text(out_dir / OUTPUT_JSON,
-                                 json.dumps(summary, indent=2, allow_nan=False) + "\n"),
-               atomic_write_text(out_dir / OUTPUT_ROBOTS, robots_csv(result))]
-    pngs = plot_boxes(result, out_dir) if figures else []
-    written.append(atomic_write_text(out_dir / OUTPUT_REPORT,
-                                     render_report(summary, command, [p.name for p in pngs])))
-    return written + pngs
+@contextlib.contextmanager
+def staged(out_dir: pathlib.Path) -> Iterator[pathlib.Path]:
+    """A staging directory beside ``out_dir`` whose files are moved into ``out_dir`` only
+    when the block finishes: an interrupted or failed write leaves ``out_dir`` as it was
+    (the staging directory is removed). A new ``out_dir`` is the staging directory renamed
+    (one atomic step); into an existing one each file is ``os.replace``d (renames only)."""
+    out_dir = out_dir.absolute()
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    stage = out_dir.parent / f".{out_dir.name}.staging-{os.getpid()}-{secrets.token_hex(4)}"
+    stage.mkdir()
+    try:
+        yield stage
+        if not out_dir.exists():
+            os.rename(stage, out_dir)
+            return
+        for src in sorted(q for q in stage.rglob("*") if not q.is_dir()):
+            dst = out_dir / src.relative_to(stage)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(src, dst)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
 
+
+def write_outputs(run: StudyRun, out_dir: pathlib.Path, *, command: str, figures: bool = True,
+                  dirnames: Sequence[str] | None = None) -> list[pathlib.Path]:
+    """Write the outputs of ``run`` into out_dir (all of them or, on any failure or
+    interrupt, none: :func:`staged`); return the final paths.
+
+    dirnames None (one study): montecarlo.json, run.json, robots.csv, the box plots and
+    report.md straight into out_dir. Otherwise (a suite) one directory per study with
+    those files (run.json once, at the top), plus out_dir/suite.json (every study's
+    statistics, in suite order) and out_dir/report.md (one table).
+    """
+    out_dir = pathlib.Path(out_dir)
+    with staged(out_dir) as stage:
+        if dirnames is None:
+            if len(run.results) != 1:
+                raise ValueError("several studies need dirnames")
+            written = _write_study(run.results[0], run, stage, command=command,
+                                   figures=figures, with_run=True)
+        else:
+            if len(dirnames) != len(run.results) or len(set(dirnames)) != len(dirnames):
+                raise ValueError("need one distinct directory name per study")
+            written = []
+            for res, d in zip(run.results, dirnames, strict=True):
+                written += _write_study(res, run, stage / d, command=command,
+                                        figures=figures, with_run=False)
+            doc = {"n": run.results[0].n, "controllers": list(run.results[0].controllers),
+                   "scenarios": {d: summarize(r) for r, d in
+                                 zip(run.results, dirnames, strict=True)}}
+            written += [atomic_write_text(stage / OUTPUT_SUITE, _json_text(doc)),
+                        atomic_write_text(stage / OUTPUT_RUN, _json_text(run_info(run))),
+                        atomic_write_text(stage / OUTPUT_REPORT,
+                                          render_suite_report(run, dirnames, command))]
+    return [out_dir / q.relative_to(stage) for q in written]
