@@ -6,7 +6,10 @@ block, but one process per core keeps each worker's numba and numpy state its ow
 every socket on 127.0.0.1, no dashboard unless asked for — or connected to an existing
 scheduler at ``tcp://HOST:PORT``, whose workers must have this package installed (they
 import ``wecs_experiments.montecarlo.run_chunk``). Leaving the block closes the client
-and, for a local cluster, stops its workers and scheduler, also on Ctrl-C.
+and, for a local cluster, stops its workers and scheduler, also on Ctrl-C: the local
+workers ignore SIGINT (:func:`dask_setup`, run in each as a dask preload), so a
+terminal's Ctrl-C, which reaches the whole process group, interrupts only this process,
+which cancels the tasks and closes the cluster in order.
 """
 
 from __future__ import annotations
@@ -15,6 +18,8 @@ import contextlib
 import logging
 import os
 import re
+import signal
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -61,6 +66,13 @@ def check_dashboard_available() -> None:
                            "(pip install 'bokeh>=3.1'), which is not installed")
 
 
+def dask_setup(worker: object) -> None:
+    """Dask preload of the local cluster's workers: ignore SIGINT (see the module
+    docstring); in a worker thread of this process (``processes=False``) nothing."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 @dataclass
 class Cluster:
     """An open client and what it runs on."""
@@ -104,7 +116,7 @@ def open_client(*, scheduler: str | None = None, workers: int | None = None,
     dash = None if dashboard_port is None else f"{LOCAL_HOST}:{dashboard_port}"
     with LocalCluster(n_workers=k, threads_per_worker=1, processes=processes,
                       protocol="tcp://", host=LOCAL_HOST, dashboard_address=dash,
-                      worker_dashboard_address=None,
+                      worker_dashboard_address=None, preload=[__name__],
                       silence_logs=logging.ERROR) as cluster, \
             Client(cluster, set_as_default=False) as client:
         kind = "processes" if processes else "threads"
