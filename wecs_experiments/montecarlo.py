@@ -258,6 +258,32 @@ def _peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def _rss_probe() -> Callable[[], float]:
+    """:func:`_peak_rss_mib` as a closure, which dask pickles by value: a scheduler
+    without this package installed can run it too."""
+
+    def probe() -> float:
+        import resource
+
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+    return probe
+
+
+def _cluster_rss(client: Client) -> dict[str, Any]:
+    """Peak RSS of the scheduler and of each worker, MiB (None where it cannot be had)."""
+    out: dict[str, Any] = {}
+    try:
+        out["scheduler"] = client.run_on_scheduler(_rss_probe())
+    except Exception:  # a figure of the report, not of the study: never fail it
+        out["scheduler"] = None
+    try:
+        out["workers"] = dict(sorted(client.run(_rss_probe()).items()))
+    except Exception:
+        out["workers"] = None
+    return out
+
+
 def run_studies(scenarios: Sequence[Scenario], n: int, controllers: Sequence[str], *,
                 client: Client | None = None, chunk: int | None = None,
                 tuned: dict[str, PIDGains] | None = None, cluster: str = "",
@@ -294,8 +320,7 @@ def run_studies(scenarios: Sequence[Scenario], n: int, controllers: Sequence[str
     wall = time.perf_counter() - start
     rss: dict[str, Any] = {"client": _peak_rss_mib()}
     if client is not None:
-        rss["scheduler"] = client.run_on_scheduler(_peak_rss_mib)
-        rss["workers"] = dict(sorted(client.run(_peak_rss_mib).items()))
+        rss.update(_cluster_rss(client))
     return StudyRun([r.result() for r in reductions], cluster or "in-process", slots, chunk,
                     len(spans) * len(reductions), wall, peak_rss_mib=rss)
 
