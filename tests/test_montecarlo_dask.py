@@ -200,7 +200,8 @@ def test_write_outputs_all_or_nothing(tmp_path: pathlib.Path,
 
 def test_ctrl_c_on_a_local_cluster_writes_nothing(tmp_path: pathlib.Path) -> None:
     """SIGINT to the whole process group (a terminal's Ctrl-C) while the tasks run: exit
-    130, no output directory, the worker processes gone."""
+    130, no output directory, the worker processes gone. While it runs, every listening
+    socket of the command and its workers is on 127.0.0.1, none on dask's 8787."""
     out = tmp_path / "mc"
     proc = subprocess.Popen(
         [sys.executable, "-m", "wecs_experiments.cli", "--monte-carlo", "60", "--scenario",
@@ -216,7 +217,12 @@ def test_ctrl_c_on_a_local_cluster_writes_nothing(tmp_path: pathlib.Path) -> Non
             assert chunk, f"ended before the first task: {buf.decode(errors='replace')}"
             buf += chunk
         children = psutil.Process(proc.pid).children(recursive=True)
-        assert len(children) >= 2  # the workers (and their nannies)
+        assert len(children) >= 2  # the workers
+        pids = {proc.pid, *(c.pid for c in children)}
+        listening = [c.laddr for c in psutil.net_connections(kind="inet")
+                     if c.pid in pids and c.status == psutil.CONN_LISTEN]
+        assert len(listening) >= 1 + 2 * 2  # scheduler (+ its HTTP), nannies, workers
+        assert all(a.ip == "127.0.0.1" and a.port != 8787 for a in listening), listening
         os.killpg(proc.pid, signal.SIGINT)
         _, err = proc.communicate(timeout=120)
     finally:

@@ -94,6 +94,7 @@ def open_client(*, scheduler: str | None = None, workers: int | None = None,
     with a dashboard on 127.0.0.1:``dashboard_port`` if given. processes False: the
     workers are threads of this process (tests; the tasks and their results still go
     through the scheduler and tcp on 127.0.0.1, serialised)."""
+    import dask
     from distributed import Client, LocalCluster
 
     start = time.perf_counter()
@@ -114,10 +115,15 @@ def open_client(*, scheduler: str | None = None, workers: int | None = None,
     if k <= 0:
         raise ClusterError(f"--workers must be >= 1, got {k}")
     dash = None if dashboard_port is None else f"{LOCAL_HOST}:{dashboard_port}"
-    with LocalCluster(n_workers=k, threads_per_worker=1, processes=processes,
-                      protocol="tcp://", host=LOCAL_HOST, dashboard_address=dash,
-                      worker_dashboard_address=None, preload=[__name__],
-                      silence_logs=logging.ERROR) as cluster, \
+    # The workers' statistical profiler (a thread sampling every 10 ms) feeds only the
+    # dashboard: off without one. The scheduler serves HTTP (health, metrics) even without
+    # a dashboard, by default on port 8787: without one, on a free loopback port.
+    http = {} if dash is not None else {"dashboard_address": f"{LOCAL_HOST}:0"}
+    with dask.config.set({"distributed.worker.profile.enabled": dash is not None}), \
+            LocalCluster(n_workers=k, threads_per_worker=1, processes=processes,
+                         protocol="tcp://", host=LOCAL_HOST, dashboard_address=dash,
+                         worker_dashboard_address=None, preload=[__name__],
+                         scheduler_kwargs=http, silence_logs=logging.ERROR) as cluster, \
             Client(cluster, set_as_default=False) as client:
         kind = "processes" if processes else "threads"
         yield Cluster(client, f"LocalCluster({k} {kind} × 1 thread, {LOCAL_HOST})",
