@@ -125,7 +125,8 @@ def open_client(*, scheduler: str | None = None, workers: int | None = None,
                          worker_dashboard_address=None, preload=[__name__],
                          scheduler_kwargs=http, silence_logs=logging.ERROR) as cluster, \
             Client(cluster, set_as_default=False) as client:
-        kind = "processes" if processes else "threads"
+        kind = ("process" if k == 1 else "processes") if processes else \
+            ("thread" if k == 1 else "threads")
         yield Cluster(client, f"LocalCluster({k} {kind} × 1 thread, {LOCAL_HOST})",
                       time.perf_counter() - start,
                       client.dashboard_link if dash is not None else None)
