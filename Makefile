@@ -11,20 +11,22 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[test]'
+	$(BIN)/pip install --quiet -e '.[sim,dashboard,experiments,test]'
 	touch $(STAMP)
 
 # The main job: the live demo (service + simulated vehicle + dashboard on 127.0.0.1:8080).
 demo: $(STAMP)
 	$(BIN)/wecs-demo
 
-# The paper's comparison on the built-in scenarios (step, curve), in simulated time.
+# The paper's comparison on the built-in scenarios (step, curve), in simulated time, in
+# the paper's structure (heading loop only; docs/guidance.md).
 experiment: $(STAMP)
-	$(BIN)/wecs-experiment --out out
+	$(BIN)/wecs-experiment --paper-structure --out out
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy wecs_service vehicle_sim wecs_experiments dashboard
+	$(BIN)/lint-imports --no-cache
 
 # Debian's chromium for the browser test (tests/test_browser.py); Playwright never downloads
 # a browser of its own.

@@ -22,7 +22,7 @@ import pytest
 from distributed import Client, LocalCluster
 
 from wecs_experiments import cli, mc_cluster, montecarlo
-from wecs_service.scenario import load_scenario
+from wecs_service.scenario import load_scenario, suite_scenarios
 
 CTRLS = ("smc", "smc-so")
 N = 6
@@ -99,9 +99,13 @@ def test_suite_sources(tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch) 
     files = [str(tmp_path / "a.toml"), str(tmp_path / "b.toml")]
     assert cli.suite_sources(str(tmp_path)) == files
     assert cli.suite_sources(" step, curve ,") == ["step", "curve"]
-    monkeypatch.setattr(cli, "SUITE_DIR", tmp_path)
-    assert cli.suite_sources("") == files
-    monkeypatch.setattr(cli, "SUITE_DIR", tmp_path / "missing")
+    assert cli.suite_sources("") == suite_scenarios()  # the roadway suite
+    assert len(suite_scenarios()) >= 2
+
+    def missing() -> list[str]:
+        raise FileNotFoundError(2, "No such file or directory")
+
+    monkeypatch.setattr(cli, "suite_scenarios", missing)
     with pytest.raises(cli.UsageError, match="no suite directory"):
         cli.suite_sources("")
     empty = tmp_path / "empty"

@@ -37,7 +37,9 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from wecs_experiments import bench_cases as cases
+from wecs_experiments import bench_realtime
 from wecs_service.daemon.config import CYCLE_TRIGGERS
+from wecs_service.logsetup import LogLevelError, add_log_level_arg, log_level, setup_logging
 
 PROG = "wecs-bench"
 
@@ -156,6 +158,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--markdown", action="store_true", help="also print a Markdown table")
     p.add_argument("--out", help="also write the JSON object to this file")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress on stderr")
+    add_log_level_arg(p, "WARNING")
     return p
 
 
@@ -197,12 +200,12 @@ def run(config: BenchConfig, only: Sequence[str] = KEYS,
     cpu = None if config.cpu < 0 else config.cpu
     if want & {"timer_wakeup_us_p99", "timer_late_ratio"}:
         say(f"timer wake-ups, no work: {config.latency_s:g} s")
-        p99, late = cases.timer_wakeup(config.latency_s, config.rt_priority or None, cpu)
+        p99, late = bench_realtime.timer_wakeup(config.latency_s, config.rt_priority or None, cpu)
         values["timer_wakeup_us_p99"], values["timer_late_ratio"] = p99.value, late.value
         details["timer_wakeup"] = p99.details
     if want & {"loop_latency_us_p50", "loop_latency_us_p99", "deadline_miss_ratio"}:
         say(f"real-time loop on a virtual bus: {config.latency_s:g} s")
-        rt = cases.realtime_loop(config.latency_s, config.reps, config.phase_us,
+        rt = bench_realtime.realtime_loop(config.latency_s, config.reps, config.phase_us,
                                  config.switch_interval_s, config.spin_us,
                                  config.step_offset_us, config.rt_priority or None,
                                  config.cycle_trigger, cpu)
@@ -286,6 +289,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``wecs-bench``."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    try:
+        setup_logging(log_level(args.log_level, "WARNING"))
+    except LogLevelError as exc:
+        parser.error(str(exc))
     only: Sequence[str] = KEYS
     if args.only:
         only = [k.strip() for k in args.only.split(",") if k.strip()]

@@ -2,8 +2,9 @@
 
 Usage::
 
-    wecs-experiment [--scenario step|curve|PATH.toml ...] [--controllers pid,smc,smc-so]
-                    [--out DIR] [--seed N] [--duration S] [--no-figures] [--quiet]
+    wecs-experiment [--scenario step|curve|PATH.toml ... | --suite [DIR|LIST]]
+                    [--controllers pid,smc,smc-so] [--out DIR] [--seed N] [--duration S]
+                    [--no-figures] [--quiet]
     wecs-experiment --tune pid [--scenario ...] [--duration S] [--out DIR]
     wecs-experiment --monte-carlo N (--scenario step|curve|PATH.toml | --suite [DIR|LIST])
                     [--workers K | --scheduler tcp://HOST:PORT] [--chunk R]
@@ -46,7 +47,6 @@ import re
 import shlex
 import sys
 from collections.abc import Callable, Sequence
-from importlib import resources
 from typing import Any, NoReturn
 
 from tqdm import tqdm
@@ -59,14 +59,29 @@ from wecs_experiments.report import (
     atomic_write_text,
     render_index,
     render_report,
+    render_suite,
+    suite_dict,
+    suite_table,
     text_table,
     write_results,
 )
 from wecs_experiments.runner import CONTROL_PERIOD_S, run_direct
 from wecs_experiments.trace import Trace
 from wecs_service.control import walking
+from wecs_service.control.envelope import scenario_warnings
 from wecs_service.control.laws import PIDGains
-from wecs_service.scenario import Scenario, ScenarioError, builtin_scenarios, load_scenario
+from wecs_service.errors import WecsError
+from wecs_service.logsetup import LogLevelError, add_log_level_arg, log_level, setup_logging
+from wecs_service.machine import MachineParams
+from wecs_service.reference import Reference
+from wecs_service.scenario import (
+    ControlSpec,
+    Scenario,
+    ScenarioError,
+    builtin_scenarios,
+    load_scenario,
+    suite_scenarios,
+)
 
 PROG = "wecs-experiment"
 EXIT_USAGE = 2
@@ -78,17 +93,16 @@ TUNED_FILE = "pid_tuned.json"
 SHIPPED_TUNED = "wecs_service/tuned/pid_tuned.json"
 #: Output directory when ``--out`` is not given.
 DEFAULT_OUT = pathlib.Path("out")
-#: The scenario suite ``--suite`` defaults to.
-SUITE_DIR = pathlib.Path(str(resources.files("wecs_service") / "scenarios" / "suite"))
+#: The scenario suite ``--suite`` defaults to (``suite_scenarios``).
 SUITE_DIR_TEXT = "wecs_service/scenarios/suite"
 #: ``--dask-dashboard`` without a port.
 DEFAULT_DASHBOARD_PORT = 8787
 #: Options that only ``--monte-carlo`` takes (argparse dest → flag).
 _MC_ONLY = {"workers": "--workers", "scheduler": "--scheduler", "chunk": "--chunk",
-            "dask_dashboard": "--dask-dashboard", "suite": "--suite"}
+            "dask_dashboard": "--dask-dashboard"}
 
 
-class UsageError(Exception):
+class UsageError(WecsError):
     """Bad input: reported as one line, exit status 2."""
 
 
@@ -187,6 +201,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--via-can", action="store_true",
                    help="run the real service core and vehicle node over a python-can "
                         "'virtual' bus in lockstep instead of calling them directly")
+    p.add_argument("--paper-structure", action="store_true",
+                   help="the paper's structure: heading loop only, the reference sampled in "
+                        "time, no supervisor (the scenarios' [control] path_following off)")
+    p.add_argument("--suite", nargs="?", const="", metavar="DIR|LIST",
+                   help="run every scenario of the roadway suite (wecs_service/scenarios/"
+                        "suite/; or of a directory of *.toml files, or of a comma-separated "
+                        "list of names/files) with every controller; writes DIR/suite.md "
+                        "and suite.json; with --monte-carlo N: N sampled robots of each")
     p.add_argument("--no-figures", action="store_true", help="do not write the PNG figures")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument("--tune", choices=("pid",),
@@ -197,10 +219,6 @@ def build_parser() -> argparse.ArgumentParser:
                         "(sampled plant scales and seeds) on one --scenario or on every "
                         "scenario of --suite; writes DIR/montecarlo.json, DIR/run.json, "
                         "DIR/report.md and box plots")
-    p.add_argument("--suite", nargs="?", const="", metavar="DIR|LIST",
-                   help="with --monte-carlo: every scenario of a directory of *.toml files "
-                        "or of a comma-separated list of names/files (default: "
-                        f"{SUITE_DIR_TEXT}/)")
     p.add_argument("--workers", type=_positive_int, metavar="K",
                    help="--monte-carlo on a local dask cluster of K single-threaded worker "
                         "processes on 127.0.0.1 (default: the cores of this machine)")
@@ -214,6 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar="PORT", dest="dask_dashboard",
                    help="--monte-carlo: serve the local cluster's dask dashboard on "
                         f"127.0.0.1:PORT (default {DEFAULT_DASHBOARD_PORT}; needs bokeh)")
+    add_log_level_arg(p, "WARNING")
     return p
 
 
@@ -242,13 +261,20 @@ def slug(name: str) -> str:
 
 
 def _load_scenarios(args: argparse.Namespace) -> tuple[Scenario, ...]:
-    sources: list[str] = args.scenario or builtin_scenarios()
+    if getattr(args, "suite", None) is not None:
+        if args.scenario:
+            raise UsageError("--suite runs the suite's scenarios; leave out --scenario")
+        sources: list[str] = suite_sources(args.suite)
+    else:
+        sources = args.scenario or builtin_scenarios()
     scenarios = []
     for source in sources:
         try:
             s = load_scenario(source)
         except ScenarioError as exc:
             raise UsageError(str(exc)) from exc
+        if getattr(args, "paper_structure", False):
+            s = dataclasses.replace(s, control=ControlSpec(path_following=False))
         if args.seed is not None:
             s = dataclasses.replace(s, seed=args.seed)
         if args.duration is not None:
@@ -300,7 +326,8 @@ def plan(args: argparse.Namespace) -> Plan:
     """Validate a parsed command line (loads every scenario, checks the controllers and the
     output path); raises :class:`UsageError`. Writes nothing."""
     scenarios = _load_scenarios(args)
-    warnings: list[str] = []
+    # paths faster than the valves allow (docs/model.md "Speed–curvature envelope")
+    warnings = [w for s in scenarios for w in scenario_warnings(MachineParams(), s)]
     controllers: tuple[str, ...] = args.controllers or walking.CONTROLLERS
     if args.tune is not None:
         controllers = ()  # tuning runs its own controllers
@@ -373,7 +400,8 @@ def run_scenario(scenario: Scenario, controllers: Sequence[str],
             bar.set_postfix_str(name, refresh=False)
             trace = runner(scenario, name, tuned=tuned, progress=_period_counter(bar))
             traces[name] = trace
-            metrics[name] = compute_metrics(trace, scenario.reference.start_time_s)
+            metrics[name] = compute_metrics(trace, scenario.reference.start_time_s,
+                                            Reference.from_spec(scenario.reference))
     return traces, metrics
 
 
@@ -413,6 +441,13 @@ def _compare(p: Plan, args: argparse.Namespace, command: str) -> int:
     if len(p.scenarios) > 1:
         written.append(atomic_write_text(p.out / "report.md",
                                          render_index(entries, command=command)))
+    if args.suite is not None:
+        results = {e.name: e.metrics_by_controller for e in entries}
+        written.append(atomic_write_text(p.out / "suite.md",
+                                         render_suite(results, command=command)))
+        written.append(atomic_write_text(
+            p.out / "suite.json", json.dumps(suite_dict(results), indent=2) + "\n"))
+        print("\n" + "\n".join(suite_table(results)))
     print("\nwritten:")
     for path in written:
         print(f"  {path}")
@@ -454,14 +489,20 @@ def _tune(p: Plan, args: argparse.Namespace) -> int:
 
 
 def suite_sources(text: str) -> list[str]:
-    """``--suite``'s value → scenario sources: "" the default suite directory, a
-    directory its ``*.toml`` files (sorted by name), else a comma-separated list of
-    built-in names or files. Raises :class:`UsageError`."""
+    """``--suite``'s value → scenario sources: "" the roadway suite
+    (:func:`~wecs_service.scenario.suite_scenarios`), a directory its ``*.toml`` files
+    (sorted by name), else a comma-separated list of built-in names or files. Raises
+    :class:`UsageError`."""
     if text == "":
-        if not SUITE_DIR.is_dir():
-            raise UsageError(f"--suite: no suite directory {SUITE_DIR_TEXT}/ here; give "
-                             "--suite DIR or --suite NAME,FILE,...")
-        text = str(SUITE_DIR)
+        try:
+            files = suite_scenarios()
+        except OSError as exc:
+            raise UsageError(f"--suite: no suite directory {SUITE_DIR_TEXT}/ here "
+                             f"({_one_line(str(exc))}); give --suite DIR or "
+                             "--suite NAME,FILE,...") from exc
+        if not files:
+            raise UsageError(f"--suite: no *.toml scenario files in {SUITE_DIR_TEXT}/")
+        return files
     path = pathlib.Path(text)
     if path.is_dir():
         files = sorted(str(f) for f in path.glob("*.toml"))
@@ -476,16 +517,12 @@ def suite_sources(text: str) -> list[str]:
 
 def _check_monte_carlo_args(args: argparse.Namespace) -> None:
     """--monte-carlo: exactly one scenario or a suite, not with --tune or --via-can; the
-    cluster options consistent. Resolves ``--suite`` into ``args.scenario``."""
+    cluster options consistent (``--suite`` is resolved by :func:`plan`)."""
     from wecs_experiments import mc_cluster
 
     if args.tune is not None or args.via_can:
         raise UsageError("--monte-carlo does not combine with --tune or --via-can")
-    if args.suite is not None:
-        if args.scenario:
-            raise UsageError("--monte-carlo takes --scenario or --suite, not both")
-        args.scenario = suite_sources(args.suite)
-    elif not args.scenario or len(args.scenario) != 1:
+    if args.suite is None and (not args.scenario or len(args.scenario) != 1):
         raise UsageError("--monte-carlo needs exactly one --scenario (a built-in or a file) "
                          "or --suite")
     if args.scheduler is not None:
@@ -553,6 +590,10 @@ def main(argv: list[str] | None = None) -> int:
         return exc.code if isinstance(exc.code, int) else EXIT_USAGE
     command = " ".join([PROG, *map(shlex.quote, argv)])
     try:
+        try:
+            setup_logging(log_level(args.log_level, "WARNING"))
+        except LogLevelError as exc:
+            raise UsageError(str(exc)) from None
         if args.tune is not None and args.controllers is not None:
             raise UsageError("--controllers does not apply to --tune")
         if args.monte_carlo is not None:

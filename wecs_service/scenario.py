@@ -11,13 +11,21 @@ from __future__ import annotations
 
 import math
 import pathlib
-import tomllib
-import types
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from importlib import resources
 from importlib.resources.abc import Traversable
-from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
+from typing import Any, Literal
+
+from wecs_service.errors import WecsError, one_line
+from wecs_service.typed_toml import (
+    TomlValueError,
+    build,
+    parse_toml,
+    read_toml,
+    sub_table,
+    toml_type,
+)
 
 ReferenceKind = Literal["straight", "arc", "waypoints"]
 Side = Literal["left", "right", "both"]
@@ -59,6 +67,13 @@ class DisturbanceSpec:
     load_side: which motor(s) the step load acts on.
     slip_change_time_s: when the track slip changes (``None``: never), s.
     slip_change_scale: factor on the slip parameters from that time on.
+    cross_slope_rad: the roadway's cross slope under the machine, rad (+ = the left side
+        higher: the right track is downhill; |θ| <= ``MAX_CROSS_SLOPE_RAD``). It moves
+        normal load to the downhill track and pushes the machine downhill
+        (docs/model.md "Cross slope").
+    resistance_asymmetry: a, the left/right difference of the tracks' rolling
+        resistance: f_L = f·(1 + a), f_R = f·(1 − a) (+ = the left track is the more
+        resisted; −1 < a < 1; 0 = equal).
     """
 
     roughness: float = 1.0
@@ -67,6 +82,8 @@ class DisturbanceSpec:
     load_side: Side = "both"
     slip_change_time_s: float | None = None
     slip_change_scale: float = 1.0
+    cross_slope_rad: float = 0.0
+    resistance_asymmetry: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -90,10 +107,13 @@ class SensorSpec:
 
     speed_noise_std_radps: white noise on each motor speed, rad/s (>= 0).
     heading_noise_std_rad: white noise on the heading, rad (>= 0).
+    yaw_rate_bias_radps: constant bias of the gyro, added to every yaw-rate sample, rad/s
+        (|b| <= ``MAX_YAW_RATE_BIAS_RADPS``; the heading channel stays unbiased).
     """
 
     speed_noise_std_radps: float = 0.0
     heading_noise_std_rad: float = 0.0
+    yaw_rate_bias_radps: float = 0.0
 
 
 SensorMessage = Literal["MotorSpeeds", "Attitude", "LoadPressures"]
@@ -155,6 +175,19 @@ class MonteCarloSpec:
 
 
 @dataclass(frozen=True)
+class ControlSpec:
+    """How the controller walks the reference (docs/guidance.md).
+
+    path_following: True (default): the path loop on the dead-reckoned pose and the
+        steering-priority supervisor, the reference advancing along the path at the
+        speed actually commanded; False: the paper's structure (heading loop only, the
+        reference sampled in time, no supervisor).
+    """
+
+    path_following: bool = True
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A complete scenario (see module docstring)."""
 
@@ -167,6 +200,7 @@ class Scenario:
     sensors: SensorSpec = field(default_factory=SensorSpec)
     faults: FaultSpec = field(default_factory=FaultSpec)
     montecarlo: MonteCarloSpec = field(default_factory=MonteCarloSpec)
+    control: ControlSpec = field(default_factory=ControlSpec)
 
 
 # ---------------------------------------------------------------------------------------
@@ -184,6 +218,7 @@ TABLES: dict[str, type[Any]] = {
     "sensors": SensorSpec,
     "faults": FaultSpec,
     "montecarlo": MonteCarloSpec,
+    "control": ControlSpec,
 }
 
 MAX_SPEED_MPS = 0.35
@@ -198,16 +233,23 @@ MAX_SCALE = 10.0
 MAX_ROUGHNESS = 5.0
 """Largest roadway roughness scale accepted."""
 
+MAX_CROSS_SLOPE_RAD = 0.25
+"""Largest |cross slope| accepted, rad (14°): the lateral creep law of docs/model.md is
+linear in tan θ and holds while tan θ stays well below μ_max = 0.5."""
+
+MAX_YAW_RATE_BIAS_RADPS = 0.1
+"""Largest |gyro bias| accepted, rad/s (a broken gyro, far above any real one's)."""
+
 _REVERSAL_TOL_RAD = 1e-6
 """A waypoint corner turning by more than π − this is a reversal (no fillet possible)."""
 
 
-class ScenarioError(ValueError):
+class ScenarioError(WecsError, ValueError):
     """A scenario file or table is invalid. The message is one line: ``origin: problem``."""
 
 
 def _fail(origin: str, problem: str) -> ScenarioError:
-    return ScenarioError(f"{origin}: {problem}".replace("\r", " ").replace("\n", " "))
+    return ScenarioError(one_line(f"{origin}: {problem}"))
 
 
 Rule = Callable[[Any], str | None]
@@ -272,6 +314,9 @@ RULES: dict[str, Rule] = {
     "disturbance.load_time_s": _non_negative,
     "disturbance.slip_change_time_s": _optional(_non_negative),
     "disturbance.slip_change_scale": _positive_scale,
+    "disturbance.cross_slope_rad": _interval(-MAX_CROSS_SLOPE_RAD, MAX_CROSS_SLOPE_RAD,
+                                             lo_open=False),
+    "disturbance.resistance_asymmetry": _interval(-1.0, 1.0, lo_open=True, hi_open=True),
     "plant.mass_scale": _positive_scale,
     "plant.bulk_modulus_scale": _positive_scale,
     "plant.leakage_scale": _positive_scale,
@@ -279,6 +324,8 @@ RULES: dict[str, Rule] = {
     "plant.slip_scale": _positive_scale,
     "sensors.speed_noise_std_radps": _non_negative,
     "sensors.heading_noise_std_rad": _non_negative,
+    "sensors.yaw_rate_bias_radps": _interval(-MAX_YAW_RATE_BIAS_RADPS, MAX_YAW_RATE_BIAS_RADPS,
+                                             lo_open=False),
     "faults.stop_time_s": _non_negative,
     "faults.crc_time_s": _non_negative,
     "faults.crc_every": _interval(1.0, None, lo_open=False),
@@ -292,78 +339,6 @@ RULES: dict[str, Rule] = {
        for name in ("mass_scale", "bulk_modulus_scale", "leakage_scale",
                     "viscous_damping_scale", "slip_scale")},
 }
-
-
-def _toml_type(value: object) -> str:
-    """The TOML name of a parsed value's type, for messages."""
-    names = {bool: "boolean", int: "integer", float: "float", str: "string", list: "array"}
-    if isinstance(value, dict):
-        return "table"
-    return names.get(type(value), type(value).__name__)
-
-
-def _convert(value: object, tp: Any, key: str, origin: str) -> Any:
-    """Check ``value`` (as parsed by tomllib) against the field type ``tp``; return it
-    converted (int -> float where a float is expected, arrays -> tuples)."""
-    kind = get_origin(tp)
-    args = get_args(tp)
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise _fail(origin, f"{key} must be a number, got {_toml_type(value)}")
-        if not math.isfinite(value):
-            raise _fail(origin, f"{key} must be finite, got {value!r}")
-        return float(value)
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise _fail(origin, f"{key} must be an integer, got {_toml_type(value)}")
-        return value
-    if tp is str:
-        if not isinstance(value, str):
-            raise _fail(origin, f"{key} must be a string, got {_toml_type(value)}")
-        return value
-    if kind is Literal:
-        if not isinstance(value, str) or value not in args:
-            allowed = "|".join(str(a) for a in args)
-            raise _fail(origin, f"{key} must be one of {allowed}, got {value!r}")
-        return value
-    if kind in (Union, types.UnionType):
-        # ``X | None``: TOML has no null, so a present value must be an X.
-        (inner,) = [a for a in args if a is not type(None)]
-        return _convert(value, inner, key, origin)
-    if kind is tuple:
-        if not isinstance(value, list):
-            raise _fail(origin, f"{key} must be an array, got {_toml_type(value)}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            element_types = [args[0]] * len(value)
-        elif len(value) != len(args):
-            raise _fail(origin, f"{key} must be an array of {len(args)}, got {len(value)} items")
-        else:
-            element_types = list(args)
-        return tuple(
-            _convert(v, t, f"{key}[{i}]", origin)
-            for i, (v, t) in enumerate(zip(value, element_types, strict=True))
-        )
-    raise TypeError(f"unsupported field type {tp!r} for {key}")  # a programming error
-
-
-def _build(cls: type[Any], data: dict[str, Any], prefix: str, origin: str) -> dict[str, Any]:
-    """Type-check the keys of one table against ``cls``'s fields; return constructor kwargs.
-
-    ``prefix`` is the dotted table name ("" for the top level); sub-tables listed in
-    ``TABLES`` are only allowed at the top level and are skipped here.
-    """
-    hints = get_type_hints(cls)
-    names = {f.name for f in fields(cls)}
-    kwargs: dict[str, Any] = {}
-    for key, value in data.items():
-        dotted = f"{prefix}{key}"
-        if not prefix and key in TABLES:
-            continue
-        if key not in names:
-            what = "table" if isinstance(value, dict) else "key"
-            raise _fail(origin, f"unknown {what} {dotted!r}")
-        kwargs[key] = _convert(value, hints[key], dotted, origin)
-    return kwargs
 
 
 def _check_rules(obj: Any, prefix: str, origin: str) -> None:
@@ -405,19 +380,18 @@ def parse_scenario(data: dict[str, Any], origin: str) -> Scenario:
     range (see ``RULES``), and on an invalid waypoint polyline.
     """
     if not isinstance(data, dict):
-        raise _fail(origin, f"scenario must be a table, got {_toml_type(data)}")
-    top = _build(Scenario, data, "", origin)
-    for table, cls in TABLES.items():
-        if table not in data:
-            continue
-        value = data[table]
-        if not isinstance(value, dict):
-            raise _fail(origin, f"{table} must be a table, got {_toml_type(value)}")
-        top[table] = cls(**_build(cls, value, f"{table}.", origin))
+        raise _fail(origin, f"scenario must be a table, got {toml_type(data)}")
+    try:
+        top = build(Scenario, data, "", skip=set(TABLES))
+        for name, cls in TABLES.items():
+            if name in data:
+                top[name] = cls(**build(cls, sub_table(data, name), f"{name}."))
+    except TomlValueError as exc:
+        raise _fail(origin, str(exc)) from None
     scenario = Scenario(**top)
     _check_rules(scenario, "", origin)
-    for table in TABLES:
-        _check_rules(getattr(scenario, table), f"{table}.", origin)
+    for name in TABLES:
+        _check_rules(getattr(scenario, name), f"{name}.", origin)
     _check_waypoints(scenario.reference, origin)
     return scenario
 
@@ -433,13 +407,18 @@ def builtin_scenarios() -> list[str]:
     )
 
 
+def suite_scenarios() -> list[str]:
+    """Paths of the roadway suite's scenarios (``wecs_service/scenarios/suite/*.toml``),
+    sorted by file name."""
+    suite = _scenario_dir() / "suite"
+    return sorted(str(p) for p in suite.iterdir() if p.name.endswith(".toml"))
+
+
 def _parse_bytes(raw: bytes, origin: str) -> Scenario:
     try:
-        data = tomllib.loads(raw.decode("utf-8"))
-    except UnicodeDecodeError as exc:
-        raise _fail(origin, f"invalid TOML: not UTF-8 ({exc.reason} at byte {exc.start})") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise _fail(origin, f"invalid TOML: {exc}") from exc
+        data = parse_toml(raw)
+    except TomlValueError as exc:
+        raise _fail(origin, str(exc)) from exc
     return parse_scenario(data, origin)
 
 
@@ -454,16 +433,11 @@ def load_scenario(source: str | pathlib.Path) -> Scenario:
     if isinstance(source, str) and source in builtin_scenarios():
         return _parse_bytes((_scenario_dir() / f"{source}.toml").read_bytes(), f"{source}.toml")
     path = pathlib.Path(source)
-    origin = str(source)
-    if not path.exists():
-        hint = ""
-        if isinstance(source, str) and path.suffix == "" and len(path.parts) == 1:
-            hint = f" (and not a built-in scenario: {', '.join(builtin_scenarios())})"
-        raise _fail(origin, f"file not found{hint}")
-    if not path.is_file():
-        raise _fail(origin, "not a file")
+    hint = ""
+    if isinstance(source, str) and path.suffix == "" and len(path.parts) == 1:
+        hint = f" (and not a built-in scenario: {', '.join(builtin_scenarios())})"
     try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise _fail(origin, f"cannot read: {exc.strerror or exc}") from exc
-    return _parse_bytes(raw, origin)
+        data = read_toml(path, not_found_hint=hint)
+    except TomlValueError as exc:
+        raise _fail(str(source), str(exc)) from exc
+    return parse_scenario(data, str(source))

@@ -10,6 +10,8 @@ from __future__ import annotations
 import enum
 from typing import NamedTuple
 
+from wecs_service.errors import WecsError
+
 SignalValue = int | float | str
 """A value accepted by :meth:`Codec.encode`: a number, or a value-table name for enums."""
 
@@ -29,10 +31,13 @@ class RejectReason(enum.Enum):
     """A value lies outside its DBC [min, max] or is not in its value table."""
     NOT_FINITE = "not_finite"
     """A value is NaN or infinite (only possible for float signals)."""
+    BAD_COUNTER = "bad_counter"
+    """CRC valid but counter 15, which E2E Profile 1 never sends (it counts 0..14)."""
     REPEATED_COUNTER = "repeated_counter"
     """The counter did not advance (stale or duplicated frame)."""
     COUNTER_JUMP = "counter_jump"
-    """The counter advanced by more than allowed (frames lost); the monitor resynced."""
+    """The counter advanced by more than ``max_delta_counter`` (WRONG_SEQUENCE); the
+    monitor resynced."""
     DECODE_ERROR = "decode_error"
     """The payload could not be decoded at all (unexpected input type or cantools error)."""
 
@@ -67,9 +72,9 @@ class Rejection(NamedTuple):
     """Counter of a frame whose CRC was valid (so a monitor may follow the sequence)."""
 
 
-class FrameEncodeError(ValueError):
+class FrameEncodeError(WecsError, ValueError):
     """A frame cannot be encoded: unknown message, wrong signal set, value out of range."""
 
 
-class ProtocolConfigError(ValueError):
+class ProtocolConfigError(WecsError, ValueError):
     """The DBC violates a rule this protocol relies on (E2E layout, data IDs, classic CAN)."""
