@@ -17,7 +17,7 @@ import venv
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
-EXTRAS_ONLY = ("viser", "matplotlib", "scipy", "tqdm", "pytest", "hypothesis", "mcap",
+EXTRAS_ONLY = ("viser", "matplotlib", "scipy", "tqdm", "pytest", "hypothesis", "mcap", "dask",
                "foxglove-sdk", "python-can-remote")
 """Distributions that only the extras bring: none may be in the base install."""
 STEP_S = 600
