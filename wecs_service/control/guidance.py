@@ -353,3 +353,26 @@ def path_distances(path: Array, x: Array, y: Array) -> tuple[Array, Array, Array
         d[i], s[i] = path_distance(path, x[i], y[i])
         h[i] = path_pose(path, s[i])[2]
     return d, s, h
+
+
+_loaded = False
+
+
+def load() -> None:
+    """Make every compiled function of this module ready for the types the controller
+    passes: numba compiles (the first time on a machine) or loads its cache (in a new
+    process) at a function's first call, which must fall at start-up, never in a control
+    cycle (the first one of a run in path-following mode). The walking controller calls
+    this when it is built; calls after the first return at once."""
+    global _loaded
+    if _loaded:
+        return
+    path = np.zeros((1, N_PATH_COLUMNS))
+    path[0, P_LEN] = math.inf
+    g = np.zeros(N_GUIDANCE_STATES)
+    c = machine_constants(MachineParams())
+    reset_state(g, 0.0, 0.0)
+    guide_heading(g, path, c, 0.0, 0.0, 0.0, 0.0, 0.0, 1e-3)
+    guide_speed(g, path, c, 0.0, 0.0, 1e-3)
+    path_pose(path, 0.0)
+    _loaded = True

@@ -40,6 +40,7 @@ from wecs_service.control.guidance import (
     path_table,
     reset_state,
 )
+from wecs_service.control.guidance import load as load_guidance_kernels
 from wecs_service.control.laws import PIDGains, PIDLaw, SlidingModeLaw, SMCGains
 from wecs_service.control.nominal import NominalModel
 from wecs_service.control.observer import ObserverConfig, RBFObserver
@@ -167,6 +168,7 @@ class WalkingController:
             )
         self._heading_law: PIDLaw | SlidingModeLaw = (
             self._pid[2] if self._pid is not None else self._smc[2])  # type: ignore[index]
+        load_guidance_kernels()  # compiled now, not in the first cycle of a run
         self._machine = machine_constants(machine if machine is not None else MachineParams())
         self.guidance = np.zeros(N_GUIDANCE_STATES)
         """The path-following state (:mod:`wecs_service.control.guidance`, ``G_*``)."""
