@@ -68,7 +68,9 @@ def demo() -> Iterator[tuple[str, int, float]]:
         ["nice", "-n", "-5", *_demo_command(), "--port", str(web),
          "--zenoh-listen", f"tcp/127.0.0.1:{zport}",
          "--robot-id", ROBOT, "--token", TOKEN, "--duration", str(BUDGET_S + 30),
-         "--report-every", "5"],
+         "--report-every", "5",
+         # the watchdogs these VMs need (tests/vm_watchdogs.toml says why)
+         "--service-config", str(Path(__file__).with_name("vm_watchdogs.toml"))],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
     lines: list[str] = []
     url: list[str] = []

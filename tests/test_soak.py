@@ -16,6 +16,7 @@ import json
 import socket
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -124,21 +125,25 @@ def test_parser_defaults_and_bad_values() -> None:
         assert exc.value.code == 2
 
 
+#: The watchdogs the demo needs on the CI's virtual machines (the file says why).
+VM_WATCHDOGS = Path(__file__).with_name("vm_watchdogs.toml")
+
+
 def test_soak_60s_no_fault_and_bounded_memory() -> None:
     """The CI soak: 60 s of the process demo in real time (see the module docstring)."""
     port = _free_port()
     proc = subprocess.run(
         [sys.executable, "-m", "wecs_experiments.soak", "--duration", str(CI_DURATION_S),
          "--sample-every", "5", "--zenoh-listen", f"tcp/127.0.0.1:{port}",
-         "--reset-after-fault", "2"],
+         "--reset-after-fault", "2", "--service-config", str(VM_WATCHDOGS)],
         capture_output=True, text=True, timeout=CI_DURATION_S + 180)
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(proc.stdout)
     s = report["summary"]
     assert s["error"] is None
     assert s["samples"] == CI_DURATION_S // 5 + 1 and s["warmup_s"] == 30.0
-    # the service's default watchdogs: a fault is allowed only where its event shows that
-    # the service itself was late (a host stall, docs/dashboard.md), and then it restarts
+    # a fault is allowed only where its event shows that the service itself was late (a
+    # host stall, docs/dashboard.md), and then it restarts
     assert s["other_faults"] == 0, (
         f"the service faulted with no host stall: {s['faults']} (late {s['late']}, "
         f"overruns {s['overruns']})")
