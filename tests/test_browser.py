@@ -348,7 +348,9 @@ def _run_checks(page: Any, url: str, watcher: StatusWatcher, t_end: float,
     _ensure_running(page, watcher, t_end)
     phase("RUNNING")
     # the robot moves: two screenshots a few seconds apart, pose readout X advances
-    for attempt in range(2):  # a second time only if a watchdog FAULT stopped the robot
+    # a second time only if a watchdog FAULT stopped the robot, or the demo began its next
+    # scenario in between (the robot back at its start: X went backwards)
+    for attempt in range(2):
         x1 = _wait("pose X", lambda: _number(page, "wecs-pose-x"), 10.0, t_end)
         page.screenshot(path=str(ARTIFACTS / "dashboard-1.png"))
         time.sleep(3.0)
@@ -356,7 +358,9 @@ def _run_checks(page: Any, url: str, watcher: StatusWatcher, t_end: float,
         _wait_quietly(functools.partial(_moved, page, x1, 0.1), 12.0)
         x2 = _number(page, "wecs-pose-x")
         page.screenshot(path=str(ARTIFACTS / "dashboard-2.png"))
-        if (x2 or x1) - x1 > 0.1 or attempt == 1 or _text(page, "wecs-state") != "FAULT":
+        restarted = x2 is not None and x2 < x1
+        if (x2 or x1) - x1 > 0.1 or attempt == 1 or (
+                not restarted and _text(page, "wecs-state") != "FAULT"):
             break
         _ensure_running(page, watcher, t_end)
     assert x2 is not None and x2 - x1 > 0.1, f"robot did not move: X {x1} m → {x2} m"
