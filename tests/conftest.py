@@ -45,3 +45,21 @@ def netns() -> Iterator[str]:
 def codec() -> Codec:
     """The codec of the shipped DBC (wecs_service/wecs.dbc)."""
     return default_codec()
+
+
+@pytest.fixture(scope="session")
+def compiled_kernels() -> None:
+    """Compile (or load) the numba kernels the service and the vehicle run, once, before
+    a test starts them as real-time processes: on a fresh clone the first process to need
+    a kernel compiles it for seconds (README, "How fast"), which the demo's watchdogs and
+    the browser test's time budget would take for a stall. The processes then load the
+    cache this writes."""
+    from vehicle_sim.vehicle import Vehicle
+    from wecs_service.control import guidance, observer_kernel
+    from wecs_service.scenario import load_scenario
+
+    observer_kernel.load()
+    guidance.load()
+    vehicle = Vehicle(load_scenario("curve"))
+    for _ in range(3):
+        vehicle.step(1.0, 1.0, 1e-3)

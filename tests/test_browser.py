@@ -205,6 +205,7 @@ def _diagnose(page: Any, watcher: StatusWatcher) -> str:
     return f"page: {shown}; zenoh status states: {states}"
 
 
+@pytest.mark.usefixtures("compiled_kernels")
 def test_dashboard_in_chromium(demo: tuple[str, int, float], tmp_path: Path) -> None:
     if not CHROMIUM.exists():
         pytest.fail("/usr/bin/chromium is missing: run `make browser` "

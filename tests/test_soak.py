@@ -129,6 +129,7 @@ def test_parser_defaults_and_bad_values() -> None:
 VM_WATCHDOGS = Path(__file__).with_name("vm_watchdogs.toml")
 
 
+@pytest.mark.usefixtures("compiled_kernels")
 def test_soak_60s_no_fault_and_bounded_memory() -> None:
     """The CI soak: 60 s of the process demo in real time (see the module docstring)."""
     port = _free_port()
