@@ -282,3 +282,18 @@ def test_suite_shortened(name: str) -> None:
         if controller == "smc-so":
             assert m["max_path_distance_mm"] <= 100.0, m
             assert m["mae_path_distance_mm"] <= 20.0, m
+
+
+def test_reset_gives_the_heading_law_back_the_paper_bound() -> None:
+    """A controller that walked in path following (Δ bound from the valves) and is then
+    run in the paper's structure (e.g. the service selects such a scenario) gets the
+    paper's fixed bound back on reset."""
+    from wecs_service.control.walking import DELTA_LIMIT
+
+    for name in ("pid", "smc-so"):
+        ctrl = WalkingController(name, NominalModel.from_params(MACHINE), machine=MACHINE)
+        ctrl.follow(Reference.from_spec(ReferenceSpec(kind="straight")))
+        ctrl.step_path(Measurement(0.0, 0.0, 0.0, 0.0), 1.0, DT)
+        assert ctrl._heading_law.limit != DELTA_LIMIT
+        ctrl.reset()
+        assert ctrl._heading_law.limit == DELTA_LIMIT

@@ -179,9 +179,11 @@ class WalkingController:
         """The reference followed in the last :meth:`step_path` (None before)."""
 
     def reset(self) -> None:
-        """Clear every integrator and observer (used on stop/reset)."""
+        """Clear every integrator and observer (used on stop/reset), and give the heading
+        law back the paper structure's bound (path following sets its own every period)."""
         for law in (self._pid or ()) + (self._smc or ()):
             law.reset()
+        self._heading_law.limit = DELTA_LIMIT
         self.diag = Diagnostics()
         self.heading_filter = HeadingFilter(HEADING_FILTER_S)
 
