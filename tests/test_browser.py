@@ -309,10 +309,11 @@ def _wait_quietly(check: Callable[[], bool], timeout: float) -> bool:
     return False
 
 
-def _moved(page: Any, x0: float, by_m: float) -> bool:
-    """True once the pose readout X exceeds ``x0`` by ``by_m`` m."""
+def _moved_or_restarted(page: Any, x0: float, by_m: float) -> bool:
+    """True once the pose readout X exceeds ``x0`` by ``by_m`` m, or has fallen below it by
+    as much (the demo began its next scenario: the robot is back at its start)."""
     x = _number(page, "wecs-pose-x")
-    return x is not None and x - x0 > by_m
+    return x is not None and abs(x - x0) > by_m
 
 
 def _run_checks(page: Any, url: str, watcher: StatusWatcher, t_end: float,
@@ -350,13 +351,16 @@ def _run_checks(page: Any, url: str, watcher: StatusWatcher, t_end: float,
     phase("RUNNING")
     # the robot moves: two screenshots a few seconds apart, pose readout X advances
     # a second time only if a watchdog FAULT stopped the robot, or the demo began its next
-    # scenario in between (the robot back at its start: X went backwards)
+    # scenario in between (the robot back at its start: X went backwards). A restart ends
+    # the wait at once, so the second attempt starts at the beginning of a run (≥ 20 s) and
+    # cannot straddle the next one (CI: a 15 s first attempt over the curve→step change
+    # left the second over step→curve)
     for attempt in range(2):
         x1 = _wait("pose X", lambda: _number(page, "wecs-pose-x"), 10.0, t_end)
         page.screenshot(path=str(ARTIFACTS / "dashboard-1.png"))
         time.sleep(3.0)
         # at 0.2 m/s the robot covers 0.6 m in 3 s; a page starved of CPU may show it late
-        _wait_quietly(functools.partial(_moved, page, x1, 0.1), 12.0)
+        _wait_quietly(functools.partial(_moved_or_restarted, page, x1, 0.1), 12.0)
         x2 = _number(page, "wecs-pose-x")
         page.screenshot(path=str(ARTIFACTS / "dashboard-2.png"))
         restarted = x2 is not None and x2 < x1
