@@ -1,9 +1,9 @@
 """The batch simulator (wecs_experiments.batch*) against the single-robot code it mirrors.
 
-Agreement reached (float64, the same random streams as the scalar code): trajectories
-within ~1e-15 m, motor speeds ~1e-15 rad/s, valve commands ~1e-14 V, identical neuron
-counts and settling times (see docs/montecarlo.md). The tolerances below are 1e-6 (m,
-rad/s, V) — a million times that, and still 100 times tighter than 0.1 mm — so that a
+Agreement reached (float64, the same noise streams, ``vehicle_sim.sensors.NoiseStreams``):
+trajectories within ~1e-15 m, motor speeds ~1e-15 rad/s, valve commands ~1e-14 V,
+identical neuron counts and settling times (see docs/montecarlo.md). The tolerances below
+are 1e-6 (m, rad/s, V) — a million times that, and still 100 times tighter than 0.1 mm — so that a
 platform whose numpy ``tanh``/``exp`` round differently from this one still passes.
 """
 
@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import math
 import pathlib
-import random
 from dataclasses import replace
 
 import numpy as np
@@ -20,12 +19,10 @@ import pytest
 from vehicle_sim.params import PlantParams
 from vehicle_sim.plant import Plant
 from vehicle_sim.roadway import Roadway, band_limited_profiles
-from vehicle_sim.sensors import EncoderMT
 from wecs_experiments.batch import run_batch, simulate
 from wecs_experiments.batch_control import BatchPID, BatchSMC, wrap
 from wecs_experiments.batch_params import PROFILE_CHUNK, BatchRoadway, robot_params
 from wecs_experiments.batch_plant import PHI, TL, WL, XL, BatchPlant
-from wecs_experiments.batch_sensors import BatchEncoder, GaussStreams
 from wecs_experiments.metrics import compute_metrics
 from wecs_experiments.runner import run_direct
 from wecs_service.angles import wrap_angle
@@ -171,39 +168,6 @@ def test_roadway_profiles_batched_equal_the_scalar_roadway_bit_for_bit() -> None
         assert np.array_equal(together[i], band_limited_profiles(rows[i], 0.01))
     assert np.sqrt(np.mean(np.gradient(together, 0.01, axis=-1) ** 2, axis=-1)) == \
         pytest.approx([1.0, 1.0, 1.0], rel=1e-12)  # unit-RMS slope, by construction
-
-
-def test_gauss_streams_are_random_gauss() -> None:
-    """The same normal draws as random.Random(seed).gauss, across odd block sizes."""
-    seeds = [0, 7919, 123456789, 2**31 - 1]
-    streams = GaussStreams(seeds)
-    z = np.concatenate([streams.draw(7), streams.draw(1), streams.draw(12)], axis=1)
-    rngs = [random.Random(s) for s in seeds]
-    want = np.array([[r.gauss(0.0, 1.0) for _ in range(20)] for r in rngs])
-    np.testing.assert_allclose(z, want, rtol=1e-14, atol=0)
-
-
-def test_encoder_matches_encoder_mt() -> None:
-    """Standstill, creep, walking, fast, reversal and a timeout, channel by channel."""
-    m = 7
-    enc = BatchEncoder(m, capacity=4)  # small: the ring has to grow
-    ref = [EncoderMT() for _ in range(m)]
-    rng = np.random.default_rng(5)
-    base = np.array([0.0, 0.02, 0.3, 3.6, -2.5, 12.0, 40.0])
-    theta = np.full(m, 0.0123)
-    t = 0.0
-    for k in range(2500):
-        t_prev, th_prev = t, theta.copy()
-        t = (k + 1) * 1e-3
-        w = base * (1.0 + 0.3 * np.sin(k * 0.01)) + rng.normal(0, 0.05, m)
-        if k > 1200:
-            w[3] = 4.0 * math.sin(k * 0.004)  # reversals
-            w[1] = 0.0  # timeout
-        theta = theta + w * 1e-3
-        got = enc.sample(t_prev, th_prev, t, theta)
-        want = [e.sample(t_prev, a, t, b) for e, a, b in zip(ref, th_prev, theta, strict=True)]
-        np.testing.assert_array_equal(got, want)
-    assert enc.cap > 4
 
 
 def test_laws_match_scalar_laws() -> None:

@@ -1,4 +1,4 @@
-"""Sensor models (vehicle_sim.sensors): the M/T encoder, noise, heading wrapping."""
+"""Sensor models (vehicle_sim.sensors): the M/T encoder kernel, noise streams, heading wrapping."""
 
 from __future__ import annotations
 
@@ -8,12 +8,16 @@ import numpy as np
 import pytest
 
 from vehicle_sim.sensors import (
+    ATTITUDE,
     ENCODER_COUNTS,
+    GROUP_DRAWS,
     MT_MIN_WINDOW_S,
     MT_TIMEOUT_S,
     TIMER_RESOLUTION_S,
     YAW_RATE_NOISE,
+    EncoderBank,
     EncoderMT,
+    NoiseStreams,
     SensorSuite,
 )
 
@@ -158,3 +162,57 @@ def test_heading_wrap_edge_is_plus_pi() -> None:
         h = suite.attitude(heading, 0.0, 0.0, 0.0).heading
         assert -math.pi < h <= math.pi
         assert h == pytest.approx(math.pi, abs=1e-12)
+
+
+def test_encoder_columns_equal_one_channel_encoders() -> None:
+    """N = 1 equals one column of N = 64: the kernel on 64 channels (rings of 4 slots, so
+    they grow) and 64 one-channel EncoderMT read the same speeds, bit for bit, through
+    standstill, creep, walking, fast, reversals, timeouts and a channel that goes dead
+    (NaN angle: NaN from then on)."""
+    m = 64
+    bank = EncoderBank(m, capacity=4)
+    ref = [EncoderMT() for _ in range(m)]
+    rng = np.random.default_rng(5)
+    base = rng.choice([0.0, 0.02, 0.3, 3.6, -2.5, 12.0, 40.0], m)
+    theta = rng.uniform(-3.0, 3.0, m)
+    t = 0.0
+    for k in range(2500):
+        t_prev, th_prev = t, theta.copy()
+        t = (k + 1) * 1e-3
+        w = base * (1.0 + 0.3 * np.sin(k * 0.01)) + rng.normal(0, 0.05, m)
+        if k > 1200:
+            w[3::7] = 4.0 * math.sin(k * 0.004)  # reversals
+            w[1::7] = 0.0  # timeouts
+        theta = theta + w * 1e-3
+        if k == 1800:
+            theta[5] = math.nan
+        got = bank.sample(t_prev, th_prev, t, theta).copy()
+        want = [e.sample(t_prev, a, t, b) for e, a, b in zip(ref, th_prev, theta, strict=True)]
+        np.testing.assert_array_equal(got, want)
+    assert bank.cap > 4
+    assert math.isnan(ref[5].speed) and not np.isnan(got[np.arange(m) != 5]).any()
+
+
+def test_noise_streams_do_not_depend_on_the_block_size() -> None:
+    """A robot's draws are the same however they are split into blocks, and one robot's
+    SensorSuite reads what column j of a 64-robot NoiseStreams draws (heading noise on:
+    heading = h + σ z₀, yaw rate = ω + σ_gyro z₁, every attitude sample 4 draws)."""
+    seeds = list(range(100, 164))
+    batch = NoiseStreams(seeds)
+    whole = batch.draw(ATTITUDE, 300)
+    other = NoiseStreams(seeds)
+    parts = np.concatenate([other.draw(ATTITUDE, n) for n in (7, 1, 192, 100)], axis=1)
+    np.testing.assert_array_equal(whole, parts)
+    assert whole.shape == (64, 300, GROUP_DRAWS[ATTITUDE])
+    j, sigma = 17, 1e-3
+    suite = SensorSuite(seed=seeds[j], heading_noise=sigma)
+    readings = [suite.attitude(0.3, 0.05, 0.0, 0.0) for _ in range(300)]
+    np.testing.assert_array_equal([r.heading for r in readings], 0.3 + whole[j, :, 0] * sigma)
+    np.testing.assert_array_equal([r.yaw_rate for r in readings],
+                                  0.05 + whole[j, :, 1] * YAW_RATE_NOISE)
+    # the groups are independent streams: speeds and pressures do not shift the attitude
+    mixed = SensorSuite(seed=seeds[j], heading_noise=sigma, speed_noise=0.1)
+    for k in range(40):
+        mixed.motor_speeds(k * DT, (0.0, 0.0), (k + 1) * DT, (0.0, 0.0))
+        mixed.pressures(1e6, 1e6)
+    assert mixed.attitude(0.3, 0.05, 0.0, 0.0).heading == readings[0].heading

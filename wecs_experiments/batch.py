@@ -5,7 +5,7 @@ the latest sensor samples, the truth is recorded, the vehicle holds the commands
 [t_k, t_k+1] and its sensors sample — for many robots at once, compiled (numba):
 :func:`wecs_experiments.batch_loop.run_periods` runs whole blocks of periods of every
 column (the kernels of :mod:`~wecs_experiments.batch_plant`,
-:mod:`~wecs_experiments.batch_sensors`, :mod:`~wecs_experiments.batch_control`,
+:mod:`~vehicle_sim.encoder_kernel`, :mod:`~wecs_experiments.batch_control`,
 :mod:`~wecs_experiments.batch_observer`, :mod:`~wecs_experiments.batch_metrics`) without
 the GIL, so :func:`simulate` runs groups of robots in threads side by side. Python
 draws the sensor noise a block at a time and steps in where the loop cannot go on alone
@@ -35,6 +35,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vehicle_sim.params import PlantParams
+from vehicle_sim.sensors import (
+    ATTITUDE,
+    PRESSURE,
+    PRESSURE_NOISE,
+    SPEED,
+    YAW_RATE_NOISE,
+    EncoderBank,
+    NoiseStreams,
+)
 from vehicle_sim.vehicle import ATTITUDE_PERIOD_S, PRESSURE_PERIOD_S
 from wecs_experiments.batch_control import BatchWalking
 from wecs_experiments.batch_loop import (
@@ -51,7 +60,6 @@ from wecs_experiments.batch_loop import (
 from wecs_experiments.batch_metrics import StreamingMetrics
 from wecs_experiments.batch_params import BatchRoadway, roadway_forward_m, robot_params
 from wecs_experiments.batch_plant import BatchPlant
-from wecs_experiments.batch_sensors import BatchEncoder, GaussStreams, draw_schedule
 from wecs_experiments.runner import CONTROL_PERIOD_S
 from wecs_experiments.trace import Trace
 from wecs_service.control import walking as wk
@@ -72,9 +80,6 @@ MIN_ROBOTS_PER_THREAD = 50
 SENSOR_SEED_OFFSET = 7919
 #: Control periods per block of pre-drawn sensor noise (a multiple of 10).
 NOISE_BLOCK = 500
-#: Yaw-rate noise of the attitude sensor, rad/s (``vehicle_sim.sensors``).
-_YAW_NOISE = 1e-3
-_PRESSURE_NOISE = 0.02e6
 
 
 @dataclass
@@ -219,8 +224,8 @@ class _Loop:
         self.ctrls = [BatchWalking(name, self.nominal, self.r, self.dt, tuned, path=path,
                                    machine=nominal)
                       for name in controllers]
-        self.encoder = BatchEncoder(2 * self.n)
-        self.streams = GaussStreams([s + SENSOR_SEED_OFFSET for s in seeds])
+        self.encoder = EncoderBank(2 * self.n)
+        self.streams = NoiseStreams([s + SENSOR_SEED_OFFSET for s in seeds])
         self.refs = [ref.sample(k * self.dt) for k in range(self.steps)]
         self.t = np.array([r.t for r in self.refs])
         self.v_des = np.where(self.t >= ref.start_time_s, ref.speed_mps, 0.0)
@@ -231,8 +236,6 @@ class _Loop:
         self.att_every = max(1, round(ATTITUDE_PERIOD_S / self.dt))
         self.pres_every = max(1, round(PRESSURE_PERIOD_S / self.dt))
         self.block = NOISE_BLOCK
-        self.sched = draw_schedule(1, self.block, self.sn > 0.0, self.hn > 0.0,
-                                   self.att_every, self.pres_every)
         self.record = [int(i) for i in record]
         self.rec_cols = np.array([g * self.r + i for g in range(self.g) for i in self.record],
                                  dtype=np.int64)
@@ -255,19 +258,18 @@ class _Loop:
 
     def _noise(self, sensors: Sensors) -> Sensors:
         """The next block of every robot's sensor noise (shape (ticks, …, R)) in
-        ``sensors``; zero-length arrays for noise that is off."""
-        z = self.streams.draw(self.sched.count)
-        sc = self.sched
-        r = self.r
-        att = z[:, sc.attitude]  # (R, B/5, 2)
+        ``sensors``, from its :class:`~vehicle_sim.sensors.NoiseStreams` (the draws of
+        ``SensorSuite``); zero-length arrays for noise that is off."""
+        b, r, st = self.block, self.r, self.streams
+        att = st.draw(ATTITUDE, b // self.att_every)  # (R, B/5, 4)
         return sensors._replace(
-            nz_speed=np.ascontiguousarray((z[:, sc.speed] * self.sn).transpose(1, 2, 0))
+            nz_speed=np.ascontiguousarray((st.draw(SPEED, b) * self.sn).transpose(1, 2, 0))
             if self.sn > 0.0 else np.zeros((0, 2, r)),
             nz_head=np.ascontiguousarray((att[..., 0] * self.hn).T) if self.hn > 0.0
             else np.zeros((0, r)),
-            nz_yaw=np.ascontiguousarray((att[..., 1] * _YAW_NOISE).T),
-            nz_pres=np.ascontiguousarray((z[:, sc.pressure] * _PRESSURE_NOISE)
-                                         .transpose(1, 2, 0)))
+            nz_yaw=np.ascontiguousarray((att[..., 1] * YAW_RATE_NOISE).T),
+            nz_pres=np.ascontiguousarray((st.draw(PRESSURE, b // self.pres_every)
+                                          * PRESSURE_NOISE).transpose(1, 2, 0)))
 
     def run(self) -> tuple[dict[str, dict[str, Array]], dict[tuple[str, int], Trace]]:
         n, r = self.n, self.r

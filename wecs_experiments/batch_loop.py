@@ -6,7 +6,7 @@ walking_kernel`), the truth and the commands are recorded
 (:func:`~wecs_experiments.batch_metrics.add_kernel`), the vehicle holds the commands over
 [t_k, t_k+1] (:func:`~wecs_experiments.batch_plant.step_kernel` on the roadway slopes of
 :func:`~wecs_experiments.batch_params.window_slopes`) and its sensors sample at t_k+1
-(:func:`~wecs_experiments.batch_sensors.encoder_kernel`, the pre-drawn noise, attitude
+(:func:`~vehicle_sim.encoder_kernel.encoder_kernel`, the pre-drawn noise, attitude
 every 5th and pressures every 10th tick). :func:`run_periods` strings the periods
 together without returning to Python, so the loop holds the GIL only while it is
 called, and the threads of :func:`wecs_experiments.batch.simulate` run side by side.
@@ -25,11 +25,11 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
+from vehicle_sim.encoder_kernel import EncoderArrays, encoder_kernel
 from wecs_experiments.batch_control import ControllerArrays, Setpoint, walking_kernel, wrap
 from wecs_experiments.batch_metrics import MetricsArrays, RefSample, add_kernel
 from wecs_experiments.batch_params import K_K, K_YAW_RATE_BIAS, window_slopes
 from wecs_experiments.batch_plant import PHI, PL, T_VX, T_WZ, TL, TR, WL, WR, step_kernel
-from wecs_experiments.batch_sensors import EncoderArrays, encoder_kernel, encoder_need
 from wecs_experiments.kernel_cache import refresh
 
 Array = NDArray[np.float64]
@@ -121,14 +121,13 @@ class Outputs(NamedTuple):
 
 
 @njit(cache=True, nogil=True)
-def _sample_sensors(p: PlantArrays, sn: Sensors, r: int, t_prev: float, t: float,
-                    tick: int, row: int) -> None:
+def _sample_sensors(p: PlantArrays, sn: Sensors, r: int, tick: int, row: int) -> None:
     """The vehicle's sensors at tick (the end of a period; ``row``: its period's row in
-    the noise block), as ``Vehicle.step``: M/T motor speeds + noise every tick, heading
-    and yaw rate every ``att_every``-th, pressures (0.01 MPa steps) every
-    ``pres_every``-th. ``sn.theta`` holds the true motor angles at tick."""
+    the noise block), as ``Vehicle.step``: M/T motor speeds (``sn.encoder.speed``, just
+    sampled) + noise every tick, heading and yaw rate every ``att_every``-th, pressures
+    (0.01 MPa steps) every ``pres_every``-th. ``sn.theta`` holds the true motor angles
+    at tick."""
     n = p.s.shape[1]
-    encoder_kernel(sn.encoder, t_prev, sn.theta_prev, t, sn.theta)
     speed = sn.encoder.speed
     noisy = sn.nz_speed.shape[0] > 0
     for j in range(n):
@@ -197,10 +196,10 @@ def run_periods(k: int, k_end: int, sensors_due: bool, slopes_ready: bool, noise
             for j in range(n):
                 sn.theta[j] = p.s[TL, j]
                 sn.theta[n + j] = p.s[TR, j]
-            need = encoder_need(sn.encoder, sn.theta)
-            if need > sn.encoder.ring_t.shape[1]:
+            need = encoder_kernel(sn.encoder, sc.t[k - 1], sn.theta_prev, sc.t[k], sn.theta)
+            if need:
                 return NEED_RING, k, True, need
-            _sample_sensors(p, sn, r, sc.t[k - 1], sc.t[k], k, row)
+            _sample_sensors(p, sn, r, k, row)
             sensors_due = False
         if not slopes_ready:
             for j in range(n):
