@@ -6,7 +6,7 @@ the latest sensor samples, the truth is recorded, the vehicle holds the commands
 :func:`wecs_experiments.batch_loop.run_periods` runs whole blocks of periods of every
 column (the kernels of :mod:`~wecs_experiments.batch_plant`,
 :mod:`~vehicle_sim.encoder_kernel`, :mod:`~wecs_experiments.batch_control`,
-:mod:`~wecs_experiments.batch_observer`, :mod:`~wecs_experiments.batch_metrics`) without
+:mod:`~wecs_experiments.batch_observer`, :mod:`~wecs_experiments.metrics`) without
 the GIL, so :func:`simulate` runs groups of robots in threads side by side. Python
 draws the sensor noise a block at a time and steps in where the loop cannot go on alone
 (an encoder ring to grow, a track outside its stored roadway window).
@@ -57,9 +57,9 @@ from wecs_experiments.batch_loop import (
     Sensors,
     run_periods,
 )
-from wecs_experiments.batch_metrics import StreamingMetrics
 from wecs_experiments.batch_params import BatchRoadway, roadway_forward_m, robot_params
 from wecs_experiments.batch_plant import BatchPlant
+from wecs_experiments.metrics import StreamingMetrics
 from wecs_experiments.runner import CONTROL_PERIOD_S
 from wecs_experiments.trace import Trace
 from wecs_service.control import walking as wk
@@ -87,7 +87,7 @@ class BatchResult:
     """Per-robot metrics of a batch run.
 
     ``metrics[controller][key]`` is an array over the robots (keys of
-    :data:`~wecs_experiments.batch_metrics.METRIC_KEYS`; ``stable`` as 0.0/1.0);
+    :data:`~wecs_experiments.metrics.METRIC_KEYS`; ``stable`` as 0.0/1.0);
     ``traces[(controller, i)]`` the full-rate trace of robot i where it was recorded.
     """
 

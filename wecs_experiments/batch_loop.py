@@ -3,7 +3,7 @@
 One period is :func:`wecs_experiments.runner.run_direct`'s, for every column: at t_k each
 controller reads the latest sensor samples (:func:`~wecs_experiments.batch_control.
 walking_kernel`), the truth and the commands are recorded
-(:func:`~wecs_experiments.batch_metrics.add_kernel`), the vehicle holds the commands over
+(:func:`~wecs_experiments.metrics.add_kernel`), the vehicle holds the commands over
 [t_k, t_k+1] (:func:`~wecs_experiments.batch_plant.step_kernel` on the roadway slopes of
 :func:`~wecs_experiments.batch_params.window_slopes`) and its sensors sample at t_k+1
 (:func:`~vehicle_sim.encoder_kernel.encoder_kernel`, the pre-drawn noise, attitude
@@ -27,10 +27,10 @@ from numpy.typing import NDArray
 
 from vehicle_sim.encoder_kernel import EncoderArrays, encoder_kernel
 from wecs_experiments.batch_control import ControllerArrays, Setpoint, walking_kernel, wrap
-from wecs_experiments.batch_metrics import MetricsArrays, RefSample, add_kernel
 from wecs_experiments.batch_params import K_K, K_YAW_RATE_BIAS, window_slopes
 from wecs_experiments.batch_plant import PHI, PL, T_VX, T_WZ, TL, TR, WL, WR, step_kernel
 from wecs_experiments.kernel_cache import refresh
+from wecs_experiments.metrics import MetricsArrays, RefSample, add_kernel
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -229,7 +229,8 @@ def run_periods(k: int, k_end: int, sensors_due: bool, slopes_ready: bool, noise
         add_kernel(ma, k, RefSample(sc.ref_x[k], sc.ref_y[k], sc.heading[k],
                                     sc.ref_speed[k], sc.ref_cos[k], sc.ref_sin[k]),
                    out.ref if any_follow else out.ref[:, :0], p.pos[0], p.pos[1], p.s[PHI],
-                   p.truth[T_VX], p.s[WL:WR + 1], out.omega_ref, out.u, out.f_hat)
+                   p.truth[T_VX], p.s[WL:WR + 1], out.omega_ref, out.u, out.f_hat,
+                   out.neurons, out.scale)
         if rec.cols.shape[0] > 0:
             _record(rec, k, sc, p, out)
         step_kernel(p.s, p.pos, p.trig, p.truth, out.u, p.table, sc.slipf[k],

@@ -1,5 +1,12 @@
 """Run metrics, defined once: this docstring is their definition (docs/results.md).
 
+They are computed once, too: one streaming accumulator (:func:`add_kernel`, compiled, over
+N columns, one sample at a time) serves ``compute_metrics`` (a trace, N = 1), the batch
+(``wecs_experiments.batch_loop``: every period of N robots) and the dashboard's running
+metrics (``dashboard.model.RunningMetrics``: samples as they arrive). Sums are taken in
+time order (MAE, RMSE: Σ|e|/M, √(Σe²/M)); the trailing mean of the settling test is a
+difference of cumulative sums, as below.
+
 All error statistics are taken over the samples with ``t >= step_time_s`` (the speed step)
 to the end of the run. With ``dx = x − x_ref``, ``dy = y − y_ref`` (inertial frame) and
 ``dφ = heading − heading_ref``:
@@ -36,10 +43,13 @@ With the path (:func:`compute_metrics`'s ``path``), the path metrics (docs/guida
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
+from wecs_experiments.kernel_cache import refresh
 from wecs_experiments.trace import Trace
 from wecs_service.control.guidance import LIMITED_BELOW, path_distances, path_table
 from wecs_service.reference import Reference
@@ -65,15 +75,251 @@ ARRIVAL_TOLERANCE_M = 0.05
 """The end of a path counts as reached when the closest point is this near it, m."""
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+#: The per-run metric keys without a path, in ``compute_metrics`` order.
+METRIC_KEYS = (
+    "settling_time_s",
+    *(f"{kind}_{q}_{unit}" for q, unit in (("x", "mm"), ("y", "mm"), ("heading", "rad"),
+                                            ("longitudinal", "mm"), ("lateral", "mm"))
+      for kind in ("mae", "rmse", "max")),
+    "rmse_speed_radps", "control_tv_per_s", "stable",
+)
+#: The error statistics the accumulator keeps (row i of ``e_sum``/``e_sq``/``e_max``) and
+#: the factor from SI to the reported unit.
+_ERRORS = (("x", 1e3), ("y", 1e3), ("heading", 1.0), ("longitudinal", 1e3), ("lateral", 1e3))
 
 
-def _trailing_mean(t: FloatArray, v: FloatArray, window_s: float) -> FloatArray:
-    """Mean of ``v`` over the samples with time in ``(t_k − window_s, t_k]`` for every k
-    (shorter at the start of the run). ``t`` must be non-decreasing."""
-    csum = np.concatenate(([0.0], np.cumsum(v)))
-    first = np.searchsorted(t, t - window_s, side="right")
-    last = np.arange(1, t.shape[0] + 1)
-    return (csum[last] - csum[first]) / (last - first)
+class Clock(NamedTuple):
+    """The samples an accumulator call walks through (common to every column): their
+    time (s), the first sample of the trailing window ending at each (absolute sample
+    numbers), whether each is evaluated (at or after the step), and the absolute number
+    of the first one."""
+
+    t: FloatArray
+    win_first: IntArray
+    evaluated: NDArray[np.bool_]
+    offset: int
+
+
+class MetricsArrays(NamedTuple):
+    """The running sums of N columns (the accumulator's state) and the current clock."""
+
+    clock: Clock
+    band: float  #: the settling band (``SETTLING_BAND``)
+    ring: int  #: length of the ring of cumulative speed sums (> samples per window + 1)
+    csum: FloatArray  #: Σ speed so far (N,)
+    csum_hist: FloatArray  #: (ring, N): csum after sample k at row (k + 1) % ring
+    settle_t: FloatArray  #: the first judged sample after the last one outside, s (NaN)
+    n_eval: IntArray  #: evaluated samples so far (N,)
+    e_sum: FloatArray  #: Σ|error| of x, y, heading, longitudinal, lateral (5, N), SI
+    e_sq: FloatArray  #: Σ error² (5, N)
+    e_max: FloatArray  #: max |error| (5, N)
+    all_max: FloatArray  #: |e_d|, |dφ|, |ω_L|, |ω_R| over every sample (4, N)
+    speed_sq: FloatArray  #: Σ (ω − ω_ref)² of both motors (N,)
+    tv: FloatArray  #: Σ|Δu| of both valves (N,)
+    u_prev: FloatArray  #: (2, N)
+    t_first: FloatArray  #: time of the first evaluated sample, s (N,)
+    t_last: FloatArray  #: time of the last evaluated sample, s (N,)
+    nan: FloatArray  #: 0, or NaN once any input of a column was
+
+
+class RefSample(NamedTuple):
+    """The reference at one sample: position (m), heading (rad, with its cos and sin),
+    walking speed (m/s)."""
+
+    x: float
+    y: float
+    heading: float
+    speed: float
+    cos: float
+    sin: float
+
+
+def clock(t: FloatArray, evaluated: NDArray[np.bool_], offset: int = 0,
+          window_s: float = SETTLING_WINDOW_S) -> Clock:
+    """The :class:`Clock` of samples at times t (non-decreasing, s) with their
+    evaluated flags: the trailing window of sample k holds the samples with time in
+    (t_k − window_s, t_k]."""
+    t = np.ascontiguousarray(t, dtype=float)
+    first = np.searchsorted(t, t - window_s, side="right").astype(np.int64) + offset
+    return Clock(t, first, np.ascontiguousarray(evaluated, dtype=np.bool_), offset)
+
+
+def ring_length(c: Clock) -> int:
+    """Ring rows an accumulator needs for the windows of clock c (≥ 2)."""
+    if c.t.shape[0] == 0:
+        return 2
+    return int((np.arange(c.t.shape[0]) + c.offset + 1 - c.win_first).max()) + 2
+
+
+def metric_arrays(c: Clock, n: int, ring: int | None = None,
+                  band: float = SETTLING_BAND) -> MetricsArrays:
+    """A fresh accumulator of n columns at clock c (ring: see :func:`ring_length`)."""
+    ring = ring_length(c) if ring is None else ring
+    return MetricsArrays(c, band, ring, np.zeros(n), np.zeros((ring, n)), np.full(n, np.nan),
+                         np.zeros(n, dtype=np.int64), np.zeros((5, n)), np.zeros((5, n)),
+                         np.zeros((5, n)), np.zeros((4, n)), np.zeros(n), np.zeros(n),
+                         np.zeros((2, n)), np.full(n, np.nan), np.full(n, np.nan),
+                         np.zeros(n))
+
+
+@njit(cache=True, inline="always")
+def _nanmax(a: float, b: float) -> float:
+    """``np.maximum(a, b)``: NaN if either is NaN."""
+    if a != a or b != b:
+        return math.nan
+    return a if a >= b else b
+
+
+@njit(cache=True, nogil=True)
+def add_kernel(ma: MetricsArrays, i: int, ref: RefSample, refs: FloatArray, x: FloatArray,
+               y: FloatArray, heading: FloatArray, speed: FloatArray, omega: FloatArray,
+               omega_ref: FloatArray, u: FloatArray, f_hat: FloatArray,
+               neurons: FloatArray, scale: FloatArray) -> None:
+    """Sample i of ``ma.clock`` for every column: pose x, y (m), heading (rad), walking
+    speed (m/s), ω and ω_ref (2, N) rad/s, u (2, N) V, f_hat (3, N), neurons (3, N),
+    the supervisor's speed scale (N,). ``refs`` (4, N): each column's own reference
+    (x m, y m, heading rad, speed m/s), or zero columns: ``ref`` for every column.
+    The definitions are the module docstring's."""
+    ck = ma.clock
+    k = ck.offset + i  # the absolute sample number
+    t_k, evaluated = ck.t[i], ck.evaluated[i]
+    ring, first = ma.ring, ck.win_first[i]
+    own = refs.shape[1] > 0
+    speed_ref, ref_x, ref_y, ref_heading, c, s = (ref.speed, ref.x, ref.y, ref.heading,
+                                                   ref.cos, ref.sin)
+    csum, csum_hist, settle_t = ma.csum, ma.csum_hist, ma.settle_t
+    e_sum, e_sq, e_max, all_max = ma.e_sum, ma.e_sq, ma.e_max, ma.all_max
+    speed_sq, tv, u_prev, nan = ma.speed_sq, ma.tv, ma.u_prev, ma.nan
+    n_eval = ma.n_eval
+    for j in range(x.shape[0]):
+        if own:
+            ref_x, ref_y, ref_heading, speed_ref = refs[0, j], refs[1, j], refs[2, j], \
+                refs[3, j]
+            c, s = math.cos(ref_heading), math.sin(ref_heading)
+        # trailing mean of the walking speed: a difference of cumulative sums
+        csum[j] += speed[j]
+        csum_hist[(k + 1) % ring, j] = csum[j]
+        mean = (csum[j] - csum_hist[first % ring, j]) / (k + 1 - first)
+        if evaluated and speed_ref != 0.0:  # a judged sample (settling_time)
+            if not abs(mean - speed_ref) <= ma.band * abs(speed_ref):  # NaN: outside
+                settle_t[j] = math.nan
+            elif settle_t[j] != settle_t[j]:
+                settle_t[j] = t_k
+        dx = x[j] - ref_x
+        dy = y[j] - ref_y
+        e_d = -s * dx + c * dy
+        d_phi = heading[j] - ref_heading
+        all_max[0, j] = _nanmax(all_max[0, j], abs(e_d))
+        all_max[1, j] = _nanmax(all_max[1, j], abs(d_phi))
+        all_max[2, j] = _nanmax(all_max[2, j], abs(omega[0, j]))
+        all_max[3, j] = _nanmax(all_max[3, j], abs(omega[1, j]))
+        nan[j] += 0.0 * (f_hat[0, j] + f_hat[1, j] + f_hat[2, j] + u[0, j] + u[1, j]
+                         + omega_ref[0, j] + omega_ref[1, j] + speed[j] + speed_ref
+                         + neurons[0, j] + neurons[1, j] + neurons[2, j] + scale[j])
+        if not evaluated:
+            continue
+        e_s = c * dx + s * dy
+        for q in range(5):
+            err = dx if q == 0 else (dy if q == 1 else (d_phi if q == 2 else (
+                e_s if q == 3 else e_d)))
+            a = abs(err)
+            e_sum[q, j] += a
+            e_sq[q, j] += a * a
+            e_max[q, j] = _nanmax(e_max[q, j], a)
+        ew_l = omega[0, j] - omega_ref[0, j]
+        ew_r = omega[1, j] - omega_ref[1, j]
+        speed_sq[j] += ew_l * ew_l + ew_r * ew_r
+        if n_eval[j] > 0:
+            tv[j] += abs(u[0, j] - u_prev[0, j]) + abs(u[1, j] - u_prev[1, j])
+        else:
+            ma.t_first[j] = t_k
+        ma.t_last[j] = t_k
+        n_eval[j] += 1
+        u_prev[0, j] = u[0, j]
+        u_prev[1, j] = u[1, j]
+
+
+@njit(cache=True, nogil=True)
+def add_samples(ma: MetricsArrays, refs: FloatArray, x: FloatArray, y: FloatArray,
+                heading: FloatArray, speed: FloatArray, omega: FloatArray,
+                omega_ref: FloatArray, u: FloatArray, f_hat: FloatArray,
+                neurons: FloatArray, scale: FloatArray) -> None:
+    """Every sample of ``ma.clock`` for one column (:func:`add_kernel` in time order):
+    the arguments of :func:`add_kernel` with the column axis replaced by the samples
+    (refs (4, T), x (T,), …, omega (2, T), f_hat (3, T))."""
+    none = RefSample(0.0, 0.0, 0.0, 0.0, 1.0, 0.0)
+    for i in range(x.shape[0]):
+        add_kernel(ma, i, none, refs[:, i:i + 1], x[i:i + 1], y[i:i + 1],
+                   heading[i:i + 1], speed[i:i + 1], omega[:, i:i + 1],
+                   omega_ref[:, i:i + 1], u[:, i:i + 1], f_hat[:, i:i + 1],
+                   neurons[:, i:i + 1], scale[i:i + 1])
+
+
+def _sane(ma: MetricsArrays) -> NDArray[np.bool_]:
+    """Per column: every input finite and both motor speeds below the limit."""
+    am = ma.all_max
+    return (np.isfinite(ma.nan) & np.isfinite(am[0]) & np.isfinite(am[1])
+            & (am[2] < STABLE_MAX_OMEGA_RADPS) & (am[3] < STABLE_MAX_OMEGA_RADPS))
+
+
+def result(ma: MetricsArrays, step_time_s: float) -> dict[str, FloatArray]:
+    """Every metric of :data:`METRIC_KEYS` per column from the accumulated sums
+    (``stable`` as 0/1 floats; the step at ``step_time_s``, s)."""
+    out: dict[str, FloatArray] = {"settling_time_s": ma.settle_t - step_time_s}
+    m = ma.n_eval.astype(float)
+    with np.errstate(all="ignore"):
+        for i, (name, factor) in enumerate(_ERRORS):
+            unit = "rad" if name == "heading" else "mm"
+            out[f"mae_{name}_{unit}"] = ma.e_sum[i] * factor / m
+            out[f"rmse_{name}_{unit}"] = np.sqrt(ma.e_sq[i] * (factor * factor) / m)
+            out[f"max_{name}_{unit}"] = ma.e_max[i] * factor
+        out["rmse_speed_radps"] = np.sqrt(ma.speed_sq / (2 * m))
+        span = ma.t_last - ma.t_first
+        out["control_tv_per_s"] = np.where(span > 0.0, ma.tv / span / 2.0, math.nan)
+    am = ma.all_max
+    stable = _sane(ma) & (am[0] < STABLE_MAX_LATERAL_M) & (am[1] < STABLE_MAX_HEADING_RAD)
+    out["stable"] = stable.astype(float)
+    return {key: out[key] for key in METRIC_KEYS}
+
+
+class StreamingMetrics:
+    """The accumulator of N columns sampled on the common time grid ``t`` (s), with the
+    step at ``step_time_s``: :attr:`arrays` goes to :func:`add_kernel` once per sample
+    k of the grid (the batch loop), :meth:`result` gives every metric as an array (N,)."""
+
+    def __init__(self, t: FloatArray, step_time_s: float, n: int) -> None:
+        evaluated = np.asarray(t) >= step_time_s
+        if not evaluated.any():
+            raise ValueError(f"no samples at or after step_time_s={step_time_s!r}")
+        self.step_time = step_time_s
+        self.arrays = metric_arrays(clock(t, evaluated), n)
+
+    def result(self) -> dict[str, FloatArray]:
+        """Every metric of ``compute_metrics`` per column (``stable`` as 0/1 floats)."""
+        return result(self.arrays, self.step_time)
+
+
+def _accumulate(trace: Trace, step_time_s: float, band: float = SETTLING_BAND,
+                window_s: float = SETTLING_WINDOW_S) -> MetricsArrays:
+    """The accumulator over every sample of ``trace`` (one column)."""
+    ma = metric_arrays(clock(trace.t, trace.t >= step_time_s, window_s=window_s), 1,
+                       band=band)
+
+    def rows(*names: str) -> FloatArray:
+        return np.ascontiguousarray(np.vstack([getattr(trace, n) for n in names]),
+                                    dtype=float)
+
+    def col(name: str) -> FloatArray:
+        return np.ascontiguousarray(getattr(trace, name), dtype=float)
+
+    add_samples(ma, rows("x_ref", "y_ref", "heading_ref", "speed_ref"), col("x"), col("y"),
+                col("heading"), col("speed"), rows("omega_left", "omega_right"),
+                rows("omega_ref_left", "omega_ref_right"), rows("u_left", "u_right"),
+                rows("f_hat_left", "f_hat_right", "f_hat_heading"),
+                rows("neurons_left", "neurons_right", "neurons_heading"), col("speed_scale"))
+    return ma
 
 
 def settling_time(trace: Trace, step_time_s: float,
@@ -89,21 +335,7 @@ def settling_time(trace: Trace, step_time_s: float,
     instant minus ``step_time_s``. Returns ``nan`` if the last judged sample is outside
     the band (never settles) or no sample is judged.
     """
-    t, speed_ref = trace.t, trace.speed_ref
-    mean_speed = _trailing_mean(t, trace.speed, window_s)
-    judged = np.flatnonzero((t >= step_time_s) & (speed_ref != 0.0))
-    if judged.size == 0:
-        return math.nan
-    err = np.abs(mean_speed[judged] - speed_ref[judged])
-    inside = err <= band * np.abs(speed_ref[judged])  # False for NaN
-    outside = np.flatnonzero(~inside)
-    if outside.size == 0:
-        k = 0
-    elif outside[-1] == judged.size - 1:
-        return math.nan
-    else:
-        k = int(outside[-1]) + 1
-    return float(t[judged[k]] - step_time_s)
+    return float(_accumulate(trace, step_time_s, band, window_s).settle_t[0] - step_time_s)
 
 
 def is_stable(trace: Trace, path_error: tuple[FloatArray, FloatArray] | None = None) -> bool:
@@ -113,20 +345,21 @@ def is_stable(trace: Trace, path_error: tuple[FloatArray, FloatArray] | None = N
     :data:`STABLE_MAX_OMEGA_RADPS` in magnitude. ``path_error``: the distance to the path
     (m) and the path's heading at the closest point (rad) of every sample, which then
     replace the errors against the time-based reference."""
-    if not all(np.all(np.isfinite(getattr(trace, name))) for name in Trace.field_names()):
+    return _stable(_accumulate(trace, float(trace.t[0]) if len(trace.t) else 0.0), trace,
+                   path_error)
+
+
+def _stable(ma: MetricsArrays, trace: Trace,
+            path_error: tuple[FloatArray, FloatArray] | None) -> bool:
+    if not np.isfinite(trace.t).all():
         return False
-    if path_error is not None:
-        e_d, heading_ref = path_error
-    else:
-        _, e_d = track_errors(trace.x - trace.x_ref, trace.y - trace.y_ref, trace.heading_ref)
-        heading_ref = trace.heading_ref
+    if path_error is None:
+        return bool(result(ma, 0.0)["stable"][0])
+    e_d, heading_ref = path_error
     return bool(
-        np.max(np.abs(e_d), initial=0.0) < STABLE_MAX_LATERAL_M
-        and np.max(np.abs(trace.heading - heading_ref), initial=0.0)
-        < STABLE_MAX_HEADING_RAD
-        and np.max(np.abs(trace.omega_left), initial=0.0) < STABLE_MAX_OMEGA_RADPS
-        and np.max(np.abs(trace.omega_right), initial=0.0) < STABLE_MAX_OMEGA_RADPS
-    )
+        _sane(ma)[0]
+        and np.max(np.abs(e_d), initial=0.0) < STABLE_MAX_LATERAL_M
+        and np.max(np.abs(trace.heading - heading_ref), initial=0.0) < STABLE_MAX_HEADING_RAD)
 
 
 def track_errors(dx: FloatArray, dy: FloatArray,
@@ -137,16 +370,6 @@ def track_errors(dx: FloatArray, dy: FloatArray,
     (+ left). Used by the metrics and by the dashboard."""
     c, s = np.cos(heading_ref), np.sin(heading_ref)
     return c * dx + s * dy, -s * dx + c * dy
-
-
-def _stats(prefix: str, err: FloatArray, unit: str, scale: float = 1.0) -> dict[str, float]:
-    """MAE, RMSE and max |err| of ``err · scale``, keyed ``mae_PREFIX_UNIT`` etc."""
-    a = np.abs(err) * scale
-    return {
-        f"mae_{prefix}_{unit}": float(np.mean(a)),
-        f"rmse_{prefix}_{unit}": float(np.sqrt(np.mean(a * a))),
-        f"max_{prefix}_{unit}": float(np.max(a)),
-    }
 
 
 def path_metrics(trace: Trace, path: Reference, step_time_s: float
@@ -183,29 +406,18 @@ def compute_metrics(trace: Trace, step_time_s: float,
     (s) to the end; with ``path`` (the scenario's reference as written) the path
     metrics too, and ``stable`` judged on the distance to the path. Raises
     ``ValueError`` if no sample has ``t >= step_time_s``."""
-    m = trace.t >= step_time_s
-    if not np.any(m):
+    if not np.any(trace.t >= step_time_s):
         raise ValueError(f"no samples at or after step_time_s={step_time_s!r}")
-    dx = trace.x[m] - trace.x_ref[m]
-    dy = trace.y[m] - trace.y_ref[m]
-    e_s, e_d = track_errors(dx, dy, trace.heading_ref[m])
-    out: dict[str, float | bool] = {"settling_time_s": settling_time(trace, step_time_s)}
-    out |= _stats("x", dx, "mm", 1e3)
-    out |= _stats("y", dy, "mm", 1e3)
-    out |= _stats("heading", trace.heading[m] - trace.heading_ref[m], "rad")
-    out |= _stats("longitudinal", e_s, "mm", 1e3)
-    out |= _stats("lateral", e_d, "mm", 1e3)
-    e_omega = np.concatenate((trace.omega_left[m] - trace.omega_ref_left[m],
-                              trace.omega_right[m] - trace.omega_ref_right[m]))
-    out["rmse_speed_radps"] = float(np.sqrt(np.mean(e_omega * e_omega)))
-    t = trace.t[m]
-    span = float(t[-1] - t[0])
-    tv = float(np.sum(np.abs(np.diff(trace.u_left[m]))) + np.sum(np.abs(np.diff(trace.u_right[m]))))
-    out["control_tv_per_s"] = tv / span / 2.0 if span > 0.0 else math.nan
+    ma = _accumulate(trace, step_time_s)
+    out: dict[str, float | bool] = {k: float(v[0]) for k, v in
+                                    result(ma, step_time_s).items() if k != "stable"}
     if path is None:
-        out["stable"] = is_stable(trace)
+        out["stable"] = _stable(ma, trace, None)
         return out
     extra, path_error = path_metrics(trace, path, step_time_s)
     out |= extra
-    out["stable"] = is_stable(trace, path_error)
+    out["stable"] = _stable(ma, trace, path_error)
     return out
+
+
+refresh(__name__)
