@@ -36,7 +36,6 @@ import math
 import threading
 from collections import deque
 from collections.abc import Mapping
-from dataclasses import dataclass, field
 from typing import Any, Final
 
 import numpy as np
@@ -48,7 +47,7 @@ from dashboard.buffers import (
     RingBuffer,
     rows_from_samples,
 )
-from wecs_experiments.metrics import SETTLING_BAND, SETTLING_WINDOW_S, track_errors
+from wecs_experiments import metrics as mt
 from wecs_service.telemetry.schema import STATE_COLUMNS, TIME_COLUMN, TRUTH_COLUMNS
 
 __all__ = ["STATE_COLUMNS", "TRUTH_COLUMNS", "FleetModel", "RobotModel", "RunningMetrics",
@@ -82,59 +81,63 @@ def is_stale(last_rx: float | None, now: float, timeout_s: float = STALE_AFTER_S
     return last_rx is None or now - last_rx > timeout_s
 
 
-@dataclass
 class RunningMetrics:
     """Errors of the true pose against the reference, accumulated online.
 
-    The definitions are :mod:`wecs_experiments.metrics`'s.
+    The definitions are :mod:`wecs_experiments.metrics`'s, and so is the arithmetic: this
+    is its accumulator (:func:`~wecs_experiments.metrics.add_samples`) on one column,
+    fed with the samples as they arrive.
 
     Only samples at or after the speed step (first non-zero ``speed_ref``) count. Means are
-    of absolute errors: X, Y, along-track and cross-track in mm, heading in rad.
+    of absolute errors: X, Y, along-track and cross-track in mm, heading in rad. Samples
+    with a non-finite position, reference or speed are left out (a gap in the telemetry,
+    not a diverged run). The trailing window of the settling test holds at most
+    :data:`WINDOW_SAMPLES` samples (the latest ones; 20 kHz over 100 ms).
     """
 
-    n: int = 0
-    sum_abs_x_mm: float = 0.0
-    sum_abs_y_mm: float = 0.0
-    sum_abs_heading_rad: float = 0.0
-    sum_abs_along_mm: float = 0.0
-    sum_abs_cross_mm: float = 0.0
-    t_step: float | None = None
-    """Time of the speed step (first sample with a non-zero ``speed_ref``), s."""
-    t_last_outside: float | None = None
-    """Time of the latest judged speed sample outside the settling band, s."""
-    t_first_inside_after: float | None = None
-    """Time of the first judged sample after ``t_last_outside`` (None: last one outside)."""
-    t_first_judged: float | None = None
-    _speed_window: deque[tuple[float, float]] = field(default_factory=deque, repr=False)
-    _speed_sum: float = 0.0
+    #: Most samples the trailing speed window holds.
+    WINDOW_SAMPLES: Final = 2000
 
-    def _mean(self, total: float) -> float:
-        return total / self.n if self.n else math.nan
+    def __init__(self) -> None:
+        self._ma = mt.metric_arrays(mt.clock(np.zeros(0), np.zeros(0, dtype=bool)), 1,
+                                    ring=self.WINDOW_SAMPLES + 2)
+        self._k = 0  # samples taken so far
+        self._window: deque[tuple[float, int]] = deque()  # (t, sample number)
+        self.t_step: float | None = None
+        """Time of the speed step (first sample with a non-zero ``speed_ref``), s."""
+
+    @property
+    def n(self) -> int:
+        """Samples evaluated so far (at or after the step)."""
+        return int(self._ma.n_eval[0])
+
+    def _mean(self, row: int, factor: float) -> float:
+        return float(self._ma.e_sum[row, 0]) * factor / self.n if self.n else math.nan
 
     @property
     def mae_x_mm(self) -> float:
         """Mean |x − x_ref|, mm."""
-        return self._mean(self.sum_abs_x_mm)
+        return self._mean(0, 1e3)
 
     @property
     def mae_y_mm(self) -> float:
         """Mean |y − y_ref|, mm."""
-        return self._mean(self.sum_abs_y_mm)
+        return self._mean(1, 1e3)
 
     @property
     def mae_heading_rad(self) -> float:
         """Mean |φ − φ_ref|, rad."""
-        return self._mean(self.sum_abs_heading_rad)
+        return self._mean(2, 1.0)
 
     @property
     def mae_longitudinal_mm(self) -> float:
         """Mean |e_s| (along-track), mm."""
-        return self._mean(self.sum_abs_along_mm)
+        return self._mean(3, 1e3)
 
     @property
     def mae_lateral_mm(self) -> float:
         """Mean |e_d| (cross-track), mm."""
-        return self._mean(self.sum_abs_cross_mm)
+        return self._mean(4, 1e3)
 
     @property
     def settling_time_s(self) -> float:
@@ -144,56 +147,45 @@ class RunningMetrics:
         as "up to the latest sample": the first judged sample after the last one outside
         the band, minus the step time.
         """
-        if self.t_step is None or self.t_first_judged is None:
+        if self.t_step is None:
             return math.nan
-        if self.t_last_outside is None:
-            return self.t_first_judged - self.t_step
-        if self.t_first_inside_after is None:
-            return math.nan
-        return self.t_first_inside_after - self.t_step
+        return float(self._ma.settle_t[0]) - self.t_step
 
     def add(self, t: FloatArray, x: FloatArray, y: FloatArray, heading: FloatArray,
             speed: FloatArray, x_ref: FloatArray, y_ref: FloatArray,
             heading_ref: FloatArray, speed_ref: FloatArray) -> None:
         """Take truth samples (t s, x/y m, heading rad, speed m/s) with the reference at t."""
-        for k in range(t.shape[0]):
-            self._add_speed(float(t[k]), float(speed[k]), float(speed_ref[k]))
-        m = np.isfinite(x_ref) & np.isfinite(x)
-        if self.t_step is not None:
-            m &= t >= self.t_step
-        else:
-            m &= False
-        if not np.any(m):
+        ok = (np.isfinite(t) & np.isfinite(x) & np.isfinite(y) & np.isfinite(heading)
+              & np.isfinite(speed) & np.isfinite(x_ref) & np.isfinite(y_ref)
+              & np.isfinite(heading_ref) & np.isfinite(speed_ref))
+        t = np.ascontiguousarray(t[ok], dtype=float)
+        n = t.shape[0]
+        if n == 0:
             return
-        dx, dy = x[m] - x_ref[m], y[m] - y_ref[m]
-        e_s, e_d = track_errors(dx, dy, heading_ref[m])
-        self.n += int(np.count_nonzero(m))
-        self.sum_abs_x_mm += float(np.sum(np.abs(dx))) * 1e3
-        self.sum_abs_y_mm += float(np.sum(np.abs(dy))) * 1e3
-        self.sum_abs_heading_rad += float(np.sum(np.abs(heading[m] - heading_ref[m])))
-        self.sum_abs_along_mm += float(np.sum(np.abs(e_s))) * 1e3
-        self.sum_abs_cross_mm += float(np.sum(np.abs(e_d))) * 1e3
+        if self.t_step is None:
+            moving = np.flatnonzero(speed_ref[ok] != 0.0)
+            if moving.size:
+                self.t_step = float(t[moving[0]])
+        evaluated = (t >= self.t_step) if self.t_step is not None else np.zeros(n, dtype=bool)
+        first = np.empty(n, dtype=np.int64)
+        window, k0 = self._window, self._k
+        for i in range(n):  # the trailing window (t_i − SETTLING_WINDOW_S, t_i]
+            window.append((float(t[i]), k0 + i))
+            while window[0][0] <= t[i] - mt.SETTLING_WINDOW_S or len(window) > \
+                    self.WINDOW_SAMPLES:
+                window.popleft()
+            first[i] = window[0][1]
+        self._ma = self._ma._replace(clock=mt.Clock(t, first, evaluated, k0))
+        self._k = k0 + n
 
-    def _add_speed(self, t: float, speed: float, speed_ref: float) -> None:
-        window = self._speed_window
-        if math.isfinite(speed):
-            window.append((t, speed))
-            self._speed_sum += speed
-        while window and window[0][0] <= t - SETTLING_WINDOW_S:
-            self._speed_sum -= window.popleft()[1]
-        if self.t_step is None and speed_ref != 0.0 and math.isfinite(speed_ref):
-            self.t_step = t
-        if self.t_step is None or speed_ref == 0.0 or not window:
-            return
-        if self.t_first_judged is None:
-            self.t_first_judged = t
-        mean = self._speed_sum / len(window)
-        if abs(mean - speed_ref) <= SETTLING_BAND * abs(speed_ref):
-            if self.t_last_outside is not None and self.t_first_inside_after is None:
-                self.t_first_inside_after = t
-        else:
-            self.t_last_outside = t
-            self.t_first_inside_after = None
+        def col(v: FloatArray) -> FloatArray:
+            return np.ascontiguousarray(v[ok], dtype=float)
+
+        zeros = np.zeros((3, n))
+        mt.add_samples(self._ma, np.vstack([col(x_ref), col(y_ref), col(heading_ref),
+                                            col(speed_ref)]),
+                       col(x), col(y), col(heading), col(speed), zeros[:2], zeros[:2],
+                       zeros[:2], zeros, zeros, np.ones(n))
 
 
 class RobotModel:

@@ -19,7 +19,7 @@ from dashboard.model import (
     parse_key,
 )
 from dashboard.views import PLOTS, build_view
-from wecs_experiments.metrics import settling_time
+from wecs_experiments.metrics import compute_metrics, settling_time
 from wecs_experiments.trace import Trace
 
 # -- ring buffers ----------------------------------------------------------------------------
@@ -450,3 +450,39 @@ def test_a_new_run_seen_only_in_events_resets_and_keeps_late_samples_out() -> No
     fleet.ingest("wecs/r1/events", {"kind": "fault", "t": 3.0, "from": "",
                                     "to": "SPEED_TIMEOUT"}, 2.0)
     assert robot.runs == runs + 1
+
+
+def test_running_metrics_are_compute_metrics_on_the_same_samples() -> None:
+    """The dashboard runs the experiments' accumulator: samples arriving in batches of
+    any size give exactly compute_metrics' MAEs and settling time on the same samples
+    (a trace that settles after a dip; the reference turns)."""
+    dt, t_step = 1e-3, 0.5
+    t = np.arange(0.0, 5.0, dt)
+    rng = np.random.default_rng(4)
+    speed_ref = np.where(t >= t_step, 0.2, 0.0)
+    speed = speed_ref * (1 - np.exp(-np.maximum(t - t_step, 0) / 0.2)) \
+        + rng.normal(0, 0.003, t.shape)
+    speed[(t > 2.0) & (t < 2.2)] = 0.1
+    heading_ref = 0.3 * np.sin(t)
+    x_ref, y_ref = np.cumsum(np.cos(heading_ref)) * 2e-4, np.cumsum(np.sin(heading_ref)) * 2e-4
+    x = x_ref + rng.normal(0, 1e-3, t.shape)
+    y = y_ref + rng.normal(0, 1e-3, t.shape)
+    heading = heading_ref + rng.normal(0, 1e-3, t.shape)
+    m = RunningMetrics()
+    i = 0
+    while i < t.shape[0]:
+        n = int(rng.integers(1, 300))
+        sl = slice(i, i + n)
+        m.add(t[sl], x[sl], y[sl], heading[sl], speed[sl], x_ref[sl], y_ref[sl],
+              heading_ref[sl], speed_ref[sl])
+        i += n
+    z = np.zeros_like(t)
+    trace = Trace(**{name: z for name in Trace.field_names()} | {
+        "t": t, "x": x, "y": y, "heading": heading, "speed": speed, "x_ref": x_ref,
+        "y_ref": y_ref, "heading_ref": heading_ref, "speed_ref": speed_ref})
+    want = compute_metrics(trace, t_step)
+    for key in ("mae_x_mm", "mae_y_mm", "mae_heading_rad", "mae_longitudinal_mm",
+                "mae_lateral_mm", "settling_time_s"):
+        assert getattr(m, key) == want[key], key
+    assert 1.7 < m.settling_time_s < 1.9  # after the dip
+    assert m.n == np.count_nonzero(t >= t_step)

@@ -8,8 +8,12 @@ import numpy as np
 import pytest
 
 from wecs_experiments.metrics import (
+    METRIC_KEYS,
     SETTLING_BAND,
     SETTLING_WINDOW_S,
+    RefSample,
+    StreamingMetrics,
+    add_kernel,
     compute_metrics,
     settling_time,
 )
@@ -154,3 +158,77 @@ def test_stable_flags() -> None:
 def test_no_samples_after_step() -> None:
     with pytest.raises(ValueError, match="no samples"):
         compute_metrics(make_trace(1.0), 2.0)
+
+
+def _random_traces(n: int, seed: int = 11) -> list[Trace]:
+    """n traces on a 1 kHz grid (4 s, step at T0): random walks of the pose around a
+    turning reference, speeds that settle (some never do), chattering commands, one NaN."""
+    rng = np.random.default_rng(seed)
+    t = _t(4.0)
+    out = []
+    for j in range(n):
+        cols = {name: rng.normal(0.0, 1.0, t.shape) for name in Trace.field_names()}
+        cols["t"] = t
+        cols["speed_ref"] = np.where(t >= T0, rng.uniform(0.05, 0.3), 0.0)
+        tau = rng.uniform(0.05, 2.0)
+        cols["speed"] = cols["speed_ref"] * (1 - np.exp(-np.maximum(t - T0, 0) / tau)) \
+            + rng.normal(0.0, 0.004, t.shape)
+        cols["heading_ref"] = np.cumsum(rng.normal(0.0, 0.01, t.shape))
+        cols["x_ref"] = np.cumsum(np.cos(cols["heading_ref"])) * 2e-4
+        cols["y_ref"] = np.cumsum(np.sin(cols["heading_ref"])) * 2e-4
+        for q, ref in (("x", "x_ref"), ("y", "y_ref"), ("heading", "heading_ref")):
+            cols[q] = cols[ref] + np.cumsum(rng.normal(0.0, 1e-4, t.shape))
+        cols["omega_left"] = rng.normal(0.0, 5.0 if j % 9 else 30.0, t.shape)
+        if j == 5:
+            cols["f_hat_left"][2000] = math.nan
+        out.append(Trace(**cols))
+    return out
+
+
+def test_one_column_equals_a_column_of_64() -> None:
+    """N = 1 equals one column of N = 64: the accumulator run on 64 columns at once, one
+    sample at a time (as the batch loop), gives each column exactly what compute_metrics
+    gives its trace alone (the accumulator on N = 1)."""
+    traces = _random_traces(64)
+    t = traces[0].t
+    sm = StreamingMetrics(t, T0, 64)
+
+    def stack(name: str) -> np.ndarray:
+        return np.ascontiguousarray(np.stack([getattr(tr, name) for tr in traces]))
+
+    cols = {name: stack(name) for name in Trace.field_names()}
+    none = RefSample(0.0, 0.0, 0.0, 0.0, 1.0, 0.0)
+
+    def at(k: int, *names: str) -> np.ndarray:
+        return np.ascontiguousarray(np.stack([cols[nm][:, k] for nm in names]))
+
+    for k in range(t.shape[0]):
+        add_kernel(sm.arrays, k, none, at(k, "x_ref", "y_ref", "heading_ref", "speed_ref"),
+                   at(k, "x")[0], at(k, "y")[0], at(k, "heading")[0], at(k, "speed")[0],
+                   at(k, "omega_left", "omega_right"), at(k, "omega_ref_left", "omega_ref_right"),
+                   at(k, "u_left", "u_right"), at(k, "f_hat_left", "f_hat_right", "f_hat_heading"),
+                   at(k, "neurons_left", "neurons_right", "neurons_heading"),
+                   at(k, "speed_scale")[0])
+    batch = sm.result()
+    assert list(batch) == list(METRIC_KEYS)
+    stable = []
+    for j, tr in enumerate(traces):
+        one = compute_metrics(tr, T0)
+        for key in METRIC_KEYS:
+            want = float(one[key])
+            np.testing.assert_array_equal(batch[key][j], want, err_msg=f"{key} column {j}")
+        stable.append(one["stable"])
+    assert 0 < sum(stable) < 64  # both kinds of run are in the test
+    # and the sums are the definitions' (numpy over the evaluated samples; rounding only)
+    m = t >= T0
+    for j in (0, 1, 2):
+        tr = traces[j]
+        dx = (tr.x - tr.x_ref)[m]
+        assert batch["mae_x_mm"][j] == pytest.approx(np.mean(np.abs(dx)) * 1e3, rel=1e-12)
+        assert batch["rmse_x_mm"][j] == pytest.approx(np.sqrt(np.mean(dx**2)) * 1e3,
+                                                      rel=1e-12)
+        assert batch["max_x_mm"][j] == np.max(np.abs(dx)) * 1e3
+        tv = np.sum(np.abs(np.diff(tr.u_left[m]))) + np.sum(np.abs(np.diff(tr.u_right[m])))
+        assert batch["control_tv_per_s"][j] == pytest.approx(tv / (t[m][-1] - T0) / 2,
+                                                             rel=1e-12)
+    assert np.isnan(batch["settling_time_s"]).any() and not np.isnan(batch["settling_time_s"]).all()
