@@ -376,6 +376,7 @@ class FleetModel:
 
     def __init__(self, capacity: int = SAMPLE_CAPACITY) -> None:
         """Robots get series buffers of ``capacity`` rows."""
+        mt.load()  # the metrics' compiled accumulator, ready before the first samples
         self.lock = threading.Lock()
         self.capacity = capacity
         self._robots: dict[str, RobotModel] = {}

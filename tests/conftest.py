@@ -55,11 +55,13 @@ def compiled_kernels() -> None:
     the browser test's time budget would take for a stall. The processes then load the
     cache this writes."""
     from vehicle_sim.vehicle import Vehicle
+    from wecs_experiments import metrics
     from wecs_service.control import guidance, observer_kernel
     from wecs_service.scenario import load_scenario
 
     observer_kernel.load()
     guidance.load()
+    metrics.load()  # the dashboard's running metrics
     vehicle = Vehicle(load_scenario("curve"))
     for _ in range(3):
         vehicle.step(1.0, 1.0, 1e-3)

@@ -257,6 +257,23 @@ def add_samples(ma: MetricsArrays, refs: FloatArray, x: FloatArray, y: FloatArra
                    neurons[:, i:i + 1], scale[i:i + 1])
 
 
+_loaded = False
+
+
+def load() -> None:
+    """Compile (or load from numba's cache) the accumulator for the argument types
+    ``compute_metrics`` and the dashboard pass, so that the first metrics of a process
+    (the dashboard's first truth samples) do not wait for it. Calls after the first
+    return at once."""
+    global _loaded
+    if _loaded:
+        return
+    z1, z2, z3, z4 = np.zeros(1), np.zeros((2, 1)), np.zeros((3, 1)), np.zeros((4, 1))
+    ma = metric_arrays(clock(z1, np.ones(1, dtype=np.bool_)), 1)
+    add_samples(ma, z4, z1, z1, z1, z1, z2, z2, z2, z3, z3, np.ones(1))
+    _loaded = True
+
+
 def _sane(ma: MetricsArrays) -> NDArray[np.bool_]:
     """Per column: every input finite and both motor speeds below the limit."""
     am = ma.all_max
