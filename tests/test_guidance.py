@@ -119,7 +119,7 @@ def test_speed_scale_recovers_at_its_rate() -> None:
 # -- the path-parameter reference --------------------------------------------------------
 
 
-def test_reference_advances_at_the_commanded_speed_and_stops_at_the_end() -> None:
+def test_reference_advances_at_the_commanded_speed() -> None:
     path = gd.path_table(Reference.from_spec(
         ReferenceSpec(kind="waypoints", waypoints=((0.0, 0.0), (1.0, 0.0)))).segments)
     g = _state(6.25, 6.25, 0.0, lam=1.0)
@@ -131,7 +131,38 @@ def test_reference_advances_at_the_commanded_speed_and_stops_at_the_end() -> Non
     assert g[gd.G_S] == pytest.approx(1000 * DT * lam * 0.2)  # not 0.2 m/s × 1 s
     for _ in range(20000):
         gd.guide_speed(g, path, C, 0.2, 0.0, DT)
-    assert g[gd.G_S] == 1.0 and g[gd.G_V] == 0.0  # at the end of the path it stops
+    assert g[gd.G_S] == 1.0  # the parameter stops at the end of the path
+
+
+@pytest.mark.parametrize("lag_m", [0.0, 0.4])
+def test_machine_stops_at_the_end_by_its_own_position(lag_m: float) -> None:
+    """A machine whose speed follows the commanded speed with the speed loops' time
+    constant τ = 0.2 s (STOP_TIME_S = 4τ: critical damping), starting ``lag_m`` behind
+    the path parameter (a speed loop that lagged in a corner): it arrives at the end of
+    the path without passing it, however far the parameter ran ahead."""
+    length = 3.0
+    path = gd.path_table(Reference.from_spec(
+        ReferenceSpec(kind="waypoints", waypoints=((0.0, 0.0), (length, 0.0)))).segments)
+    g = _state(6.25, 6.25, 0.0, lam=1.0)
+    g[gd.G_S] = lag_m
+    pos, speed, tau = 0.0, 0.0, gd.STOP_TIME_S / 4.0
+    farthest = 0.0
+    for _ in range(40_000):  # 40 s
+        g[gd.G_SP] = pos  # the closest point of the (exact) dead-reckoned position
+        gd.guide_speed(g, path, C, 0.2, 0.0, DT)
+        speed += DT / tau * (g[gd.G_V] - speed)
+        pos += speed * DT
+        farthest = max(farthest, pos)
+    assert g[gd.G_S] == pytest.approx(length, abs=1e-3)
+    assert pos == pytest.approx(length, abs=1e-3) and abs(speed) < 1e-4
+    assert farthest <= length + 1e-6  # critically damped: no overshoot past the end
+    # the approach: at full speed until v·T before the end
+    g[gd.G_SP] = length - 2.0 * 0.2 * gd.STOP_TIME_S
+    gd.guide_speed(g, path, C, 0.2, 0.0, DT)
+    assert g[gd.G_V] == pytest.approx(0.2)
+    g[gd.G_SP] = length - 0.5 * 0.2 * gd.STOP_TIME_S
+    gd.guide_speed(g, path, C, 0.2, 0.0, DT)
+    assert g[gd.G_V] == pytest.approx(0.1)
 
 
 def test_path_pose_matches_the_reference_geometry() -> None:

@@ -63,6 +63,13 @@ RECOVERY_PER_S = 1.0
 PRESSURE_FILTER_S = 0.5
 #: λ below this counts as "speed limited" (telemetry, events, metrics).
 LIMITED_BELOW = 0.999
+#: Time constant of the approach to the end of a finite path, s: the walking speed is
+#: held at or below ``d/T`` for the distance ``d`` the machine has left (its
+#: dead-reckoned closest point to the end). Around a speed loop of time constant τ
+#: (settling 0.15–0.2 s, so τ ≈ 0.2 s) the position loop ``v = d/T`` has the
+#: characteristic polynomial ``τT·s² + T·s + 1``, critically damped at ``T = 4τ``: no
+#: overshoot past the end, and the approach starts ``v·T`` = 0.16 m before it at 0.2 m/s.
+STOP_TIME_S = 0.8
 
 # path table columns: one row per segment (wecs_service.reference.Segment)
 P_S0, P_LEN, P_X0, P_Y0, P_H0, P_K = range(6)
@@ -254,12 +261,17 @@ def _scale_bound(ff: float, delta: float, cap_fwd: float, cap_rev: float) -> flo
 def guide_speed(g: Array, path: Array, c: Array, v_des: float, delta: float,
                 dt: float) -> tuple[float, float]:
     """Step 3 of a period: the supervisor's speed scale λ for the desired walking speed
-    v_des (m/s) and the heading loop's Δ (rad/s); advance the path parameter at λ·v_des
-    (stopping at the end of a finite path). Returns the motor-speed feed-forwards
-    (ω̄_L, ω̄_R) at the commanded speed, rad/s (Δ not included)."""
+    v_des (m/s) and the heading loop's Δ (rad/s); advance the path parameter at λ·v_des.
+    On a finite path the machine stops at its end by its own position: v_des is held at
+    or below ``(length − s_p)/STOP_TIME_S`` (:data:`STOP_TIME_S`), the distance it has
+    left by dead reckoning, however far the path parameter has run ahead of it (a speed
+    loop that lags its demand in a corner leaves the machine behind the parameter).
+    Returns the motor-speed feed-forwards (ω̄_L, ω̄_R) at the commanded speed, rad/s (Δ
+    not included)."""
     total = path_length(path)
-    if g[G_S] >= total:
-        v_des = 0.0
+    approach = (total - g[G_SP]) / STOP_TIME_S
+    if v_des > approach:
+        v_des = approach if approach > 0.0 else 0.0
     k = c[M_K]
     kappa = g[G_KAPPA]
     half = 0.5 * v_des * kappa * c[M_ICR]
