@@ -213,6 +213,55 @@ def test_path_loop_drives_a_lateral_offset_back_over_the_look_ahead(controller: 
     assert vehicle.pose().y_m == pytest.approx(ey - 0.2, abs=3e-3)
 
 
+def test_ground_speed_is_the_track_speed_less_the_slip_of_the_track_force() -> None:
+    """Closed form: at 10 MPa and 3 rad/s the track force is (D_m·p − B_m·ω)·η/k, the slip
+    k_s·F/(W/2); no pressure and no speed, no slip; the slip is bounded like the plant's."""
+    k, eta = MACHINE.track_per_motor, MACHINE.reducer_efficiency
+    force = (MACHINE.motor_displacement * 10e6 - MACHINE.viscous_damping * 3.0) * eta / k
+    slip = MACHINE.slip_per_traction * force / (0.5 * MACHINE.weight)
+    assert slip == pytest.approx(0.00699, rel=1e-3)  # 0.7 % at 10 MPa
+    assert gd.ground_speed(C, 3.0, 10e6) == pytest.approx(k * 3.0 * (1.0 - slip), rel=1e-12)
+    assert gd.ground_speed(C, 3.0, MACHINE.viscous_damping * 3.0
+                           / MACHINE.motor_displacement) == pytest.approx(k * 3.0)
+    # braking (the motor pumps: pressure against the motion) slips the other way
+    assert gd.ground_speed(C, 3.0, -10e6) > k * 3.0
+    huge = 1e4 * MACHINE.weight  # beyond any relief valve: the bound holds
+    c = C.copy()
+    c[gd.M_SLIP_PER_FORCE] = huge
+    assert gd.ground_speed(c, 3.0, 10e6) == pytest.approx(k * 3.0 * (1.0 - gd.SLIP_BOUND))
+
+
+def test_slip_compensated_dead_reckoning_on_a_tight_corner() -> None:
+    """The first 40 s of the junction corner (2 m radius) with SMC: the dead-reckoned
+    position stays within a quarter of the error that plain track odometry (k·ω, no slip)
+    accumulates from the same measurements, and within 5 mm of the truth."""
+    sc = dataclasses.replace(load_scenario(SUITE["junction-90"]), duration_s=40.0)
+    vehicle, params = Vehicle(sc), PlantParams()
+    ctrl = WalkingController("smc", NominalModel.from_params(params), machine=params)
+    ctrl.follow(Reference.from_spec(sc.reference))
+    meas, heading, yaw, pressures = Measurement(0.0, 0.0, 0.0, 0.0), 0.0, 0.0, (0.0, 0.0)
+    plain_x = plain_y = 0.0
+    for k in range(40_000):
+        u = ctrl.step_path(meas, k * DT, DT)
+        v = 0.5 * MACHINE.track_per_motor * (meas.omega_left + meas.omega_right)
+        h = ctrl.heading_filter.value or 0.0
+        plain_x += v * math.cos(h) * DT
+        plain_y += v * math.sin(h) * DT
+        s = vehicle.step(*u, DT)
+        if s.attitude is not None:
+            heading, yaw = s.attitude.heading, s.attitude.yaw_rate
+        if s.pressures_mpa is not None:
+            pressures = s.pressures_mpa
+        assert s.motor_speeds is not None
+        meas = Measurement(s.motor_speeds[0], s.motor_speeds[1], heading, yaw, *pressures)
+    truth = vehicle.pose()
+    assert truth.y_m > 1.0  # well into the corner
+    err = math.hypot(ctrl.guidance[gd.G_X] - truth.x_m, ctrl.guidance[gd.G_Y] - truth.y_m)
+    plain = math.hypot(plain_x - truth.x_m, plain_y - truth.y_m)
+    assert plain > 0.01  # the slip is there: 1–2 cm over the corner
+    assert err < 0.25 * plain and err < 5e-3
+
+
 # -- the distance to the path ------------------------------------------------------------
 
 

@@ -104,8 +104,14 @@ N_GUIDANCE_STATES = 15
     M_K,  # track speed per motor speed r/n_m, m/rad
     M_ICR,  # χB, m
     M_LOOKAHEAD,  # L of the path loop, m
-) = range(7)
-N_MACHINE_CONSTANTS = 7
+    M_BM,  # B_m, motor viscous damping, N·m·s/rad
+    M_FORCE_PER_TORQUE,  # η/k: track force per motor torque, N/(N·m) = 1/m
+    M_SLIP_PER_FORCE,  # k_s/(W/2): longitudinal slip per track force on a level floor, 1/N
+) = range(10)
+N_MACHINE_CONSTANTS = 10
+#: Bound on a track's longitudinal slip ratio in the dead reckoning (as the plant's:
+#: beyond it the linearised Janosi–Hanamoto law no longer holds, docs/model.md).
+SLIP_BOUND = 0.3
 
 
 def machine_constants(machine: MachineParams) -> Array:
@@ -118,6 +124,9 @@ def machine_constants(machine: MachineParams) -> Array:
     c[M_K] = machine.track_per_motor
     c[M_ICR] = machine.icr_spacing
     c[M_LOOKAHEAD] = machine.contact_length
+    c[M_BM] = machine.viscous_damping
+    c[M_FORCE_PER_TORQUE] = machine.reducer_efficiency / machine.track_per_motor
+    c[M_SLIP_PER_FORCE] = machine.slip_per_traction / (0.5 * machine.weight)
     return c
 
 
@@ -209,6 +218,21 @@ def reset_state(g: Array, x0: float, y0: float) -> None:
 
 
 @njit(cache=True, inline="always")
+def ground_speed(c: Array, omega: float, pressure_pa: float) -> float:
+    """A track's speed over the ground, m/s, from its motor speed ω (rad/s) and load
+    pressure p (Pa): the track speed k·ω less the longitudinal slip of the linearised
+    Janosi–Hanamoto law, ``k·ω·(1 − k_s·F/N)`` (docs/model.md, slip 3), with the track
+    force of the motor's steady torque balance ``F = (D_m·p − B_m·ω)·η/k`` (eq. 6,
+    13–14: the pressure carries the roadway's resistances, grade and loads) and the
+    track's normal load N = W/2 of a level floor; the slip bounded to ±:data:`SLIP_BOUND`
+    (docs/guidance.md "Dead reckoning")."""
+    force = (c[M_DM] * pressure_pa - c[M_BM] * omega) * c[M_FORCE_PER_TORQUE]
+    slip = c[M_SLIP_PER_FORCE] * force
+    slip = SLIP_BOUND if slip > SLIP_BOUND else (-SLIP_BOUND if slip < -SLIP_BOUND else slip)
+    return c[M_K] * omega * (1.0 - slip)
+
+
+@njit(cache=True, inline="always")
 def guide_heading(g: Array, path: Array, c: Array, omega_l: float, omega_r: float,
                   heading: float, p_l_mpa: float, p_r_mpa: float,
                   dt: float) -> tuple[float, float, float]:
@@ -217,7 +241,7 @@ def guide_heading(g: Array, path: Array, c: Array, omega_l: float, omega_r: floa
     the closest point and the cross-track error; return the heading reference (rad), the
     yaw-rate feed-forward of the path at the commanded speed (rad/s) and the bound on Δ
     (rad/s)."""
-    v = 0.5 * c[M_K] * (omega_l + omega_r)
+    v = 0.5 * (ground_speed(c, omega_l, p_l_mpa * 1e6) + ground_speed(c, omega_r, p_r_mpa * 1e6))
     g[G_X] += v * math.cos(heading) * dt
     g[G_Y] += v * math.sin(heading) * dt
     sp = project(path, g[G_SP], g[G_X], g[G_Y])
