@@ -206,6 +206,31 @@ def test_a_run_of_late_cycles_is_cycle_overrun(run: int, faulted: bool) -> None:
         assert seen == {"state": ServiceState.READY, "faults": Fault.NONE}
 
 
+@pytest.mark.parametrize(("stall_ms", "skipped"), [(1.3, 0), (2.5, 1), (4.2, 3)])
+def test_after_an_overrun_the_slot_in_progress_runs_and_only_past_slots_are_skipped(
+        stall_ms: float, skipped: int) -> None:
+    """Cycle 100 takes ``stall_ms`` (its hook moves the manual clock on, as a host stall
+    does): one overrun; the slot in progress when it ends runs at once, late; only the
+    slots whose whole period passed are skipped. Every slot of the simulated time but
+    those holds a cycle."""
+    clock = ManualClock()
+    runtime, _, vehicle, _ = build(clock)
+    vehicle.actions = {100: lambda: clock.advance(stall_ms * 1e-3)}
+    runtime.start()
+    deadline = time.monotonic() + 120.0  # a guard against a hang, not a speed assertion
+    while clock.now() < 0.3:
+        assert time.monotonic() < deadline and runtime.error is None, runtime.error
+        time.sleep(0.01)
+    runtime.stop()
+    vehicle.bus.shutdown()
+    runtime.bus.shutdown()
+    stats = runtime.core.cycle_stats
+    assert (stats.overruns, stats.skipped) == (1, skipped)
+    # the cycle run in the slot in progress started late by what the stall overran it
+    assert stats.max_lateness_s == pytest.approx((stall_ms - 1.0 - skipped) * 1e-3)
+    assert stats.count == pytest.approx(round(clock.now() / 1e-3) - skipped, abs=1)
+
+
 def test_wecs_service_hands_its_bus_factory_to_the_runtime(monkeypatch: pytest.MonkeyPatch
                                                           ) -> None:
     """``wecs-service`` passes ``reopen``: a factory building the same bus again."""

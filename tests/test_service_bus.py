@@ -196,9 +196,11 @@ def test_frame_trigger_without_frames_keeps_a_fallback_pace() -> None:
 
 def test_frame_trigger_follows_the_frames_but_no_faster_than_2_khz() -> None:
     """A flood of MotorSpeeds (far above 1 kHz) starts cycles at most every half period;
-    frames sent every ~3 ms each start a cycle as they arrive (fallback cycles in between):
-    the median delay from a frame's send to the next cycle start is a thread wake-up
-    (tens of µs), where a 1 ms clock grid would give half a period."""
+    frames sent every ~3 ms are all taken (fallback cycles in between). That each starts
+    its cycle at its arrival is checked on a scripted clock
+    (test_frame_trigger_takes_the_frames_sent_with_the_trigger_into_its_cycle): in real
+    time the delay is a thread wake-up, which depends on the host (wecs-bench measures
+    it), so it is not asserted here."""
 
     def flood(bus: can.BusABC, fake: FakeVehicle) -> None:
         end = time.monotonic() + 0.3
@@ -222,9 +224,6 @@ def test_frame_trigger_follows_the_frames_but_no_faster_than_2_khz() -> None:
 
     starts, runtime = _frame_triggered(slow, 0.4)
     assert runtime.core.stats["MotorSpeeds"].received == len(sent) == 60
-    cycle_times = [runtime.clock.now() - runtime.now() + t for t in starts]
-    delays = sorted(min(c - a for c in cycle_times if c >= a) for a in sent)
-    assert delays[len(delays) // 2] < 0.3e-3, delays
 
 
 class ScriptedBus(can.BusABC):

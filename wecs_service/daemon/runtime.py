@@ -20,8 +20,10 @@
   next cycle; a receive error (``can.CanError``) is counted in :attr:`ServiceRuntime.rx_errors`
   and logged, and the cycle goes on (the watchdogs catch a bus that stays silent);
   A cycle starting more than ``late_threshold_s`` after its slot is *late*; one ending after
-  the next slot began is an *overrun*, after which missed slots are skipped (never run in a
-  burst). Each cycle's lateness goes to ``core.report_cycle_timing`` (a run of
+  the next slot began is an *overrun*. After an overrun the slot in progress runs at once
+  (late, by less than a period), and only the slots wholly past are skipped (never run in
+  a burst): a host stall of 1.2 ms costs one late cycle, not a cycle. Each cycle's
+  lateness goes to ``core.report_cycle_timing`` (a run of
   ``late_cycles_fault`` late cycles is CYCLE_OVERRUN). A ``can.CanError`` on send is
   counted and sets BUS_ERROR; the frame is retried next cycle (a ValveCommand by a fresh
   one with the same E2E counter); ``send_fail_cycles_fault`` failed cycles in a row latch
@@ -366,7 +368,8 @@ class ServiceRuntime:
             k += 1
             if end > self._t0 + k * period:
                 stats.overruns += 1
-                k_next = int((end - self._t0) / period) + 1
+                # the slot whose period holds ``end`` runs now; the ones before it are gone
+                k_next = max(k, int((end - self._t0) / period))
                 stats.skipped += k_next - k
                 k = k_next
 
