@@ -216,7 +216,7 @@ class _Loop:
         ref = Reference.from_spec(scenario.reference)
         self.plant.place(*ref.start_pose)  # as Vehicle: where the path begins
         path = ref if scenario.control.path_following else None
-        self.ctrls = [BatchWalking(name, self.nominal, self.r, self.dt, tuned, path=path,
+        self.ctrls = [BatchWalking(name, self.nominal, self.r, tuned, path=path,
                                    machine=nominal)
                       for name in controllers]
         self.encoder = BatchEncoder(2 * self.n)

@@ -1,7 +1,7 @@
 """The batch's control periods, compiled: many periods of every column in one call.
 
 One period is :func:`wecs_experiments.runner.run_direct`'s, for every column: at t_k each
-controller reads the latest sensor samples (:func:`~wecs_experiments.batch_control.
+controller reads the latest sensor samples (:func:`~wecs_service.control.law_kernels.
 walking_kernel`), the truth and the commands are recorded
 (:func:`~wecs_experiments.batch_metrics.add_kernel`), the vehicle holds the commands over
 [t_k, t_k+1] (:func:`~wecs_experiments.batch_plant.step_kernel` on the roadway slopes of
@@ -25,12 +25,12 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from wecs_experiments.batch_control import ControllerArrays, Setpoint, walking_kernel, wrap
 from wecs_experiments.batch_metrics import MetricsArrays, RefSample, add_kernel
 from wecs_experiments.batch_params import K_K, K_YAW_RATE_BIAS, window_slopes
 from wecs_experiments.batch_plant import PHI, PL, T_VX, T_WZ, TL, TR, WL, WR, step_kernel
 from wecs_experiments.batch_sensors import EncoderArrays, encoder_kernel, encoder_need
 from wecs_experiments.kernel_cache import refresh
+from wecs_service.control.law_kernels import ControllerArrays, Setpoint, walking_kernel, wrap
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]

@@ -19,13 +19,12 @@ from wecs_service.control.observer import ObserverConfig
 from wecs_service.control.observer_kernel import (
     C_INV_2B2,
     SENTINEL,
-    config_vector,
     estimate_column,
+    observer_arrays,
     update_column,
 )
 
-__all__ = ["C_INV_2B2", "SENTINEL", "BatchRBF", "config_vector", "estimate_column",
-           "update_column"]
+__all__ = ["SENTINEL", "BatchRBF"]
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -55,15 +54,11 @@ class BatchRBF:
         self.config = config
         self.m = columns
         self.cap = config.max_neurons
-        self.cfg = config_vector(config)
-        self.c = np.full((columns, self.cap, config.n_inputs), SENTINEL)
-        self.w = np.zeros((columns, self.cap))
-        self.n = np.ones(columns, dtype=np.int64)
-        self.c[:, 0, :] = 0.0  # the initial unit at the origin, weight 0
-        self.added = np.zeros(columns, dtype=np.int64)
-        self.merged = np.zeros(columns, dtype=np.int64)
-        self.h = np.zeros((columns, self.cap))  #: activations of the last estimate
-        self.d2 = np.zeros((columns, self.cap))  #: squared distances of the last estimate
+        #: the hidden layers, each with the initial unit at the origin, weight 0
+        self.arrays = observer_arrays(config, columns)
+        a = self.arrays
+        self.c, self.w, self.n, self.added, self.merged = a.c, a.w, a.n, a.added, a.merged
+        self.h, self.d2, self.cfg = a.h, a.d2, a.cfg  #: of the last estimate; constants
 
     @property
     def centres(self) -> Array:

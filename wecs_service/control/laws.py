@@ -1,16 +1,47 @@
-"""Single-loop control laws: PID and integral sliding-mode control (pure, explicit state).
+"""Single-loop control laws: PID and integral sliding-mode control (explicit state).
 
 Both act on an error e = y − y_ref (measured minus expected, as the paper's eq. 22 and
 30 define it) and return a bounded output. Each law keeps its own state (integrator,
 filtered derivative, observer) and is advanced once per control period by ``step``.
+
+The laws themselves are the compiled kernels of :mod:`wecs_service.control.law_kernels`
+(the same ones the batch simulator runs over many columns): the classes here hold one
+column of their arrays and call the kernels' entry points, resolved once
+(:func:`~wecs_service.control.observer.entry_point`).
 """
 
 from __future__ import annotations
 
-import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
-from wecs_service.control.observer import RBFObserver
+import numpy as np
+
+from wecs_service.control.law_kernels import (
+    PIDArrays,
+    SMCArrays,
+    pid_arrays,
+    pid_reset,
+    pid_step,
+    sat,
+    smc_arrays,
+    smc_reset,
+    smc_step,
+)
+from wecs_service.control.observer import RBFObserver, entry_point
+
+__all__ = ["PIDGains", "PIDLaw", "SMCGains", "SlidingModeLaw", "sat"]
+
+_entries: dict[str, Callable[..., Any]] = {}
+
+
+def _entry(name: str, kernel: Any, *args: Any) -> Callable[..., Any]:
+    """The entry point of ``kernel`` for ``args``' types, resolved at the first use (the
+    arguments are scratch: the call runs the kernel once on them)."""
+    if name not in _entries:
+        _entries[name] = entry_point(kernel, *args)
+    return _entries[name]
 
 
 @dataclass(frozen=True)
@@ -25,7 +56,8 @@ class PIDGains:
 
 
 class PIDLaw:
-    """u = −(k_P·e + k_I·∫e + k_D·ė), clamped to ±limit.
+    """u = −(k_P·e + k_I·∫e + k_D·ė), clamped to ±limit
+    (:func:`~wecs_service.control.law_kernels.pid_kernel` on one column).
 
     The derivative acts on the filtered error; the integrator stops while the output is
     saturated in the direction the error drives it (conditional integration,
@@ -33,37 +65,52 @@ class PIDLaw:
     """
 
     def __init__(self, gains: PIDGains, limit: float) -> None:
+        self._bind(gains, pid_arrays([gains], limit))
+
+    @classmethod
+    def on(cls, gains: PIDGains, arrays: PIDArrays) -> PIDLaw:
+        """The law on one column of state that others hold (``arrays``, one column)."""
+        law = cls.__new__(cls)
+        law._bind(gains, arrays)
+        return law
+
+    def _bind(self, gains: PIDGains, arrays: PIDArrays) -> None:
         self.gains = gains
-        self.limit = limit
-        self.integral = 0.0
-        self._e_filt: float | None = None
-        self.derivative = 0.0
-        self.output = 0.0
+        self.arrays = arrays
+        self._e = np.zeros(1)
+        self._step: Callable[[PIDArrays, Any, float, float], float] = _entry(
+            "pid", pid_step, pid_arrays([gains], 1.0), np.zeros(1), 0.0, 1e-3)
+
+    @property
+    def limit(self) -> float:
+        """Output bound (units of u)."""
+        return float(self.arrays.limit[0])
+
+    @limit.setter
+    def limit(self, value: float) -> None:
+        self.arrays.limit[0] = value
+
+    @property
+    def integral(self) -> float:
+        """∫e (units of e·s)."""
+        return float(self.arrays.integral[0])
+
+    @property
+    def derivative(self) -> float:
+        """ė of the filtered error at the last step (units of e per s)."""
+        return float(self.arrays.derivative[0])
+
+    @property
+    def output(self) -> float:
+        """The last output."""
+        return float(self.arrays.out[0])
 
     def reset(self) -> None:
-        self.integral = 0.0
-        self._e_filt = None
-        self.derivative = 0.0
-        self.output = 0.0
+        pid_reset(self.arrays)
 
     def step(self, e: float, dt: float) -> float:
-        g = self.gains
-        if self._e_filt is None:
-            self._e_filt = e
-        alpha = dt / (g.derivative_filter_s + dt)
-        e_filt = self._e_filt + alpha * (e - self._e_filt)
-        self.derivative = (e_filt - self._e_filt) / dt
-        self._e_filt = e_filt
-        trial = self.integral + e * dt
-        u = -(g.kp * e + g.ki * trial + g.kd * self.derivative)
-        lim = self.limit
-        if abs(u) > lim and (u > 0) == (-e > 0):
-            # saturated and the error pushes further: hold the integrator
-            u = -(g.kp * e + g.ki * self.integral + g.kd * self.derivative)
-        else:
-            self.integral = trial
-        self.output = clamp(u, lim)
-        return self.output
+        """One period for the error e: the output."""
+        return self._step(self.arrays, self._e, e, dt)
 
 
 @dataclass(frozen=True)
@@ -82,26 +129,16 @@ class SMCGains:
     boundary: float = 0.2
 
 
-def sat(x: float) -> float:
-    """The saturation function: x clipped to [−1, 1]."""
-    return 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
-
-
-def clamp(x: float, lim: float) -> float:
-    """x clipped to [−lim, lim]: ``max(-lim, min(lim, x))`` (the same result, NaN → lim
-    included) without the cost of two builtin calls per control period."""
-    x = x if x < lim else lim
-    return x if x > -lim else -lim
-
-
 class SlidingModeLaw:
-    """u = (1/g)·(ẏ_ref − f₀ − F̂ − k₁e − (k₂ + k₃)s − ε·sat(s/Φ)) (eq. 27, 35, 37).
+    """u = (1/g)·(ẏ_ref − f₀ − F̂ − k₁e − (k₂ + k₃)s − ε·sat(s/Φ)) (eq. 27, 35, 37)
+    (:func:`~wecs_service.control.law_kernels.smc_kernel` on one column).
 
     s = e + k₁∫e (eq. 21, 29). Without an observer (F̂ = 0) this is the paper's SMC
     with the saturated reaching law of eq. 24/32, where k₂s and k₃s of eq. 24 and 27
-    add up (docs/model.md, slip 7); with an :class:`RBFObserver` it is SMC-SO (eq. 37–38).
-    The output is clamped to ±limit; the integral of e and the observer's weights are held
-    while the output is saturated in the direction that would wind them up.
+    add up (docs/model.md, slip 7); with an :class:`RBFObserver` it is SMC-SO (eq. 37–38):
+    the kernel steps the observer's own arrays. The output is clamped to ±limit; the
+    integral of e and the observer's weights are held while the output is saturated in
+    the direction that would wind them up.
     """
 
     def __init__(
@@ -111,20 +148,62 @@ class SlidingModeLaw:
         limit: float,
         observer: RBFObserver | None = None,
     ) -> None:
+        arrays = smc_arrays(gains, g, limit, 1,
+                            observer.arrays if observer is not None else None)
+        self._bind(gains, arrays, observer)
+
+    @classmethod
+    def on(cls, gains: SMCGains, arrays: SMCArrays,
+           observer: RBFObserver | None = None) -> SlidingModeLaw:
+        """The law on one column of state that others hold (``arrays``, one column)."""
+        law = cls.__new__(cls)
+        law._bind(gains, arrays, observer)
+        return law
+
+    def _bind(self, gains: SMCGains, arrays: SMCArrays, observer: RBFObserver | None) -> None:
         self.gains = gains
-        self.g = g
-        self.limit = limit
+        self.g = arrays.g
         self.observer = observer
-        self.integral = 0.0
-        self.s = 0.0
-        self.f_hat = 0.0
-        self.output = 0.0
+        self.arrays = arrays
+        self._e, self._f0 = np.zeros(1), np.zeros(1)
+        dim = arrays.obs.c.shape[2]
+        self._z = np.zeros((1, dim))
+        self._z_flat = self._z.data.cast("B").cast("d")  # loaded as RBFObserver loads z
+        self._step: Callable[..., float] = _entry(
+            "smc", smc_step, smc_arrays(gains, 1.0, 1.0, 1), np.zeros(1), np.zeros(1),
+            np.zeros((1, 3)), 0.0, 0.0, 0.0, 1e-3)
+
+    @property
+    def limit(self) -> float:
+        """Output bound (units of u)."""
+        return float(self.arrays.limit[0])
+
+    @limit.setter
+    def limit(self, value: float) -> None:
+        self.arrays.limit[0] = value
+
+    @property
+    def integral(self) -> float:
+        """∫e (units of e·s)."""
+        return float(self.arrays.integral[0])
+
+    @property
+    def s(self) -> float:
+        """The sliding variable of the last step."""
+        return float(self.arrays.s[0])
+
+    @property
+    def f_hat(self) -> float:
+        """The observer's estimate F̂ of the last step (0 without observer)."""
+        return float(self.arrays.f_hat[0])
+
+    @property
+    def output(self) -> float:
+        """The last output."""
+        return float(self.arrays.u[0])
 
     def reset(self) -> None:
-        self.integral = 0.0
-        self.s = 0.0
-        self.f_hat = 0.0
-        self.output = 0.0
+        smc_reset(self.arrays)
         if self.observer is not None:
             self.observer.reset()
 
@@ -141,33 +220,11 @@ class SlidingModeLaw:
         e: error y − y_ref; f0: known drift of the nominal model at the current state;
         ref_rate: ẏ_ref; z: normalised observer inputs (needed with an observer).
         """
-        k = self.gains
-        k1, g = k.k1, self.g
-        trial = self.integral + e * dt
-        s = e + k1 * trial
-        obs = self.observer
-        if obs is None:
-            f_hat = 0.0
-        elif z is None:
-            raise ValueError("SMC-SO needs observer inputs z")
-        else:
-            f_hat = obs.estimate(z)
-        u = (ref_rate - f0 - f_hat - k1 * e - (k.k2 + k.k3) * s
-             - k.eps * sat(s / k.boundary)) / g
-        lim = self.limit
-        saturated = abs(u) > lim
-        if saturated and (u > 0) == (-e * g > 0):
-            # saturated and the error keeps pushing: freeze ∫e (anti-windup)
-            s = e + k1 * self.integral
-        else:
-            self.integral = trial
-        self.s = s
-        # the observer would wind up as well: while the output is saturated in the
-        # direction s drives F̂, the weights are held (same rule as for ∫e)
-        if obs is not None and z is not None and not (saturated and (u > 0) == (-s * g > 0)):
-            obs.update(z, s, dt)
-        self.f_hat = f_hat
-        if not math.isfinite(u):
-            u = 0.0
-        self.output = u = clamp(u, lim)
-        return u
+        if self.observer is not None:
+            if z is None:
+                raise ValueError("SMC-SO needs observer inputs z")
+            flat = self._z_flat
+            for i, value in enumerate(z):
+                flat[i] = value
+            self.observer._last = None  # the kernel moves the layer: no h to reuse
+        return self._step(self.arrays, self._e, self._f0, self._z, e, f0, ref_rate, dt)

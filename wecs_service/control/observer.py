@@ -35,15 +35,15 @@ import numpy as np
 
 from wecs_service.control.observer_kernel import (
     SENTINEL,
-    config_vector,
     estimate_column,
     merge_units,
+    observer_arrays,
     update_column,
 )
 from wecs_service.control.observer_kernel import load as load_kernels
 
 
-def _compiled(kernel: Any, *args: Any) -> Callable[..., Any]:
+def entry_point(kernel: Any, *args: Any) -> Callable[..., Any]:
     """The machine code of numba ``kernel`` for the types of ``args``, callable directly.
 
     Calling a numba dispatcher types every argument and selects an overload on each call
@@ -107,21 +107,16 @@ class RBFObserver:
             raise ValueError("initial centre has the wrong dimension")
         self._initial_centre = [float(x) for x in first]
         self._inv_2b2 = 1.0 / (2.0 * config.width * config.width)
-        self._cfg = config_vector(config)
         load_kernels()  # the compiled rules, ready before the first control period
-        cap, dim = config.max_neurons, config.n_inputs
-        # one column of the kernels' (M, capacity, dim) layout
-        self._c = np.full((1, cap, dim), SENTINEL)
-        self._w = np.zeros((1, cap))
-        self._n = 1
-        self._z = np.zeros((1, dim))  # the input of the last estimate, as an array
-        self._h = np.zeros((1, cap))  # h_j and ‖z − c_j‖² of the last estimate
-        self._d2 = np.zeros((1, cap))
+        #: the hidden layer: one column of the kernels' layout (also what
+        #: :class:`~wecs_service.control.laws.SlidingModeLaw` steps with SMC-SO)
+        self.arrays = observer_arrays(config, 1)
+        a = self.arrays
+        self._c, self._w, self._h, self._d2, self._cfg = a.c, a.w, a.h, a.d2, a.cfg
+        self._z = np.zeros((1, config.n_inputs))  # the input of the last estimate
         self._bind()
         self._last: list[float] | None = None
         """The input (object) of the last :meth:`estimate`, whose h the update reuses."""
-        self.added = 0
-        self.merged = 0
         self.reset()
 
     _DERIVED = ("_z_flat", "_estimate_column", "_update_column")
@@ -137,9 +132,9 @@ class RBFObserver:
         # column, so that the observer's state is not touched)
         scratch = (np.full((1, cap, dim), SENTINEL), np.zeros((1, cap)), np.zeros((1, cap)),
                    np.zeros((1, cap)))
-        self._estimate_column: Callable[..., float] = _compiled(
+        self._estimate_column: Callable[..., float] = entry_point(
             estimate_column, *scratch, 0, 1, self._z, 0, self._inv_2b2)
-        self._update_column: Callable[..., tuple[int, int, int]] = _compiled(
+        self._update_column: Callable[..., tuple[int, int, int]] = entry_point(
             update_column, *scratch, 0, 1, self._z, 0, 0.0, 1e-3, self._cfg)
 
     def __getstate__(self) -> dict[str, Any]:
@@ -158,8 +153,22 @@ class RBFObserver:
         """Back to one unit at the initial centre with weight 0 (F̂ = 0)."""
         self.centres = [self._initial_centre]
         self.weights = [0.0]
-        self.added = 0
-        self.merged = 0
+        self.arrays.added[0] = 0
+        self.arrays.merged[0] = 0
+
+    @property
+    def _n(self) -> int:
+        return int(self.arrays.n[0])
+
+    @property
+    def added(self) -> int:
+        """Units added (eq. 17) since the last :meth:`reset`."""
+        return int(self.arrays.added[0])
+
+    @property
+    def merged(self) -> int:
+        """Merges (eq. 18) since the last :meth:`reset`."""
+        return int(self.arrays.merged[0])
 
     @property
     def n_neurons(self) -> int:
@@ -178,7 +187,7 @@ class RBFObserver:
         self._c[0] = SENTINEL
         self._c[0, :n] = centres
         self._w[0, n:] = 0.0
-        self._n = n
+        self.arrays.n[0] = n
         self._last = None
 
     @property
@@ -225,10 +234,11 @@ class RBFObserver:
             self.estimate(z)
         self._last = None
         # (s, dt: the entry point converts them to float64 as float() would)
-        self._n, added, merged = self._update_column(self._c, self._w, self._h, self._d2,
-                                                     0, self._n, self._z, 0, s, dt, self._cfg)
-        self.added += added
-        self.merged += merged
+        a = self.arrays
+        a.n[0], added, merged = self._update_column(self._c, self._w, self._h, self._d2,
+                                                    0, self._n, self._z, 0, s, dt, self._cfg)
+        a.added[0] += added
+        a.merged[0] += merged
 
     def merge(self, p: int, q: int) -> None:
         """Replace units p and q by one at their midpoint with the summed weight (eq. 18)."""
@@ -236,6 +246,6 @@ class RBFObserver:
         if not (0 <= p < n and 0 <= q < n and p != q):
             raise ValueError(f"units {p} and {q}: two different units of 0..{n - 1}")
         merge_units(self._c, self._w, 0, n, p, q)
-        self._n = n - 1
+        self.arrays.n[0] = n - 1
         self._last = None
-        self.merged += 1
+        self.arrays.merged[0] += 1

@@ -27,17 +27,17 @@ are dropped from the cache when this file changes (``wecs_experiments.kernel_cac
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 from numba import njit
+from numpy.typing import NDArray
 
 if TYPE_CHECKING:
-    from numpy.typing import NDArray
-
     from wecs_service.control.observer import ObserverConfig
 
-    Array = NDArray[np.float64]
+Array = NDArray[np.float64]
+IntArray = NDArray[np.int64]
 
 #: Coordinate of an unused slot's centre.
 SENTINEL = 1e100
@@ -54,6 +54,41 @@ def config_vector(cfg: ObserverConfig) -> Array:
                      cfg.add_distance * cfg.add_distance, cfg.add_error,
                      float(cfg.max_neurons), cfg.centre_rate,
                      cfg.merge_distance * cfg.merge_distance])
+
+
+class ObserverArrays(NamedTuple):
+    """The hidden layers of M observers of one :class:`ObserverConfig` (the layout above):
+    what an observer keeps between periods, and its scratch."""
+
+    c: Array  #: centres (M, capacity, dim), normalised input units
+    w: Array  #: weights (M, capacity), units of F
+    n: IntArray  #: active units per column (M,)
+    added: IntArray  #: units added so far per column (M,)
+    merged: IntArray  #: merges so far per column (M,)
+    h: Array  #: activations of the last estimate (M, capacity)
+    d2: Array  #: squared distances of the last estimate (M, capacity)
+    cfg: Array  #: the constants (:func:`config_vector`)
+
+
+def observer_arrays(cfg: ObserverConfig, columns: int) -> ObserverArrays:
+    """M = ``columns`` observers, each with one unit at the origin of weight 0 (F̂ = 0)."""
+    cap = cfg.max_neurons
+    o = ObserverArrays(np.empty((columns, cap, cfg.n_inputs)), np.empty((columns, cap)),
+                       np.empty(columns, dtype=np.int64), np.empty(columns, dtype=np.int64),
+                       np.empty(columns, dtype=np.int64), np.zeros((columns, cap)),
+                       np.zeros((columns, cap)), config_vector(cfg))
+    observer_reset(o)
+    return o
+
+
+def observer_reset(o: ObserverArrays) -> None:
+    """Every column back to one unit at the origin with weight 0, counters at 0."""
+    o.c[:] = SENTINEL
+    o.c[:, 0, :] = 0.0
+    o.w[:] = 0.0
+    o.n[:] = 1
+    o.added[:] = 0
+    o.merged[:] = 0
 
 
 # The per-column functions take the whole arrays and the column index j (a view per

@@ -15,6 +15,10 @@ feed-forward is already in ω̄_L,R, so the heading law is used with ẏ_ref = 0
 it twice would double the turn).
 
 Controllers are named ``pid``, ``pid-tuned``, ``smc``, ``smc-so`` everywhere.
+
+The cascade is the compiled :func:`~wecs_service.control.law_kernels.walking_kernel`,
+the one the batch simulator runs over many robots: :class:`WalkingController` holds one
+robot's column of its arrays (:func:`controller_arrays`) and calls it once a period.
 """
 
 from __future__ import annotations
@@ -33,17 +37,30 @@ from wecs_service.control.guidance import (
     G_V,
     LIMITED_BELOW,
     N_GUIDANCE_STATES,
-    guide_heading,
-    guide_speed,
+    N_PATH_COLUMNS,
     machine_constants,
     path_pose,
     path_table,
     reset_state,
 )
 from wecs_service.control.guidance import load as load_guidance_kernels
-from wecs_service.control.laws import PIDGains, PIDLaw, SlidingModeLaw, SMCGains
+from wecs_service.control.law_kernels import (
+    KIND_PID,
+    KIND_SMC,
+    ControllerArrays,
+    cascade_io,
+    heading_filter_step,
+    pid_arrays,
+    pid_reset,
+    smc_arrays,
+    smc_reset,
+    walking_step,
+)
+from wecs_service.control.law_kernels import controller_arrays as cascade_arrays
+from wecs_service.control.laws import PIDGains, PIDLaw, SlidingModeLaw, SMCGains, _entry
 from wecs_service.control.nominal import NominalModel
-from wecs_service.control.observer import ObserverConfig, RBFObserver
+from wecs_service.control.observer import ObserverConfig
+from wecs_service.control.observer_kernel import observer_arrays, observer_reset
 from wecs_service.machine import MachineParams
 from wecs_service.reference import Reference, ReferenceSample, expected_track_speeds
 
@@ -129,48 +146,88 @@ class Diagnostics:
     speed_scale: float = 1.0
 
 
+def feed_forward(nominal: NominalModel, speed: float, yaw_rate: float,
+                 accel: float) -> tuple[float, float, float]:
+    """The cascade's feed-forward for the reference's walking speed (m/s), yaw rate
+    (rad/s) and acceleration (m/s²): the motor speeds ω̄_L,R of the expected track
+    speeds V_L,R = v ∓ ω_z·χB/2 (eq. 13–14, docs/model.md slip 3), rad/s, and the motor
+    acceleration, rad/s²."""
+    v_l, v_r = expected_track_speeds(speed, yaw_rate, nominal.icr_spacing)
+    return nominal.motor_speed(v_l), nominal.motor_speed(v_r), nominal.motor_speed(accel)
+
+
+def controller_arrays(name: str, nominal: NominalModel, n: int,
+                      tuned: dict[str, PIDGains] | None = None,
+                      path: Reference | None = None,
+                      machine: MachineParams | None = None) -> ControllerArrays:
+    """The arrays of controller ``name`` on n robots, at rest: the laws with the paper's
+    (or the tuned) gains, the heading law bounded by :data:`DELTA_LIMIT` and the speed
+    laws by the valve range, the observers of SMC-SO. ``path``: follow it
+    (path-following mode) with the guidance of ``machine`` (default ``MachineParams()``),
+    from its start pose; None: the paper's structure."""
+    if name not in CONTROLLERS:
+        raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")
+    u_max = nominal.u_max
+    if name in ("pid", "pid-tuned"):
+        gains = {"speed": PAPER_PID, "heading": PAPER_PID}
+        if name == "pid-tuned":
+            gains = tuned if tuned is not None else load_tuned_pid()
+        kind = KIND_PID
+        pid_h = pid_arrays([gains["heading"]] * n, DELTA_LIMIT)
+        pid_s = pid_arrays([gains["speed"]] * 2 * n, u_max)
+        smc_h = smc_arrays(PAPER_SMC_HEADING, nominal.g_heading, DELTA_LIMIT, 0)
+        smc_s = smc_arrays(PAPER_SMC_SPEED, nominal.g, u_max, 0)
+    else:
+        kind = KIND_SMC
+        with_obs = name == "smc-so"
+        pid_h = pid_arrays([], DELTA_LIMIT)
+        pid_s = pid_arrays([], u_max)
+        smc_h = smc_arrays(PAPER_SMC_HEADING, nominal.g_heading, DELTA_LIMIT, n,
+                           observer_arrays(HEADING_OBSERVER, n) if with_obs else None)
+        smc_s = smc_arrays(PAPER_SMC_SPEED, nominal.g, u_max, 2 * n,
+                           observer_arrays(SPEED_OBSERVER, 2 * n) if with_obs else None)
+    guidance = np.zeros((n, N_GUIDANCE_STATES))
+    if path is not None:
+        table = path_table(path.segments)
+        x0, y0, _ = path.start_pose
+        for i in range(n):
+            reset_state(guidance[i], x0, y0)
+    else:
+        table = np.zeros((1, N_PATH_COLUMNS))
+    return cascade_arrays(kind, n, HEADING_FILTER_S, pid_h, pid_s, smc_h, smc_s,
+                          path is not None, guidance, table,
+                          machine_constants(machine if machine is not None else MachineParams()))
+
+
 class WalkingController:
-    """Left/right speed loops and the heading loop, one of the four laws in each."""
+    """Left/right speed loops and the heading loop, one of the four laws in each: one
+    robot's column of :func:`controller_arrays`, stepped by the compiled cascade."""
 
     def __init__(self, name: str, nominal: NominalModel, tuned: dict[str, PIDGains] | None = None,
                  machine: MachineParams | None = None):
         """``machine``: the parameters the path-following mode's supervisor reads (valve
         capacity, look-ahead); default :class:`~wecs_service.machine.MachineParams`."""
-        if name not in CONTROLLERS:
-            raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")
         self.name = name
         self.nominal = nominal
         self.diag = Diagnostics()
-        self.heading_filter = HeadingFilter(HEADING_FILTER_S)
-        u_max = nominal.u_max
-        self._pid: tuple[PIDLaw, PIDLaw, PIDLaw] | None = None
-        self._smc: tuple[SlidingModeLaw, SlidingModeLaw, SlidingModeLaw] | None = None
-        if name in ("pid", "pid-tuned"):
-            gains = {"speed": PAPER_PID, "heading": PAPER_PID}
-            if name == "pid-tuned":
-                gains = tuned if tuned is not None else load_tuned_pid()
-            self._pid = (
-                PIDLaw(gains["speed"], u_max),
-                PIDLaw(gains["speed"], u_max),
-                PIDLaw(gains["heading"], DELTA_LIMIT),
-            )
-        else:
-            with_obs = name == "smc-so"
-
-            def obs(cfg: ObserverConfig) -> RBFObserver | None:
-                return RBFObserver(cfg) if with_obs else None
-
-            self._smc = (
-                SlidingModeLaw(PAPER_SMC_SPEED, nominal.g, u_max, obs(SPEED_OBSERVER)),
-                SlidingModeLaw(PAPER_SMC_SPEED, nominal.g, u_max, obs(SPEED_OBSERVER)),
-                SlidingModeLaw(PAPER_SMC_HEADING, nominal.g_heading, DELTA_LIMIT,
-                               obs(HEADING_OBSERVER)),
-            )
-        self._heading_law: PIDLaw | SlidingModeLaw = (
-            self._pid[2] if self._pid is not None else self._smc[2])  # type: ignore[index]
         load_guidance_kernels()  # compiled now, not in the first cycle of a run
-        self._machine = machine_constants(machine if machine is not None else MachineParams())
-        self.guidance = np.zeros(N_GUIDANCE_STATES)
+        ca = controller_arrays(name, nominal, 1, tuned, machine=machine)
+        self._ca = ca
+        self._ca_path = ca  # with follow=True and the path's table after follow()
+        self._io = cascade_io(SPEED_INPUT_SCALE, HEADING_INPUT_SCALE)
+        ph = ca.pid_heading
+        self._heading_law: PIDLaw | SlidingModeLaw = (
+            PIDLaw.on(PIDGains(float(ph.kp[0]), float(ph.ki[0]), float(ph.kd[0]),
+                               float(ph.tf[0])), ph) if ca.kind == KIND_PID
+            else SlidingModeLaw.on(PAPER_SMC_HEADING, ca.smc_heading))
+        """The heading law (its state: one column of the cascade's)."""
+        self.heading_filter = HeadingFilter.on(HEADING_FILTER_S, ca.hf_value, ca.hf_started)
+        """The heading filter (its state: the cascade's)."""
+        self._walk = _entry("walking", walking_step, controller_arrays(
+            name, nominal, 1, tuned), cascade_io(SPEED_INPUT_SCALE, HEADING_INPUT_SCALE),
+            *([0.0] * 12), 1e-3, 0.0)
+        self._machine = ca.machine
+        self.guidance = ca.guidance[0]
         """The path-following state (:mod:`wecs_service.control.guidance`, ``G_*``)."""
         self._path: np.ndarray | None = None
         self._path_speed = 0.0
@@ -181,11 +238,16 @@ class WalkingController:
     def reset(self) -> None:
         """Clear every integrator and observer (used on stop/reset), and give the heading
         law back the paper structure's bound (path following sets its own every period)."""
-        for law in (self._pid or ()) + (self._smc or ()):
-            law.reset()
+        ca = self._ca
+        pid_reset(ca.pid_heading)
+        pid_reset(ca.pid_speed)
+        for smc in (ca.smc_heading, ca.smc_speed):
+            smc_reset(smc)
+            if smc.with_observer:
+                observer_reset(smc.obs)
         self._heading_law.limit = DELTA_LIMIT
         self.diag = Diagnostics()
-        self.heading_filter = HeadingFilter(HEADING_FILTER_S)
+        self.heading_filter.reset()
 
     def step(self, m: Measurement, ref: ReferenceLike, dt: float) -> tuple[float, float]:
         """One control period of the paper's structure (heading loop only, Δ bounded by
@@ -195,20 +257,21 @@ class WalkingController:
         # the fields at once (a NamedTuple's attributes are descriptor calls)
         omega_l, omega_r, heading_meas, yaw_rate, p_l, p_r = m
         yaw_rate_ref = ref.yaw_rate_radps
-        v_l, v_r = expected_track_speeds(ref.speed_mps, yaw_rate_ref, nom.icr_spacing)
-        ff_l, ff_r = nom.motor_speed(v_l), nom.motor_speed(v_r)
-        acc = nom.motor_speed(ref.accel_mps2)
-        heading = self.heading_filter.update(heading_meas, yaw_rate, dt)
-        e_phi = wrap_angle(heading - ref.heading_rad)
-        delta = self._heading_step(e_phi, yaw_rate_ref, p_l, p_r, dt)
-        return self._speed_steps(omega_l, omega_r, ff_l - delta, ff_r + delta, p_l, p_r,
-                                 acc, dt)
+        ff_l, ff_r, acc = feed_forward(nom, ref.speed_mps, yaw_rate_ref, ref.accel_mps2)
+        d = self.diag
+        (u_l, u_r, d.omega_ref_left, d.omega_ref_right, d.delta, d.heading_error, d.s_left,
+         d.s_right, d.s_heading, d.f_hat_left, d.f_hat_right, d.f_hat_heading,
+         d.neurons_left, d.neurons_right, d.neurons_heading, _) = self._walk(
+            self._ca, self._io, ff_l, ff_r, acc, ref.heading_rad, yaw_rate_ref, 0.0, omega_l,
+            omega_r, heading_meas, yaw_rate, p_l, p_r, dt, nom.a)
+        return u_l, u_r
 
     def follow(self, reference: Reference) -> None:
         """Walk ``reference``'s path in path-following mode (:meth:`step_path`), from its
         start pose: the path parameter, the dead-reckoned position and the supervisor
         start afresh (the laws keep their state; :meth:`reset` clears those)."""
         self._path = path_table(reference.segments)
+        self._ca_path = self._ca._replace(follow=True, path=self._path)
         self._path_speed = reference.speed_mps
         self._path_start_s = reference.start_time_s
         x0, y0, _ = reference.start_pose
@@ -223,18 +286,15 @@ class WalkingController:
         if self._path is None:
             raise RuntimeError("step_path needs a path: call follow(reference) first")
         omega_l, omega_r, heading_meas, yaw_rate, p_l, p_r = m
-        heading = self.heading_filter.update(heading_meas, yaw_rate, dt)
-        g, path, c = self.guidance, self._path, self._machine
-        href, yaw_ff, dmax = guide_heading(g, path, c, omega_l, omega_r, heading, p_l, p_r,
-                                           dt)
-        self._heading_law.limit = dmax
-        delta = self._heading_step(wrap_angle(heading - href), yaw_ff, p_l, p_r, dt)
         v_des = self._path_speed if t >= self._path_start_s else 0.0
-        ff_l, ff_r = guide_speed(g, path, c, v_des, delta, dt)
+        d = self.diag
+        (u_l, u_r, d.omega_ref_left, d.omega_ref_right, d.delta, d.heading_error, d.s_left,
+         d.s_right, d.s_heading, d.f_hat_left, d.f_hat_right, d.f_hat_heading,
+         d.neurons_left, d.neurons_right, d.neurons_heading, d.speed_scale) = self._walk(
+            self._ca_path, self._io, 0.0, 0.0, 0.0, 0.0, 0.0, v_des, omega_l, omega_r,
+            heading_meas, yaw_rate, p_l, p_r, dt, self.nominal.a)
         self.path_sample = self._sample_path(t)
-        self.diag.speed_scale = g[G_LAMBDA]
-        return self._speed_steps(omega_l, omega_r, ff_l - delta, ff_r + delta, p_l, p_r,
-                                 0.0, dt)
+        return u_l, u_r
 
     def _sample_path(self, t: float) -> ReferenceSample:
         """The reference the path-following mode follows at ``t``: the path at the
@@ -250,72 +310,44 @@ class WalkingController:
         """Whether the supervisor holds the walking speed below the path's (path mode)."""
         return bool(self.guidance[G_LAMBDA] < LIMITED_BELOW)
 
-    def _heading_step(self, e_phi: float, yaw_rate_ref: float, p_l: float, p_r: float,
-                      dt: float) -> float:
-        """The heading law: differential motor speed Δ (rad/s) for the heading error."""
-        if self._pid is not None:
-            delta = self._pid[2].step(e_phi, dt)
-        else:
-            assert self._smc is not None
-            sh = HEADING_INPUT_SCALE
-            z_h = [e_phi / sh[0], yaw_rate_ref / sh[1], (p_r - p_l) / sh[2]]
-            delta = self._smc[2].step(e_phi, 0.0, 0.0, dt, z_h)
-        d = self.diag
-        d.delta = delta
-        d.heading_error = e_phi
-        return delta
-
-    def _speed_steps(self, omega_l: float, omega_r: float, w_ref_l: float, w_ref_r: float,
-                     p_l: float, p_r: float, acc: float, dt: float) -> tuple[float, float]:
-        """The two motor-speed laws: valve commands (V) for the speed references (rad/s)."""
-        d = self.diag
-        if self._pid is not None:
-            pid_l, pid_r, _ = self._pid
-            u_l = pid_l.step(omega_l - w_ref_l, dt)
-            u_r = pid_r.step(omega_r - w_ref_r, dt)
-        else:
-            assert self._smc is not None
-            smc_l, smc_r, smc_h = self._smc
-            u_l = self._speed_step(smc_l, omega_l, w_ref_l, p_l, acc, dt)
-            u_r = self._speed_step(smc_r, omega_r, w_ref_r, p_r, acc, dt)
-            d.s_left, d.s_right, d.s_heading = smc_l.s, smc_r.s, smc_h.s
-            d.f_hat_left, d.f_hat_right, d.f_hat_heading = smc_l.f_hat, smc_r.f_hat, smc_h.f_hat
-            obs_l, obs_r, obs_h = smc_l.observer, smc_r.observer, smc_h.observer
-            d.neurons_left = obs_l.n_neurons if obs_l else 0
-            d.neurons_right = obs_r.n_neurons if obs_r else 0
-            d.neurons_heading = obs_h.n_neurons if obs_h else 0
-        d.omega_ref_left, d.omega_ref_right = w_ref_l, w_ref_r
-        return u_l, u_r
-
-    def _speed_step(
-        self, law: SlidingModeLaw, omega: float, omega_ref: float, pressure: float,
-        acc: float, dt: float,
-    ) -> float:
-        sc = SPEED_INPUT_SCALE
-        z = [omega / sc[0], omega_ref / sc[1], pressure / sc[2]]
-        return law.step(omega - omega_ref, self.nominal.f0(omega), acc, dt, z)
-
 
 class HeadingFilter:
     """Complementary filter: gyro yaw rate integrated, corrected toward the heading.
 
-    φ̂ ← φ̂ + ω_z·dt + (dt/τ)·wrap(φ_meas − φ̂). The output is continuous (unwrapped).
-    Every controller gets the same filtered heading, so the comparison stays fair.
+    φ̂ ← φ̂ + ω_z·dt + min(1, dt/τ)·wrap(φ_meas − φ̂)
+    (:func:`~wecs_service.control.law_kernels.heading_filter`). The output is continuous
+    (unwrapped). Every controller gets the same filtered heading, so the comparison stays
+    fair.
     """
 
     def __init__(self, time_constant_s: float) -> None:
-        self.tau = time_constant_s
-        self.value: float | None = None
+        self._bind(time_constant_s, np.zeros(1), np.zeros(1, dtype=np.int64))
+
+    @classmethod
+    def on(cls, time_constant_s: float, value: np.ndarray, started: np.ndarray) -> HeadingFilter:
+        """The filter on state that others hold (value (1,) rad, started (1,))."""
+        f = cls.__new__(cls)
+        f._bind(time_constant_s, value, started)
+        return f
+
+    def _bind(self, tau: float, value: np.ndarray, started: np.ndarray) -> None:
+        self.tau = tau
+        self._value, self._started = value, started
+        self._update = _entry("heading_filter", heading_filter_step, np.zeros(1),
+                              np.zeros(1, dtype=np.int64), 0.0, 0.0, 1e-3, 1.0)
+
+    @property
+    def value(self) -> float | None:
+        """The filtered heading, rad (None before the first update)."""
+        return float(self._value[0]) if self._started[0] else None
+
+    def reset(self) -> None:
+        """Back to no heading: the next update takes its sample as it is."""
+        self._started[0] = 0
 
     def update(self, heading: float, yaw_rate: float, dt: float) -> float:
-        if self.value is None:
-            self.value = heading
-            return heading
-        v = self.value + yaw_rate * dt
-        gain = dt / self.tau
-        v += (gain if gain < 1.0 else 1.0) * wrap_angle(heading - v)  # min(1, dt/τ)
-        self.value = v
-        return v
+        """One update for the measured heading (rad) and yaw rate (rad/s): φ̂ (rad)."""
+        return self._update(self._value, self._started, heading, yaw_rate, dt, self.tau)
 
 
 def load_tuned_pid() -> dict[str, PIDGains]:
