@@ -22,14 +22,11 @@ from vehicle_sim.plant import Plant
 from vehicle_sim.roadway import Roadway, band_limited_profiles
 from vehicle_sim.sensors import EncoderMT
 from wecs_experiments.batch import run_batch, simulate
-from wecs_experiments.batch_control import BatchPID, BatchSMC, wrap
 from wecs_experiments.batch_params import PROFILE_CHUNK, BatchRoadway, robot_params
 from wecs_experiments.batch_plant import PHI, TL, WL, XL, BatchPlant
 from wecs_experiments.batch_sensors import BatchEncoder, GaussStreams
 from wecs_experiments.metrics import compute_metrics
 from wecs_experiments.runner import run_direct
-from wecs_service.angles import wrap_angle
-from wecs_service.control.laws import PIDGains, PIDLaw, SlidingModeLaw, SMCGains
 from wecs_service.scenario import (
     ControlSpec,
     DisturbanceSpec,
@@ -204,34 +201,6 @@ def test_encoder_matches_encoder_mt() -> None:
         want = [e.sample(t_prev, a, t, b) for e, a, b in zip(ref, th_prev, theta, strict=True)]
         np.testing.assert_array_equal(got, want)
     assert enc.cap > 4
-
-
-def test_laws_match_scalar_laws() -> None:
-    """PID and SMC over random errors with saturation, NaN input handled like Python."""
-    rng = np.random.default_rng(9)
-    gains = PIDGains(13.0, 8.0, 0.06)
-    pids = [PIDLaw(gains, 10.0) for _ in range(4)]
-    smcs = [SlidingModeLaw(SMCGains(), 0.8, 10.0) for _ in range(4)]
-    bpid = BatchPID([gains] * 4, 10.0)
-    bsmc = BatchSMC(SMCGains(), 0.8, 10.0, 4)
-    for _ in range(400):
-        e = rng.normal(0.0, 2.0, 4)
-        f0 = rng.normal(0.0, 5.0, 4)
-        got = bpid.step(e, 1e-3)
-        np.testing.assert_array_equal(got, [p.step(float(x), 1e-3) for p, x in
-                                            zip(pids, e, strict=True)])
-        got = bsmc.step(e, f0, 0.0, 1e-3)
-        want = [law.step(float(x), float(f), 0.0, 1e-3) for law, x, f in
-                zip(smcs, e, f0, strict=True)]
-        np.testing.assert_array_equal(got, want)
-    # NaN, saturated and in-range errors, clamped as Python's max(-lim, min(lim, u))
-    nan_pid, nan_ref = BatchPID([gains] * 4, 10.0), [PIDLaw(gains, 10.0) for _ in range(4)]
-    e = np.array([np.nan, -20.0, 20.0, 0.01])
-    np.testing.assert_array_equal(nan_pid.step(e, 1e-3), [p.step(float(x), 1e-3) for p, x
-                                                          in zip(nan_ref, e, strict=True)])
-    assert nan_pid.step(e, 1e-3)[0] == 10.0
-    for x in (-7.0, -math.pi, 0.0, math.pi, 3.5, 100.0):
-        assert wrap(x) == wrap_angle(x)
 
 
 def test_run_batch_defaults_and_errors() -> None:

@@ -15,9 +15,8 @@ import pytest
 
 from wecs_experiments.batch_observer import SENTINEL, BatchRBF
 from wecs_experiments.runner import run_direct
-from wecs_service.control import observer as obs_mod
 from wecs_service.control.observer import ObserverConfig, RBFObserver
-from wecs_service.control.walking import HEADING_OBSERVER, SPEED_OBSERVER
+from wecs_service.control.walking import HEADING_OBSERVER, SPEED_OBSERVER, WalkingController
 from wecs_service.scenario import load_scenario
 
 
@@ -56,22 +55,25 @@ def _replay(config: ObserverConfig, seqs: list[list[tuple[list[float], float, bo
 
 
 def test_recorded_smc_so_inputs(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The three observers of a scalar curve run, replayed update by update."""
-    log: dict[int, list[tuple[list[float], float, bool]]] = {}
-    configs: dict[int, ObserverConfig] = {}
-    original = obs_mod.RBFObserver.update
+    """The three observers' inputs (z, s) of a scalar curve run, replayed period by
+    period (every period learns)."""
+    log: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+    def recorded(original: Any) -> Any:
+        def step(self: WalkingController, *args: Any) -> Any:
+            out = original(self, *args)
+            ca = self.arrays
+            log.append((ca.z.copy(), ca.smc_speed.s.copy(), ca.z_h.copy(),
+                        ca.smc_heading.s.copy()))
+            return out
+        return step
 
-    def update(self: RBFObserver, z: list[float], s: float, dt: float) -> Any:
-        log.setdefault(id(self), []).append((list(z), s, True))
-        configs[id(self)] = self.config
-        return original(self, z, s, dt)
-
-    monkeypatch.setattr(obs_mod.RBFObserver, "update", update)
+    for name in ("step", "step_path"):
+        monkeypatch.setattr(WalkingController, name, recorded(getattr(WalkingController, name)))
     run_direct(load_scenario("curve"), "smc-so", duration_s=4.0)
     monkeypatch.undo()
-    speed = [seq for key, seq in log.items() if configs[key] is SPEED_OBSERVER]
-    heading = [seq for key, seq in log.items() if configs[key] is HEADING_OBSERVER]
-    assert len(speed) == 2 and len(heading) == 1
+    assert len(log) == 4000
+    speed = [[(z[j].tolist(), float(s[j]), True) for z, s, _, _ in log] for j in range(2)]
+    heading = [[(z_h[0].tolist(), float(s_h[0]), True) for _, _, z_h, s_h in log]]
     added, _ = _replay(SPEED_OBSERVER, speed, 1e-3)
     assert added >= 4  # the speed observers grow during the run
     _replay(HEADING_OBSERVER, heading, 1e-3)

@@ -12,20 +12,34 @@ import numpy as np
 import pytest
 
 from vehicle_sim.params import PlantParams
+from wecs_service.control.law_kernels import (
+    Setpoint,
+    pid_arrays,
+    pid_kernel,
+    smc_arrays,
+    smc_kernel,
+    walking_kernel,
+    wrap,
+)
 from wecs_service.control.laws import PIDGains, PIDLaw, SlidingModeLaw, SMCGains, sat
 from wecs_service.control.nominal import NominalModel
 from wecs_service.control.observer import ObserverConfig, RBFObserver
+from wecs_service.control.observer_kernel import observer_arrays
 from wecs_service.control.walking import (
     CONTROLLERS,
     DELTA_LIMIT,
+    HEADING_INPUT_SCALE,
     SPEED_INPUT_SCALE,
     SPEED_OBSERVER,
     HeadingFilter,
     Measurement,
     WalkingController,
+    controller_arrays,
+    feed_forward,
     wrap_angle,
 )
-from wecs_service.reference import ReferenceSample
+from wecs_service.reference import Reference, ReferenceSample
+from wecs_service.scenario import load_scenario
 
 DT = 1e-3
 NOMINAL = NominalModel.from_params(PlantParams())
@@ -512,3 +526,143 @@ def test_walking_controller_reset_clears_state() -> None:
         ctl.step(m, _ref(speed=0.1), DT)
     ctl.reset()
     assert ctl.step(m, _ref(speed=0.1), DT) == pytest.approx(first, rel=1e-12)
+
+
+# ----------------------------------------------- one kernel: N = 1 wrappers vs N = 64 columns
+
+COLUMNS = 64
+
+
+def test_pid_wrapper_is_one_column_of_the_kernel() -> None:
+    """64 PIDLaw (random gains and bounds) against pid_kernel on 64 columns: the same
+    outputs, integrators and derivatives bit for bit, over random errors with
+    saturation and NaN (clamped as Python's max(-lim, min(lim, u)): NaN → +lim)."""
+    rng = np.random.default_rng(21)
+    gains = [PIDGains(*rng.uniform(0.0, 15.0, 3), rng.uniform(1e-3, 1e-2))
+             for _ in range(COLUMNS)]
+    limits = rng.uniform(0.1, 10.0, COLUMNS)
+    laws = [PIDLaw(g, float(lim)) for g, lim in zip(gains, limits, strict=True)]
+    p = pid_arrays(gains, 1.0)
+    p.limit[:] = limits
+    for k in range(300):
+        e = rng.normal(0.0, 2.0, COLUMNS)
+        if k % 50 == 7:
+            e[::5] = np.nan
+        pid_kernel(p, e, DT)
+        want = [law.step(float(x), DT) for law, x in zip(laws, e, strict=True)]
+        np.testing.assert_array_equal(p.out, want)
+        np.testing.assert_array_equal(p.integral, [law.integral for law in laws])
+        np.testing.assert_array_equal(p.derivative, [law.derivative for law in laws])
+    assert laws[0].output == p.out[0]
+    nan = PIDLaw(gains[0], 3.0)
+    assert nan.step(math.nan, DT) == 3.0
+
+
+@pytest.mark.parametrize("with_observer", [False, True], ids=["smc", "smc-so"])
+def test_smc_wrapper_is_one_column_of_the_kernel(with_observer: bool) -> None:
+    """64 SlidingModeLaw (with an RBFObserver each for SMC-SO) against smc_kernel on 64
+    columns: outputs, s, F̂, ∫e and the observers' layers bit for bit, over random
+    errors, drifts and (random-walk) observer inputs, with saturation."""
+    rng = np.random.default_rng(22)
+    cfg = SPEED_OBSERVER
+    g = NOMINAL.g
+    limits = rng.uniform(0.5, 10.0, COLUMNS)
+    obs = [RBFObserver(cfg) if with_observer else None for _ in range(COLUMNS)]
+    laws = [SlidingModeLaw(SMCGains(), g, float(lim), o)
+            for lim, o in zip(limits, obs, strict=True)]
+    p = smc_arrays(SMCGains(), g, 1.0, COLUMNS,
+                   observer_arrays(cfg, COLUMNS) if with_observer else None)
+    p.limit[:] = limits
+    z = np.zeros((COLUMNS, 3))
+    for _ in range(400):
+        e = rng.normal(0.0, 0.5, COLUMNS)
+        f0 = rng.normal(0.0, 20.0, COLUMNS)
+        ref_rate = float(rng.normal(0.0, 1.0))
+        z = 0.98 * z + rng.normal(0.0, 0.1, (COLUMNS, 3))
+        smc_kernel(p, e, f0, ref_rate, DT, z)
+        want = [law.step(float(e[j]), float(f0[j]), ref_rate, DT, z[j].tolist())
+                for j, law in enumerate(laws)]
+        np.testing.assert_array_equal(p.u, want)
+        np.testing.assert_array_equal(p.s, [law.s for law in laws])
+        np.testing.assert_array_equal(p.f_hat, [law.f_hat for law in laws])
+        np.testing.assert_array_equal(p.integral, [law.integral for law in laws])
+    if with_observer:
+        for j, o in enumerate(obs):
+            assert o is not None
+            n = o.n_neurons
+            assert p.obs.n[j] == n
+            np.testing.assert_array_equal(p.obs.w[j, :n], o.weights)
+            np.testing.assert_array_equal(p.obs.c[j, :n], o.centres)
+            assert (p.obs.added[j], p.obs.merged[j]) == (o.added, o.merged)
+        assert p.obs.added.sum() > COLUMNS  # the layers grew
+        assert np.any(p.f_hat != 0.0)
+    else:
+        assert np.all(p.f_hat == 0.0)
+
+
+def _cascade_columns(name: str, follow: bool) -> None:
+    """64 WalkingController against walking_kernel on 64 columns of controller_arrays,
+    each column with its own random measurements (a random walk about walking at
+    0.2 m/s): valve commands, diagnostics, the heading filter and (path following) the
+    guidance state and the reference followed, bit for bit."""
+    rng = np.random.default_rng(23 + CONTROLLERS.index(name) + 10 * follow)
+    machine = PlantParams()
+    ref = Reference.from_spec(load_scenario("curve").reference)
+    ctrls = [WalkingController(name, NOMINAL, tuned=TUNED, machine=machine)
+             for _ in range(COLUMNS)]
+    ca = controller_arrays(name, NOMINAL, COLUMNS, TUNED, ref if follow else None, machine)
+    if follow:
+        for c in ctrls:
+            c.follow(ref)
+    n = COLUMNS
+    omega = np.full((2, n), 3.5)
+    heading, yaw_rate = np.zeros(n), np.zeros(n)
+    pressure = np.full((2, n), 5.0)
+    u, omega_ref = np.zeros((2, n)), np.zeros((2, n))
+    f_hat, neurons = np.zeros((3, n)), np.zeros((3, n))
+    ref_out, scale = np.zeros((4, n)), np.zeros(n)
+    speed_scale = np.array(SPEED_INPUT_SCALE)
+    heading_scale = np.array(HEADING_INPUT_SCALE)
+    for k in range(300):
+        t = k * DT
+        omega += rng.normal(0.0, 0.05, (2, n))
+        heading += rng.normal(0.0, 2e-3, n)
+        yaw_rate = rng.normal(0.0, 0.02, n)
+        pressure += rng.normal(0.0, 0.3, (2, n))
+        r = ref.sample(t)
+        v_des = ref.speed_mps if t >= ref.start_time_s else 0.0
+        sp = Setpoint(*feed_forward(NOMINAL, r.speed_mps, r.yaw_rate_radps, r.accel_mps2),
+                      r.heading_rad, r.yaw_rate_radps, v_des)
+        walking_kernel(ca, 0, sp, omega, heading, yaw_rate, pressure, DT, NOMINAL.a,
+                       speed_scale, heading_scale, u, omega_ref, f_hat, neurons, ref_out,
+                       scale)
+        for j, c in enumerate(ctrls):
+            m = Measurement(omega[0, j], omega[1, j], heading[j], yaw_rate[j],
+                            pressure[0, j], pressure[1, j])
+            got = c.step_path(m, t, DT) if follow else c.step(m, r, DT)
+            assert got == (u[0, j], u[1, j])
+            d = c.diag
+            assert (d.omega_ref_left, d.omega_ref_right) == (omega_ref[0, j], omega_ref[1, j])
+            assert (d.f_hat_left, d.f_hat_right, d.f_hat_heading) == tuple(f_hat[:, j])
+            assert (d.neurons_left, d.neurons_right, d.neurons_heading) == tuple(neurons[:, j])
+            assert d.heading_error == ca.e_phi[j]
+            assert c.heading_filter.value == ca.hf_value[j]
+            if follow:
+                np.testing.assert_array_equal(c.guidance, ca.guidance[j])
+                s = c.path_sample
+                assert s is not None
+                assert (s.x_m, s.y_m, s.heading_rad, s.speed_mps) == tuple(ref_out[:, j])
+                assert d.speed_scale == scale[j]
+    assert np.all(np.abs(u) <= NOMINAL.u_max)
+    assert np.any(u != 0.0)
+
+
+@pytest.mark.parametrize("follow", [False, True], ids=["paper", "path"])
+@pytest.mark.parametrize("name", CONTROLLERS)
+def test_walking_controller_is_one_column_of_the_cascade(name: str, follow: bool) -> None:
+    _cascade_columns(name, follow)
+
+
+def test_kernel_wrap_is_wrap_angle() -> None:
+    for x in (-7.0, -math.pi, 0.0, math.pi, 3.5, 100.0, -1e3):
+        assert wrap(x) == wrap_angle(x)

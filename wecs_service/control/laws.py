@@ -95,6 +95,10 @@ class PIDLaw:
         """∫e (units of e·s)."""
         return float(self.arrays.integral[0])
 
+    @integral.setter
+    def integral(self, value: float) -> None:
+        self.arrays.integral[0] = value
+
     @property
     def derivative(self) -> float:
         """ė of the filtered error at the last step (units of e per s)."""
@@ -186,6 +190,10 @@ class SlidingModeLaw:
     def integral(self) -> float:
         """∫e (units of e·s)."""
         return float(self.arrays.integral[0])
+
+    @integral.setter
+    def integral(self, value: float) -> None:
+        self.arrays.integral[0] = value
 
     @property
     def s(self) -> float:

@@ -212,7 +212,8 @@ class WalkingController:
         self.diag = Diagnostics()
         load_guidance_kernels()  # compiled now, not in the first cycle of a run
         ca = controller_arrays(name, nominal, 1, tuned, machine=machine)
-        self._ca = ca
+        self.arrays = ca
+        """The cascade's state: one robot's column of :func:`controller_arrays`."""
         self._ca_path = ca  # with follow=True and the path's table after follow()
         self._io = cascade_io(SPEED_INPUT_SCALE, HEADING_INPUT_SCALE)
         ph = ca.pid_heading
@@ -238,7 +239,7 @@ class WalkingController:
     def reset(self) -> None:
         """Clear every integrator and observer (used on stop/reset), and give the heading
         law back the paper structure's bound (path following sets its own every period)."""
-        ca = self._ca
+        ca = self.arrays
         pid_reset(ca.pid_heading)
         pid_reset(ca.pid_speed)
         for smc in (ca.smc_heading, ca.smc_speed):
@@ -262,7 +263,7 @@ class WalkingController:
         (u_l, u_r, d.omega_ref_left, d.omega_ref_right, d.delta, d.heading_error, d.s_left,
          d.s_right, d.s_heading, d.f_hat_left, d.f_hat_right, d.f_hat_heading,
          d.neurons_left, d.neurons_right, d.neurons_heading, _) = self._walk(
-            self._ca, self._io, ff_l, ff_r, acc, ref.heading_rad, yaw_rate_ref, 0.0, omega_l,
+            self.arrays, self._io, ff_l, ff_r, acc, ref.heading_rad, yaw_rate_ref, 0.0, omega_l,
             omega_r, heading_meas, yaw_rate, p_l, p_r, dt, nom.a)
         return u_l, u_r
 
@@ -271,7 +272,7 @@ class WalkingController:
         start pose: the path parameter, the dead-reckoned position and the supervisor
         start afresh (the laws keep their state; :meth:`reset` clears those)."""
         self._path = path_table(reference.segments)
-        self._ca_path = self._ca._replace(follow=True, path=self._path)
+        self._ca_path = self.arrays._replace(follow=True, path=self._path)
         self._path_speed = reference.speed_mps
         self._path_start_s = reference.start_time_s
         x0, y0, _ = reference.start_pose
