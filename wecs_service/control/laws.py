@@ -44,6 +44,30 @@ def _entry(name: str, kernel: Any, *args: Any) -> Callable[..., Any]:
     return _entries[name]
 
 
+class _Column:
+    """What both laws keep of one column of their kernel's arrays."""
+
+    arrays: PIDArrays | SMCArrays
+
+    @property
+    def limit(self) -> float:
+        """Output bound (units of u)."""
+        return float(self.arrays.limit[0])
+
+    @limit.setter
+    def limit(self, value: float) -> None:
+        self.arrays.limit[0] = value
+
+    @property
+    def integral(self) -> float:
+        """∫e (units of e·s)."""
+        return float(self.arrays.integral[0])
+
+    @integral.setter
+    def integral(self, value: float) -> None:
+        self.arrays.integral[0] = value
+
+
 @dataclass(frozen=True)
 class PIDGains:
     """Parallel-form PID gains (the paper's §4.1 gives k_P = 13, k_I = 8, k_D = 0.06)."""
@@ -55,7 +79,7 @@ class PIDGains:
     derivative_filter_s: float = 0.005
 
 
-class PIDLaw:
+class PIDLaw(_Column):
     """u = −(k_P·e + k_I·∫e + k_D·ė), clamped to ±limit
     (:func:`~wecs_service.control.law_kernels.pid_kernel` on one column).
 
@@ -76,28 +100,10 @@ class PIDLaw:
 
     def _bind(self, gains: PIDGains, arrays: PIDArrays) -> None:
         self.gains = gains
-        self.arrays = arrays
+        self.arrays: PIDArrays = arrays
         self._e = np.zeros(1)
         self._step: Callable[[PIDArrays, Any, float, float], float] = _entry(
             "pid", pid_step, pid_arrays([gains], 1.0), np.zeros(1), 0.0, 1e-3)
-
-    @property
-    def limit(self) -> float:
-        """Output bound (units of u)."""
-        return float(self.arrays.limit[0])
-
-    @limit.setter
-    def limit(self, value: float) -> None:
-        self.arrays.limit[0] = value
-
-    @property
-    def integral(self) -> float:
-        """∫e (units of e·s)."""
-        return float(self.arrays.integral[0])
-
-    @integral.setter
-    def integral(self, value: float) -> None:
-        self.arrays.integral[0] = value
 
     @property
     def derivative(self) -> float:
@@ -133,7 +139,7 @@ class SMCGains:
     boundary: float = 0.2
 
 
-class SlidingModeLaw:
+class SlidingModeLaw(_Column):
     """u = (1/g)·(ẏ_ref − f₀ − F̂ − k₁e − (k₂ + k₃)s − ε·sat(s/Φ)) (eq. 27, 35, 37)
     (:func:`~wecs_service.control.law_kernels.smc_kernel` on one column).
 
@@ -168,7 +174,7 @@ class SlidingModeLaw:
         self.gains = gains
         self.g = arrays.g
         self.observer = observer
-        self.arrays = arrays
+        self.arrays: SMCArrays = arrays
         self._e, self._f0 = np.zeros(1), np.zeros(1)
         dim = arrays.obs.c.shape[2]
         self._z = np.zeros((1, dim))
@@ -176,24 +182,6 @@ class SlidingModeLaw:
         self._step: Callable[..., float] = _entry(
             "smc", smc_step, smc_arrays(gains, 1.0, 1.0, 1), np.zeros(1), np.zeros(1),
             np.zeros((1, 3)), 0.0, 0.0, 0.0, 1e-3)
-
-    @property
-    def limit(self) -> float:
-        """Output bound (units of u)."""
-        return float(self.arrays.limit[0])
-
-    @limit.setter
-    def limit(self, value: float) -> None:
-        self.arrays.limit[0] = value
-
-    @property
-    def integral(self) -> float:
-        """∫e (units of e·s)."""
-        return float(self.arrays.integral[0])
-
-    @integral.setter
-    def integral(self, value: float) -> None:
-        self.arrays.integral[0] = value
 
     @property
     def s(self) -> float:
