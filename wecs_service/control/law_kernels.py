@@ -28,10 +28,11 @@ refresh` drops it when one of those sources changes.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.experimental import structref
 from numpy.typing import NDArray
 
 from wecs_service.angles import TWO_PI
@@ -469,16 +470,52 @@ def cascade_io(speed_scale: tuple[float, ...], heading_scale: tuple[float, ...])
                      np.zeros((4, 1)), np.ones(1))
 
 
+@structref.register
+class CascadeType(types.StructRef):
+    """numba type of :class:`Cascade`."""
+
+    def preprocess_fields(self, fields: Any) -> tuple[tuple[str, Any], ...]:
+        return tuple((name, types.unliteral(t)) for name, t in fields)
+
+
+class Cascade(structref.StructRefProxy):
+    """One robot's cascade (its :class:`ControllerArrays` and :class:`CascadeIO`) as one
+    compiled object: :func:`walking_step` takes it as one pointer, where the arrays
+    themselves (about 70) would each be unboxed, and checked, at every call (≈ 6 µs of a
+    ≈ 9 µs period). It holds the same arrays: what the kernel writes, they show."""
+
+    ca: ControllerArrays
+    io: CascadeIO
+
+    def __new__(cls, ca: ControllerArrays, io: CascadeIO) -> Cascade:
+        return structref.StructRefProxy.__new__(cls, ca, io)
+
+
+structref.define_proxy(Cascade, CascadeType, ["ca", "io"])
+
+
+@njit(cache=True)
+def _new_cascade(ca: ControllerArrays, io: CascadeIO) -> Cascade:
+    return Cascade(ca, io)
+
+
+def cascade(ca: ControllerArrays, io: CascadeIO) -> Cascade:
+    """The :class:`Cascade` of ``ca`` and ``io`` (built by cached compiled code: the
+    proxy's own constructor would be compiled afresh in every process)."""
+    return _new_cascade(ca, io)
+
+
 @njit(cache=True, nogil=True)
-def walking_step(ca: ControllerArrays, io: CascadeIO, ff_l: float, ff_r: float, acc: float,
-                 heading_ref: float, yaw_rate_ref: float, v_des: float, omega_l: float,
-                 omega_r: float, heading: float, yaw_rate: float, p_l: float, p_r: float,
-                 dt: float, drift: float) -> tuple[float, float, float, float, float, float,
-                                                   float, float, float, float, float, float,
-                                                   int, int, int, float]:
-    """:func:`walking_kernel` on one robot (column 0 of ``io``): (u_L, u_R V, ω_ref,L,
-    ω_ref,R rad/s, Δ rad/s, e_φ rad, s_L, s_R, s_φ, F̂_L, F̂_R, F̂_φ, neurons L, R, φ,
-    speed scale λ). The values of the other kind of law are 0."""
+def walking_step(st: Cascade, ff_l: float, ff_r: float, acc: float, heading_ref: float,
+                 yaw_rate_ref: float, v_des: float, omega_l: float, omega_r: float,
+                 heading: float, yaw_rate: float, p_l: float, p_r: float, dt: float,
+                 drift: float) -> tuple[float, float, float, float, float, float, float,
+                                        float, float, float, float, float, int, int, int,
+                                        float]:
+    """:func:`walking_kernel` on one robot (``st``: its arrays, column 0): (u_L, u_R V,
+    ω_ref,L, ω_ref,R rad/s, Δ rad/s, e_φ rad, s_L, s_R, s_φ, F̂_L, F̂_R, F̂_φ, neurons L,
+    R, φ, speed scale λ). The values of the other kind of law are 0."""
+    ca, io = st.ca, st.io
     io.omega[0, 0] = omega_l
     io.omega[1, 0] = omega_r
     io.heading[0] = heading

@@ -48,6 +48,7 @@ from wecs_service.control.law_kernels import (
     KIND_PID,
     KIND_SMC,
     ControllerArrays,
+    cascade,
     cascade_io,
     heading_filter_step,
     pid_arrays,
@@ -214,8 +215,9 @@ class WalkingController:
         ca = controller_arrays(name, nominal, 1, tuned, machine=machine)
         self.arrays = ca
         """The cascade's state: one robot's column of :func:`controller_arrays`."""
-        self._ca_path = ca  # with follow=True and the path's table after follow()
         self._io = cascade_io(SPEED_INPUT_SCALE, HEADING_INPUT_SCALE)
+        self._paper = cascade(ca, self._io)
+        self._path_cascade = self._paper  # with follow=True and the path after follow()
         ph = ca.pid_heading
         self._heading_law: PIDLaw | SlidingModeLaw = (
             PIDLaw.on(PIDGains(float(ph.kp[0]), float(ph.ki[0]), float(ph.kd[0]),
@@ -224,9 +226,9 @@ class WalkingController:
         """The heading law (its state: one column of the cascade's)."""
         self.heading_filter = HeadingFilter.on(HEADING_FILTER_S, ca.hf_value, ca.hf_started)
         """The heading filter (its state: the cascade's)."""
-        self._walk = _entry("walking", walking_step, controller_arrays(
-            name, nominal, 1, tuned), cascade_io(SPEED_INPUT_SCALE, HEADING_INPUT_SCALE),
-            *([0.0] * 12), 1e-3, 0.0)
+        self._walk = _entry("walking", walking_step, cascade(
+            controller_arrays(name, nominal, 1, tuned),
+            cascade_io(SPEED_INPUT_SCALE, HEADING_INPUT_SCALE)), *([0.0] * 12), 1e-3, 0.0)
         self._machine = ca.machine
         self.guidance = ca.guidance[0]
         """The path-following state (:mod:`wecs_service.control.guidance`, ``G_*``)."""
@@ -263,7 +265,7 @@ class WalkingController:
         (u_l, u_r, d.omega_ref_left, d.omega_ref_right, d.delta, d.heading_error, d.s_left,
          d.s_right, d.s_heading, d.f_hat_left, d.f_hat_right, d.f_hat_heading,
          d.neurons_left, d.neurons_right, d.neurons_heading, _) = self._walk(
-            self.arrays, self._io, ff_l, ff_r, acc, ref.heading_rad, yaw_rate_ref, 0.0, omega_l,
+            self._paper, ff_l, ff_r, acc, ref.heading_rad, yaw_rate_ref, 0.0, omega_l,
             omega_r, heading_meas, yaw_rate, p_l, p_r, dt, nom.a)
         return u_l, u_r
 
@@ -272,7 +274,8 @@ class WalkingController:
         start pose: the path parameter, the dead-reckoned position and the supervisor
         start afresh (the laws keep their state; :meth:`reset` clears those)."""
         self._path = path_table(reference.segments)
-        self._ca_path = self.arrays._replace(follow=True, path=self._path)
+        self._path_cascade = cascade(self.arrays._replace(follow=True, path=self._path),
+                                     self._io)
         self._path_speed = reference.speed_mps
         self._path_start_s = reference.start_time_s
         x0, y0, _ = reference.start_pose
@@ -292,7 +295,7 @@ class WalkingController:
         (u_l, u_r, d.omega_ref_left, d.omega_ref_right, d.delta, d.heading_error, d.s_left,
          d.s_right, d.s_heading, d.f_hat_left, d.f_hat_right, d.f_hat_heading,
          d.neurons_left, d.neurons_right, d.neurons_heading, d.speed_scale) = self._walk(
-            self._ca_path, self._io, 0.0, 0.0, 0.0, 0.0, 0.0, v_des, omega_l, omega_r,
+            self._path_cascade, 0.0, 0.0, 0.0, 0.0, 0.0, v_des, omega_l, omega_r,
             heading_meas, yaw_rate, p_l, p_r, dt, self.nominal.a)
         self.path_sample = self._sample_path(t)
         return u_l, u_r
