@@ -54,12 +54,16 @@ def compiled_kernels() -> None:
     a kernel compiles it for seconds (README, "How fast"), which the demo's watchdogs and
     the browser test's time budget would take for a stall. The processes then load the
     cache this writes."""
+    from vehicle_sim.params import PlantParams
     from vehicle_sim.vehicle import Vehicle
     from wecs_service.control import guidance, observer_kernel
+    from wecs_service.control.nominal import NominalModel
+    from wecs_service.control.walking import WalkingController
     from wecs_service.scenario import load_scenario
 
     observer_kernel.load()
     guidance.load()
+    WalkingController("smc-so", NominalModel.from_params(PlantParams()))  # the law kernels
     vehicle = Vehicle(load_scenario("curve"))
     for _ in range(3):
         vehicle.step(1.0, 1.0, 1e-3)

@@ -36,11 +36,13 @@ __all__ = ["PIDGains", "PIDLaw", "SMCGains", "SlidingModeLaw", "sat"]
 _entries: dict[str, Callable[..., Any]] = {}
 
 
-def _entry(name: str, kernel: Any, *args: Any) -> Callable[..., Any]:
-    """The entry point of ``kernel`` for ``args``' types, resolved at the first use (the
-    arguments are scratch: the call runs the kernel once on them)."""
+def resolved_entry(name: str, kernel: Any,
+                   scratch: Callable[[], tuple[Any, ...]]) -> Callable[..., Any]:
+    """The entry point of ``kernel`` for the types of the arguments ``scratch()`` makes,
+    resolved at the first use (the call runs the kernel once on those scratch
+    arguments), then kept under ``name``."""
     if name not in _entries:
-        _entries[name] = entry_point(kernel, *args)
+        _entries[name] = entry_point(kernel, *scratch())
     return _entries[name]
 
 
@@ -102,8 +104,8 @@ class PIDLaw(_Column):
         self.gains = gains
         self.arrays: PIDArrays = arrays
         self._e = np.zeros(1)
-        self._step: Callable[[PIDArrays, Any, float, float], float] = _entry(
-            "pid", pid_step, pid_arrays([gains], 1.0), np.zeros(1), 0.0, 1e-3)
+        self._step: Callable[[PIDArrays, Any, float, float], float] = resolved_entry(
+            "pid", pid_step, lambda: (pid_arrays([gains], 1.0), np.zeros(1), 0.0, 1e-3))
 
     @property
     def derivative(self) -> float:
@@ -179,9 +181,9 @@ class SlidingModeLaw(_Column):
         dim = arrays.obs.c.shape[2]
         self._z = np.zeros((1, dim))
         self._z_flat = self._z.data.cast("B").cast("d")  # loaded as RBFObserver loads z
-        self._step: Callable[..., float] = _entry(
-            "smc", smc_step, smc_arrays(gains, 1.0, 1.0, 1), np.zeros(1), np.zeros(1),
-            np.zeros((1, 3)), 0.0, 0.0, 0.0, 1e-3)
+        self._step: Callable[..., float] = resolved_entry(
+            "smc", smc_step, lambda: (smc_arrays(gains, 1.0, 1.0, 1), np.zeros(1),
+                                      np.zeros(1), np.zeros((1, 3)), 0.0, 0.0, 0.0, 1e-3))
 
     @property
     def s(self) -> float:

@@ -58,7 +58,13 @@ from wecs_service.control.law_kernels import (
     walking_step,
 )
 from wecs_service.control.law_kernels import controller_arrays as cascade_arrays
-from wecs_service.control.laws import PIDGains, PIDLaw, SlidingModeLaw, SMCGains, _entry
+from wecs_service.control.laws import (
+    PIDGains,
+    PIDLaw,
+    SlidingModeLaw,
+    SMCGains,
+    resolved_entry,
+)
 from wecs_service.control.nominal import NominalModel
 from wecs_service.control.observer import ObserverConfig
 from wecs_service.control.observer_kernel import observer_arrays, observer_reset
@@ -226,9 +232,9 @@ class WalkingController:
         """The heading law (its state: one column of the cascade's)."""
         self.heading_filter = HeadingFilter.on(HEADING_FILTER_S, ca.hf_value, ca.hf_started)
         """The heading filter (its state: the cascade's)."""
-        self._walk = _entry("walking", walking_step, cascade(
+        self._walk = resolved_entry("walking", walking_step, lambda: (cascade(
             controller_arrays(name, nominal, 1, tuned),
-            cascade_io(SPEED_INPUT_SCALE, HEADING_INPUT_SCALE)), *([0.0] * 12), 1e-3, 0.0)
+            cascade_io(SPEED_INPUT_SCALE, HEADING_INPUT_SCALE)), *([0.0] * 12), 1e-3, 0.0))
         self._machine = ca.machine
         self.guidance = ca.guidance[0]
         """The path-following state (:mod:`wecs_service.control.guidance`, ``G_*``)."""
@@ -337,8 +343,8 @@ class HeadingFilter:
     def _bind(self, tau: float, value: np.ndarray, started: np.ndarray) -> None:
         self.tau = tau
         self._value, self._started = value, started
-        self._update = _entry("heading_filter", heading_filter_step, np.zeros(1),
-                              np.zeros(1, dtype=np.int64), 0.0, 0.0, 1e-3, 1.0)
+        self._update = resolved_entry("heading_filter", heading_filter_step, lambda: (
+            np.zeros(1), np.zeros(1, dtype=np.int64), 0.0, 0.0, 1e-3, 1.0))
 
     @property
     def value(self) -> float | None:
