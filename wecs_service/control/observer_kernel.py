@@ -20,8 +20,9 @@ smallest d²) where the paper compares distances: the same decisions but when tw
 distances are within ~1e-16 of each other or of a threshold.
 
 These functions read nothing from other files, so numba's on-disk cache (``cache=True``,
-keyed on the file that holds a function) stays valid; the batch kernels that call them
-are dropped from the cache when this file changes (``wecs_experiments.kernel_cache``).
+keyed on the file that holds a function) stays valid; the kernels that call them (the
+control laws', ``law_kernels.py``, and the batch's) are dropped from the cache when this
+file changes (:mod:`wecs_service.kernel_cache`).
 """
 
 from __future__ import annotations
