@@ -666,3 +666,31 @@ def test_walking_controller_is_one_column_of_the_cascade(name: str, follow: bool
 def test_kernel_wrap_is_wrap_angle() -> None:
     for x in (-7.0, -math.pi, 0.0, math.pi, 3.5, 100.0, -1e3):
         assert wrap(x) == wrap_angle(x)
+
+
+@pytest.mark.parametrize("follow", [False, True], ids=["paper", "path"])
+@pytest.mark.parametrize("name", CONTROLLERS)
+def test_reset_controller_runs_as_a_new_one(name: str, follow: bool) -> None:
+    """After a run, reset() (and follow() again) gives the commands and diagnostics of a
+    new controller, bit for bit: every integrator, filter, observer layer and the
+    heading filter of the cascade's arrays back at rest."""
+    ref = Reference.from_spec(load_scenario("curve").reference)
+    rng = np.random.default_rng(5)
+    ms = [Measurement(*rng.normal(3.5, 0.2, 2), rng.normal(0.0, 0.02), rng.normal(0.0, 0.01),
+                      *rng.normal(5.0, 1.0, 2)) for _ in range(300)]
+
+    def run(c: WalkingController) -> list[tuple[object, ...]]:
+        if follow:
+            c.follow(ref)
+        out: list[tuple[object, ...]] = []
+        for k, m in enumerate(ms):
+            t = k * DT
+            u = c.step_path(m, t, DT) if follow else c.step(m, ref.sample(t), DT)
+            out.append((u, tuple(vars(c.diag).values())))
+        return out
+
+    used = WalkingController(name, NOMINAL, tuned=TUNED, machine=PlantParams())
+    first = run(used)
+    used.reset()
+    assert run(used) == first == run(WalkingController(name, NOMINAL, tuned=TUNED,
+                                                       machine=PlantParams()))
