@@ -55,7 +55,6 @@ from wecs_service.kernel_cache import refresh
 
 if TYPE_CHECKING:
     from wecs_service.control.laws import PIDGains, SMCGains
-    from wecs_service.control.observer import ObserverConfig
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -178,14 +177,13 @@ class SMCArrays(NamedTuple):
 
 
 def smc_arrays(gains: SMCGains, g: float, limit: float, columns: int,
-               observer: ObserverArrays | None = None,
-               placeholder: ObserverConfig | None = None) -> SMCArrays:
+               observer: ObserverArrays | None = None) -> SMCArrays:
     """M = ``columns`` sliding-mode laws at rest, bounded by ±limit, with the hidden
-    layers ``observer`` (M columns: SMC-SO) or none (SMC; ``placeholder``: the
-    configuration whose one-column layer stands in, default one of a single unit)."""
+    layers ``observer`` (M columns: SMC-SO) or none (SMC: a one-column layer of a single
+    unit stands in, never read)."""
     if observer is None:
         from wecs_service.control.observer import ObserverConfig
-        obs = observer_arrays(placeholder or ObserverConfig(max_neurons=1), 1)
+        obs = observer_arrays(ObserverConfig(max_neurons=1), 1)
     else:
         obs = observer
     return SMCArrays(
