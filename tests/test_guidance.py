@@ -119,7 +119,7 @@ def test_speed_scale_recovers_at_its_rate() -> None:
 # -- the path-parameter reference --------------------------------------------------------
 
 
-def test_reference_advances_at_the_commanded_speed_and_stops_at_the_end() -> None:
+def test_reference_advances_at_the_commanded_speed() -> None:
     path = gd.path_table(Reference.from_spec(
         ReferenceSpec(kind="waypoints", waypoints=((0.0, 0.0), (1.0, 0.0)))).segments)
     g = _state(6.25, 6.25, 0.0, lam=1.0)
@@ -131,7 +131,38 @@ def test_reference_advances_at_the_commanded_speed_and_stops_at_the_end() -> Non
     assert g[gd.G_S] == pytest.approx(1000 * DT * lam * 0.2)  # not 0.2 m/s × 1 s
     for _ in range(20000):
         gd.guide_speed(g, path, C, 0.2, 0.0, DT)
-    assert g[gd.G_S] == 1.0 and g[gd.G_V] == 0.0  # at the end of the path it stops
+    assert g[gd.G_S] == 1.0  # the parameter stops at the end of the path
+
+
+@pytest.mark.parametrize("lag_m", [0.0, 0.4])
+def test_machine_stops_at_the_end_by_its_own_position(lag_m: float) -> None:
+    """A machine whose speed follows the commanded speed with the speed loops' time
+    constant τ = 0.2 s (STOP_TIME_S = 4τ: critical damping), starting ``lag_m`` behind
+    the path parameter (a speed loop that lagged in a corner): it arrives at the end of
+    the path without passing it, however far the parameter ran ahead."""
+    length = 3.0
+    path = gd.path_table(Reference.from_spec(
+        ReferenceSpec(kind="waypoints", waypoints=((0.0, 0.0), (length, 0.0)))).segments)
+    g = _state(6.25, 6.25, 0.0, lam=1.0)
+    g[gd.G_S] = lag_m
+    pos, speed, tau = 0.0, 0.0, gd.STOP_TIME_S / 4.0
+    farthest = 0.0
+    for _ in range(40_000):  # 40 s
+        g[gd.G_SP] = pos  # the closest point of the (exact) dead-reckoned position
+        gd.guide_speed(g, path, C, 0.2, 0.0, DT)
+        speed += DT / tau * (g[gd.G_V] - speed)
+        pos += speed * DT
+        farthest = max(farthest, pos)
+    assert g[gd.G_S] == pytest.approx(length, abs=1e-3)
+    assert pos == pytest.approx(length, abs=1e-3) and abs(speed) < 1e-4
+    assert farthest <= length + 1e-6  # critically damped: no overshoot past the end
+    # the approach: at full speed until v·T before the end
+    g[gd.G_SP] = length - 2.0 * 0.2 * gd.STOP_TIME_S
+    gd.guide_speed(g, path, C, 0.2, 0.0, DT)
+    assert g[gd.G_V] == pytest.approx(0.2)
+    g[gd.G_SP] = length - 0.5 * 0.2 * gd.STOP_TIME_S
+    gd.guide_speed(g, path, C, 0.2, 0.0, DT)
+    assert g[gd.G_V] == pytest.approx(0.1)
 
 
 def test_path_pose_matches_the_reference_geometry() -> None:
@@ -180,6 +211,55 @@ def test_path_loop_drives_a_lateral_offset_back_over_the_look_ahead(controller: 
     assert ey == pytest.approx(0.2 * math.exp(-x / look_ahead), rel=0.15, abs=1e-3)
     # the true machine moved right by what the dead-reckoned one was corrected
     assert vehicle.pose().y_m == pytest.approx(ey - 0.2, abs=3e-3)
+
+
+def test_ground_speed_is_the_track_speed_less_the_slip_of_the_track_force() -> None:
+    """Closed form: at 10 MPa and 3 rad/s the track force is (D_m·p − B_m·ω)·η/k, the slip
+    k_s·F/(W/2); no pressure and no speed, no slip; the slip is bounded like the plant's."""
+    k, eta = MACHINE.track_per_motor, MACHINE.reducer_efficiency
+    force = (MACHINE.motor_displacement * 10e6 - MACHINE.viscous_damping * 3.0) * eta / k
+    slip = MACHINE.slip_per_traction * force / (0.5 * MACHINE.weight)
+    assert slip == pytest.approx(0.00699, rel=1e-3)  # 0.7 % at 10 MPa
+    assert gd.ground_speed(C, 3.0, 10e6) == pytest.approx(k * 3.0 * (1.0 - slip), rel=1e-12)
+    assert gd.ground_speed(C, 3.0, MACHINE.viscous_damping * 3.0
+                           / MACHINE.motor_displacement) == pytest.approx(k * 3.0)
+    # braking (the motor pumps: pressure against the motion) slips the other way
+    assert gd.ground_speed(C, 3.0, -10e6) > k * 3.0
+    huge = 1e4 * MACHINE.weight  # beyond any relief valve: the bound holds
+    c = C.copy()
+    c[gd.M_SLIP_PER_FORCE] = huge
+    assert gd.ground_speed(c, 3.0, 10e6) == pytest.approx(k * 3.0 * (1.0 - gd.SLIP_BOUND))
+
+
+def test_slip_compensated_dead_reckoning_on_a_tight_corner() -> None:
+    """The first 40 s of the junction corner (2 m radius) with SMC: the dead-reckoned
+    position stays within a quarter of the error that plain track odometry (k·ω, no slip)
+    accumulates from the same measurements, and within 5 mm of the truth."""
+    sc = dataclasses.replace(load_scenario(SUITE["junction-90"]), duration_s=40.0)
+    vehicle, params = Vehicle(sc), PlantParams()
+    ctrl = WalkingController("smc", NominalModel.from_params(params), machine=params)
+    ctrl.follow(Reference.from_spec(sc.reference))
+    meas, heading, yaw, pressures = Measurement(0.0, 0.0, 0.0, 0.0), 0.0, 0.0, (0.0, 0.0)
+    plain_x = plain_y = 0.0
+    for k in range(40_000):
+        u = ctrl.step_path(meas, k * DT, DT)
+        v = 0.5 * MACHINE.track_per_motor * (meas.omega_left + meas.omega_right)
+        h = ctrl.heading_filter.value or 0.0
+        plain_x += v * math.cos(h) * DT
+        plain_y += v * math.sin(h) * DT
+        s = vehicle.step(*u, DT)
+        if s.attitude is not None:
+            heading, yaw = s.attitude.heading, s.attitude.yaw_rate
+        if s.pressures_mpa is not None:
+            pressures = s.pressures_mpa
+        assert s.motor_speeds is not None
+        meas = Measurement(s.motor_speeds[0], s.motor_speeds[1], heading, yaw, *pressures)
+    truth = vehicle.pose()
+    assert truth.y_m > 1.0  # well into the corner
+    err = math.hypot(ctrl.guidance[gd.G_X] - truth.x_m, ctrl.guidance[gd.G_Y] - truth.y_m)
+    plain = math.hypot(plain_x - truth.x_m, plain_y - truth.y_m)
+    assert plain > 0.01  # the slip is there: 1–2 cm over the corner
+    assert err < 0.25 * plain and err < 5e-3
 
 
 # -- the distance to the path ------------------------------------------------------------

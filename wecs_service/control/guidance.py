@@ -63,6 +63,13 @@ RECOVERY_PER_S = 1.0
 PRESSURE_FILTER_S = 0.5
 #: λ below this counts as "speed limited" (telemetry, events, metrics).
 LIMITED_BELOW = 0.999
+#: Time constant of the approach to the end of a finite path, s: the walking speed is
+#: held at or below ``d/T`` for the distance ``d`` the machine has left (its
+#: dead-reckoned closest point to the end). Around a speed loop of time constant τ
+#: (settling 0.15–0.2 s, so τ ≈ 0.2 s) the position loop ``v = d/T`` has the
+#: characteristic polynomial ``τT·s² + T·s + 1``, critically damped at ``T = 4τ``: no
+#: overshoot past the end, and the approach starts ``v·T`` = 0.16 m before it at 0.2 m/s.
+STOP_TIME_S = 0.8
 
 # path table columns: one row per segment (wecs_service.reference.Segment)
 P_S0, P_LEN, P_X0, P_Y0, P_H0, P_K = range(6)
@@ -97,8 +104,14 @@ N_GUIDANCE_STATES = 15
     M_K,  # track speed per motor speed r/n_m, m/rad
     M_ICR,  # χB, m
     M_LOOKAHEAD,  # L of the path loop, m
-) = range(7)
-N_MACHINE_CONSTANTS = 7
+    M_BM,  # B_m, motor viscous damping, N·m·s/rad
+    M_FORCE_PER_TORQUE,  # η/k: track force per motor torque, N/(N·m) = 1/m
+    M_SLIP_PER_FORCE,  # k_s/(W/2): longitudinal slip per track force on a level floor, 1/N
+) = range(10)
+N_MACHINE_CONSTANTS = 10
+#: Bound on a track's longitudinal slip ratio in the dead reckoning (as the plant's:
+#: beyond it the linearised Janosi–Hanamoto law no longer holds, docs/model.md).
+SLIP_BOUND = 0.3
 
 
 def machine_constants(machine: MachineParams) -> Array:
@@ -111,6 +124,9 @@ def machine_constants(machine: MachineParams) -> Array:
     c[M_K] = machine.track_per_motor
     c[M_ICR] = machine.icr_spacing
     c[M_LOOKAHEAD] = machine.contact_length
+    c[M_BM] = machine.viscous_damping
+    c[M_FORCE_PER_TORQUE] = machine.reducer_efficiency / machine.track_per_motor
+    c[M_SLIP_PER_FORCE] = machine.slip_per_traction / (0.5 * machine.weight)
     return c
 
 
@@ -202,6 +218,21 @@ def reset_state(g: Array, x0: float, y0: float) -> None:
 
 
 @njit(cache=True, inline="always")
+def ground_speed(c: Array, omega: float, pressure_pa: float) -> float:
+    """A track's speed over the ground, m/s, from its motor speed ω (rad/s) and load
+    pressure p (Pa): the track speed k·ω less the longitudinal slip of the linearised
+    Janosi–Hanamoto law, ``k·ω·(1 − k_s·F/N)`` (docs/model.md, slip 3), with the track
+    force of the motor's steady torque balance ``F = (D_m·p − B_m·ω)·η/k`` (eq. 6,
+    13–14: the pressure carries the roadway's resistances, grade and loads) and the
+    track's normal load N = W/2 of a level floor; the slip bounded to ±:data:`SLIP_BOUND`
+    (docs/guidance.md "Dead reckoning")."""
+    force = (c[M_DM] * pressure_pa - c[M_BM] * omega) * c[M_FORCE_PER_TORQUE]
+    slip = c[M_SLIP_PER_FORCE] * force
+    slip = SLIP_BOUND if slip > SLIP_BOUND else (-SLIP_BOUND if slip < -SLIP_BOUND else slip)
+    return c[M_K] * omega * (1.0 - slip)
+
+
+@njit(cache=True, inline="always")
 def guide_heading(g: Array, path: Array, c: Array, omega_l: float, omega_r: float,
                   heading: float, p_l_mpa: float, p_r_mpa: float,
                   dt: float) -> tuple[float, float, float]:
@@ -210,7 +241,7 @@ def guide_heading(g: Array, path: Array, c: Array, omega_l: float, omega_r: floa
     the closest point and the cross-track error; return the heading reference (rad), the
     yaw-rate feed-forward of the path at the commanded speed (rad/s) and the bound on Δ
     (rad/s)."""
-    v = 0.5 * c[M_K] * (omega_l + omega_r)
+    v = 0.5 * (ground_speed(c, omega_l, p_l_mpa * 1e6) + ground_speed(c, omega_r, p_r_mpa * 1e6))
     g[G_X] += v * math.cos(heading) * dt
     g[G_Y] += v * math.sin(heading) * dt
     sp = project(path, g[G_SP], g[G_X], g[G_Y])
@@ -254,12 +285,17 @@ def _scale_bound(ff: float, delta: float, cap_fwd: float, cap_rev: float) -> flo
 def guide_speed(g: Array, path: Array, c: Array, v_des: float, delta: float,
                 dt: float) -> tuple[float, float]:
     """Step 3 of a period: the supervisor's speed scale λ for the desired walking speed
-    v_des (m/s) and the heading loop's Δ (rad/s); advance the path parameter at λ·v_des
-    (stopping at the end of a finite path). Returns the motor-speed feed-forwards
-    (ω̄_L, ω̄_R) at the commanded speed, rad/s (Δ not included)."""
+    v_des (m/s) and the heading loop's Δ (rad/s); advance the path parameter at λ·v_des.
+    On a finite path the machine stops at its end by its own position: v_des is held at
+    or below ``(length − s_p)/STOP_TIME_S`` (:data:`STOP_TIME_S`), the distance it has
+    left by dead reckoning, however far the path parameter has run ahead of it (a speed
+    loop that lags its demand in a corner leaves the machine behind the parameter).
+    Returns the motor-speed feed-forwards (ω̄_L, ω̄_R) at the commanded speed, rad/s (Δ
+    not included)."""
     total = path_length(path)
-    if g[G_S] >= total:
-        v_des = 0.0
+    approach = (total - g[G_SP]) / STOP_TIME_S
+    if v_des > approach:
+        v_des = approach if approach > 0.0 else 0.0
     k = c[M_K]
     kappa = g[G_KAPPA]
     half = 0.5 * v_des * kappa * c[M_ICR]
