@@ -487,17 +487,45 @@ def test_wrap_angle_range_edge() -> None:
 
 
 def test_heading_filter_converges_to_a_constant_heading() -> None:
-    """Zero yaw rate, constant measurement φ_m = 0.5 after starting at 0: with α = dt/τ
-    = 1e-3/0.2, v_n = 0.5·(1 − (1 − α)^n) exactly (first-order, τ = 0.2 s)."""
-    f = HeadingFilter(0.2)
+    """Zero yaw rate, constant measurement φ_m = 0.5 after starting at 0: the residual
+    ε = φ_m − φ̂ obeys ε'' + ε'/τ + ε/(τ·T_b) = 0 with ε(0) = 0.5 and ε'(0) = −ε(0)/τ
+    (b̂ = 0 at the start): ε = A·e^(p₁t) + B·e^(p₂t) over the two real roots, up to the
+    discretisation at dt/τ = 0.005; the bias estimate returns to zero."""
+    from wecs_service.control.law_kernels import BIAS_TIME_S
+
+    tau = 0.2
+    root = math.sqrt(1.0 / tau**2 - 4.0 / (tau * BIAS_TIME_S))
+    p1, p2 = (-1.0 / tau + root) / 2.0, (-1.0 / tau - root) / 2.0  # slow, fast
+    b = (-0.5 / tau - 0.5 * p1) / (p2 - p1)
+    a = 0.5 - b
+    f = HeadingFilter(tau)
     assert f.update(0.0, 0.0, DT) == 0.0  # first call: the measurement itself
-    alpha = DT / 0.2
     v = 0.0
-    for n in range(1, 3001):
+    for n in range(1, 40_001):
         v = f.update(0.5, 0.0, DT)
-        if n in (1, 100, 1000, 3000):
-            assert v == pytest.approx(0.5 * (1.0 - (1.0 - alpha) ** n), rel=1e-9)
-    assert v == pytest.approx(0.5, abs=1e-6)  # (1 − 0.005)^3000 ≈ 3e-7
+        if n in (100, 400, 1600, 5000, 20_000):
+            t = n * DT
+            eps = a * math.exp(p1 * t) + b * math.exp(p2 * t)
+            assert 0.5 - v == pytest.approx(eps, abs=0.01 * 0.5), n
+    assert v == pytest.approx(0.5, abs=1e-4) and abs(f.bias) < 1e-4
+
+
+@pytest.mark.parametrize("bias", [0.02, -0.01])
+def test_heading_filter_estimates_the_gyro_bias(bias: float) -> None:
+    """A gyro reading ω + b on a machine turning at 0.1 rad/s: the bias estimate settles
+    on b and the filtered heading on the true one; a filter without the estimate (b̂ held
+    at 0, the filter of the paper structure before) stays b·τ off."""
+    tau = 0.2
+    f = HeadingFilter(tau)
+    plain = 0.0
+    for k in range(40_001):  # 40 s, eight times the estimate's time constant
+        phi = 0.1 * k * DT
+        v = f.update(wrap_angle(phi), 0.1 + bias, DT)
+        plain = phi if k == 0 else (plain + (0.1 + bias) * DT
+                                    + DT / tau * wrap_angle(phi - plain - (0.1 + bias) * DT))
+    assert f.bias == pytest.approx(bias, rel=1e-3)
+    assert v - phi == pytest.approx(0.0, abs=1e-5)
+    assert plain - phi == pytest.approx(bias * tau, rel=0.01)
 
 
 def test_heading_filter_integrates_the_yaw_rate_and_stays_unwrapped() -> None:

@@ -9,7 +9,7 @@ per robot). So the controller of the service and the batch run the same arithmet
 - :func:`smc_kernel`: the integral sliding-mode law, SMC, and with its RBF observer
   (:mod:`wecs_service.control.observer_kernel`, eq. 15–20 and 38) SMC-SO
   (:class:`~wecs_service.control.laws.SlidingModeLaw`, eq. 21–37).
-- :func:`heading_filter`: the complementary heading filter
+- :func:`heading_filter`: the complementary heading filter with gyro-bias estimation
   (:class:`~wecs_service.control.walking.HeadingFilter`).
 - :func:`walking_kernel`: one period of the cascade of
   :class:`~wecs_service.control.walking.WalkingController` (heading filter → heading loop
@@ -259,27 +259,49 @@ def smc_step(p: SMCArrays, e_buf: Array, f0_buf: Array, z: Array, e: float, f0: 
 # -- heading filter ----------------------------------------------------------------------
 
 
+#: Time constant of the heading filter's gyro-bias estimate, s. A gyro's bias changes
+#: over minutes (its bias instability), so the estimate need not be fast; every bit of
+#: speed it has passes the heading sensor's noise into the filtered heading through the
+#: integral path (gain k_i = 1/(τ·T_b)). 5 s is ten times the heading loop's response
+#: (≈ 0.5 s, docs/guidance.md), so the estimate does not take part in the loop's
+#: transients, and ≪ a run: a bias is 95 % gone after 3·T_b = 15 s of walking.
+BIAS_TIME_S = 5.0
+
+
 @njit(cache=True, inline="always")
-def heading_filter(value: float, heading: float, yaw_rate: float, dt: float,
-                   tau: float) -> float:
-    """One update of the complementary heading filter, rad: the gyro's yaw rate (rad/s)
-    integrated over dt (s) and pulled toward the measured heading (rad) with time
-    constant τ (s): φ̂ ← φ̂ + ω_z·dt + min(1, dt/τ)·wrap(φ_meas − φ̂). The output is
-    continuous (unwrapped). (The first sample, taken as it is, is the caller's.)"""
-    v = value + yaw_rate * dt
+def heading_filter(value: float, bias: float, heading: float, yaw_rate: float, dt: float,
+                   tau: float) -> tuple[float, float]:
+    """One update of the complementary heading filter with gyro-bias estimation: the
+    filtered heading φ̂ (rad) and the gyro-bias estimate b̂ (rad/s). The gyro's yaw rate
+    (rad/s) less b̂ is integrated over dt (s) and pulled toward the measured heading (rad)
+    with time constant τ (s); the heading residual e = wrap(φ_meas − φ̂) drives b̂:
+
+        φ̂ ← φ̂ + (ω_z − b̂)·dt + min(1, dt/τ)·e,      b̂ ← b̂ − e·dt/(τ·T_b).
+
+    With a gyro bias b the residual obeys ë + ė/τ + k_i·e = 0, k_i = 1/(τ·T_b)
+    (T_b = :data:`BIAS_TIME_S` ≫ τ: overdamped, a fast pole near −1/τ and a slow one near
+    −1/T_b), so b̂ → b and φ̂ → φ within a few T_b; without the b̂ term a bias leaves φ̂
+    off by b·τ for good (docs/guidance.md, "Dead reckoning"). Without a bias the filter
+    stays complementary (its heading and gyro paths still sum to one), so a clean gyro
+    changes nothing. The output is continuous (unwrapped). (The first sample, taken as
+    it is with b̂ = 0, is the caller's.)"""
+    v = value + (yaw_rate - bias) * dt
     gain = dt / tau
-    return v + (gain if gain < 1.0 else 1.0) * wrap(heading - v)
+    e = wrap(heading - v)
+    return v + (gain if gain < 1.0 else 1.0) * e, bias - e * dt / (tau * BIAS_TIME_S)
 
 
 @njit(cache=True, nogil=True)
-def heading_filter_step(value: Array, started: IntArray, heading: float, yaw_rate: float,
-                        dt: float, tau: float) -> float:
-    """:func:`heading_filter` on one filter (value, started (1,)): the filtered heading."""
+def heading_filter_step(value: Array, bias: Array, started: IntArray, heading: float,
+                        yaw_rate: float, dt: float, tau: float) -> float:
+    """:func:`heading_filter` on one filter (value, bias, started (1,)): the filtered
+    heading."""
     if started[0] == 0:
         started[0] = 1
         value[0] = heading
+        bias[0] = 0.0
     else:
-        value[0] = heading_filter(value[0], heading, yaw_rate, dt, tau)
+        value[0], bias[0] = heading_filter(value[0], bias[0], heading, yaw_rate, dt, tau)
     return value[0]
 
 
@@ -294,6 +316,7 @@ class ControllerArrays(NamedTuple):
     kind: int
     hf_value: Array  #: heading filter output, rad (r,)
     hf_started: IntArray  #: (1,): 0 before the first update
+    hf_bias: Array  #: the heading filter's gyro-bias estimate, rad/s (r,)
     hf_tau: float  #: time constant of the heading filter, s
     pid_heading: PIDArrays
     pid_speed: PIDArrays
@@ -318,7 +341,8 @@ def controller_arrays(kind: int, r: int, tau: float, pid_heading: PIDArrays,
                       follow: bool, guidance: Array, path: Array,
                       machine: Array) -> ControllerArrays:
     """The arrays of one controller on r robots around its laws (work arrays at zero)."""
-    return ControllerArrays(kind, np.zeros(r), np.zeros(1, dtype=np.int64), float(tau),
+    return ControllerArrays(kind, np.zeros(r), np.zeros(1, dtype=np.int64), np.zeros(r),
+                            float(tau),
                             pid_heading, pid_speed, smc_heading, smc_speed, np.zeros(2 * r),
                             np.zeros(2 * r), np.zeros((2 * r, 3)), np.zeros(r),
                             np.zeros((r, 3)), follow, guidance, path, machine, np.zeros(r))
@@ -362,8 +386,10 @@ def walking_kernel(ca: ControllerArrays, off: int, sp: Setpoint, omega: Array,
         hd = heading[off + i]
         if first:
             v = hd
+            ca.hf_bias[i] = 0.0
         else:
-            v = heading_filter(ca.hf_value[i], hd, yaw_rate[off + i], dt, ca.hf_tau)
+            v, ca.hf_bias[i] = heading_filter(ca.hf_value[i], ca.hf_bias[i], hd,
+                                              yaw_rate[off + i], dt, ca.hf_tau)
         ca.hf_value[i] = v
         if ca.follow:
             # the path loop's heading reference and the bound on Δ (guidance.py)

@@ -230,7 +230,8 @@ class WalkingController:
                                float(ph.tf[0])), ph) if ca.kind == KIND_PID
             else SlidingModeLaw.on(PAPER_SMC_HEADING, ca.smc_heading))
         """The heading law (its state: one column of the cascade's)."""
-        self.heading_filter = HeadingFilter.on(HEADING_FILTER_S, ca.hf_value, ca.hf_started)
+        self.heading_filter = HeadingFilter.on(HEADING_FILTER_S, ca.hf_value, ca.hf_started,
+                                               ca.hf_bias)
         """The heading filter (its state: the cascade's)."""
         self._walk = resolved_entry("walking", walking_step, lambda: (cascade(
             controller_arrays(name, nominal, 1, tuned),
@@ -324,27 +325,35 @@ class WalkingController:
 class HeadingFilter:
     """Complementary filter: gyro yaw rate integrated, corrected toward the heading.
 
-    φ̂ ← φ̂ + ω_z·dt + min(1, dt/τ)·wrap(φ_meas − φ̂)
-    (:func:`~wecs_service.control.law_kernels.heading_filter`). The output is continuous
-    (unwrapped). Every controller gets the same filtered heading, so the comparison stays
-    fair.
+    φ̂ ← φ̂ + (ω_z − b̂)·dt + min(1, dt/τ)·e, with e = wrap(φ_meas − φ̂) and the gyro-bias
+    estimate b̂ ← b̂ − e·dt/(τ·T_b) (:func:`~wecs_service.control.law_kernels.
+    heading_filter`). The output is continuous (unwrapped). Every controller gets the
+    same filtered heading, so the comparison stays fair.
     """
 
     def __init__(self, time_constant_s: float) -> None:
-        self._bind(time_constant_s, np.zeros(1), np.zeros(1, dtype=np.int64))
+        self._bind(time_constant_s, np.zeros(1), np.zeros(1, dtype=np.int64), np.zeros(1))
 
     @classmethod
-    def on(cls, time_constant_s: float, value: np.ndarray, started: np.ndarray) -> HeadingFilter:
-        """The filter on state that others hold (value (1,) rad, started (1,))."""
+    def on(cls, time_constant_s: float, value: np.ndarray, started: np.ndarray,
+           bias: np.ndarray) -> HeadingFilter:
+        """The filter on state that others hold (value (1,) rad, started (1,), bias (1,)
+        rad/s)."""
         f = cls.__new__(cls)
-        f._bind(time_constant_s, value, started)
+        f._bind(time_constant_s, value, started, bias)
         return f
 
-    def _bind(self, tau: float, value: np.ndarray, started: np.ndarray) -> None:
+    def _bind(self, tau: float, value: np.ndarray, started: np.ndarray,
+              bias: np.ndarray) -> None:
         self.tau = tau
-        self._value, self._started = value, started
+        self._value, self._started, self._bias = value, started, bias
         self._update = resolved_entry("heading_filter", heading_filter_step, lambda: (
-            np.zeros(1), np.zeros(1, dtype=np.int64), 0.0, 0.0, 1e-3, 1.0))
+            np.zeros(1), np.zeros(1), np.zeros(1, dtype=np.int64), 0.0, 0.0, 1e-3, 1.0))
+
+    @property
+    def bias(self) -> float:
+        """The gyro-bias estimate, rad/s."""
+        return float(self._bias[0])
 
     @property
     def value(self) -> float | None:
@@ -357,7 +366,8 @@ class HeadingFilter:
 
     def update(self, heading: float, yaw_rate: float, dt: float) -> float:
         """One update for the measured heading (rad) and yaw rate (rad/s): φ̂ (rad)."""
-        return self._update(self._value, self._started, heading, yaw_rate, dt, self.tau)
+        return self._update(self._value, self._bias, self._started, heading, yaw_rate, dt,
+                            self.tau)
 
 
 def load_tuned_pid() -> dict[str, PIDGains]:
