@@ -55,12 +55,24 @@ def test_via_can_equals_direct_within_quantisation(scenario: str, controller: st
 
 
 def test_running_from_t0_with_the_same_commands() -> None:
-    """Autostart at t = 0: the first commands match the direct run to the spool resolution
-    (later the quantised measurements, fed back, make them drift apart by a few mV)."""
+    """Autostart at t = 0: the first command is the direct run's exactly (same state, a
+    zero speed that the frame carries exactly); the next nine differ only by the speed
+    frames' rounding fed back — half a count (0.5 mrad/s) through the SMC law's
+    proportional gain (k₁ + k₂ + k₃ + ε/Φ)/g = 26.6/10.42 = 2.55 V per rad/s is 1.3 mV,
+    twice that for what earlier roundings left in ∫e and the observer (later they drift
+    apart by a few mV)."""
+    from wecs_service.control.nominal import NominalModel
+    from wecs_service.control.walking import PAPER_SMC_SPEED as G
+    from wecs_service.machine import MachineParams
+
     direct, via = runs("step", "smc-so")
+    g = NominalModel.from_params(MachineParams()).g
+    bound = 2.0 * 0.5e-3 * (G.k1 + G.k2 + G.k3 + G.eps / G.boundary) / g
+    assert bound == pytest.approx(2.55e-3, rel=0.01)
     n = 10
-    np.testing.assert_allclose(via.u_left[:n], direct.u_left[:n], atol=1e-3)  # 1e-4 × 10 V
-    np.testing.assert_allclose(via.u_right[:n], direct.u_right[:n], atol=1e-3)
+    assert (via.u_left[0], via.u_right[0]) == (direct.u_left[0], direct.u_right[0])
+    np.testing.assert_allclose(via.u_left[:n], direct.u_left[:n], atol=bound)
+    np.testing.assert_allclose(via.u_right[:n], direct.u_right[:n], atol=bound)
     assert np.any(np.abs(via.u_left[:n]) > 0.01)  # the controller acted from the first cycles
     window = (via.t > 0.45) & (via.t < 0.6)  # the speed step: same instant in both runs
     assert np.corrcoef(via.u_left[window], direct.u_left[window])[0, 1] > 0.99
