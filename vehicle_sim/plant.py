@@ -41,16 +41,20 @@ period; the stiffest terms — the smoothed resistances at standstill, ≈ 700 1
 varying command differs from a 62.5 µs reference run by < 1e-6 relative), the
 valve command held constant over a control period (zero-order hold).
 
-The equations and the RK4 loop are compiled (numba, IEEE-exact: no fastmath) in
-:mod:`vehicle_sim.plant_kernel`; :class:`Plant` holds the state and the inputs.
+The equations, the RK4 period and the roadway lookup are written once, compiled (numba,
+no fastmath) over columns, in :mod:`vehicle_sim.plant_kernel`; :class:`Plant` is its
+N = 1 wrapper (one robot's state as Python floats, one compiled call per period), and
+the batch (``wecs_experiments.batch_plant``) runs the same kernel over N columns.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
+import numba
 import numpy as np
 
 from vehicle_sim import plant_kernel as kernel
@@ -59,12 +63,11 @@ from vehicle_sim.plant_kernel import ORIFICE_LINEAR_DP as ORIFICE_LINEAR_DP
 from vehicle_sim.plant_kernel import RELIEF_GAIN as RELIEF_GAIN
 from vehicle_sim.plant_kernel import RELIEF_PRESSURE as RELIEF_PRESSURE
 from vehicle_sim.roadway import Roadway, slip_factor, step_load_torque
-from wecs_service.machine import track_normal_loads, track_rolling_resistances
 from wecs_service.scenario import DisturbanceSpec
 
 # indices into the state vector
 XL, XR, VXL, VXR, PL, PR, WL, WR, TL, TR, X, Y, PHI = range(13)
-N_STATES = kernel.N_STATES  # Plant.step writes RK4 out over these 13
+N_STATES = 13
 
 
 class Pose(NamedTuple):
@@ -108,10 +111,12 @@ class Truth:
 
 
 class Plant:
-    """The whole vehicle as one ODE system with explicit state.
+    """The whole vehicle as one ODE system with explicit state: column 0 of the plant
+    kernel (:mod:`vehicle_sim.plant_kernel`), its state held as Python floats.
 
     ``step(u_left, u_right, dt)`` holds the valve commands (V, ±10 V full stroke) for
-    ``dt`` seconds and integrates. No I/O, no clock: time is ``self.t``.
+    ``dt`` seconds and integrates. No I/O, no clock: time is ``self.t``. ``stuck[i]``: the
+    position a spool is stuck at (the fault), or None.
     """
 
     def __init__(
@@ -126,104 +131,47 @@ class Plant:
         self.roadway = Roadway(self.disturbance.roughness, seed)
         self.substep_s = substep_s
         self.t = 0.0
-        self.state = [0.0] * N_STATES
         self.stuck: list[float | None] = [None, None]  # stuck spool positions (fault)
-        self._cmd = (0.0, 0.0)
+        #: the constants (1, N_CONSTANTS) of this robot on the scenario's floor
+        self._c = kernel.constants(params, self.disturbance).reshape(1, kernel.N_CONSTANTS)
+        self._k = float(self._c[0, kernel.K])
+        self._cmd = (0.0, 0.0)  # normalised commands held by hold_inputs
         self._ext = (0.0, 0.0)  # external torques (grade + step load) held per period
+        self._slip = 1.0  # slip factor of the period
         self._dt, self._sub, self._n, self._h = 0.0, 0.0, 1, 0.0  # set by step for its dt
-        self._precompute()
-        self._set_slip(1.0)
+        self._periods = 0
         kernel.load()  # the compiled equations, ready before the first step
+        args = (self._c, self.roadway.slopes, 0.0, 0.0, 0.0, 0.0, 1.0, math.nan, math.nan,
+                False, 0.0, 0.0, 0.0, 0.0, 0.0, False, 1.0, 0.0, 1, 5e-4, *(0.0,) * N_STATES)
+        self._period = _compiled(kernel.plant_period, *args)
+        self._motion = _compiled(kernel.motion, self._c, 1.0, 0.0, 0.0)
+        self.state = [0.0] * N_STATES
 
-    # ------------------------------------------------------------------ parameters
+    # ------------------------------------------------------------------ state
+    @property
+    def state(self) -> list[float]:
+        """The state vector (13 Python floats, indexed by ``XL`` … ``PHI``)."""
+        return self._state
+
+    @state.setter
+    def state(self, value: list[float]) -> None:
+        """Set the whole state (the body motion and cos φ, sin φ follow it)."""
+        self._state = value
+        self._trig = (math.cos(value[PHI]), math.sin(value[PHI]))
+        self._motion_at: tuple[float, float, float, float, float] | None = None
+
     def place(self, x_m: float, y_m: float, heading_rad: float) -> None:
         """Put the machine at pose (x m, y m, heading rad) in the roadway frame (before
         the first step: the pose feeds back into nothing but the heading sensor)."""
-        self.state[X], self.state[Y], self.state[PHI] = x_m, y_m, heading_rad
-
-    def _precompute(self) -> None:
-        """Constants of the equations, computed once from the parameters.
-
-        Each is a sub-expression made of parameters only, written as the equations used
-        to compute it on every call, so the arithmetic (and every rounding) is the same.
-        They go into ``self._c`` (float64, indexed by ``plant_kernel``'s names) for the
-        compiled equations; those the Python side needs are kept as floats too.
-        """
-        p = self.p
-        k = p.track_per_motor
-        eta = p.reducer_efficiency
-        spacing = p.icr_spacing
-        a_d = p.mass / 4.0 + p.yaw_inertia / (spacing * p.track_gauge)
-        a_o = p.mass / 4.0 - p.yaw_inertia / (spacing * p.track_gauge)
-        m11 = p.motor_inertia + k * k / eta * a_d
-        m12 = k * k / eta * a_o
-        det = m11 * m11 - m12 * m12
-        w = p.weight
-        self._k = k
-        self._load_per_force = k / eta
-        self._half_w = 0.5 * w
-        self._length = p.contact_length
-        self._half_l = 0.5 * p.contact_length
-        self._gauge = p.track_gauge
-        c = np.zeros(kernel.N_CONSTANTS)
-        c[kernel.MINV_A] = m11 / det  # symmetric inverse: [[a, b], [b, a]]
-        c[kernel.MINV_B] = -m12 / det
-        c[kernel.K] = k
-        c[kernel.LOAD_PER_FORCE] = self._load_per_force
-        # valve: ω_v² and 2ζ_v ω_v
-        c[kernel.WV2] = p.valve_natural_freq * p.valve_natural_freq
-        c[kernel.VALVE_DAMP] = 2.0 * p.valve_damping * p.valve_natural_freq
-        # orifice and continuity
-        c[kernel.SUPPLY] = p.supply_pressure
-        c[kernel.RATED_FLOW] = p.rated_flow
-        c[kernel.LINEAR_ROOT] = math.sqrt(ORIFICE_LINEAR_DP * p.supply_pressure)
-        c[kernel.HG] = p.hydraulic_gain
-        c[kernel.DM] = p.motor_displacement
-        c[kernel.LEAK] = p.leakage
-        c[kernel.BM] = p.viscous_damping
-        # resistances
-        c[kernel.HALF_W] = self._half_w
-        # the floor (docs/model.md "Cross slope"): normal loads N_L,R (load transfer),
-        # rolling resistances f_L,R·N_L,R; f·(W/2) and W/2 each on a level, even floor
-        dist = self.disturbance
-        theta = dist.cross_slope_rad
-        n_l, n_r = track_normal_loads(p, theta)
-        c[kernel.ROLL_L], c[kernel.ROLL_R] = track_rolling_resistances(
-            p, theta, dist.resistance_asymmetry)
-        c[kernel.LOAD_L], c[kernel.LOAD_R] = n_l, n_r
-        c[kernel.WEIGHT] = n_l + n_r  # W cos θ, the steering resistance's load (= W level)
-        c[kernel.TAN_CROSS] = math.tan(theta)
-        self._tan_cross = c[kernel.TAN_CROSS]
-        c[kernel.EPS] = p.smoothing_speed
-        c[kernel.TWO_EPS] = 2.0 * p.smoothing_speed
-        c[kernel.ICR_SPACING] = spacing
-        c[kernel.GAUGE] = p.track_gauge
-        c[kernel.MU_MAX] = p.lateral_coeff_max
-        c[kernel.MASS] = p.mass
-        c[kernel.LENGTH] = p.contact_length
-        c[kernel.HALF_L] = self._half_l
-        self._c = c
-
-    def _set_slip(self, factor: float) -> None:
-        """Hold the slip factor of the period and the slip constants that follow from it."""
-        p = self.p
-        self._slip = factor
-        self._c[kernel.SLIP_GAIN] = p.slip_per_traction * factor  # k_s
-        self._c[kernel.CREEP] = self._c[kernel.SLIP_GAIN] * self._c[kernel.TAN_CROSS]
-        # χB of the ground speeds
-        self._c[kernel.GROUND_SPACING] = (1.0 + (p.icr_expansion - 1.0) * factor) * p.track_gauge
+        self._state[X], self._state[Y], self._state[PHI] = x_m, y_m, heading_rad
+        self._trig = (math.cos(heading_rad), math.sin(heading_rad))
 
     # ------------------------------------------------------------------ dynamics
     def _track_motion(self, vl: float, vr: float) -> tuple[float, float, float, float, float]:
         """Resistances F_res_L, F_res_R (N) and body velocities v_x, v_y (m/s), ω_z
         (rad/s) at track speeds V_L, V_R (m/s): :func:`plant_kernel.track_motion`."""
-        return kernel.track_motion(self._c, vl, vr)
-
-    def _flow(self, x: float, pres: float) -> float:
-        """Valve flow to the motor, m³/s (nonlinear orifice law, docs/model.md)."""
-        c = self._c
-        return kernel.orifice_flow(
-            x, pres, c[kernel.SUPPLY], c[kernel.RATED_FLOW], c[kernel.LINEAR_ROOT])
+        out: tuple[float, float, float, float, float] = self._motion(self._c, self._slip, vl, vr)
+        return out
 
     def derivatives(self, s: list[float]) -> list[float]:
         """Right-hand side ds/dt at state ``s`` with the inputs held (:meth:`hold_inputs`).
@@ -231,94 +179,88 @@ class Plant:
         Exposed so that another integrator can run the same equations (``wecs-bench``);
         :meth:`derivatives_array` is the same for arrays.
         """
-        ul, ur = self._cmd
-        ext_l, ext_r = self._ext
-        stuck_l, stuck_r = self.stuck
-        return list(kernel.rhs(self._c, ul, ur, ext_l, ext_r, stuck_l is not None,
-                               stuck_r is not None, s[XL], s[XR], s[VXL], s[VXR], s[PL],
-                               s[PR], s[WL], s[WR], s[PHI]))
+        out: list[float] = self.derivatives_array(np.asarray(s, dtype=float)).tolist()
+        return out
 
     def derivatives_array(self, s: np.ndarray) -> np.ndarray:
         """:meth:`derivatives` for a float64 array ``s`` (13 values), as a new array: one
-        compiled call, for ODE solvers that work on arrays (``scipy.integrate``)."""
+        compiled call (:func:`plant_kernel.rhs_array`), for ODE solvers that work on
+        arrays (``scipy.integrate``)."""
         ul, ur = self._cmd
         ext_l, ext_r = self._ext
         stuck_l, stuck_r = self.stuck
-        return kernel.rhs_array(
-            self._c, ul, ur, ext_l, ext_r, stuck_l is not None, stuck_r is not None, s)
+        return kernel.rhs_array(self._c, ul, ur, ext_l, ext_r, stuck_l is not None,
+                                stuck_r is not None, self._slip, s)
 
     # ------------------------------------------------------------------ stepping
     def hold_inputs(self, u_left: float, u_right: float) -> None:
-        """Hold the valve commands (V) and the period's external loads and slip at ``t``.
-
-        The commands are taken as Python floats: a numpy scalar would make every
-        operation of the period ≈ 2.5× slower (the values are the same).
-        """
-        fs = self.p.command_full_scale_v
-        self._cmd = (_clip(float(u_left) / fs, 1.0), _clip(float(u_right) / fs, 1.0))
-        t, dist = self.t, self.disturbance
+        """Hold the valve commands (V) and the period's external loads and slip at ``t``
+        for :meth:`derivatives` (:func:`plant_kernel.held_inputs`; :meth:`step` holds
+        them itself)."""
+        t, dist, s = self.t, self.disturbance, self._state
         step_l, step_r = step_load_torque(dist, t)
-        state, road, k = self.state, self.roadway, self._k
-        half_w, lpf = self._half_w, self._load_per_force
-        grade_l = half_w * road.slope(0, k * state[TL]) * lpf
-        grade_r = half_w * road.slope(1, k * state[TR]) * lpf
-        self._ext = (grade_l + step_l, grade_r + step_r)
-        slip = slip_factor(dist, t)
-        if slip != self._slip:
-            self._set_slip(slip)
+        ul, ur, el, er = kernel.hold(self._c, self.roadway.slopes, float(u_left),
+                                     float(u_right), s[TL], s[TR], step_l, step_r)
+        self._cmd, self._ext = (ul, ur), (el, er)
+        self._slip = slip_factor(dist, t)
 
     def step(self, u_left: float, u_right: float, dt: float) -> None:
         """Hold the valve commands (V) for ``dt`` s and integrate (RK4 sub-steps).
 
-        Classic RK4 at ``substep_s`` (:func:`plant_kernel.rk4_period`, one compiled call
-        per period), with the spool end stops and stuck spools (``self.stuck``).
+        Classic RK4 at ``substep_s`` (:func:`plant_kernel.plant_period`, one compiled call
+        per period), with the spool end stops and stuck spools (``self.stuck``). The
+        commands are taken as Python floats: a numpy scalar would make every operation of
+        the period slower (the values are the same).
         """
-        self.hold_inputs(u_left, u_right)
         if dt != self._dt or self.substep_s != self._sub:  # sub-steps of this period length
             n = max(1, round(dt / self.substep_s))
             self._dt, self._sub, self._n, self._h = dt, self.substep_s, n, dt / n
-        ul, ur = self._cmd
-        ext_l, ext_r = self._ext
+        t, dist = self.t, self.disturbance
+        step_l, step_r = step_load_torque(dist, t)
+        slip = slip_factor(dist, t)
+        motion = self._motion_at
+        reuse = motion is not None and slip == self._slip
+        if motion is None:
+            motion = (0.0, 0.0, 0.0, 0.0, 0.0)
+        self._slip = slip
         stuck_l, stuck_r = self.stuck
-        self.state = list(kernel.rk4_period(
-            self._c, ul, ur, ext_l, ext_r,
-            stuck_l is not None, 0.0 if stuck_l is None else float(stuck_l),
-            stuck_r is not None, 0.0 if stuck_r is None else float(stuck_r),
-            self._n, self._h, *self.state))
+        self._periods += 1
+        cs, sn = self._trig
+        el, er, *state, cs, sn, fl, fr, vx, vy, wz = self._period(
+            self._c, self.roadway.slopes, float(u_left), float(u_right), step_l, step_r,
+            slip, math.nan if stuck_l is None else float(stuck_l),
+            math.nan if stuck_r is None else float(stuck_r), reuse, *motion,
+            self._periods % kernel.TRIG_REFRESH == 0, cs, sn, self._n, self._h,
+            *self._state)
+        self._state, self._trig, self._ext = state, (cs, sn), (el, er)
+        self._motion_at = (fl, fr, vx, vy, wz)
         self.t += dt
 
     # ------------------------------------------------------------------ observation
     def body_velocity(self) -> tuple[float, float]:
         """Forward speed v_x (m/s) and yaw rate ω_z (rad/s) of the chassis now."""
-        s = self.state
-        k = self._k
-        _, _, vx, _, wz = kernel.track_motion(self._c, k * s[WL], k * s[WR])
-        return vx, wz
+        motion = self._motion_at
+        if motion is None:
+            s, k = self._state, self._k
+            motion = self._motion_at = self._motion(self._c, self._slip, k * s[WL], k * s[WR])
+        return motion[2], motion[4]
 
     def tilt(self) -> tuple[float, float]:
-        """Pitch and roll of the chassis now (rad), from the floor under the tracks."""
-        s = self.state
-        k = self._k
-        road = self.roadway
-        sl, sr = k * s[TL], k * s[TR]
-        half_l = self._half_l
-        pitch = 0.5 * (
-            (road.height(0, sl + half_l) - road.height(0, sl - half_l))
-            + (road.height(1, sr + half_l) - road.height(1, sr - half_l))
-        ) / self._length
-        # the cross slope θ (+ = left side higher) rolls the chassis the other way
-        roll = (road.height(1, sr) - road.height(0, sl)) / self._gauge - self._tan_cross
-        return math.atan(pitch), math.atan(roll)
+        """Pitch and roll of the chassis now (rad), from the floor under the tracks
+        (:func:`plant_kernel.tilt`)."""
+        s, k = self._state, self._k
+        pitch, roll = kernel.tilt(self.roadway.heights, self._c, 0, k * s[TL], k * s[TR])
+        return pitch, roll
 
     def pose(self) -> Pose:
         """Where the chassis is and how fast it moves now (cheaper than :meth:`truth`)."""
-        s = self.state
+        s = self._state
         vx, wz = self.body_velocity()
         return Pose(self.t, s[X], s[Y], s[PHI], vx, wz, s[WL], s[WR])
 
     def truth(self) -> Truth:
         """The true state of the vehicle now."""
-        s = self.state
+        s = self._state
         k = self._k
         vx, wz = self.body_velocity()
         pitch, roll = self.tilt()
@@ -346,6 +288,14 @@ class Plant:
         )
 
 
-def _clip(v: float, lim: float) -> float:
-    """v bounded to ±lim (Python floats; :func:`plant_kernel.clip` in the compiled code)."""
-    return lim if v > lim else (-lim if v < -lim else v)
+def _compiled(kernel_fn: Any, *args: Any) -> Callable[..., Any]:
+    """The machine code of numba ``kernel_fn`` for the types of ``args``, callable directly.
+
+    Calling a numba dispatcher types every argument and selects an overload on each call;
+    a ``Plant`` always passes the same types (its arrays, Python floats, ints and bools),
+    so it resolves the overload once, here, and calls its entry point (as
+    ``wecs_service.control.observer`` does): the same compiled function, which still
+    unboxes (and checks) every argument.
+    """
+    kernel_fn(*args)  # compiled, or loaded from numba's cache, for these types
+    return kernel_fn.overloads[tuple(numba.typeof(a) for a in args)].entry_point

@@ -14,17 +14,21 @@ change of the track slip at a given time (``DisturbanceSpec``).
 from __future__ import annotations
 
 import math
-from array import array
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from vehicle_sim.plant_kernel import PROFILE_STEP_M, profile_lookup
 from wecs_service.scenario import DisturbanceSpec
 
-#: Spatial grid step of the stored profiles, m.
-PROFILE_STEP_M = 0.01
+__all__ = ["PROFILE_STEP_M", "PROFILE_LENGTH_M", "Roadway", "band_limited_profiles",
+           "profiles", "slip_factor", "step_load_torque"]
+
 #: Length of the stored profiles, m (beyond it they repeat).
 PROFILE_LENGTH_M = 400.0
+#: Samples of a profile.
+PROFILE_SAMPLES = int(PROFILE_LENGTH_M / PROFILE_STEP_M)
 #: Band of the unevenness: wavelengths from 0.3 m to 4 m (track-pitch to bump scale).
 WAVELENGTH_MIN_M = 0.3
 WAVELENGTH_MAX_M = 4.0
@@ -32,9 +36,20 @@ WAVELENGTH_MAX_M = 4.0
 SLOPE_RMS = 0.02
 
 
-def _band_limited_profile(rng: np.random.Generator, n: int, step: float) -> np.ndarray:
-    """A zero-mean random height profile with unit-RMS slope in the roadway band."""
-    return band_limited_profiles(rng.standard_normal(n), step)
+def profiles(roughness: float, seeds: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+    """Height (m) and slope profiles of the left and right track lanes of each seed,
+    float64 (len(seeds), 2, PROFILE_SAMPLES) each: each seed's generator draws the left
+    then the right lane's white noise; the band shaping runs on all rows at once (row by
+    row the same arithmetic, so a roadway is the same alone or in a batch)."""
+    n = PROFILE_SAMPLES
+    white = np.empty((2 * len(seeds), n))
+    for j, seed in enumerate(seeds):
+        rng = np.random.default_rng(seed)
+        rng.standard_normal(out=white[2 * j])
+        rng.standard_normal(out=white[2 * j + 1])
+    height = SLOPE_RMS * roughness * band_limited_profiles(white, PROFILE_STEP_M)
+    slope = np.gradient(height, PROFILE_STEP_M, axis=-1)
+    return height.reshape(len(seeds), 2, n), slope.reshape(len(seeds), 2, n)
 
 
 def band_limited_profiles(white: np.ndarray, step: float) -> np.ndarray:
@@ -69,40 +84,31 @@ def _band(n: int, step: float) -> tuple[np.ndarray, int, int]:
 class Roadway:
     """Seeded roadway: height profiles of the left and right track lanes.
 
-    ``height(side, s)`` in m and ``slope(side, s)`` (dimensionless) at track distance s.
+    ``height(side, s)`` in m and ``slope(side, s)`` (dimensionless) at track distance s;
+    ``heights``, ``slopes``: the profiles (2, PROFILE_SAMPLES), one numpy buffer each
+    (it goes back to the system with the vehicle), for the plant kernel's lookups
+    (:func:`vehicle_sim.plant_kernel.profile_value`, the one lookup of the single plant
+    and the batch).
     """
 
     roughness: float
     seed: int
+    heights: np.ndarray = field(init=False, repr=False)
+    slopes: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        rng = np.random.default_rng(self.seed)
-        n = int(PROFILE_LENGTH_M / PROFILE_STEP_M)
-        scale = SLOPE_RMS * self.roughness
-        # array('d'): scalar lookups as fast as from a list, a quarter of its memory, and
-        # one buffer that goes back to the system with the vehicle (a list of floats
-        # leaves its float objects' memory pages behind: the soak saw +16 MB steps)
-        heights = [scale * _band_limited_profile(rng, n, PROFILE_STEP_M) for _ in range(2)]
-        self._height = [array("d", h.tobytes()) for h in heights]
-        self._slope = [array("d", np.gradient(h, PROFILE_STEP_M).tobytes()) for h in heights]
-        self._n = n
-
-    def _lookup(self, table: array[float], s: float) -> float:
-        pos = (s / PROFILE_STEP_M) % self._n
-        i = int(pos)
-        if i >= self._n:  # s a hair below 0: the modulo rounds up to exactly n
-            i, pos = 0, 0.0
-        frac = pos - i
-        j = i + 1 if i + 1 < self._n else 0
-        return table[i] + frac * (table[j] - table[i])
+        height, slope = profiles(self.roughness, [self.seed])
+        self.heights, self.slopes = height[0], slope[0]
 
     def height(self, side: int, s: float) -> float:
         """Floor height under track ``side`` (0 left, 1 right) at distance s, m."""
-        return self._lookup(self._height[side], s)
+        out: float = profile_lookup(self.heights, side, s)
+        return out
 
     def slope(self, side: int, s: float) -> float:
         """Floor slope dh/ds under track ``side`` at distance s (rise per run)."""
-        return self._lookup(self._slope[side], s)
+        out: float = profile_lookup(self.slopes, side, s)
+        return out
 
 
 def step_load_torque(spec: DisturbanceSpec, t: float) -> tuple[float, float]:

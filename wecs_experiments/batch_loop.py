@@ -4,8 +4,8 @@ One period is :func:`wecs_experiments.runner.run_direct`'s, for every column: at
 controller reads the latest sensor samples (:func:`~wecs_service.control.law_kernels.
 walking_kernel`), the truth and the commands are recorded
 (:func:`~wecs_experiments.batch_metrics.add_kernel`), the vehicle holds the commands over
-[t_k, t_k+1] (:func:`~wecs_experiments.batch_plant.step_kernel` on the roadway slopes of
-:func:`~wecs_experiments.batch_params.window_slopes`) and its sensors sample at t_k+1
+[t_k, t_k+1] (:func:`~vehicle_sim.plant_kernel.step_kernel` on the roadway slopes of
+:func:`~vehicle_sim.plant_kernel.window_slopes`) and its sensors sample at t_k+1
 (:func:`~wecs_experiments.batch_sensors.encoder_kernel`, the pre-drawn noise, attitude
 every 5th and pressures every 10th tick). :func:`run_periods` strings the periods
 together without returning to Python, so the loop holds the GIL only while it is
@@ -26,8 +26,9 @@ from numba import njit
 from numpy.typing import NDArray
 
 from wecs_experiments.batch_metrics import MetricsArrays, RefSample, add_kernel
-from wecs_experiments.batch_params import K_K, K_YAW_RATE_BIAS, window_slopes
-from wecs_experiments.batch_plant import PHI, PL, T_VX, T_WZ, TL, TR, WL, WR, step_kernel
+from vehicle_sim.plant_kernel import K as K_K
+from vehicle_sim.plant_kernel import PHI, PL, T_VX, T_WZ, TL, TR, WL, WR, step_kernel, window_slopes
+from vehicle_sim.plant_kernel import YAW_RATE_BIAS as K_YAW_RATE_BIAS
 from wecs_experiments.batch_sensors import EncoderArrays, encoder_kernel, encoder_need
 from wecs_experiments.kernel_cache import refresh
 from wecs_service.control.law_kernels import ControllerArrays, Setpoint, walking_kernel, wrap
