@@ -19,11 +19,12 @@ import pytest
 
 from vehicle_sim.params import PlantParams
 from vehicle_sim.plant import Plant
+from vehicle_sim.plant_kernel import PHI, TL, WL, XL
 from vehicle_sim.roadway import Roadway, band_limited_profiles
 from vehicle_sim.sensors import EncoderMT
 from wecs_experiments.batch import run_batch, simulate
 from wecs_experiments.batch_params import PROFILE_CHUNK, BatchRoadway, robot_params
-from wecs_experiments.batch_plant import PHI, TL, WL, XL, BatchPlant
+from wecs_experiments.batch_plant import BatchPlant
 from wecs_experiments.batch_sensors import BatchEncoder, GaussStreams
 from wecs_experiments.metrics import compute_metrics
 from wecs_experiments.runner import run_direct
@@ -112,7 +113,10 @@ def test_results_do_not_depend_on_the_thread_count() -> None:
 
 
 def test_plant_open_loop_matches_scalar_plant() -> None:
-    """Saturating, reversing commands, a step load and a slip change: same states."""
+    """Saturating, reversing commands, a step load and a slip change: BatchPlant's columns
+    are the single Plant's runs bit for bit (both run vehicle_sim.plant_kernel's period;
+    the batch reads the slopes from its stored windows, the Plant from the full
+    profiles: the same samples)."""
     dist = DisturbanceSpec(roughness=1.5, load_torque_Nm=400.0, load_time_s=0.4,
                            load_side="right", slip_change_time_s=0.7, slip_change_scale=1.6)
     nominal = PlantParams()
@@ -130,12 +134,11 @@ def test_plant_open_loop_matches_scalar_plant() -> None:
     for i, p in enumerate(plants):
         st = p.state
         tr = p.truth()
-        np.testing.assert_allclose(bp.s[XL:WL + 2, i], st[0:8], rtol=1e-12, atol=1e-9)
-        np.testing.assert_allclose(bp.s[TL:TL + 2, i], st[8:10], rtol=1e-12, atol=1e-12)
-        assert bp.s[PHI, i] == pytest.approx(st[12], abs=1e-12)
-        assert (bp.x[i], bp.y[i]) == pytest.approx((st[10], st[11]), abs=1e-12)
-        assert bp.speed[i] == pytest.approx(tr.speed_mps, abs=1e-12)
-        assert bp.yaw_rate[i] == pytest.approx(tr.yaw_rate_radps, abs=1e-12)
+        assert bp.s[XL:WL + 2, i].tolist() == st[0:8]
+        assert bp.s[TL:TL + 2, i].tolist() == st[8:10]
+        assert bp.s[PHI, i] == st[12]
+        assert (bp.x[i], bp.y[i]) == (st[10], st[11])
+        assert (bp.speed[i], bp.yaw_rate[i]) == (tr.speed_mps, tr.yaw_rate_radps)
 
 
 def test_roadway_window_and_fallback() -> None:
@@ -158,10 +161,10 @@ def test_roadway_profiles_batched_equal_the_scalar_roadway_bit_for_bit() -> None
     seeds = list(range(50, 50 + PROFILE_CHUNK + 3))
     road = BatchRoadway(0.8, seeds, forward_m=1.0)
     for r in (0, 1, PROFILE_CHUNK - 1, PROFILE_CHUNK, PROFILE_CHUNK + 2):
-        slope = np.array(Roadway(0.8, seeds[r])._slope)  # (2, n) as the scalar code has it
+        slope = Roadway(0.8, seeds[r]).slopes  # (2, n) as the scalar code has it
         assert np.array_equal(road.table[r, :, : road.n_fwd + 1], slope[:, : road.n_fwd + 1])
         assert np.array_equal(road.table[r, :, road.n_fwd + 1:], slope[:, road.n - road.n_back:])
-    assert np.array_equal(road.full_slopes(seeds[3]), np.array(Roadway(0.8, seeds[3])._slope))
+    assert np.array_equal(road.full_slopes(seeds[3]), Roadway(0.8, seeds[3]).slopes)
     rows = np.random.default_rng(1).standard_normal((3, 4000))
     together = band_limited_profiles(rows, 0.01)
     for i in range(3):

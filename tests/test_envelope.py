@@ -116,10 +116,10 @@ def test_the_envelope_uses_the_plants_wong_relation() -> None:
     """The envelope's track forces are plant_kernel.track_motion's at the same speeds."""
     p = PlantParams()
     plant = Plant(p, DisturbanceSpec(0.0, cross_slope_rad=0.1, resistance_asymmetry=0.2))
-    roll = (plant._c[plant_kernel.ROLL_L], plant._c[plant_kernel.ROLL_R])
-    loads = (plant._c[plant_kernel.LOAD_L], plant._c[plant_kernel.LOAD_R])
+    roll = (plant._c[0, plant_kernel.ROLL_L], plant._c[0, plant_kernel.ROLL_R])
+    loads = (plant._c[0, plant_kernel.LOAD_L], plant._c[0, plant_kernel.LOAD_R])
     for vl, vr in [(0.2, 0.2), (0.18, 0.24), (0.25, 0.1), (0.003, 0.1), (-0.05, 0.1)]:
-        want = plant_kernel.track_motion(plant._c, vl, vr)[:2]
+        want = plant._track_motion(vl, vr)[:2]
         got = envelope._track_forces(p, vl, vr, roll, loads)
         assert got == pytest.approx(want, rel=1e-12, abs=1e-9)
 

@@ -12,6 +12,7 @@ import math
 import numpy as np
 import pytest
 
+from vehicle_sim import plant_kernel
 from vehicle_sim.params import (
     PlantParams,
     common_mode_inertia,
@@ -19,8 +20,15 @@ from vehicle_sim.params import (
     hydraulic_natural_frequency,
     steering_mode_inertia,
 )
-from vehicle_sim.plant import PHI, PL, PR, TL, TR, VXR, WL, WR, XL, XR, Plant, X, Y
-from vehicle_sim.roadway import SLOPE_RMS, WAVELENGTH_MAX_M, WAVELENGTH_MIN_M, Roadway
+from vehicle_sim.plant import PHI, PL, PR, TL, TR, VXL, VXR, WL, WR, XL, XR, Plant, X, Y
+from vehicle_sim.roadway import (
+    SLOPE_RMS,
+    WAVELENGTH_MAX_M,
+    WAVELENGTH_MIN_M,
+    Roadway,
+    slip_factor,
+    step_load_torque,
+)
 from wecs_service.scenario import DisturbanceSpec
 
 FLAT = DisturbanceSpec(roughness=0.0)
@@ -198,7 +206,10 @@ def test_steady_speed_and_pressure(u_v: float) -> None:
     assert x == pytest.approx(u_v / 10.0, rel=1e-9)
     q = p.rated_flow * x * math.sqrt((p.supply_pressure - pres) / p.supply_pressure)
     assert w == pytest.approx((q - p.leakage * pres) / p.motor_displacement, rel=1e-6)
-    assert plant._flow(x, pres) == pytest.approx(q, rel=1e-12)
+    c = plant._c[0]
+    flow = plant_kernel.orifice_flow(x, pres, c[plant_kernel.SUPPLY], c[plant_kernel.RATED_FLOW],
+                                     c[plant_kernel.LINEAR_ROOT])
+    assert flow == pytest.approx(q, rel=1e-12)
     roll_torque = p.rolling_coeff * 0.5 * p.weight * p.track_per_motor / p.reducer_efficiency
     assert roll_torque == pytest.approx(274.68, rel=1e-4)
     p_expected = (roll_torque + p.viscous_damping * w) / p.motor_displacement
@@ -424,7 +435,7 @@ def test_roadway_lookup_just_behind_the_start_wraps_to_the_first_sample() -> Non
     (s/step) % n rounds to exactly n; the lookup wraps to sample 0 instead of indexing past
     the table (an IndexError before)."""
     road = Roadway(1.0, 7)
-    n = road._n
+    n = road.slopes.shape[1]
     assert (-1e-20 / 0.01) % n == n  # the float rounding in question
     for side in (0, 1):
         assert road.height(side, -1e-20) == road.height(side, 0.0)
@@ -457,3 +468,63 @@ def test_compiled_step_is_rk4_of_derivatives_on_python_floats() -> None:
     plant.step(7, 3.0, h)
     assert plant.state == by_hand
     assert all(type(v) is float for v in plant.state)
+
+
+def test_plant_is_one_column_of_the_batch_kernel() -> None:
+    """The one plant kernel over columns: 64 robots (scaled parameters, their own
+    roadways, a tilted uneven floor, a step load, a slip change, saturating and reversing
+    commands, a stuck spool on some columns from 0.4 s) stepped as the 64 columns of
+    ``plant_kernel.step_kernel`` give, column by column, bit for bit the state, position
+    and body motion of 64 ``Plant`` (N = 1) runs."""
+    from wecs_service.scenario import PlantScales
+
+    n, periods = 64, 900
+    dist = DisturbanceSpec(roughness=1.2, cross_slope_rad=0.08, resistance_asymmetry=0.1,
+                           load_torque_Nm=350.0, load_time_s=0.3, load_side="both",
+                           slip_change_time_s=0.5, slip_change_scale=1.5)
+    rng = np.random.default_rng(64)
+    nominal = PlantParams()
+    scales = [PlantScales(*(float(v) for v in rng.uniform(0.7, 1.3, 5))) for _ in range(n)]
+    plants = [Plant(nominal.scaled(sc), dist, seed=100 + j) for j, sc in enumerate(scales)]
+    c = np.array([plant_kernel.constants(nominal.scaled(sc), dist) for sc in scales])
+    s = np.zeros((plant_kernel.N_ROWS, n))
+    s[plant_kernel.STUCK_L:plant_kernel.STUCK_R + 1] = math.nan
+    pos, trig, truth = np.zeros((2, n)), np.vstack([np.ones(n), np.zeros(n)]), \
+        np.zeros((plant_kernel.N_TRUTH, n))
+    plant_kernel.truth_kernel(s, truth, c, 1.0)
+    stuck = {j: (j % 2, float(rng.uniform(-1.0, 1.0))) for j in range(0, n, 5)}
+    slope = np.zeros((2, n))
+    t, slip_prev, stroke = 0.0, 1.0, 0.0
+    for k in range(periods):
+        u = np.vstack([12.0 * np.sin(k * 0.01 + np.arange(n)) + rng.normal(0, 2.0, n),
+                       6.0 + 8.0 * np.cos(k * 0.007 + np.arange(n)) + rng.normal(0, 2.0, n)])
+        if k == 400:
+            for j, (side, x) in stuck.items():
+                s[plant_kernel.STUCK_L + side, j] = x
+                plants[j].stuck[side] = x
+        for j, p in enumerate(plants):
+            for side in range(2):
+                slope[side, j] = plant_kernel.profile_lookup(
+                    p.roadway.slopes, side, c[j, plant_kernel.K] * s[plant_kernel.TL + side, j])
+            p.step(float(u[0, j]), float(u[1, j]), DT)
+        step_l, step_r = step_load_torque(dist, t)
+        slipf = slip_factor(dist, t)
+        plant_kernel.step_kernel(s, pos, trig, truth, u, c, slipf, step_l, step_r,
+                                 slipf == slip_prev, 2, DT / 2,
+                                 (k + 1) % plant_kernel.TRIG_REFRESH == 0, slope)
+        slip_prev, t = slipf, t + DT
+        stroke = max(stroke, float(np.max(np.abs(s[plant_kernel.XL:plant_kernel.XR + 1]))))
+    rows = [plant_kernel.XL, plant_kernel.XR, plant_kernel.VXL, plant_kernel.VXR,
+            plant_kernel.PL, plant_kernel.PR, plant_kernel.WL, plant_kernel.WR,
+            plant_kernel.TL, plant_kernel.TR]
+    for j, p in enumerate(plants):
+        st = p.state
+        assert [st[i] for i in (XL, XR, VXL, VXR, PL, PR, WL, WR, TL, TR)] == \
+            s[rows, j].tolist()
+        assert (st[X], st[Y], st[PHI]) == (pos[0, j], pos[1, j], s[plant_kernel.PHI, j])
+        assert p.body_velocity() == (truth[plant_kernel.T_VX, j], truth[plant_kernel.T_WZ, j])
+    # the faults and the floor acted: stuck spools held, the columns differ
+    for j, (side, x) in stuck.items():
+        assert s[plant_kernel.XL + side, j] == x
+    assert np.ptp(pos[0]) > 0.01 and np.ptp(pos[1]) > 1e-3
+    assert stroke == 1.0  # the end stops were hit

@@ -17,12 +17,13 @@ import pytest
 
 from vehicle_sim.params import PlantParams
 from vehicle_sim.plant import PHI, PL, PR, WL, WR, XL, Plant, X, Y
+from vehicle_sim.plant_kernel import PHI as B_PHI
+from vehicle_sim.plant_kernel import TL
+from vehicle_sim.plant_kernel import XL as B_XL
 from vehicle_sim.vehicle import Vehicle
 from wecs_experiments.batch import run_batch
 from wecs_experiments.batch_params import BatchRoadway, robot_params
-from wecs_experiments.batch_plant import PHI as B_PHI
-from wecs_experiments.batch_plant import TL, BatchPlant
-from wecs_experiments.batch_plant import XL as B_XL
+from wecs_experiments.batch_plant import BatchPlant
 from wecs_experiments.runner import run_direct
 from wecs_service.machine import G, track_normal_loads
 from wecs_service.scenario import (
@@ -164,11 +165,10 @@ def test_batch_plant_open_loop_matches_scalar_plant_on_the_tilted_floor() -> Non
             p.step(float(u[0, i]), float(u[1, i]), DT)
     for i, p in enumerate(plants):
         st = p.state
-        np.testing.assert_allclose(bp.s[B_XL:B_XL + 8, i], st[XL:XL + 8], rtol=1e-12,
-                                   atol=1e-9)
-        np.testing.assert_allclose(bp.s[TL:TL + 2, i], st[8:10], rtol=1e-12, atol=1e-12)
-        assert bp.s[B_PHI, i] == pytest.approx(st[PHI], abs=1e-12)
-        assert (bp.x[i], bp.y[i]) == pytest.approx((st[10], st[11]), abs=1e-12)
+        assert bp.s[B_XL:B_XL + 8, i].tolist() == st[XL:XL + 8]  # the same kernel: exact
+        assert bp.s[TL:TL + 2, i].tolist() == st[8:10]
+        assert bp.s[B_PHI, i] == st[PHI]
+        assert (bp.x[i], bp.y[i]) == (st[10], st[11])
     # the floor did act: the tilted robots are off the level robot's track
     assert abs(plants[0].state[Y]) > 1e-4
 

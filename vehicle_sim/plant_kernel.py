@@ -91,15 +91,14 @@ PROFILE_STEP_M = 0.01
     SLIP_PER_TRACTION,  # k_s before the period's slip factor
     ICR_EXPANSION,  # χ before the period's slip factor
     FULL_SCALE,  # valve command of full stroke, V
-    INV_EPS,  # 1/ε of the smoothed sgn(V), s/m
-    INV_ICR_SPACING,  # 1/(χB) of the motor-speed kinematics, 1/m
-    INV_GAUGE,  # 1/B, 1/m
-    INV_HALF_L,  # 1/(L/2), 1/m
-    STEER_ARG,  # B/(2ε), s (the steering moment's smoothed sgn(ω_z))
-    STEER_MOMENT,  # W cos θ·L/4, N·m
+    EPS,  # ε, the smoothing speed of sgn(V), m/s
+    TWO_EPS,  # 2ε, m/s
+    EPS_SAT,  # TANH_ONE·ε: beyond it tanh(V/ε) is ±1.0, m/s
+    TWO_EPS_SAT,  # TANH_ONE·2ε, m/s
+    ICR_SPACING,  # χB of the motor-speed kinematics, m
     YAW_RATE_BIAS,  # the gyro's bias, rad/s (read by the batch's sensors, not the plant)
-) = range(35)
-N_CONSTANTS = 35
+) = range(34)
+N_CONSTANTS = 34
 
 #: Rows of a column's state (N_ROWS, N): spools x (±1), their rates (1/s), load pressures
 #: (Pa), motor speeds (rad/s), heading φ (rad), motor angles θ (rad), and the position
@@ -171,12 +170,11 @@ def constants(p: PlantParams, world: DisturbanceSpec | None = None,
     c[SLIP_PER_TRACTION] = p.slip_per_traction
     c[ICR_EXPANSION] = p.icr_expansion
     c[FULL_SCALE] = p.command_full_scale_v
-    c[INV_EPS] = 1.0 / p.smoothing_speed
-    c[INV_ICR_SPACING] = 1.0 / spacing
-    c[INV_GAUGE] = 1.0 / p.track_gauge
-    c[INV_HALF_L] = 1.0 / (0.5 * p.contact_length)
-    c[STEER_ARG] = p.track_gauge / (2.0 * p.smoothing_speed)
-    c[STEER_MOMENT] = w_n * p.contact_length / 4.0
+    c[EPS] = p.smoothing_speed
+    c[TWO_EPS] = 2.0 * p.smoothing_speed
+    c[EPS_SAT] = TANH_ONE * c[EPS]
+    c[TWO_EPS_SAT] = TANH_ONE * c[TWO_EPS]
+    c[ICR_SPACING] = spacing
     c[YAW_RATE_BIAS] = yaw_rate_bias
     return c
 
@@ -190,9 +188,11 @@ def profile_point(s: float, n: int) -> tuple[int, int, float]:
     i, j = i + 1 (mod n) either side and the fraction between them. Python's float
     modulo (fmod, then towards the divisor's sign); a distance a hair below 0 rounds up
     to exactly n and wraps to sample 0."""
-    pos = np.fmod(s / PROFILE_STEP_M, float(n))
-    if pos < 0.0:
-        pos += n
+    pos = s / PROFILE_STEP_M
+    if not 0.0 <= pos < n:  # (fmod is the identity on [0, n): spare the libm call there)
+        pos = np.fmod(pos, float(n))
+        if pos < 0.0:
+            pos += n
     i = int(pos)
     if i >= n:
         i, pos = 0, 0.0
@@ -203,7 +203,10 @@ def profile_point(s: float, n: int) -> tuple[int, int, float]:
 @njit(cache=True, inline="always")
 def profile_value(table: Array, side: int, s: float) -> float:
     """Profile ``table[side]`` (height m, or slope) at track distance s, m, linear between
-    the samples (``vehicle_sim.roadway.Roadway``)."""
+    the samples (``vehicle_sim.roadway.Roadway``); 0.0 for a non-finite distance (a
+    diverged robot has no roadway)."""
+    if not math.isfinite(s):
+        return 0.0
     i, j, frac = profile_point(s, table.shape[1])
     ti = table[side, i]
     return ti + frac * (table[side, j] - ti)
@@ -275,6 +278,17 @@ def tanh(x: float) -> float:
     if x < -TANH_ONE:
         return -1.0
     return math.tanh(x)
+
+
+@njit(cache=True, inline="always")
+def tanh_ratio(a: float, b: float, sat: float) -> float:
+    """tanh(a/b) for b > 0, bit for bit, without the division where |a| > ``sat`` =
+    TANH_ONE·b (then |a/b| > TANH_ONE·(1 − 2⁻⁵²) and the result is ±1.0)."""
+    if a > sat:
+        return 1.0
+    if a < -sat:
+        return -1.0
+    return tanh(a / b)
 
 
 @njit(cache=True, inline="always")
@@ -353,25 +367,26 @@ def track_motion(vl: float, vr: float, c: Array, i: int, slip_gain: float,
     slip −ω_z·x_0 (eq. 1–3) and the cross slope's creep (docs/model.md). ``slip_gain``,
     ``ground_spacing``: :func:`slip_constants` of the period.
     """
+    eps = c[i, EPS]
+    w = c[i, WEIGHT]
     vx = 0.5 * (vl + vr)
-    wz = (vr - vl) * c[i, INV_ICR_SPACING]
+    wz = (vr - vl) / c[i, ICR_SPACING]
     # rolling resistance, Wong: R_i = f_i N_i sgn(V_i), sgn smoothed near standstill
-    roll_l = c[i, ROLL_L] * tanh(vl * c[i, INV_EPS])
-    roll_r = c[i, ROLL_R] * tanh(vr * c[i, INV_EPS])
+    roll_l = c[i, ROLL_L] * tanh_ratio(vl, eps, c[i, EPS_SAT])
+    roll_r = c[i, ROLL_R] * tanh_ratio(vr, eps, c[i, EPS_SAT])
     # lateral coefficient, Wong: μ_t = μ_max/(0.925 + 0.15 R/B), R = |v_x/ω_z|,
     # written as μ_max|ω_z|/(0.925|ω_z| + 0.15|v_x|/B) so it is finite going straight
     awz = abs(wz)
-    mu_t = c[i, MU_MAX] * awz / (0.925 * awz + 0.15 * abs(vx) * c[i, INV_GAUGE] + 1e-9)
+    mu_t = c[i, MU_MAX] * awz / (0.925 * awz + 0.15 * abs(vx) / c[i, GAUGE] + 1e-9)
     # centrifugal force and turning-centre shift x_0 = F_c L/(2 μ_t W) (≤ L/2)
     f_c = c[i, MASS] * vx * wz
     half_l = c[i, HALF_L]
-    x0 = abs(f_c) * c[i, LENGTH] / (2.0 * mu_t * c[i, WEIGHT] + 1e-9)
+    x0 = abs(f_c) * c[i, LENGTH] / (2.0 * mu_t * w + 1e-9)
     x0 = half_l if half_l < x0 else x0  # min(x0, L/2)
     # steering resistance moment M_r = μ_t (W L/4)(1 − (2 x_0/L)²), against ω_z
-    r = x0 * c[i, INV_HALF_L]
-    m_r = mu_t * c[i, STEER_MOMENT] * (1.0 - r * r)
-    m_r *= tanh(wz * c[i, STEER_ARG])
-    steer = m_r * c[i, INV_GAUGE]  # (F_R − F_L)·B/2 = M_r  →  ±M_r/B per track
+    m_r = mu_t * w * c[i, LENGTH] * 0.25 * (1.0 - (x0 / half_l) ** 2)  # ·¼ ≡ /4, exactly
+    m_r *= tanh_ratio(wz * c[i, GAUGE], c[i, TWO_EPS], c[i, TWO_EPS_SAT])
+    steer = m_r / c[i, GAUGE]  # (F_R − F_L)·B/2 = M_r  →  ±M_r/B per track
     fres_l = roll_l - steer
     fres_r = roll_r + steer
     vgx, vgy, wz_g = ground_motion(vl, vr, fres_l, fres_r, x0, slip_gain, c[i, LOAD_L],
