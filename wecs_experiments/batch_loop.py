@@ -25,10 +25,10 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from wecs_experiments.batch_metrics import MetricsArrays, RefSample, add_kernel
-from vehicle_sim.plant_kernel import K as K_K
 from vehicle_sim.plant_kernel import PHI, PL, T_VX, T_WZ, TL, TR, WL, WR, step_kernel, window_slopes
 from vehicle_sim.plant_kernel import YAW_RATE_BIAS as K_YAW_RATE_BIAS
+from vehicle_sim.plant_kernel import K as K_K
+from wecs_experiments.batch_metrics import MetricsArrays, RefSample, add_kernel
 from wecs_experiments.batch_sensors import EncoderArrays, encoder_kernel, encoder_need
 from wecs_experiments.kernel_cache import refresh
 from wecs_service.control.law_kernels import ControllerArrays, Setpoint, walking_kernel, wrap

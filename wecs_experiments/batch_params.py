@@ -61,8 +61,9 @@ class BatchRoadway:
     """The roadway slope under each robot's tracks, from each robot's seed.
 
     Profiles are made by ``vehicle_sim.roadway.profiles``, as ``Roadway`` makes them, but
-    only the slope over ``[-back_m, forward_m]`` of track distance is kept, float64, shape (N, 2, W). A lookup outside it falls back to the
-    full profile (regenerated and cached for that robot).
+    only the slope over ``[-back_m, forward_m]`` of track distance is kept, float64, shape
+    (N, 2, W). A lookup outside it falls back to the full profile (regenerated and cached
+    for that robot).
     """
 
     def __init__(self, roughness: float, seeds: Sequence[int], forward_m: float,
