@@ -20,17 +20,21 @@ right-hand side on a state array, for ODE solvers (``scipy.integrate``, ``wecs-b
 
 Arithmetic (never ``fastmath``: every operation is an IEEE operation in a fixed order):
 
-- the divisions of the equations by constants are multiplications by their inverses
-  (``INV_*``), and ``W·L/4`` and ``B/(2ε)`` are pre-multiplied; the divisions by states
-  remain;
+- the equations are evaluated as written, divisions by constants included: a
+  multiplication by the inverse rounds differently, and the closed loop (encoder edges,
+  the observer's unit additions) turns a rounding-level change of a fed-back state into
+  ≈ 1e-4 relative on the paper's metrics within 20 s (``tests/test_determinism.py``).
+  Where tanh(V/ε) or tanh(ω_z B/(2ε)) is ±1.0 whatever the rounding (|argument| >
+  ``TANH_ONE``) the division and the libm call are skipped (:func:`tanh_ratio`);
 - the world-frame kinematics (eq. 1–3) are regrouped: within a period the RK stages
   integrate the body velocity turned by δ = φ − φ₀ of the stage (δ³ series for
   |δ| ≤ ``SMALL_ANGLE_RAD``, else cos/sin) into the period's displacement ξ, η, which
-  ``cos φ₀, sin φ₀`` of the period's start turn into the world frame once per period
-  (X, Y feed back into nothing, so this is the same RK4 sum regrouped). cos φ₀, sin φ₀
-  follow φ by the exact rotation of :func:`_rotate1` and are recomputed from φ every
-  ``TRIG_REFRESH`` periods. :func:`rhs_array` keeps the plain form Ẋ = v_x cos φ − v_y sin φ,
-  Ẏ = v_x sin φ + v_y cos φ.
+  ``cos φ₀, sin φ₀`` of the period's start turn into the world frame once per period.
+  X, Y feed back into nothing, so this is the same RK4 sum regrouped (X, Y differ from
+  the per-stage cos/sin form by ≈ 1e-14 m; every other state is the same to the bit).
+  cos φ₀, sin φ₀ follow φ by the exact rotation of :func:`_rotate1` and are recomputed
+  from φ every ``TRIG_REFRESH`` periods. :func:`rhs_array` keeps the plain form
+  Ẋ = v_x cos φ − v_y sin φ, Ẏ = v_x sin φ + v_y cos φ.
 
 A call from Python costs ≈ 0.2 µs plus ≈ 30 ns per scalar argument (≈ 150 ns per array),
 so a period is one call, never one per stage.

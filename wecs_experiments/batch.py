@@ -4,7 +4,7 @@ The same loop as :func:`wecs_experiments.runner.run_direct` — at t_k the contr
 the latest sensor samples, the truth is recorded, the vehicle holds the commands over
 [t_k, t_k+1] and its sensors sample — for many robots at once, compiled (numba):
 :func:`wecs_experiments.batch_loop.run_periods` runs whole blocks of periods of every
-column (the kernels of :mod:`~wecs_experiments.batch_plant`,
+column (the plant kernel of :mod:`vehicle_sim.plant_kernel`,
 :mod:`~wecs_experiments.batch_sensors`, :mod:`~wecs_experiments.batch_control`,
 :mod:`~wecs_experiments.batch_observer`, :mod:`~wecs_experiments.batch_metrics`) without
 the GIL, so :func:`simulate` runs groups of robots in threads side by side. Python

@@ -409,7 +409,7 @@ def solve_ivp_comparison(reps: int, duration_s: float) -> Figure:
         "rk4_wall_s": median(ours_wall), "rk45_wall_s": median(ivp_wall),
         "rk4_cpu_s": median(ours_cpu), "rk45_cpu_s": median(ivp_cpu),
         "speedup_cpu": median(ivp_cpu) / median(ours_cpu), "reps": reps,
-        "rk4_integrator": "Plant.step: plant_kernel.rk4_period, one compiled call per period",
+        "rk4_integrator": "Plant.step: plant_kernel.plant_period, one compiled call per period",
         "rk45_rhs": "Plant.derivatives_array: plant_kernel.rhs_array, compiled, per evaluation",
     }
     if chosen is None:
