@@ -24,6 +24,7 @@ from wecs_experiments.batch_params import PROFILE_CHUNK, BatchRoadway, robot_par
 from wecs_experiments.batch_plant import BatchPlant
 from wecs_experiments.metrics import compute_metrics
 from wecs_experiments.runner import run_direct
+from wecs_service.control.walking import CONTROLLERS
 from wecs_service.scenario import (
     ControlSpec,
     DisturbanceSpec,
@@ -32,7 +33,6 @@ from wecs_service.scenario import (
     suite_scenarios,
 )
 
-TOL = 1e-6
 SCALES = [PlantScales(), PlantScales(1.3, 0.7, 1.2, 0.8, 1.3),
           PlantScales(0.7, 1.3, 0.8, 1.2, 0.7)]
 SEEDS = [1, 11, 23]
@@ -62,8 +62,8 @@ def test_agrees_with_run_direct(scenario: str, controller: str, follow: bool) ->
         got = res.traces[(controller, i)]
         assert len(got) == len(ref) == round(duration * 1000)
         for name in FIELDS:
-            np.testing.assert_allclose(getattr(got, name), getattr(ref, name), rtol=0,
-                                       atol=TOL, err_msg=name)
+            np.testing.assert_allclose(getattr(got, name), getattr(ref, name), rtol=1e-9,
+                                       atol=1e-12, err_msg=name)
         want = compute_metrics(ref, sc.reference.start_time_s)
         have = res.robot_metrics(controller, i)
         assert have["stable"] == want["stable"]
@@ -76,6 +76,43 @@ def test_agrees_with_run_direct(scenario: str, controller: str, follow: bool) ->
         own = compute_metrics(got, sc.reference.start_time_s)
         for key, value in own.items():
             assert have[key] == pytest.approx(value, rel=1e-9, abs=1e-12, nan_ok=True), key
+
+
+@pytest.mark.parametrize("scenario", sorted(SUITE))
+def test_every_suite_scenario_agrees_with_run_direct_to_1e9(scenario: str) -> None:
+    """Issue 14: the single robot and the batch run the same kernels (plant, encoder and
+    noise streams, laws, guidance, metrics), so on every roadway of the suite (its own
+    plant scales and seed, path following, 6 s) each controller's batch column is the
+    scalar run to 1e-9 relative (in fact bit for bit), every trace field and metric."""
+    sc = load_scenario(SUITE[scenario])
+    res = simulate(sc, CONTROLLERS, 1, seeds=[sc.seed], duration_s=6.0, record=[0])
+    for controller in CONTROLLERS:
+        ref = run_direct(sc, controller, duration_s=6.0)
+        got = res.traces[(controller, 0)]
+        for name in FIELDS:
+            np.testing.assert_allclose(getattr(got, name), getattr(ref, name), rtol=1e-9,
+                                       atol=1e-12, err_msg=f"{controller} {name}")
+        want = compute_metrics(ref, sc.reference.start_time_s)
+        have = res.robot_metrics(controller, 0)
+        for key, value in want.items():
+            assert have[key] == pytest.approx(value, rel=1e-9, abs=1e-12, nan_ok=True), key
+
+
+def test_one_robot_is_one_column_of_64() -> None:
+    """N = 1 equals one column of N = 64 (random plant scales and seeds, every
+    controller, path following on a saturating arc): the same metrics bit for bit."""
+    rng = np.random.default_rng(64)
+    scales = [PlantScales(*rng.uniform(0.7, 1.3, 5)) for _ in range(64)]
+    seeds = [int(v) for v in rng.integers(0, 2**31, 64)]
+    sc = load_scenario(SUITE["arc-right-8m-fast"])
+    many = simulate(sc, CONTROLLERS, 64, scales=scales, seeds=seeds, duration_s=2.0)
+    for i in (0, 17, 63):
+        one = simulate(sc, CONTROLLERS, 1, scales=[scales[i]], seeds=[seeds[i]],
+                       duration_s=2.0)
+        for controller in CONTROLLERS:
+            for key, value in one.metrics[controller].items():
+                np.testing.assert_array_equal(many.metrics[controller][key][i], value[0],
+                                              err_msg=f"{controller} {key}")
 
 
 def test_mixed_batch_equals_separate_batches() -> None:
