@@ -487,27 +487,29 @@ def test_wrap_angle_range_edge() -> None:
 
 
 def test_heading_filter_converges_to_a_constant_heading() -> None:
-    """Zero yaw rate, constant measurement φ_m = 0.5 after starting at 0: the residual
-    ε = φ_m − φ̂ obeys ε'' + ε'/τ + ε/(τ·T_b) = 0 with ε(0) = 0.5 and ε'(0) = −ε(0)/τ
-    (b̂ = 0 at the start): ε = A·e^(p₁t) + B·e^(p₂t) over the two real roots, up to the
-    discretisation at dt/τ = 0.005; the bias estimate returns to zero."""
+    """Zero yaw rate, constant measurement φ_m = 0.04 rad after starting at 0 (inside
+    HEADING_JUMP_RAD): the residual ε = φ_m − φ̂ obeys ε'' + ε'/τ + ε/(τ·T_b) = 0 with
+    ε(0) = φ_m and ε'(0) = −ε(0)/τ (b̂ = 0 at the start): ε = A·e^(p₁t) + B·e^(p₂t) over
+    the two real roots, up to the discretisation at dt/τ = 0.005; the bias estimate
+    returns to zero."""
     from wecs_service.control.law_kernels import BIAS_TIME_S
 
     tau = 0.2
     root = math.sqrt(1.0 / tau**2 - 4.0 / (tau * BIAS_TIME_S))
     p1, p2 = (-1.0 / tau + root) / 2.0, (-1.0 / tau - root) / 2.0  # slow, fast
-    b = (-0.5 / tau - 0.5 * p1) / (p2 - p1)
-    a = 0.5 - b
+    step = 0.04
+    b = (-step / tau - step * p1) / (p2 - p1)
+    a = step - b
     f = HeadingFilter(tau)
     assert f.update(0.0, 0.0, DT) == 0.0  # first call: the measurement itself
     v = 0.0
     for n in range(1, 40_001):
-        v = f.update(0.5, 0.0, DT)
+        v = f.update(step, 0.0, DT)
         if n in (100, 400, 1600, 5000, 20_000):
             t = n * DT
             eps = a * math.exp(p1 * t) + b * math.exp(p2 * t)
-            assert 0.5 - v == pytest.approx(eps, abs=0.01 * 0.5), n
-    assert v == pytest.approx(0.5, abs=1e-4) and abs(f.bias) < 1e-4
+            assert step - v == pytest.approx(eps, abs=0.01 * step), n
+    assert v == pytest.approx(step, abs=1e-5) and abs(f.bias) < 1e-5
 
 
 @pytest.mark.parametrize("bias", [0.02, -0.01])
@@ -528,6 +530,25 @@ def test_heading_filter_estimates_the_gyro_bias(bias: float) -> None:
     assert plain - phi == pytest.approx(bias * tau, rel=0.01)
 
 
+def test_heading_filter_takes_a_heading_jump_as_it_is() -> None:
+    """A heading signal that jumps by more than HEADING_JUMP_RAD (a lockstep run's first
+    period sees 0 before the sensor's first sample; a re-initialised sensor): the filter
+    takes the new heading at once and its bias estimate learns nothing from the jump;
+    a residual inside the bound is filtered as usual."""
+    from wecs_service.control.law_kernels import HEADING_JUMP_RAD
+
+    f = HeadingFilter(0.2)
+    f.update(0.0, 0.0, DT)
+    assert f.update(0.46, 0.0, DT) == pytest.approx(0.46)
+    assert f.bias == 0.0
+    for _ in range(1000):
+        f.update(0.46, 0.0, DT)
+    assert f.value == pytest.approx(0.46) and f.bias == 0.0
+    small = 0.8 * HEADING_JUMP_RAD
+    v = f.update(0.46 + small, 0.0, DT)
+    assert v == pytest.approx(0.46 + small * DT / 0.2) and f.bias < 0.0
+
+
 def test_heading_filter_integrates_the_yaw_rate_and_stays_unwrapped() -> None:
     """Measured heading (wrapped) and gyro consistent with φ = 3 + 1·t: the prediction
     v + ω dt lands exactly on the new heading, so the filter follows it with zero error
@@ -537,12 +558,13 @@ def test_heading_filter_integrates_the_yaw_rate_and_stays_unwrapped() -> None:
     for k in range(1, 1001):
         v = f.update(wrap_angle(3.0 + k * DT), 1.0, DT)
     assert v == pytest.approx(4.0, abs=1e-9)
-    # with a huge τ the correction vanishes and the output is the gyro's integral
+    # with a huge τ the correction vanishes and the output is the gyro's integral (kept
+    # inside HEADING_JUMP_RAD of the measurement, beyond which it would be taken)
     g = HeadingFilter(1e12)
     g.update(0.0, 0.0, DT)
     for _ in range(1000):
-        w = g.update(0.0, 0.3, DT)
-    assert w == pytest.approx(0.3, rel=1e-9)
+        w = g.update(0.0, 0.03, DT)
+    assert w == pytest.approx(0.03, rel=1e-9)
 
 
 def test_walking_controller_reset_clears_state() -> None:

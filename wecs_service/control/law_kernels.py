@@ -266,6 +266,15 @@ def smc_step(p: SMCArrays, e_buf: Array, f0_buf: Array, z: Array, e: float, f0: 
 #: (≈ 0.5 s, docs/guidance.md), so the estimate does not take part in the loop's
 #: transients, and ≪ a run: a bias is 95 % gone after 3·T_b = 15 s of walking.
 BIAS_TIME_S = 5.0
+#: A heading residual larger than this is a jump of the heading signal, not what a gyro
+#: bias or noise leaves, rad: the filter then takes the measured heading as it is (as at
+#: its first sample) and the bias estimate does not learn from it. Twice the largest
+#: steady residual of a bias within the gyro model's bound (|b| ≤ 0.1 rad/s, b·τ =
+#: 0.02 rad) plus 5σ of the heading noise (1 mrad): 2·(0.02 + 0.005) = 0.05 rad. (A
+#: heading jump would otherwise drive b̂ far off, and b̂ returns only over T_b: the
+#: lockstep runs' first period sees heading 0 before the sensors' first sample, which on
+#: a path starting at 0.46 rad left b̂ at −44 mrad/s and the heading 1–9 mrad off for 20 s.)
+HEADING_JUMP_RAD = 0.05
 
 
 @njit(cache=True, inline="always")
@@ -283,11 +292,15 @@ def heading_filter(value: float, bias: float, heading: float, yaw_rate: float, d
     −1/T_b), so b̂ → b and φ̂ → φ within a few T_b; without the b̂ term a bias leaves φ̂
     off by b·τ for good (docs/guidance.md, "Dead reckoning"). Without a bias the filter
     stays complementary (its heading and gyro paths still sum to one), so a clean gyro
-    changes nothing. The output is continuous (unwrapped). (The first sample, taken as
+    changes nothing. A residual beyond :data:`HEADING_JUMP_RAD` is a jump of the heading
+    signal: the measurement is taken as it is and b̂ kept. The output is continuous
+    (unwrapped). (The first sample, taken as
     it is with b̂ = 0, is the caller's.)"""
     v = value + (yaw_rate - bias) * dt
     gain = dt / tau
     e = wrap(heading - v)
+    if abs(e) > HEADING_JUMP_RAD:
+        return v + e, bias  # a jump of the heading signal: taken as it is
     return v + (gain if gain < 1.0 else 1.0) * e, bias - e * dt / (tau * BIAS_TIME_S)
 
 
