@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import pathlib
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -178,6 +179,23 @@ def test_path_pose_matches_the_reference_geometry() -> None:
 # -- the path loop -------------------------------------------------------------------------
 
 
+def _closed_loop(vehicle: Vehicle, ctrl: WalkingController, n: int) -> Iterator[Measurement]:
+    """n periods of path following on the simulated vehicle: each period runs the
+    controller on the latest samples, yields them (the caller looks at the controller's
+    state), then steps the vehicle with its commands."""
+    meas, heading, yaw, pressures = Measurement(0.0, 0.0, 0.0, 0.0), 0.0, 0.0, (0.0, 0.0)
+    for k in range(n):
+        u = ctrl.step_path(meas, k * DT, DT)
+        yield meas
+        s = vehicle.step(*u, DT)
+        if s.attitude is not None:
+            heading, yaw = s.attitude.heading, s.attitude.yaw_rate
+        if s.pressures_mpa is not None:
+            pressures = s.pressures_mpa
+        assert s.motor_speeds is not None
+        meas = Measurement(s.motor_speeds[0], s.motor_speeds[1], heading, yaw, *pressures)
+
+
 @pytest.mark.parametrize("controller", ["smc-so", "pid-tuned"])
 def test_path_loop_drives_a_lateral_offset_back_over_the_look_ahead(controller: str) -> None:
     """The dead-reckoned position starts 0.2 m left of a straight path: the cross-track
@@ -189,23 +207,14 @@ def test_path_loop_drives_a_lateral_offset_back_over_the_look_ahead(controller: 
     ctrl = WalkingController(controller, NominalModel.from_params(params), machine=params)
     ctrl.follow(Reference.from_spec(sc.reference))
     ctrl.guidance[gd.G_Y] = 0.2
-    meas, heading, yaw, pressures = Measurement(0.0, 0.0, 0.0, 0.0), 0.0, 0.0, (0.0, 0.0)
     look_ahead = MACHINE.contact_length
     checked = []
-    for k in range(30_000):
-        u = ctrl.step_path(meas, k * DT, DT)
+    for _ in _closed_loop(vehicle, ctrl, 30_000):
         x, ey = ctrl.guidance[gd.G_X], ctrl.guidance[gd.G_EY]
         for n in (1, 3):
             if n not in checked and x >= n * look_ahead:
                 checked.append(n)
                 assert ey == pytest.approx(0.2 * math.exp(-n), rel=0.15, abs=1e-3), n
-        s = vehicle.step(*u, DT)
-        if s.attitude is not None:
-            heading, yaw = s.attitude.heading, s.attitude.yaw_rate
-        if s.pressures_mpa is not None:
-            pressures = s.pressures_mpa
-        assert s.motor_speeds is not None
-        meas = Measurement(s.motor_speeds[0], s.motor_speeds[1], heading, yaw, *pressures)
     assert checked == [1, 3]
     x, ey = ctrl.guidance[gd.G_X], ctrl.guidance[gd.G_EY]
     assert ey == pytest.approx(0.2 * math.exp(-x / look_ahead), rel=0.15, abs=1e-3)
@@ -239,21 +248,12 @@ def test_slip_compensated_dead_reckoning_on_a_tight_corner() -> None:
     vehicle, params = Vehicle(sc), PlantParams()
     ctrl = WalkingController("smc", NominalModel.from_params(params), machine=params)
     ctrl.follow(Reference.from_spec(sc.reference))
-    meas, heading, yaw, pressures = Measurement(0.0, 0.0, 0.0, 0.0), 0.0, 0.0, (0.0, 0.0)
     plain_x = plain_y = 0.0
-    for k in range(40_000):
-        u = ctrl.step_path(meas, k * DT, DT)
+    for meas in _closed_loop(vehicle, ctrl, 40_000):
         v = 0.5 * MACHINE.track_per_motor * (meas.omega_left + meas.omega_right)
         h = ctrl.heading_filter.value or 0.0
         plain_x += v * math.cos(h) * DT
         plain_y += v * math.sin(h) * DT
-        s = vehicle.step(*u, DT)
-        if s.attitude is not None:
-            heading, yaw = s.attitude.heading, s.attitude.yaw_rate
-        if s.pressures_mpa is not None:
-            pressures = s.pressures_mpa
-        assert s.motor_speeds is not None
-        meas = Measurement(s.motor_speeds[0], s.motor_speeds[1], heading, yaw, *pressures)
     truth = vehicle.pose()
     assert truth.y_m > 1.0  # well into the corner
     err = math.hypot(ctrl.guidance[gd.G_X] - truth.x_m, ctrl.guidance[gd.G_Y] - truth.y_m)
