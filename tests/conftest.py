@@ -15,8 +15,11 @@ import uuid
 from collections.abc import Iterator
 
 import pytest
+import zenoh
 
+from dashboard.launcher import free_port
 from wecs_service.protocol import Codec, default_codec
+from wecs_service.telemetry.zconfig import make_config
 
 
 def _ip(*args: str) -> subprocess.CompletedProcess[str]:
@@ -69,3 +72,12 @@ def compiled_kernels() -> None:
     vehicle = Vehicle(load_scenario("curve"))
     for _ in range(3):
         vehicle.step(1.0, 1.0, 1e-3)
+
+
+@pytest.fixture
+def hub() -> Iterator[tuple[zenoh.Session, str]]:
+    """A zenoh router on a free loopback port: (session, endpoint)."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    session = zenoh.open(make_config([], [endpoint]))
+    yield session, endpoint
+    session.close()

@@ -19,9 +19,9 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -31,6 +31,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+
+from dashboard.launcher import free_port
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
@@ -46,10 +48,6 @@ HARD_LIMIT_S = 72.0
 starved of CPU can block Playwright calls that have no timeout, e.g. evaluate)."""
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _demo_command() -> list[str]:
@@ -61,7 +59,7 @@ def _demo_command() -> list[str]:
 def demo() -> Iterator[tuple[str, int, float]]:
     """A running ``wecs-demo``: (page URL, zenoh port, start time (monotonic))."""
     t_start = time.monotonic()
-    web, zport = _free_port(), _free_port()
+    web, zport = free_port(), free_port()
     # `nice -n -5` (effective when root, as in CI; a no-op otherwise): the demo's 1 kHz
     # threads should not lose the CPU to the browser's software rendering
     proc = subprocess.Popen(
@@ -179,8 +177,10 @@ def _renice_browser(profile: Path, niceness: int = 0) -> None:
             continue
 
 
-def _wait(what: str, check: Callable[[], Any], timeout: float, t_end: float) -> Any:
-    """Poll ``check`` until it returns a truthy value; fail after ``timeout`` s."""
+def _wait(what: str, check: Callable[[], Any], timeout: float,
+          t_end: float = math.inf) -> Any:
+    """Poll ``check`` until it returns a truthy value; fail after ``timeout`` s (or at
+    ``t_end``, monotonic, if sooner)."""
     deadline = min(time.monotonic() + timeout, t_end)
     last: Any = None
     while time.monotonic() < deadline:

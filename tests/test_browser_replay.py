@@ -17,35 +17,27 @@ from __future__ import annotations
 import csv
 import io
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
+from test_browser import ARTIFACTS, CHROMIUM, CHROMIUM_FLAGS, _text, _wait  # shared
 
+from dashboard.launcher import free_port
 from wecs_experiments.recorded_run import record_via_can
 from wecs_service.scenario import load_scenario
 
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
-                  "--no-first-run", "--disable-background-networking",
-                  "--disable-component-update", "--disable-sync"]
-ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts"
 BIN = Path(sys.executable).parent
 ROBOT = "replay-1"
 WINDOW_S = 30.0
 """The dashboard's default plot window, s."""
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class Proc:
@@ -88,7 +80,7 @@ def replay_page(tmp_path: Path) -> Iterator[str]:
     """``wecs-replay --loop`` of an 8 s record and ``wecs-dashboard`` on it: the page URL."""
     record = tmp_path / "rec"
     record_via_can(record, load_scenario("curve"), "smc-so", duration_s=8.0)
-    zport, web = _free_port(), _free_port()
+    zport, web = free_port(), free_port()
     endpoint = f"tcp/127.0.0.1:{zport}"
     replay = Proc([str(BIN / "wecs-replay"), str(record), "--as", ROBOT, "--loop",
                    "--zenoh-listen", endpoint])
@@ -105,26 +97,6 @@ def replay_page(tmp_path: Path) -> Iterator[str]:
         if dashboard is not None:
             print("wecs-dashboard:", *dashboard.lines[-20:], sep="\n  ")
     assert codes[1] == 0, replay.lines[-5:]  # the dashboard's own exit: see the report
-
-
-def _wait(what: str, check: Callable[[], Any], timeout: float) -> Any:
-    deadline = time.monotonic() + timeout
-    last: Any = None
-    while time.monotonic() < deadline:
-        try:
-            last = check()
-        except Exception as exc:  # noqa: BLE001 - the page may be re-rendering
-            last = exc
-        if last:
-            return last
-        time.sleep(0.3)
-    pytest.fail(f"timed out waiting for {what} (last: {last!r})")
-
-
-def _text(page: Any, element_id: str) -> str | None:
-    result = page.evaluate("id => document.getElementById(id)?.textContent ?? null",
-                           element_id)
-    return None if result is None else str(result)
 
 
 CHART_X = """() => Object.values(window.__viserTestpoints?.uplots ?? {}).map(u => {

@@ -10,6 +10,7 @@ import pytest
 from numpy.testing import assert_allclose
 
 from dashboard.buffers import PathBuffer, RingBuffer, decimate, rows_from_samples
+from dashboard.launcher import free_port
 from dashboard.model import (
     STATE_COLUMNS,
     TRUTH_COLUMNS,
@@ -376,7 +377,6 @@ def test_zenoh_feed_discovers_robots_and_commands_get_replies() -> None:
     """Over a real zenoh session (loopback, no scouting): wildcard subscriptions find two
     robots; a command gets the queryable's reply; no queryable gives a clear refusal."""
     import json
-    import socket
     import time
 
     import zenoh
@@ -384,9 +384,7 @@ def test_zenoh_feed_discovers_robots_and_commands_get_replies() -> None:
     from dashboard.zenoh_io import Commander, ZenohFeed
     from wecs_service.telemetry.zconfig import make_config
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     session = zenoh.open(make_config([], [f"tcp/127.0.0.1:{port}"]))
     try:
         fleet = FleetModel()

@@ -21,13 +21,11 @@ from __future__ import annotations
 
 import json
 import re
-import socket
 import struct
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -55,16 +53,6 @@ SUBSCRIBE_AFTER_S = 0.2
 """The client subscribes this long after a channel's advertisement (see the module)."""
 MESSAGE_DATA = 0x01
 """Opcode of a server's binary message-data frame (Foxglove WebSocket protocol v1)."""
-
-
-@pytest.fixture
-def hub() -> Iterator[tuple[zenoh.Session, str]]:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
-    session = zenoh.open(make_config([], [endpoint]))
-    yield session, endpoint
-    session.close()
 
 
 def test_parser_alone() -> None:

@@ -19,7 +19,6 @@ import json
 import logging
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -30,6 +29,7 @@ import pytest
 from dashboard.cli import build_parser as dashboard_parser
 from dashboard.cli import warn_if_exposed_host
 from dashboard.demo import build_parser as demo_parser
+from dashboard.launcher import free_port
 from wecs_experiments.soak import build_parser as soak_parser
 from wecs_service.telemetry.zconfig import endpoint_host, make_config, warn_if_exposed
 
@@ -37,10 +37,6 @@ EXAMPLE = "192.0.2.10"
 """An address of TEST-NET-1 (RFC 5737): named in configs only, never bound or reached."""
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def test_defaults_are_loopback_or_nothing() -> None:
@@ -154,7 +150,7 @@ def _children(pid: int) -> list[int]:
 
 def test_demo_listens_on_loopback_only(tmp_path: Path) -> None:
     """``wecs-demo`` with its defaults but free ports: all its listeners on loopback."""
-    web, zport = _free_port(), _free_port()
+    web, zport = free_port(), free_port()
     proc = subprocess.Popen([sys.executable, "-m", "dashboard.demo", "--port", str(web),
                              "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--duration", "60"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

@@ -21,6 +21,7 @@ import psutil
 import pytest
 from distributed import Client, LocalCluster
 
+from dashboard.launcher import free_port
 from wecs_experiments import cli, mc_cluster, montecarlo
 from wecs_service.scenario import load_scenario, suite_scenarios
 
@@ -131,11 +132,7 @@ def test_dashboard_needs_bokeh(monkeypatch: pytest.MonkeyPatch, tmp_path: pathli
 def test_unreachable_scheduler_is_one_line(tmp_path: pathlib.Path,
                                            monkeypatch: pytest.MonkeyPatch,
                                            capsys: pytest.CaptureFixture[str]) -> None:
-    import socket
-
-    with socket.socket() as s:  # a loopback port nobody listens on
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()  # a loopback port nobody listens on
     monkeypatch.setattr(mc_cluster, "CONNECT_TIMEOUT_S", 1.0)
     out = tmp_path / "never"
     rc = cli.main(["--monte-carlo", "2", "--scenario", "step", "--scheduler",

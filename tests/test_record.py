@@ -43,6 +43,7 @@ import can
 import pytest
 
 from dashboard.inprocess_demo import DEMO_WATCHDOGS
+from dashboard.launcher import free_port
 from wecs_service.daemon.cli import main as service_main
 from wecs_service.daemon.config import FIELD_NAMES
 from wecs_service.daemon.record import (
@@ -425,11 +426,7 @@ def test_cli_records_in_process_on_a_virtual_bus(tmp_path: Path, zenoh: str) -> 
     """A short run without sensors: the files hold the service's frames and status lines,
     payloads valid against the schema, the frames' channel the bus channel; the same with
     zenoh off and with zenoh on but its router absent (the record shares the hooks)."""
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]  # closed again: nobody listens there
+    port = free_port()  # closed again: nobody listens there
     flags = ["--no-telemetry"] if zenoh == "off" else \
         ["--zenoh-connect", f"tcp/127.0.0.1:{port}"]
     root = tmp_path / "r"
@@ -506,13 +503,10 @@ def test_telemetry_recorder_writes_the_publishers_payloads(tmp_path: Path) -> No
 def test_demo_system_records_can_and_telemetry(tmp_path: Path) -> None:
     """``wecs-demo --record``'s parts in process, 1.5 s: frames both ways, all three
     telemetry topics, the state events up to RUNNING and the shutdown."""
-    import socket
 
     from dashboard.inprocess_demo import DemoSystem
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     system = DemoSystem(token="t0k", zenoh_listen=f"tcp/127.0.0.1:{port}",
                         record_dir=str(tmp_path / "demo-rec"))
     system.start()

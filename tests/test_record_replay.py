@@ -9,9 +9,7 @@ from __future__ import annotations
 
 import json
 import shutil
-import socket
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +24,6 @@ from wecs_service.records.replay import Replayer, replay_plan
 from wecs_service.records.replay_cli import build_parser, main
 from wecs_service.scenario import load_scenario
 from wecs_service.telemetry import schema
-from wecs_service.telemetry.zconfig import make_config
 
 ROBOT = "wecs-1"
 
@@ -36,17 +33,6 @@ def record(tmp_path_factory: pytest.TempPathFactory) -> Path:
     directory = tmp_path_factory.mktemp("replay") / "rec"
     record_via_can(directory, load_scenario("step"), "smc-so", duration_s=3.0, robot_id=ROBOT)
     return directory
-
-
-@pytest.fixture
-def hub() -> Iterator[tuple[zenoh.Session, str]]:
-    """A zenoh router on a free loopback port: (session, endpoint)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
-    session = zenoh.open(make_config([], [endpoint]))
-    yield session, endpoint
-    session.close()
 
 
 def _collect(session: zenoh.Session) -> tuple[list[tuple[str, bytes]], Any]:

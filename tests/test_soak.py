@@ -13,13 +13,13 @@ them; docs/soak.md).
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+from dashboard.launcher import free_port
 from wecs_experiments.soak import CycleProbe, build_parser, warmup_s
 from wecs_experiments.soak_report import (
     Sample,
@@ -33,10 +33,6 @@ from wecs_service.telemetry.schema import ServiceEvent
 CI_DURATION_S = 60
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _sample(t: float, rss: float, p99: float | None = 50.0, state: str = "RUNNING",
@@ -132,7 +128,7 @@ VM_WATCHDOGS = Path(__file__).with_name("vm_watchdogs.toml")
 @pytest.mark.usefixtures("compiled_kernels")
 def test_soak_60s_no_fault_and_bounded_memory() -> None:
     """The CI soak: 60 s of the process demo in real time (see the module docstring)."""
-    port = _free_port()
+    port = free_port()
     proc = subprocess.run(
         [sys.executable, "-m", "wecs_experiments.soak", "--duration", str(CI_DURATION_S),
          "--sample-every", "5", "--zenoh-listen", f"tcp/127.0.0.1:{port}",
@@ -166,7 +162,7 @@ def test_sequencer_recover_restarts_after_an_estop() -> None:
     from dashboard.inprocess_demo import DemoSystem, Sequencer
     from wecs_service.protocol import ServiceState
 
-    system = DemoSystem(token="t0k", zenoh_listen=f"tcp/127.0.0.1:{_free_port()}")
+    system = DemoSystem(token="t0k", zenoh_listen=f"tcp/127.0.0.1:{free_port()}")
     system.start()
     try:
         core = system.runtime.core

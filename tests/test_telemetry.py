@@ -10,11 +10,10 @@ from __future__ import annotations
 
 import json
 import logging
-import socket
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +21,7 @@ import can
 import pytest
 import zenoh
 
+from dashboard.launcher import free_port
 from vehicle_sim.node import VehicleNode
 from vehicle_sim.node_runtime import NodeRuntime
 from vehicle_sim.params import PlantParams
@@ -53,9 +53,7 @@ KINDS = {"telemetry/state": "state", "status": "status", "events": "events",
 
 def free_endpoint() -> str:
     """A loopback TCP endpoint nobody listens on (yet)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    return f"tcp/127.0.0.1:{free_port()}"
 
 
 def wait_for(predicate: Callable[[], bool], timeout_s: float = 10.0) -> None:
@@ -81,15 +79,6 @@ class Collector:
 
     def of(self, topic: str) -> list[Any]:
         return [m for k, m, _, _ in list(self.items) if k.split("/", 2)[2] == topic]
-
-
-@pytest.fixture
-def hub() -> Iterator[tuple[zenoh.Session, str]]:
-    """A zenoh router on a free loopback port: (session, endpoint)."""
-    endpoint = free_endpoint()
-    session = zenoh.open(make_config([], [endpoint]))
-    yield session, endpoint
-    session.close()
 
 
 class TestVehicle(threading.Thread):
