@@ -275,6 +275,26 @@ def run_processes(args: argparse.Namespace) -> SoakResult:
     return result
 
 
+class FaultRestart:
+    """``--reset-after-fault S``: once the service has been in FAULT or ESTOP for S s, the
+    sequencer recovers it (reset, a fresh vehicle, the next scenario — as an operator
+    would); a refused recovery is tried again S s later. ``after_s`` None: never."""
+
+    def __init__(self, after_s: float | None) -> None:
+        self.after_s = after_s
+        self._since: float | None = None
+
+    def poll(self, now: float, state: str, sequencer: Any) -> None:
+        """At monotonic time ``now`` (s), with the service in ``state``."""
+        if self.after_s is None or state not in ("FAULT", "ESTOP"):
+            self._since = None
+        elif self._since is None:
+            self._since = now
+        elif now - self._since >= self.after_s:
+            why = sequencer.recover()
+            log.warning("restart after the fault: %s", why or f"scenario {sequencer.current}")
+            self._since = now if why else None  # refused: try again S s later
+
 def _sampled_loop(args: argparse.Namespace, sequencer: Any, link: Any, probe: CycleProbe,
                   result: SoakResult, sample: Any, failed: Any) -> None:
     """Poll the sequencer (10 Hz), sample every ``args.sample_every`` s; counts relative to
@@ -296,21 +316,14 @@ def _sampled_loop(args: argparse.Namespace, sequencer: Any, link: Any, probe: Cy
 
     result.samples.append(rel(base, None))
     next_sample = t0 + min(args.sample_every, args.duration)
-    fault_since: float | None = None
+    restart = FaultRestart(args.reset_after_fault)
     while True:
         now = time.monotonic()
         why = failed()
         if why is not None:
             raise RuntimeError(why)
         sequencer.poll()
-        if args.reset_after_fault is None or link.state not in ("FAULT", "ESTOP"):
-            fault_since = None
-        elif fault_since is None:
-            fault_since = now
-        elif now - fault_since >= args.reset_after_fault:
-            why = sequencer.recover()
-            log.warning("restart after the fault: %s", why or f"scenario {sequencer.current}")
-            fault_since = now if why else None
+        restart.poll(now, link.state, sequencer)
         if now >= next_sample:
             x = rel(sample(now - t0), result.samples[-1])
             result.samples.append(x)
@@ -370,21 +383,13 @@ def _loop(args: argparse.Namespace, system: Any, sequencer: Any, probe: CyclePro
     last_t, last_cycles = t0, stats.count
     probe.exec_s.drain()
     result.samples.append(_sample(0.0, system, sequencer, probe, [], None))
-    fault_since: float | None = None
+    restart = FaultRestart(args.reset_after_fault)
     while True:
         now = time.monotonic()
         if system.error is not None:
             raise RuntimeError(f"system thread failed: {system.error!r}")
         sequencer.poll()
-        if args.reset_after_fault is None or \
-                system.runtime.core.state.name not in ("FAULT", "ESTOP"):
-            fault_since = None
-        elif fault_since is None:
-            fault_since = now
-        elif now - fault_since >= args.reset_after_fault:
-            why = sequencer.recover()
-            log.warning("restart after the fault: %s", why or f"scenario {sequencer.current}")
-            fault_since = now if why else None  # refused: try again S s later
+        restart.poll(now, system.runtime.core.state.name, sequencer)
         if now >= next_sample:
             window = probe.exec_s.drain()
             cycles = stats.count
