@@ -125,17 +125,17 @@ def scenario_cycle(first: str = FIRST_SCENARIO) -> Iterator[str]:
     return itertools.cycle(order)
 
 
-class ProcessSequencer:
-    """The scenario loop of the process demo (see the module docstring): the service's
-    state from its zenoh status and events, its commands as zenoh queries, the vehicle
-    reset by :meth:`DemoProcesses.reset_vehicle`. Same interface as
-    :class:`~dashboard.inprocess_demo.Sequencer`."""
+class ScenarioLoop:
+    """The demo's scenario loop (see the module docstring), the same for the process and
+    the in-process demo: when a run has lasted its scenario's ``duration_s`` the service
+    is stopped, the vehicle made afresh and the next scenario selected and started; a
+    FAULT or E-stop is announced once and left to the operator (or to :meth:`recover`).
+    A subclass says how to read the service's state, send it a command and make a fresh
+    vehicle."""
 
-    def __init__(self, system: DemoProcesses, first: str,
-                 say: Callable[[str], None] | None = None) -> None:
-        """Drive ``system``, starting with scenario ``first`` (already set)."""
-        assert system.link is not None
-        self.system, self.link = system, system.link
+    def __init__(self, first: str, say: Callable[[str], None] | None = None) -> None:
+        """Start with scenario ``first`` (already set). ``say`` gets the lines for the
+        operator (default: stdout)."""
         self.say = _say if say is None else say
         self._names = scenario_cycle(first)
         self.current = next(self._names)
@@ -144,13 +144,29 @@ class ProcessSequencer:
         self._last_state: str | None = None
         self.runs = 0
         self.recoveries = 0
+        """Restarts after a fault by :meth:`recover`."""
+
+    def state(self) -> str:
+        """The service's state name (``ServiceState`` names)."""
+        raise NotImplementedError
+
+    def command(self, name: str, *args: str) -> str:
+        """Send the service command ``name``; "" if accepted, else why not."""
+        raise NotImplementedError
+
+    def fresh_vehicle(self, name: str) -> str:
+        """A fresh vehicle of scenario ``name``, at rest at its start; "" or why not."""
+        raise NotImplementedError
+
+    def fault_line(self, state: str) -> str:
+        """The operator's line when the service enters FAULT or ESTOP."""
+        raise NotImplementedError
 
     def poll(self) -> None:
         """Check the run; at the end of its duration move to the next scenario."""
-        state, now = self.link.state, time.monotonic()
+        state, now = self.state(), time.monotonic()
         if state != self._last_state and state in ("FAULT", "ESTOP"):
-            self.say(f"{PROG}: service {state}: {describe_fault(self.link)}; Reset, then "
-                     "Start, on the page (token required)")
+            self.say(self.fault_line(state))
         self._last_state = state
         if state != "RUNNING":
             self._running_since = None
@@ -160,16 +176,17 @@ class ProcessSequencer:
             self.runs += 1
             log.info("run %d: scenario %s", self.runs, self.current)
         if now - self._running_since >= self.duration_s:
-            why = self.link.command("stop")
+            why = self.command("stop")
             if why:
                 log.warning("stop refused: %s", why)
                 return
             self._switch()
 
     def recover(self) -> str:
-        """After a FAULT or E-stop: RESET, a fresh vehicle, the next scenario, START (what
-        ``wecs-soak --reset-after-fault`` does). Returns "" if restarted, else why not."""
-        why = self.link.command("reset")
+        """After a FAULT or E-stop: RESET, a fresh vehicle, the next scenario, START — what
+        the operator does from the page (the demo never does it by itself; ``wecs-soak
+        --reset-after-fault`` does). Returns "" if restarted, else why not."""
+        why = self.command("reset")
         if why:
             return f"reset refused: {why}"
         self.recoveries += 1
@@ -178,13 +195,10 @@ class ProcessSequencer:
     def _switch(self) -> str:
         """From READY: a fresh vehicle of the next scenario, selected and started."""
         name = next(self._names)
-        try:
-            reset_to = self.system.reset_vehicle()
-        except LaunchError as exc:
-            return str(exc)
-        if Path(reset_to).stem != Path(name).stem:
-            log.warning("the vehicle reset to %s, the service runs %s", reset_to, name)
-        why = self.link.command("scenario", name) or self.link.command("start")
+        why = self.fresh_vehicle(name)
+        if why:
+            return why
+        why = self.command("scenario", name) or self.command("start")
         self.current, self.duration_s = name, load_scenario(name).duration_s
         self._running_since = None
         if why:
@@ -192,6 +206,38 @@ class ProcessSequencer:
         else:
             self.say(f"{PROG}: scenario {name} ({self.duration_s:g} s)")
         return why
+
+
+class ProcessSequencer(ScenarioLoop):
+    """The scenario loop of the process demo: the service's state from its zenoh status
+    and events, its commands as zenoh queries, the vehicle reset by
+    :meth:`DemoProcesses.reset_vehicle`."""
+
+    def __init__(self, system: DemoProcesses, first: str,
+                 say: Callable[[str], None] | None = None) -> None:
+        """Drive ``system``, starting with scenario ``first`` (already set)."""
+        assert system.link is not None
+        self.system, self.link = system, system.link
+        super().__init__(first, say)
+
+    def state(self) -> str:
+        return self.link.state or ""  # "" before its first status
+
+    def command(self, name: str, *args: str) -> str:
+        return self.link.command(name, *args)
+
+    def fresh_vehicle(self, name: str) -> str:
+        try:
+            reset_to = self.system.reset_vehicle()
+        except LaunchError as exc:
+            return str(exc)
+        if Path(reset_to).stem != Path(name).stem:
+            log.warning("the vehicle reset to %s, the service runs %s", reset_to, name)
+        return ""
+
+    def fault_line(self, state: str) -> str:
+        return (f"{PROG}: service {state}: {describe_fault(self.link)}; Reset, then "
+                "Start, on the page (token required)")
 
 
 def describe_fault(link: ServiceLink) -> str:

@@ -21,7 +21,7 @@ from collections.abc import Callable
 
 import zenoh
 
-from dashboard.demo import FIRST_SCENARIO, PROG, _say, scenario_cycle
+from dashboard.demo import FIRST_SCENARIO, PROG, ScenarioLoop
 from vehicle_sim.node import VehicleNode
 from vehicle_sim.node_runtime import NodeRuntime
 from vehicle_sim.truth_publisher import TruthPublisher
@@ -31,7 +31,6 @@ from wecs_service.daemon.core import ServiceCore
 from wecs_service.daemon.record import Recording
 from wecs_service.daemon.runtime import ServiceRuntime
 from wecs_service.daemon.virtual_bus import LightVirtualBus
-from wecs_service.protocol import ServiceState
 from wecs_service.scenario import load_scenario
 from wecs_service.telemetry.commands import RemotePolicy, wire_service
 from wecs_service.telemetry.zconfig import check_endpoint, make_config
@@ -72,80 +71,36 @@ class LoopMeter:
                 f"max cycle {stats.max_exec_s * 1e3:.2f} ms")
 
 
-class Sequencer:
-    """Runs the scenarios one after the other (as described in :mod:`dashboard.demo`)."""
+class Sequencer(ScenarioLoop):
+    """The scenario loop (:class:`dashboard.demo.ScenarioLoop`) of the in-process demo: the
+    service's runtime and the vehicle node in this process."""
 
     def __init__(self, runtime: ServiceRuntime, node: VehicleNode, first: str,
                  say: Callable[[str], None] | None = None) -> None:
-        """Drive ``runtime`` and ``node``, starting with scenario ``first`` (already set).
-        ``say`` gets the lines for the operator (default: stdout)."""
+        """Drive ``runtime`` and ``node``, starting with scenario ``first`` (already set)."""
         self.runtime, self.node = runtime, node
-        self.say = _say if say is None else say
-        self._names = scenario_cycle(first)
-        self.current = next(self._names)
-        self.duration_s = load_scenario(self.current).duration_s
-        self._running_since: float | None = None
-        self._last_state: ServiceState | None = None
-        self.runs = 0
-        self.recoveries = 0
-        """Restarts after a fault by :meth:`recover`."""
+        super().__init__(first, say)
 
-    def poll(self) -> None:
-        """Check the run; at the end of its duration move to the next scenario."""
+    def state(self) -> str:
+        return self.runtime.core.state.name
+
+    def command(self, name: str, *args: str) -> str:
+        return self.runtime.submit_command(name, *args).result(timeout=2.0)
+
+    def fresh_vehicle(self, name: str) -> str:
+        # a fresh vehicle of the next scenario, at rest at its start: the node's tick
+        # thread reads node.vehicle afresh every step; the swap happens while the valves
+        # are neutral (READY). Built-in scenarios inject no faults.
+        self.node.vehicle = Vehicle(load_scenario(name), self.node.vehicle.params)
+        return ""
+
+    def fault_line(self, state: str) -> str:
         core = self.runtime.core
-        state = core.state
-        now = time.monotonic()
-        if state is not self._last_state and state in (ServiceState.FAULT, ServiceState.ESTOP):
-            faults = "|".join(f.name or "" for f in type(core.faults) if f and f in core.faults)
-            self.say(f"{PROG}: service {state.name} ({faults or 'no fault bits'}): Reset, then "
-                 "Start, on the page (token required)"
-                 + ("; a watchdog fault here means this machine did not keep real time"
-                    if "TIMEOUT" in faults else ""))
-        self._last_state = state
-        if state is not ServiceState.RUNNING:
-            self._running_since = None
-            return
-        if self._running_since is None:
-            self._running_since = now
-            self.runs += 1
-            log.info("run %d: scenario %s", self.runs, self.current)
-        if now - self._running_since >= self.duration_s:
-            self._next()
-
-    def _next(self) -> None:
-        name = next(self._names)
-        stop = self.runtime.submit_command("stop").result(timeout=2.0)
-        if stop:
-            log.warning("stop refused: %s", stop)
-            return
-        self._switch(name)
-
-    def recover(self) -> str:
-        """After a FAULT or E-stop: RESET, then a fresh vehicle and the next scenario, and
-        START — what the operator does from the page (the demo never does it by itself;
-        ``wecs-soak --reset-after-fault`` does). Returns "" if restarted, else why not."""
-        why = self.runtime.submit_command("reset").result(timeout=2.0)
-        if why:
-            return f"reset refused: {why}"
-        self.recoveries += 1
-        return self._switch(next(self._names))
-
-    def _switch(self, name: str) -> str:
-        """A fresh vehicle, scenario ``name`` selected and started (from READY)."""
-        scenario = load_scenario(name)
-        # Reset the vehicle: a fresh one of the next scenario, at rest at the origin. The
-        # node's tick thread reads node.vehicle afresh every step; the swap happens while
-        # the valves are neutral (READY). Built-in scenarios inject no faults.
-        self.node.vehicle = Vehicle(scenario, self.node.vehicle.params)
-        why = self.runtime.submit_command("scenario", name).result(timeout=2.0)
-        why = why or self.runtime.submit_command("start").result(timeout=2.0)
-        self.current, self.duration_s = name, scenario.duration_s
-        self._running_since = None
-        if why:
-            log.warning("scenario %s not started: %s", name, why)
-        else:
-            self.say(f"{PROG}: scenario {name} ({scenario.duration_s:g} s)")
-        return why
+        faults = "|".join(f.name or "" for f in type(core.faults) if f and f in core.faults)
+        return (f"{PROG}: service {state} ({faults or 'no fault bits'}): Reset, then "
+                "Start, on the page (token required)"
+                + ("; a watchdog fault here means this machine did not keep real time"
+                   if "TIMEOUT" in faults else ""))
 
 
 class DashboardProcess:
