@@ -12,7 +12,9 @@ seen on the page and by a zenoh subscriber of this test. Screenshots go to
 The page is slow in a browser without a GPU (software WebGL) on a loaded 2-core machine:
 every wait polls with bounds, the browser runs nicer than the demo, a watchdog FAULT of
 the demo (CPU starvation) is reset and restarted from the page with the token, and the
-browser is killed at :data:`HARD_LIMIT_S` so the test stays under 90 s whatever happens.
+browser is killed at :data:`HARD_LIMIT_S` so the test stays under 140 s whatever happens.
+The limits are generous: on an idle machine the checks take 25–35 s, and CI's loaded VM,
+running the demo's 1 kHz loop at 550–720 Hz, did not load the page within 50 s.
 """
 
 from __future__ import annotations
@@ -41,11 +43,13 @@ CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts"
 ROBOT = "wecs-browser"
 TOKEN = "browser-test-token"
-BUDGET_S = 62.0
-"""From the demo's start to the end of the checks, s (teardown adds a few: ≤ 90 s)."""
-HARD_LIMIT_S = 72.0
+BUDGET_S = 110.0
+"""From the demo's start to the end of the checks, s (teardown adds a few: ≤ 140 s)."""
+HARD_LIMIT_S = 125.0
 """From the demo's start: the browser is killed if the checks are still running (a page
 starved of CPU can block Playwright calls that have no timeout, e.g. evaluate)."""
+URL_WAIT_S = 60.0
+"""How long the demo may take to print its dashboard's URL, s."""
 
 
 
@@ -85,8 +89,9 @@ def demo() -> Iterator[tuple[str, int, float]]:
     reader = threading.Thread(target=read, daemon=True)
     reader.start()
     try:
-        if not ready.wait(25.0):
-            pytest.fail("wecs-demo printed no URL within 25 s:\n" + "\n".join(lines[-30:]))
+        if not ready.wait(URL_WAIT_S):
+            pytest.fail(f"wecs-demo printed no URL within {URL_WAIT_S:g} s:\n"
+                        + "\n".join(lines[-30:]))
         assert url[0] == f"http://127.0.0.1:{web}"
         yield url[0], zport, t_start
     finally:

@@ -134,18 +134,18 @@ def test_dashboard_on_a_replay_pause_and_export_csv(replay_page: str) -> None:
             page.goto(replay_page, wait_until="domcontentloaded", timeout=60_000)
             _wait("the replayed robot in the selector", lambda: page.evaluate(
                 "id => [...document.querySelectorAll('input')].some(e => e.value === id)",
-                ROBOT), 40)
-            tag = _wait("the replay tag", lambda: _text(page, "wecs-replay"), 20)
+                ROBOT), 90)
+            tag = _wait("the replay tag", lambda: _text(page, "wecs-replay"), 45)
             assert tag.startswith("replay")
             charts = _wait("data in every chart fed by the state samples", lambda: (
                 lambda c: c if len(c) == 5 and all(c[i] for i in STATE_CHARTS) else None)(
-                page.evaluate(CHART_X)), 30)
+                page.evaluate(CHART_X)), 60)
             assert charts[2] is None  # tracking errors need sim truth: not in a service record
             labels = page.evaluate(AXIS_LABELS)
             assert all(ax[0] == "service run time t, s" for ax in labels), labels
             assert ["ω, rad/s" in ax for ax in labels].count(True) == 1, labels
             _wait("5 s of the run on the charts", lambda: max(
-                c[1] for c in page.evaluate(CHART_X) if c) > 5.0, 30)
+                c[1] for c in page.evaluate(CHART_X) if c) > 5.0, 60)
 
             # pause: the charts freeze while the samples keep arriving
             page.get_by_label("Pause plots").check(force=True)
@@ -153,7 +153,7 @@ def test_dashboard_on_a_replay_pause_and_export_csv(replay_page: str) -> None:
             frozen = page.evaluate(CHART_X)
             n0 = int(_text(page, "wecs-samples-state") or 0)
             _wait("new samples while paused",
-                  lambda: int(_text(page, "wecs-samples-state") or 0) > n0 + 500, 20)
+                  lambda: int(_text(page, "wecs-samples-state") or 0) > n0 + 500, 45)
             assert page.evaluate(CHART_X) == frozen
             page.evaluate("""() => document.querySelectorAll('.mantine-Notification-root')
                 .forEach(n => n.remove())""")  # viser's "software WebGL" notice
@@ -180,6 +180,6 @@ def test_dashboard_on_a_replay_pause_and_export_csv(replay_page: str) -> None:
 
             # resume: the charts move again
             page.get_by_label("Pause plots").uncheck(force=True)
-            _wait("the charts moving again", lambda: page.evaluate(CHART_X) != frozen, 20)
+            _wait("the charts moving again", lambda: page.evaluate(CHART_X) != frozen, 45)
         finally:
             browser.close()

@@ -2,20 +2,37 @@
 
 What is tested is what the demo runs: ``wecs-demo --no-dashboard`` (the launcher of
 :mod:`dashboard.launcher`: the CAN bus — SocketCAN ``vcan0`` if the kernel has it, else
-python-can-remote's server on 127.0.0.1 —, ``wecs-service`` with its **default**
-configuration, ``wecs-sim``, zenoh on a free loopback port), plus a third process on the
-same bus, ``crossprocess_sniffer.py``, which timestamps, decodes (cantools + DBC) and
-CRC-checks (its own CRC-8) every frame. Then the vehicle process is SIGKILLed: the service
-must drive the valves to neutral within its speed watchdog (20 ms) plus one cycle of the
-last sensor frame, as seen on the bus, and go to FAULT/SPEED_TIMEOUT; the demo must report
-the dead child by name with its exit status, exit 1, and leave no process behind.
+python-can-remote's server on 127.0.0.1 —, ``wecs-service``, ``wecs-sim``, zenoh on a free
+loopback port), plus a third process on the same bus, ``crossprocess_sniffer.py``, which
+timestamps, decodes (cantools + DBC) and CRC-checks (AUTOSAR E2E Profile 1) every frame.
+Then the vehicle process is SIGKILLed: the service must drive the valves to neutral within
+its speed watchdog plus one cycle of the last sensor frame, as seen on the bus, and go to
+FAULT/SPEED_TIMEOUT; the demo must report the dead child by name with its exit status,
+exit 1, and leave no process behind.
 
-Timing tolerance: the neutral command may come up to :data:`JITTER_S` (25 ms) later than
-the nominal watchdog + 1 cycle; rates are checked to ±30 %. The virtual machines this runs
-on stall every process for 21–25 ms about once in 1,000–3,000 sleeps (docs/dashboard.md,
-"Real time"): a run in which a stream stalled for longer than the watchdog before the kill
-(so the service faulted, correctly, before it) says nothing about the code and is repeated,
-up to :data:`ATTEMPTS` runs; the last run is always checked.
+Nothing here depends on the host keeping time. The machines this runs on stall processes
+for 20–25 ms about once in a thousand sleeps, and CI's, when loaded, for 85–165 ms and
+runs the 1 kHz loop at 550–720 Hz (measured on its runs: the service's and the vehicle's
+CPU-bound threads share 2 cores with the CAN server). So:
+
+- the service runs with the watchdogs of ``tests/vm_watchdogs.toml`` (the file gives their
+  derivation), not the 20 ms default, so that a stall of the host is not a sensor loss;
+- the watchdog's promptness is checked in the service's own schedule, which a slow host
+  cannot stretch: after the last sensor frame the service sends at most
+  ⌈watchdog / cycle⌉ + 2 ACTIVE commands (one per cycle, the last cycle inside the
+  watchdog, one in flight), then NEUTRAL; on the bus's clock the neutral comes no sooner
+  than the watchdog (so it is the watchdog) and no later than the watchdog + one cycle +
+  :data:`HOST_ALLOWANCE_S`;
+- a rate is checked from above at its nominal value (a slow host cannot make frames
+  faster than their schedule), from below only to :data:`RATE_FLOOR` of it (the stream is
+  periodic at its configured rate, not event-driven); the sensor groups' rates are checked
+  against each other (one tick loop sends them: a slow host drops whole ticks);
+- a run in which a stream stalled for longer than the watchdog before the kill (so the
+  service faulted, correctly, before it) says nothing about the code and is repeated, up
+  to :data:`ATTEMPTS` runs; the last run is always checked.
+
+The rate and latency figures of a host that keeps time are measured by ``wecs-soak`` and
+``wecs-bench`` (docs/soak.md), not asserted here.
 
 The other tests: Ctrl-C stops every child in order (exit 0, every pid gone), and a demo
 killed with SIGKILL leaves no child either (each gets SIGTERM from the kernel through
@@ -25,6 +42,7 @@ killed with SIGKILL leaves no child either (each gets SIGTERM from the kernel th
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import signal
@@ -40,20 +58,33 @@ import pytest
 
 from dashboard.launcher import free_port
 from vehicle_sim.params import PlantParams
-from wecs_service.daemon.config import ServiceConfig
+from wecs_service.daemon.config import load_config
 from wecs_service.protocol import COUNTER_MODULUS, Fault, ServiceState, ValveMode
 
 BIN = Path(sys.executable).parent
 SNIFFER = Path(__file__).with_name("crossprocess_sniffer.py")
-RUN_S = 2.0
+RUN_S = 3.0
 """How long the closed loop runs before the vehicle is killed, s."""
-CONFIG = ServiceConfig()
-"""The service's configuration in this test: its defaults, as the demo runs it."""
-JITTER_S = 0.025
-"""Scheduling-jitter allowance on the neutral command after the kill, s."""
+WATCHDOGS = Path(__file__).with_name("vm_watchdogs.toml")
+CONFIG = load_config(config_file=WATCHDOGS, env={})
+"""The service's configuration in this test: its defaults with the watchdogs of
+``vm_watchdogs.toml``, as the demo runs it with ``--service-config`` that file."""
+HOST_ALLOWANCE_S = 0.2
+"""How much later than watchdog + one cycle the neutral command may be seen on the bus's
+clock, s: the longest stall measured on CI (165 ms) and a margin. The tight bound is the
+count of commands (see the module docstring)."""
+IN_FLIGHT = 2
+"""ACTIVE commands after the last sensor frame beyond ⌈watchdog / cycle⌉: the cycle that
+read the frame and one whose command was on its way when the frame reached the bus."""
 ATTEMPTS = 4
 """Runs tried when the machine stalled the processes before the kill (see the test)."""
-RATE_TOL = 0.30
+RATE_CEIL = 1.05
+"""A stream's rate over its nominal at most (frames are sent by a schedule; a late one is
+caught up, never doubled)."""
+RATE_FLOOR = 0.25
+"""A stream's rate over its nominal at least (see the module docstring)."""
+GROUP_TOL = 0.1
+"""Relative tolerance on the ratio of two sensor groups' rates."""
 SPEED_REF = 0.2 / PlantParams().track_per_motor  # motor speed of 0.2 m/s, rad/s (≈ 3.57)
 STARTUP_S = 120.0
 """How long the demo may take to come up on a loaded machine (imports, numba's cache), s."""
@@ -67,7 +98,8 @@ class Demo:
         argv = [str(script)] if script.exists() else [sys.executable, "-m", "dashboard.demo"]
         self.proc = subprocess.Popen(
             [*argv, "--no-dashboard", "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}",
-             "--duration", "90", "--report-every", "1000", *extra],
+             "--duration", "90", "--report-every", "1000", "--service-config", str(WATCHDOGS),
+             *extra],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
         self.lines: list[str] = []
         self._cond = threading.Condition()
@@ -290,14 +322,19 @@ def check_recording(records: list[dict[str, Any]]) -> None:
         steps = [(b - a) % COUNTER_MODULUS for a, b in zip(counters, counters[1:], strict=False)]
         assert sum(s != 1 for s in steps) <= max(1, len(steps) // 1000), (name, steps[:50])
 
-    # rates in the steady part of the run
+    # rates in the steady part of the run (see the module docstring)
     w0, w1 = t_first + 0.5, t_last - 0.1
     rates = {}
-    for name, hz in (("MotorSpeeds", 1000), ("Attitude", 200), ("LoadPressures", 100),
-                     ("ValveCommand", 1000), ("ServiceStatus", 10)):
+    nominal_hz = {"MotorSpeeds": 1000, "Attitude": 200, "LoadPressures": 100,
+                  "ValveCommand": 1000, "ServiceStatus": 10}
+    for name, hz in nominal_hz.items():
         rates[name] = rate = _rate(by[name], w0, w1)
-        assert abs(rate - hz) <= RATE_TOL * hz, f"{name}: {rate:.1f} Hz, expected {hz}; " \
-            + _summary(by)
+        assert RATE_FLOOR * hz <= rate <= RATE_CEIL * hz + 2 / (w1 - w0), \
+            f"{name}: {rate:.1f} Hz, expected {hz}; " + _summary(by)
+    for name in ("Attitude", "LoadPressures"):
+        ratio = rates[name] / rates["MotorSpeeds"]
+        expected = nominal_hz[name] / nominal_hz["MotorSpeeds"]
+        assert abs(ratio - expected) <= GROUP_TOL * expected, (name, ratio, expected)
 
     # closed loop: RUNNING, ACTIVE valve commands, speeds from 0 to the reference
     assert any(s["signals"]["State"] == ServiceState.RUNNING for s in by["ServiceStatus"])
@@ -312,29 +349,41 @@ def check_recording(records: list[dict[str, Any]]) -> None:
         mean = sum(s["signals"][side] for s in late) / len(late)
         assert abs(mean - SPEED_REF) < 0.15 * SPEED_REF, (side, mean, SPEED_REF)
 
-    # the vehicle died at t_last: neutral within the watchdog + one cycle (+ jitter)
+    # the vehicle died at t_last: neutral within the watchdog + one cycle, counted in the
+    # service's cycles (the records are in the order the bus carried them) and, loosely, on
+    # the bus's clock (see the module docstring)
     config = CONFIG
     nominal = config.speed_timeout_s + config.cycle_period_s
-    after = [v for v in by["ValveCommand"] if v["t"] > t_last]
-    neutral = next(v for v in after if v["signals"]["LeftSpool"] == 0.0
-                   and v["signals"]["RightSpool"] == 0.0)
+    last_sensor = max(i for i, r in enumerate(records) if r is sensors[-1])
+    after = [r for r in records[last_sensor + 1:] if r["name"] == "ValveCommand"]
+    neutral_at = next(i for i, v in enumerate(after) if v["signals"]["LeftSpool"] == 0.0
+                      and v["signals"]["RightSpool"] == 0.0)
+    neutral = after[neutral_at]
+    max_active = math.ceil(config.speed_timeout_s / config.cycle_period_s - 1e-9) + IN_FLIGHT
+    assert neutral_at <= max_active, \
+        f"{neutral_at} ACTIVE commands after the last sensor frame (≤ {max_active})"
     delay = neutral["t"] - t_last
-    assert config.speed_timeout_s - 2e-3 <= delay <= nominal + JITTER_S, f"{delay * 1e3:.1f} ms"
-    print(f"rates {', '.join(f'{k} {v:.1f} Hz' for k, v in rates.items())}; "
-          f"neutral {delay * 1e3:.1f} ms after the last sensor frame")
+    assert config.speed_timeout_s - 2e-3 <= delay <= nominal + HOST_ALLOWANCE_S, \
+        f"{delay * 1e3:.1f} ms"
+    print(f"rates {', '.join(f'{k} {v:.1f} Hz' for k, v in rates.items())}; neutral "
+          f"{delay * 1e3:.1f} ms and {neutral_at} commands after the last sensor frame")
     assert neutral["signals"]["Mode"] == ValveMode.NEUTRAL
     assert all(v["signals"]["LeftSpool"] == v["signals"]["RightSpool"] == 0.0
                for v in after if v["t"] >= neutral["t"])
     fault = next(s for s in by["ServiceStatus"] if s["t"] > t_last
                  and s["signals"]["State"] == ServiceState.FAULT)
     assert fault["signals"]["Faults"] & Fault.SPEED_TIMEOUT
-    assert fault["t"] - t_last <= nominal + config.status_period_s + JITTER_S
+    assert fault["t"] - t_last <= nominal + config.status_period_s + HOST_ALLOWANCE_S
 
 
-def _synthetic(neutral_after_s: float, crc_ok: bool = True) -> list[dict[str, Any]]:
-    """A recording as the sniffer would write it: vehicle dies at 5.0 s."""
+def _synthetic(neutral_after_s: float, crc_ok: bool = True,
+               silent_s: float = 0.0) -> list[dict[str, Any]]:
+    """A recording as the sniffer would write it: the vehicle dies at 5.0 s; the service
+    sends one command per 1 ms cycle, NEUTRAL from ``neutral_after_s`` after the last sensor
+    frame, and none in the ``silent_s`` before (a service that stopped cycling)."""
     records: list[dict[str, Any]] = []
     t_kill = 5.0
+    t_neutral = t_kill + neutral_after_s
     counters: dict[str, int] = {}
 
     def add(t: float, name: str, signals: dict[str, float], protected: bool = True) -> None:
@@ -345,7 +394,7 @@ def _synthetic(neutral_after_s: float, crc_ok: bool = True) -> list[dict[str, An
             counters[name] = (r["counter"] + 1) % COUNTER_MODULUS
         records.append(r)
 
-    for k in range(5300):
+    for k in range(round((t_neutral + 0.4) / 1e-3)):
         t = k * 1e-3
         if t <= t_kill:
             w = 0.0 if t < 0.5 else SPEED_REF
@@ -354,10 +403,11 @@ def _synthetic(neutral_after_s: float, crc_ok: bool = True) -> list[dict[str, An
                 add(t, "Attitude", {"Heading": 0.0, "YawRate": 0.0, "Pitch": 0.0, "Roll": 0.0})
             if k % 10 == 0:
                 add(t, "LoadPressures", {"LeftPressure": 1.0, "RightPressure": 1.0})
-        faulted = t > t_kill + neutral_after_s
+        faulted = t > t_neutral - 1e-9
         spool = 0.0 if faulted else 0.6
-        add(t + 2e-4, "ValveCommand", {"Mode": 0 if faulted else 1, "LeftSpool": spool,
-                                       "RightSpool": spool})
+        if not t_neutral - silent_s < t < t_neutral - 1e-9:
+            add(t + 2e-4, "ValveCommand", {"Mode": 0 if faulted else 1, "LeftSpool": spool,
+                                           "RightSpool": spool})
         if k % 100 == 0:
             add(t + 3e-4, "ServiceStatus", {"State": 3 if faulted else 2, "Controller": 3,
                                             "Faults": 1 if faulted else 0}, protected=False)
@@ -366,12 +416,17 @@ def _synthetic(neutral_after_s: float, crc_ok: bool = True) -> list[dict[str, An
 
 def test_recording_checks_pass_and_can_fail() -> None:
     """The assertions of the cross-process test accept a good recording and reject bad ones
-    (so the real test can fail): a late neutral command, one sooner than the watchdog, a
-    bad CRC."""
-    check_recording(_synthetic(0.021))
+    (so the real test can fail): a neutral command after more cycles than the watchdog
+    allows, one sooner than the watchdog, one in time by count but far too late on the
+    clock (the service stopped cycling), a bad CRC."""
+    timeout, period = CONFIG.speed_timeout_s, CONFIG.cycle_period_s
+    check_recording(_synthetic(timeout + period))
+    with pytest.raises(AssertionError, match="ACTIVE commands"):
+        check_recording(_synthetic(timeout + 10 * period))
     with pytest.raises(AssertionError, match="ms"):
-        check_recording(_synthetic(0.060))
+        check_recording(_synthetic(timeout - 10 * period))  # sooner: not the watchdog
     with pytest.raises(AssertionError, match="ms"):
-        check_recording(_synthetic(0.010))  # sooner than the watchdog: not the watchdog
+        check_recording(_synthetic(timeout + period + HOST_ALLOWANCE_S + 0.05,
+                                   silent_s=HOST_ALLOWANCE_S + 0.05))
     with pytest.raises(AssertionError):
-        check_recording(_synthetic(0.021, crc_ok=False))
+        check_recording(_synthetic(timeout + period, crc_ok=False))

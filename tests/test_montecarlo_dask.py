@@ -205,7 +205,7 @@ def test_ctrl_c_on_a_local_cluster_writes_nothing(tmp_path: pathlib.Path) -> Non
     socket of the command and its workers is on 127.0.0.1, none on dask's 8787."""
     out = tmp_path / "mc"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "wecs_experiments.cli", "--monte-carlo", "60", "--scenario",
+        [sys.executable, "-m", "wecs_experiments.cli", "--monte-carlo", "2000", "--scenario",
          "curve", "--duration", "3", "--controllers", "smc", "--workers", "2", "--chunk", "1",
          "--no-figures", "--out", str(out)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
@@ -213,7 +213,7 @@ def test_ctrl_c_on_a_local_cluster_writes_nothing(tmp_path: pathlib.Path) -> Non
     assert proc.stderr is not None
     try:
         buf = b""
-        while re.search(rb"\| *[1-9][0-9]*/60 ", buf) is None:  # a first task is done
+        while re.search(rb"\| *[1-9][0-9]*/2000 ", buf) is None:  # a first task is done
             chunk = os.read(proc.stderr.fileno(), 4096)
             assert chunk, f"ended before the first task: {buf.decode(errors='replace')}"
             buf += chunk

@@ -52,10 +52,18 @@ def ask(session: zenoh.Session, command: str, token: str | None = TOKEN,
         value: str | None = None, nonce: str | None = None, sent: float | None = None,
         robot: str = ROBOT) -> dict[str, Any]:
     """Send one command query; return the decoded reply (fails the test if none)."""
-    payload = {"token": token, "value": value, "nonce": nonce or uuid.uuid4().hex,
-               "time": time.time() if sent is None else sent}
-    for reply in session.get(f"wecs/{robot}/cmd/{command}", payload=json.dumps(payload),
-                             timeout=5.0):
+    querier = session.declare_querier(f"wecs/{robot}/cmd/{command}", timeout=5.0)
+    try:
+        # a service's queryable reaches this session through the router some time after
+        # the service's session opened (longer on a loaded machine); a query sent before
+        # would find no one to answer it
+        wait_for(lambda: querier.matching_status.matching, 20.0)
+        payload = {"token": token, "value": value, "nonce": nonce or uuid.uuid4().hex,
+                   "time": time.time() if sent is None else sent}
+        replies = list(querier.get(payload=json.dumps(payload)))
+    finally:
+        querier.undeclare()
+    for reply in replies:
         assert reply.ok is not None
         assert str(reply.ok.encoding).startswith("application/json")
         message = json.loads(reply.ok.payload.to_bytes())

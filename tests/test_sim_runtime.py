@@ -92,6 +92,51 @@ def test_runtime_runs_through_a_stall(stall_s: float, duration_s: float,
     assert 1.2 * sending <= sent <= 1.35 * sending + 3
 
 
+def test_commands_that_arrived_in_a_stall_reach_the_valves_at_their_arrival() -> None:
+    """The peer commands every 1 ms; the node is not scheduled for 0.3 s (the clock jumps at
+    node time 0.1 s) while 300 commands arrive, 1 ms apart (their bus timestamps). The
+    catch-up ticks hand each to the node at its arrival: the valve watchdog (50 ms) never
+    sees the stream die, and the spools follow the commands (at node time 0.25 s the one
+    that arrived 150 ms into the stall, 0.451; all at once would give the last, 0.6)."""
+    offset = [0.0]
+    counter = TxCounter()
+
+    def clock() -> float:
+        return time.perf_counter() + offset[0]
+
+    def command(spool: float, stamp: float | None = None) -> can.Message:
+        msg = CODEC.encode_message("ValveCommand", {"Mode": 1, "LeftSpool": spool,
+                                                    "RightSpool": spool}, counter.next())
+        if stamp is not None:
+            msg.timestamp = stamp
+        return msg
+
+    channel = f"wecs-test-{uuid.uuid4().hex}"
+    node = VehicleNode(SCENARIO)
+    timeouts_before: list[int] = []
+    mid_stall: list[tuple[float, float]] = []
+    with can.Bus(interface="virtual", channel=channel) as node_bus, \
+            can.Bus(interface="virtual", channel=channel, preserve_timestamps=True) as peer:
+        def hook(node: VehicleNode, t: float) -> None:
+            if abs(t - 0.1) < 1e-9:
+                timeouts_before.append(node.stats.valve_timeouts)
+                offset[0] += 0.3
+                now = time.time()
+                for j in range(300):  # arrived during the stall, the last at 0.6
+                    peer.send(command(0.3 + 0.001 * j + 0.001, now - 0.3 + 0.001 * j))
+            elif t < 0.1 or t > 0.4:
+                peer.send(command(0.6, time.time()))
+            if abs(t - 0.25) < 1e-9:
+                mid_stall.append(node.spools(t))
+
+        runtime = NodeRuntime(node, node_bus, duration_s=0.5, clock=clock, on_step=hook)
+        runtime.run()
+    assert runtime.stats.unsent_ticks > 200  # it did catch up
+    assert node.stats.valve_timeouts == timeouts_before[0]
+    # ± 15 ms of commands: how long after its due time the stalled tick's hook ran
+    assert mid_stall == [pytest.approx((0.451, 0.451), abs=0.015)]
+
+
 def test_step_offset_moves_the_step_not_the_frames() -> None:
     """With ``step_offset_s`` every step of a sending tick begins at least that long after
     the tick's due time (the frames go out at the due time, as without offset), and the run

@@ -1,13 +1,14 @@
 """``wecs-soak``: the pure pieces, and the CI version of the soak (60 s, issue 5).
 
 The 60-second run starts ``wecs-soak`` as a subprocess (the process demo, as ``wecs-demo``
-runs it: zenoh on a free loopback port, no dashboard, the service's default watchdogs,
-restarting 2 s after a fault) and checks only what the issues ask of CI: the run completed,
-no fault occurred but ones whose event shows the service itself was late (a host stall;
-without one: no change to FAULT/ESTOP, no fault bit, the service RUNNING or READY at every
-sample), the scenario loop moved on, and the memory growth (all the demo's processes)
-after the warm-up stayed < 10 MB. No cycle-time figure is asserted (a benchmark reports
-them; docs/soak.md).
+runs it: zenoh on a free loopback port, no dashboard, the watchdogs of
+``tests/vm_watchdogs.toml``, restarting 2 s after a fault) and checks only what the issues
+ask of CI: the run completed, no fault occurred but ones whose event shows a host stall
+(the service itself late, or every sensor stream silent at once:
+``soak_report.host_stall``; without one: no change to FAULT/ESTOP, no fault bit, the
+service RUNNING or READY at every sample), the scenario loop moved on, and the memory
+growth (all the demo's processes) after the warm-up stayed < 10 MB. No cycle-time figure
+is asserted (a benchmark reports them; docs/soak.md).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from wecs_experiments.soak import CycleProbe, build_parser, warmup_s
 from wecs_experiments.soak_report import (
     Sample,
     SoakResult,
+    host_stall,
     markdown,
     percentile,
     slope_per_min,
@@ -91,6 +93,21 @@ def test_summary_growth_is_end_minus_first_sample_after_warmup() -> None:
     assert "restarts after a fault 0." in table[-1] and s["recoveries"] == 0
 
 
+def test_host_stall_is_a_late_service_or_every_stream_silent_at_once() -> None:
+    """A fault event is a host stall when the service was late, or when all the sensor
+    ages are equal within one LoadPressures period (+1 ms); one stale group is not."""
+    def fault(**data: object) -> dict[str, object]:
+        return {"kind": "fault", "to": "SPEED_TIMEOUT", "data": data}
+
+    assert host_stall(fault(service_late=True, age_s={"MotorSpeeds": 0.3}))
+    together = {"MotorSpeeds": 0.2517, "Attitude": 0.2551, "LoadPressures": 0.2601}
+    assert host_stall(fault(service_late=False, age_s=together))
+    one_dead = {"MotorSpeeds": 0.2517, "Attitude": 0.0031, "LoadPressures": 0.0042}
+    assert not host_stall(fault(service_late=False, age_s=one_dead))
+    assert not host_stall(fault(service_late=False, age_s={"MotorSpeeds": 0.26}))
+    assert not host_stall({"kind": "fault", "to": "TRACKING_LIMIT"})
+
+
 def test_probe_keeps_fault_events_only() -> None:
     """State changes to FAULT/ESTOP and set fault bits count; others do not."""
     probe = CycleProbe()
@@ -139,8 +156,8 @@ def test_soak_60s_no_fault_and_bounded_memory() -> None:
     s = report["summary"]
     assert s["error"] is None
     assert s["samples"] == CI_DURATION_S // 5 + 1 and s["warmup_s"] == 30.0
-    # a fault is allowed only where its event shows that the service itself was late (a
-    # host stall, docs/dashboard.md), and then it restarts
+    # a fault is allowed only where its event shows a host stall (docs/soak.md), and then
+    # it restarts
     assert s["other_faults"] == 0, (
         f"the service faulted with no host stall: {s['faults']} (late {s['late']}, "
         f"overruns {s['overruns']})")

@@ -33,10 +33,14 @@ machine), the ticks it missed are still run back to back — the vehicle keeps m
 the valve commands it holds, as a real one would — but their sensor frames are neither
 built nor sent (:attr:`RuntimeStats.unsent_ticks`; ``node.step(t, emit=False)``: the E2E
 counters do not move, so to the service this is a short gap in the stream, not a counter
-jump), and no burst of stale frames reaches the bus. Node time thus stays equal to wall time, and a
-controller's reference, which runs on wall time, is not left ahead of the vehicle by every
-stall. Only beyond :data:`MAX_CATCH_UP_S` behind is the schedule re-based instead (wall time
-skipped, counted in :attr:`RuntimeStats.resyncs`).
+jump), and no burst of stale frames reaches the bus. The frames that arrived during the
+stall are handed to the node at the catch-up tick of their arrival (their bus timestamp),
+not all at the first: the vehicle follows the valve commands as they came, and its valve
+watchdog does not see a command stream that died for the length of the stall (it
+neutralised the valves over every stall longer than its 50 ms before). Node time thus
+stays equal to wall time, and a controller's reference, which runs on wall time, is not
+left ahead of the vehicle by every stall. Only beyond :data:`MAX_CATCH_UP_S` behind is the
+schedule re-based instead (wall time skipped, counted in :attr:`RuntimeStats.resyncs`).
 """
 
 from __future__ import annotations
@@ -44,6 +48,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Final
@@ -51,6 +56,7 @@ from typing import Final
 import can
 
 from vehicle_sim.node import VehicleNode
+from wecs_service.daemon.clock import bus_arrival
 from wecs_service.daemon.realtime import set_realtime
 
 log = logging.getLogger(__name__)
@@ -128,6 +134,8 @@ class NodeRuntime:
         self._stop = threading.Event()
         self._done = threading.Event()
         self._thread: threading.Thread | None = None
+        self._inbox: deque[tuple[float, can.Message]] = deque()
+        """Frames read but not yet handed to the node, with their arrival on ``clock``."""
 
     # -- thread control ---------------------------------------------------------------------
 
@@ -199,7 +207,8 @@ class NodeRuntime:
                 t0 += skipped * dt
                 stats.resyncs += skipped
             t = k * dt
-            self._read_bus(t)
+            # catching up (silent): only what had arrived by this tick's due time
+            self._read_bus(t, due if silent else None)
             for msg in pending:  # built by the previous tick (none after an unsent one)
                 self._send(msg)
             if silent:
@@ -217,9 +226,11 @@ class NodeRuntime:
             k += 1
         return stats
 
-    def _read_bus(self, t: float) -> None:
-        """Hand every frame waiting on the bus to the node at node time ``t``."""
-        stats = self.stats
+    def _read_bus(self, t: float, until: float | None) -> None:
+        """Hand the frames waiting on the bus to the node at node time ``t``: all of them
+        (``until`` None), or those that arrived by ``until`` (on :attr:`clock`; the rest
+        wait for a later tick)."""
+        stats, inbox = self.stats, self._inbox
         for _ in range(MAX_RX_PER_TICK):
             try:
                 rx = self.bus.recv(timeout=0.0)
@@ -227,11 +238,13 @@ class NodeRuntime:
                 stats.rx_errors += 1
                 if stats.rx_errors in (1, 10, 100) or stats.rx_errors % 1000 == 0:
                     log.warning("receive failed (%d so far): %s", stats.rx_errors, exc)
-                return
+                break
             if rx is None:
-                return
+                break
             stats.received += 1
-            self.node.on_message(rx, t)
+            inbox.append((bus_arrival(rx.timestamp, self.clock(), MAX_CATCH_UP_S), rx))
+        while inbox and (until is None or inbox[0][0] <= until):
+            self.node.on_message(inbox.popleft()[1], t)
 
     def _send(self, msg: can.Message) -> None:
         try:

@@ -31,8 +31,10 @@ Also reported, to tell a leak from a one-off step: the growth over the second ha
 run and the least-squares slope of RSS after the warm-up, MB/min.
 A *fault event* is a change of the service state to FAULT or ESTOP, or a fault-bit change
 (telemetry ``events``) during the measured time (not during the stop that follows it);
-those whose data say the service itself was late (``service_late``: a host stall, not a
-dead sensor) are counted apart (``host_stall_faults``). The demo does not reset a fault by
+those whose data show a host stall — the service itself late (``service_late``), or every
+sensor stream silent at the same instant (the vehicle or the CAN server not scheduled),
+not one dead sensor — are counted apart (``host_stall_faults``,
+:func:`~wecs_experiments.soak_report.host_stall`). The demo does not reset a fault by
 itself, so after one the run goes on in FAULT and the report says so; with
 ``--reset-after-fault S`` the soak does what an operator would, S s after the fault:
 RESET, a fresh vehicle, the next scenario, START (counted in ``recoveries``), so the rest

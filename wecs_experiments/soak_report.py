@@ -60,10 +60,29 @@ class Sample:
     """Resident memory of each process of the demo (process demo), MB."""
 
 
+STREAM_STALL_SPREAD_S = 0.011
+"""Sensor ages within this of each other at a watchdog fault: the vehicle's streams went
+silent together, s (the longest sensor frame period, 10 ms for LoadPressures, + 1 ms)."""
+
+
 def host_stall(event: dict[str, Any]) -> bool:
-    """True if a fault event's data say the service itself was late (a host stall)."""
+    """True if a fault event's data show a stall of the host, not of one sensor.
+
+    Either the service itself was late (``service_late``), or every sensor stream went
+    silent at the same instant (ages within :data:`STREAM_STALL_SPREAD_S`): the vehicle
+    process or the CAN server was not scheduled. A dead or broken sensor group leaves the
+    others fresh, and a dead vehicle process ends the run with an error.
+    """
     data = event.get("data")
-    return isinstance(data, dict) and data.get("service_late") is True
+    if not isinstance(data, dict):
+        return False
+    if data.get("service_late") is True:
+        return True
+    ages = data.get("age_s")
+    if not isinstance(ages, dict) or len(ages) < 2 or \
+            not all(isinstance(a, int | float) for a in ages.values()):
+        return False
+    return max(ages.values()) - min(ages.values()) <= STREAM_STALL_SPREAD_S
 
 
 @dataclass

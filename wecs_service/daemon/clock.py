@@ -84,3 +84,15 @@ class ManualClock:
         if t < self._t:
             raise ValueError(f"a clock cannot go back: {t!r} < {self._t!r}")
         self._t = float(t)
+
+
+def bus_arrival(timestamp: float, now: float, max_age_s: float = 1.0) -> float:
+    """When a received frame reached the bus, on the clock that reads ``now`` (s).
+
+    ``timestamp`` is the frame's reception time as the interface set it (python-can:
+    wall-clock seconds, ``time.time()``); it becomes an age before ``now``. If that age is
+    not plausible — negative or above ``max_age_s`` (an interface without timestamps, or
+    the wall clock stepped) — the frame counts as arriving ``now``.
+    """
+    age = time.time() - timestamp
+    return now - age if 0.0 <= age <= max_age_s else now

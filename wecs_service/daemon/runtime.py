@@ -56,7 +56,7 @@ from typing import Any, Final
 
 import can
 
-from wecs_service.daemon.clock import Clock, MonotonicClock
+from wecs_service.daemon.clock import Clock, MonotonicClock, bus_arrival
 from wecs_service.daemon.core import ServiceCore
 from wecs_service.daemon.monitors import Backoff
 from wecs_service.daemon.realtime import set_realtime
@@ -422,12 +422,8 @@ class ServiceRuntime:
                 arrival = self._arrival(msg)
 
     def _arrival(self, msg: can.Message) -> float:
-        """When ``msg`` reached the bus, on :attr:`clock`: its timestamp (wall-clock
-        seconds, set by the interface on reception) as an age before now; now if that age
-        is not plausible (an interface without timestamps, or the wall clock stepped)."""
-        now = self.clock.now()
-        age = time.time() - msg.timestamp
-        return now - age if 0.0 <= age < 1.0 else now
+        """When ``msg`` reached the bus, on :attr:`clock` (:func:`bus_arrival`)."""
+        return bus_arrival(msg.timestamp, self.clock.now())
 
     def _cycle(self, start: float, slot: float) -> float:
         """Control thread: one cycle that began at ``start`` for ``slot`` (both on

@@ -133,7 +133,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
 
     def put(key: str, payload: bytes) -> None:
-        session.put(key, payload, encoding=zenoh.Encoding.APPLICATION_JSON)
+        # BLOCK, not zenoh's default DROP: a replay is not the control loop, and a message
+        # dropped under load would show a record other than the one played
+        session.put(key, payload, encoding=zenoh.Encoding.APPLICATION_JSON,
+                    congestion_control=zenoh.CongestionControl.BLOCK)
 
     ids = sorted({item.key.split("/")[1] for item in plan})
     sys.stdout.write(f"{PROG}: {args.record} as {', '.join(ids)}: {len(plan)} messages over "
