@@ -209,7 +209,10 @@ def test_ctrl_c_on_a_local_cluster_writes_nothing(tmp_path: pathlib.Path) -> Non
          "curve", "--duration", "3", "--controllers", "smc", "--workers", "2", "--chunk", "1",
          "--no-figures", "--out", str(out)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        # a foreground job's SIGINT: a shell's background job (`make test &`) ignores
+        # SIGINT, its children inherit that, and Python then raises no KeyboardInterrupt
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     assert proc.stderr is not None
     try:
         buf = b""

@@ -45,10 +45,10 @@ from wecs_service.machine import MachineParams
 Array = NDArray[np.float64]
 
 #: Share of each valve's flow capacity kept free for the motor-speed loops (their
-#: authority to hold the speed against load changes). docs/guidance.md: the capacity
-#: estimate's error is about 6 % of the rated flow from a ±30 % leakage mismatch at full
-#: load pressure, plus 3–4 % from the roadway's pressure ripple (±1 MPa at 10 MPa of
-#: load under the sqrt law); 10 % covers both.
+#: authority to hold the speed against load changes). docs/guidance.md ("Constants"): the
+#: capacity estimate's error, ±4.5 % of the rated flow from a ±30 % leakage mismatch at the
+#: working load pressures (the leakage C_m·p is ≤ 15 % of the rated flow up to 15 MPa);
+#: the roadway's pressure ripple is filtered out (:data:`PRESSURE_FILTER_S`).
 SPEED_LOOP_RESERVE = 0.05
 #: Fastest recovery of the speed scale λ once a limit lifts, 1/s (a full recovery in
 #: 1 s, several times the speed loops' settling time of 0.15–0.2 s, so the machine
