@@ -25,13 +25,13 @@ import threading
 import warnings
 from collections.abc import Sequence
 from types import FrameType
-from typing import NoReturn
 
 import zenoh
 
 from dashboard.app import Dashboard, is_loopback
 from dashboard.model import FleetModel
 from dashboard.zenoh_io import Commander, ZenohFeed
+from wecs_service.cliargs import OneLineParser
 from wecs_service.logsetup import LogLevelError, add_log_level_arg, log_level, setup_logging
 from wecs_service.telemetry.zconfig import (
     ZenohConfigError,
@@ -44,16 +44,11 @@ PROG = "wecs-dashboard"
 log = logging.getLogger("dashboard")
 
 
-class _Parser(argparse.ArgumentParser):
-    """Errors are one line: ``wecs-dashboard: error: ...``, status 2."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message}\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``wecs-dashboard`` argument parser."""
-    p = _Parser(prog=PROG, description="WECS dashboard: the robots on zenoh in 3D, live "
+    p = OneLineParser(prog=PROG, description="WECS dashboard: the robots on zenoh in 3D, live "
                 "plots, metrics and operator controls in the browser.")
     add_web_args(p)
     add_zenoh_args(p)

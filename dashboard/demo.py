@@ -48,7 +48,6 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import NoReturn
 
 from dashboard.cli import add_web_args, install_stop_signals, warn_if_exposed_host
 from dashboard.launcher import (
@@ -59,6 +58,7 @@ from dashboard.launcher import (
     exit_text,
     realtime_allowed,
 )
+from wecs_service.cliargs import OneLineParser
 from wecs_service.logsetup import LogLevelError, add_log_level_arg, log_level, setup_logging
 from wecs_service.scenario import builtin_scenarios, load_scenario
 from wecs_service.telemetry.zconfig import ZenohConfigError
@@ -77,14 +77,11 @@ def _say(text: str) -> None:
     sys.stdout.flush()
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message}\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``wecs-demo`` argument parser."""
-    p = _Parser(prog=PROG, description="WECS demo: service + simulated vehicle on a virtual "
+    p = OneLineParser(prog=PROG, description="WECS demo: service + simulated vehicle on a virtual "
                 "CAN bus in real time, telemetry on zenoh, the dashboard in the browser.")
     add_web_args(p)
     p.add_argument("--zenoh-listen", default="tcp/127.0.0.1:7447", metavar="ENDPOINT",

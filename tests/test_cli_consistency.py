@@ -1,6 +1,7 @@
 """The tools' command lines agree: ``--log-level`` (any case) and ``WECS_LOG_LEVEL`` on every
 one, python-can's ``-i/-c/-b`` on the service and the simulator, and ``wecs-sim`` reading
-``WECS_*`` and ``--config`` as ``wecs-service`` does; the demo hands its level on."""
+``WECS_*`` and ``--config`` as ``wecs-service`` does; the demo hands its level on; bad
+arguments are one line and exit 2 on every console script (``wecs_service.cliargs``)."""
 
 from __future__ import annotations
 
@@ -16,8 +17,10 @@ from dashboard import demo, inprocess_demo
 from vehicle_sim import node_cli
 from wecs_experiments import bench, soak
 from wecs_experiments import cli as experiment_cli
+from wecs_service.cliargs import EXIT_USAGE, OneLineParser, one_line
 from wecs_service.daemon import cli as service_cli
 from wecs_service.logsetup import LogLevelError, log_level
+from wecs_service.records import export_cli, foxglove_cli, replay_cli
 
 PARSERS: dict[str, Callable[[], argparse.ArgumentParser]] = {
     "wecs-service": service_cli.build_parser, "wecs-sim": node_cli.build_parser,
@@ -25,6 +28,29 @@ PARSERS: dict[str, Callable[[], argparse.ArgumentParser]] = {
     "wecs-soak": soak.build_parser, "wecs-experiment": experiment_cli.build_parser,
     "wecs-bench": bench.build_parser,
 }
+ALL_PARSERS: dict[str, Callable[[], argparse.ArgumentParser]] = {
+    **PARSERS, "wecs-export": export_cli.build_parser, "wecs-replay": replay_cli.build_parser,
+    "wecs-foxglove": foxglove_cli.build_parser,
+}
+"""Every console script's parser (pyproject's [project.scripts])."""
+
+
+@pytest.mark.parametrize("tool", sorted(ALL_PARSERS))
+@pytest.mark.parametrize("argv", [["--no-such-flag"], ["--no-such-flag", "x\ny"]])
+def test_bad_arguments_are_one_line_and_exit_2(tool: str, argv: list[str],
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    parser = ALL_PARSERS[tool]()
+    assert isinstance(parser, OneLineParser) and parser.prog == tool
+    with pytest.raises(SystemExit) as exc:
+        parser.parse_args(argv)
+    assert exc.value.code == EXIT_USAGE
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"{tool}: error: ") and "usage" not in err
+
+
+def test_one_line_joins_every_whitespace_run() -> None:
+    assert one_line("a\n  b\tc\r\n") == "a b c"
+    assert one_line(ValueError("x\ny")) == "x y"
 
 
 @pytest.mark.parametrize("tool", sorted(PARSERS))

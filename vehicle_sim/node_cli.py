@@ -43,7 +43,7 @@ import sys
 import threading
 from collections.abc import Mapping, Sequence
 from types import FrameType
-from typing import Any, NoReturn
+from typing import Any
 
 import can
 
@@ -52,6 +52,7 @@ from vehicle_sim.node import VehicleNode
 from vehicle_sim.node_runtime import NodeRuntime
 from vehicle_sim.params import PlantParams
 from vehicle_sim.vehicle import Vehicle
+from wecs_service.cliargs import OneLineParser
 from wecs_service.daemon.config import (
     ConfigError,
     ServiceConfig,
@@ -70,16 +71,11 @@ from wecs_service.telemetry.zconfig import (
 log = logging.getLogger("wecs-sim")
 
 
-class _Parser(argparse.ArgumentParser):
-    """An ``ArgumentParser`` whose errors are one line: ``wecs-sim: error: ...``, status 2."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message}\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``wecs-sim`` argument parser."""
-    parser = _Parser(
+    parser = OneLineParser(
         prog="wecs-sim",
         description="Simulated tracked drilling robot on a CAN bus: reads ValveCommand, "
         "sends MotorSpeeds (1 ms), Attitude (5 ms) and LoadPressures (10 ms).",

@@ -38,6 +38,7 @@ from typing import Any
 
 from wecs_experiments import bench_cases as cases
 from wecs_experiments import bench_realtime
+from wecs_service.cliargs import OneLineParser
 from wecs_service.daemon.config import CYCLE_TRIGGERS
 from wecs_service.logsetup import LogLevelError, add_log_level_arg, log_level, setup_logging
 
@@ -120,8 +121,8 @@ def _in_range(kind: type[int] | type[float], low: float, high: float,
 
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface of ``wecs-bench``."""
-    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = OneLineParser(prog=PROG, description=__doc__.split("\n\n")[0],
+                      formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true",
                    help="short runs (real-time loop 5 s, lockstep 2 s, 3 repetitions)")
     p.add_argument("--reps", type=_positive(int), help="repetitions per figure")

@@ -47,7 +47,7 @@ import re
 import shlex
 import sys
 from collections.abc import Callable, Sequence
-from typing import Any, NoReturn
+from typing import Any
 
 from tqdm import tqdm
 
@@ -67,6 +67,7 @@ from wecs_experiments.report import (
 )
 from wecs_experiments.runner import CONTROL_PERIOD_S, run_direct
 from wecs_experiments.trace import Trace
+from wecs_service.cliargs import EXIT_USAGE, OneLineParser, one_line
 from wecs_service.control import walking
 from wecs_service.control.envelope import scenario_warnings
 from wecs_service.control.laws import PIDGains
@@ -84,7 +85,6 @@ from wecs_service.scenario import (
 )
 
 PROG = "wecs-experiment"
-EXIT_USAGE = 2
 EXIT_FAILURE = 1
 EXIT_INTERRUPTED = 130
 #: Output file of ``--tune pid`` inside ``--out``.
@@ -106,15 +106,6 @@ class UsageError(WecsError):
     """Bad input: reported as one line, exit status 2."""
 
 
-class _Parser(argparse.ArgumentParser):
-    """An ArgumentParser whose errors are one line (``PROG: error: message``), exit 2."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {_one_line(message)}\n")
-
-
-def _one_line(text: str) -> str:
-    return " ".join(str(text).split())
 
 
 def parse_controllers(text: str) -> tuple[str, ...]:
@@ -179,7 +170,7 @@ def _positive_int(text: str) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``wecs-experiment`` (errors: one line, exit status 2)."""
-    p = _Parser(
+    p = OneLineParser(
         prog=PROG,
         description="Compare the walking controllers (PID, tuned PID, SMC, SMC-SO) on "
                     "scenarios in simulated time; write results.json, report.md and figures.",
@@ -320,7 +311,7 @@ def _load_tuned() -> dict[str, PIDGains]:
         return walking.load_tuned_pid()
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise UsageError(
-            f"pid-tuned: cannot load the shipped gains {SHIPPED_TUNED} ({_one_line(str(exc))}); "
+            f"pid-tuned: cannot load the shipped gains {SHIPPED_TUNED} ({one_line(str(exc))}); "
             f"run `{PROG} --tune pid` and install the result, or leave pid-tuned out of "
             f"--controllers") from exc
 
@@ -344,7 +335,7 @@ def plan(args: argparse.Namespace) -> Plan:
             controllers = tuple(c for c in controllers if c != "pid-tuned")
             cause = exc.__cause__ if exc.__cause__ is not None else exc
             warnings.append(f"skipping pid-tuned: no shipped gains at {SHIPPED_TUNED} "
-                            f"({_one_line(str(cause))}); `{PROG} --tune pid` makes them")
+                            f"({one_line(str(cause))}); `{PROG} --tune pid` makes them")
     out: pathlib.Path = DEFAULT_OUT if args.out is None else args.out
     if args.tune is None or args.out is not None:
         _check_out_path(out)
@@ -472,7 +463,7 @@ def _tune(p: Plan, args: argparse.Namespace) -> int:
         tune_pid = tune.tune_pid
         write_tuned = tune.write_tuned
     except (ImportError, AttributeError) as exc:
-        print(f"{PROG}: error: --tune pid is not available: {_one_line(str(exc))}",
+        print(f"{PROG}: error: --tune pid is not available: {one_line(str(exc))}",
               file=sys.stderr)
         return EXIT_FAILURE
     kwargs: dict[str, Any] = {}
@@ -508,7 +499,7 @@ def suite_sources(text: str) -> list[str]:
             files = suite_scenarios()
         except OSError as exc:
             raise UsageError(f"--suite: no suite directory {SUITE_DIR_TEXT}/ here "
-                             f"({_one_line(str(exc))}); give --suite DIR or "
+                             f"({one_line(str(exc))}); give --suite DIR or "
                              "--suite NAME,FILE,...") from exc
         if not files:
             raise UsageError(f"--suite: no *.toml scenario files in {SUITE_DIR_TEXT}/")
@@ -619,10 +610,10 @@ def main(argv: list[str] | None = None) -> int:
             return _monte_carlo(p, args, command)
         return _compare(p, args, command)
     except UsageError as exc:
-        print(f"{PROG}: error: {_one_line(str(exc))}", file=sys.stderr)
+        print(f"{PROG}: error: {one_line(str(exc))}", file=sys.stderr)
         return EXIT_USAGE
     except OSError as exc:
-        print(f"{PROG}: error: {_one_line(str(exc))}", file=sys.stderr)
+        print(f"{PROG}: error: {one_line(str(exc))}", file=sys.stderr)
         return EXIT_FAILURE
     except KeyboardInterrupt:
         print(f"\n{PROG}: interrupted", file=sys.stderr)

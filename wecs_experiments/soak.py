@@ -59,9 +59,10 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Final, NoReturn
+from typing import TYPE_CHECKING, Any, Final
 
 from wecs_experiments.soak_report import Sample, SoakResult, markdown, percentile
+from wecs_service.cliargs import OneLineParser
 from wecs_service.daemon.record import RecordError, tee_cycle, tee_event
 from wecs_service.logsetup import LogLevelError, add_log_level_arg, log_level, setup_logging
 from wecs_service.telemetry.publisher import DropQueue
@@ -77,9 +78,6 @@ DEFAULT_SAMPLE_S: Final = 5.0
 log = logging.getLogger("wecs-soak")
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message}\n")
 
 
 def _positive(text: str) -> float:
@@ -94,7 +92,7 @@ def _positive(text: str) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``wecs-soak`` argument parser."""
-    p = _Parser(prog=PROG, description="Soak benchmark: the WECS demo (service + simulated "
+    p = OneLineParser(prog=PROG, description="Soak benchmark: the WECS demo (service + simulated "
                 "vehicle + zenoh telemetry) in real time; reports memory growth, cycle-time "
                 "p99 over time, overruns, telemetry drops and faults as JSON.")
     p.add_argument("--duration", type=_positive, default=DEFAULT_DURATION_S, metavar="S",

@@ -29,10 +29,11 @@ import sys
 import threading
 from collections.abc import Sequence
 from types import FrameType
-from typing import Any, NoReturn
+from typing import Any
 
 import can
 
+from wecs_service.cliargs import OneLineParser
 from wecs_service.control.walking import CONTROLLERS
 from wecs_service.daemon.config import (
     CYCLE_TRIGGERS,
@@ -57,11 +58,6 @@ PROG = "wecs-service"
 log = logging.getLogger("wecs_service.daemon")
 
 
-class _Parser(argparse.ArgumentParser):
-    """An ``ArgumentParser`` whose errors are one line: ``wecs-service: error: ...``."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message}\n")
 
 
 def _positive_float(text: str) -> float:
@@ -83,7 +79,7 @@ def _machine_assignment(text: str) -> tuple[str, float]:
 
 def build_parser() -> argparse.ArgumentParser:
     """The command-line parser (flags left out fall back to env, config file, defaults)."""
-    p = _Parser(prog=PROG, description="WECS walking-control service: reads speed, attitude "
+    p = OneLineParser(prog=PROG, description="WECS walking-control service: reads speed, attitude "
                 "and pressure frames from a CAN bus, writes valve commands at 1 kHz.")
     bus = p.add_argument_group("CAN bus (unset: python-can's config, CAN_INTERFACE, ...)")
     bus.add_argument("-i", "--interface",

@@ -22,23 +22,18 @@ import argparse
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import NoReturn
 
+from wecs_service.cliargs import OneLineParser
 from wecs_service.records.reader import NotARecord, load_record
 
 PROG = "wecs-export"
 
 
-class _Parser(argparse.ArgumentParser):
-    """Errors are one line (``wecs-export: error: ...``), exit status 2."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message}\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``wecs-export`` argument parser."""
-    p = _Parser(prog=PROG, description="Export a WECS record directory (--record DIR) as "
+    p = OneLineParser(prog=PROG, description="Export a WECS record directory (--record DIR) as "
                 "MCAP (Foxglove, PlotJuggler, Rerun) or CSV: CAN frames decoded by the DBC, "
                 "the telemetry samples and the events, each at its acquisition time.",
                 epilog="Exit status: 0 ok (a cut record: what is whole, one warning line), "

@@ -25,8 +25,8 @@ import sys
 import threading
 from collections.abc import Sequence
 from types import FrameType
-from typing import NoReturn
 
+from wecs_service.cliargs import OneLineParser
 from wecs_service.telemetry.zconfig import (
     ZenohConfigError,
     add_zenoh_args,
@@ -39,11 +39,6 @@ DEFAULT_PORT = 8765
 log = logging.getLogger("wecs-foxglove")
 
 
-class _Parser(argparse.ArgumentParser):
-    """Errors are one line (``wecs-foxglove: error: ...``), exit status 2."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message}\n")
 
 
 def _loopback(text: str) -> str:
@@ -90,7 +85,7 @@ def _duration(text: str) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``wecs-foxglove`` argument parser."""
-    p = _Parser(prog=PROG, description="Bridge WECS telemetry on zenoh to a Foxglove "
+    p = OneLineParser(prog=PROG, description="Bridge WECS telemetry on zenoh to a Foxglove "
                 "WebSocket server on loopback: the robots' poses as 3D transforms, the plot "
                 "series, status and events as channels.",
                 epilog="Exit status: 0 stopped, 1 cannot listen, 2 bad input.")

@@ -26,8 +26,8 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
-from typing import NoReturn
 
+from wecs_service.cliargs import OneLineParser
 from wecs_service.records.reader import NotARecord, load_record
 from wecs_service.records.replay import Replayer, replay_plan
 from wecs_service.telemetry.schema import valid_robot_id
@@ -41,11 +41,6 @@ from wecs_service.telemetry.zconfig import (
 PROG = "wecs-replay"
 
 
-class _Parser(argparse.ArgumentParser):
-    """Errors are one line (``wecs-replay: error: ...``), exit status 2."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message}\n")
 
 
 def _positive(text: str) -> float:
@@ -77,7 +72,7 @@ def _robot_id(text: str) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``wecs-replay`` argument parser."""
-    p = _Parser(prog=PROG, description="Play a WECS record's telemetry (--record DIR) back "
+    p = OneLineParser(prog=PROG, description="Play a WECS record's telemetry (--record DIR) back "
                 "onto zenoh, at its recorded pace; the dashboard shows it tagged 'replay'.",
                 epilog="Exit status: 0 done or stopped, 1 zenoh unavailable, 2 bad input.")
     p.add_argument("record", type=Path, metavar="DIR", help="a record directory")
