@@ -5,8 +5,7 @@ stderr, ``PROG: error: message`` (a message with line breaks is joined), and exi
 :data:`EXIT_USAGE`; nothing has started when it exits. Every ``build_parser()`` of the
 tools (``wecs-service``, ``wecs-sim``, ``wecs-demo``, ``wecs-dashboard``,
 ``wecs-experiment``, ``wecs-bench``, ``wecs-soak``, ``wecs-export``, ``wecs-replay``,
-``wecs-foxglove``)
-builds one, so each parser can be tested on its own.
+``wecs-foxglove``) builds one, so each parser can be tested on its own.
 """
 
 from __future__ import annotations
