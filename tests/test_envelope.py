@@ -131,7 +131,7 @@ def test_one_orifice_law_for_the_monitor_the_envelope_and_the_plant() -> None:
             want = plant_kernel.orifice_flow(x, p, M.supply_pressure, M.rated_flow, c_lin)
             assert orifice_flow(M, x, p) == pytest.approx(want, rel=1e-12)
             assert expected_speed(M, x, p / 1e6) == pytest.approx(
-                want / M.motor_displacement, rel=1e-12)
+                (want - M.leakage * p) / M.motor_displacement, rel=1e-12)
     assert orifice_flow(M, 1.0, 25e6) == 0.0
     # 100 % capacity at the rolling load: (1e-3·√(1 − 0.08625) − 1e-11·1.725e6)/1.6e-4
     assert valve_speed_capacity(M, 1.725e6) == pytest.approx(5.8666, abs=1e-4)

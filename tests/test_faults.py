@@ -395,10 +395,11 @@ def test_heading_error_beyond_the_bound_stops_the_machine_at_once() -> None:
 
 
 def test_dead_speed_sensor_under_command_is_implausible() -> None:
-    """Spool +0.3 at 3 MPa implies 0.3·6.25·sqrt(17/20) = 1.7287 rad/s; a noisy reading
-    around 0 (alive but wrong) trips SENSOR_PLAUSIBILITY after 0.3 s of it."""
+    """Spool +0.3 at 3 MPa implies 0.3·6.25·sqrt(17/20) − 3·0.0625 = 1.5412 rad/s (the
+    orifice law less the leakage); a noisy reading around 0 (alive but wrong) trips
+    SENSOR_PLAUSIBILITY after 0.3 s of it."""
     loop = Loop((3.0, 3.0), frozen_time_s=1e3).start()
-    assert expected_speed(PlantParams(), 0.3, 3.0) == pytest.approx(1.72866, abs=1e-5)
+    assert expected_speed(PlantParams(), 0.3, 3.0) == pytest.approx(1.54116, abs=1e-5)
     t0 = loop.t
     k = 0
     while loop.core.state is S.RUNNING:

@@ -58,11 +58,33 @@ def test_tracking_monitor_dead_reckoning() -> None:
     assert m.update(0.0, 0.0, 0.0, 1e-3, m.x_m, m.y_m - 1.01, 0.0) == Fault.TRACKING_LIMIT
 
 
-def test_expected_speed_orifice_law() -> None:
-    p = PlantParams()  # 60 L/min rated, 20 MPa supply, 1.6e-4 m³/rad
+def test_expected_speed_orifice_law_less_leakage() -> None:
+    """ω = (Q_rated·x·sqrt((P_s − sgn(x)·p)/P_s) − C_m·p)/D_m with 60 L/min rated, 20 MPa
+    supply, 1.6e-4 m³/rad and C_m = 1e-11 m³/(s·Pa) (C_m·p/D_m = 0.0625 rad/s per MPa)."""
+    p = PlantParams()
     assert expected_speed(p, 1.0, 0.0) == pytest.approx(6.25)
-    assert expected_speed(p, -0.5, 5.0) == pytest.approx(-0.5 * 6.25 * math.sqrt(25 / 20))
-    assert expected_speed(p, 0.8, 20.0) == 0.0  # stalled at supply pressure
+    assert expected_speed(p, -0.5, 5.0) == pytest.approx(
+        -0.5 * 6.25 * math.sqrt(25 / 20) - 5 * 0.0625)
+    # no flow at the supply pressure: the load drives the motor back through the leakage
+    assert expected_speed(p, 0.8, 20.0) == pytest.approx(-20 * 0.0625)
+    # the soak's false alarm: spool −0.11 against −8.81 MPa delivers what leaks (≈ 0)
+    assert expected_speed(p, -0.11, -8.81) == pytest.approx(
+        -0.11 * 6.25 * math.sqrt(11.19 / 20) + 8.81 * 0.0625)
+    assert abs(expected_speed(p, -0.11, -8.81)) < 0.05
+
+
+def test_a_machine_holding_its_load_at_a_small_spool_is_plausible() -> None:
+    """The event of a 600 s soak (2026-12-21): left speed −0.030 rad/s, spool −0.11, load
+    pressure −8.81 MPa for 0.3 s. The leakage takes the spool's flow: nothing trips, however
+    long; the same reading at spool −0.5 (2.0 rad/s implied) trips after 0.3 s."""
+    m = PlausibilityMonitor(PlantParams(), spool_min=0.1, speed_ratio=0.25, time_s=0.3,
+                            frozen_time_s=10.0)
+    noise = (-0.030, -0.027)
+    for k in range(2000):
+        assert not m.update(k * 1e-3, (-0.11, 0.0), (noise[k % 2], 0.0), (-8.81, 0.0))
+    tripped = next(k for k in range(2000, 3000)
+                   if m.update(k * 1e-3, (-0.5, 0.0), (noise[k % 2], 0.0), (-8.81, 0.0)))
+    assert (tripped - 2000) * 1e-3 == pytest.approx(0.301, abs=1.5e-3)
 
 
 def test_plausibility_monitor_ignores_small_commands_and_resets() -> None:
@@ -80,21 +102,22 @@ def test_plausibility_monitor_ignores_small_commands_and_resets() -> None:
 
 
 def test_stalled_motor_building_pressure_is_plausible() -> None:
-    """Spool +0.15, speed ≈ 0: while the load pressure in the spool's direction keeps
+    """Spool +0.3, speed ≈ 0: while the load pressure in the spool's direction keeps
     rising (oil compressed against a stalled motor, 2 MPa per 0.1 s) nothing trips, however
-    long; once the pressure stops rising, the no-response window runs out after 0.3 s. A
-    pressure rising the other way (reversed valve) never restarts the window."""
+    long; once the pressure stops rising (at 10 MPa, where the spool still implies
+    0.70 rad/s after the leakage), the no-response window runs out after 0.3 s. A pressure
+    rising the other way (reversed valve) never restarts the window."""
     m = PlausibilityMonitor(PlantParams(), spool_min=0.1, speed_ratio=0.25, time_s=0.3,
                             frozen_time_s=10.0)
     noise = (0.0, 0.003)
     for k in range(500):  # 0 → 10 MPa in 0.5 s
-        assert not m.update(k * 1e-3, (0.15, 0.0), (noise[k % 2], 0.0), (0.02 * k, 0.0))
+        assert not m.update(k * 1e-3, (0.3, 0.0), (noise[k % 2], 0.0), (0.02 * k, 0.0))
     tripped = next(k for k in range(500, 2000)
-                   if m.update(k * 1e-3, (0.15, 0.0), (noise[k % 2], 0.0), (10.0, 0.0)))
+                   if m.update(k * 1e-3, (0.3, 0.0), (noise[k % 2], 0.0), (10.0, 0.0)))
     assert 0.75 < tripped * 1e-3 <= 0.801  # the last restart was at 9 MPa or above (≥ 0.45 s)
     m.reset()
     tripped = next(k for k in range(2000)
-                   if m.update(k * 1e-3, (0.15, 0.0), (noise[k % 2], 0.0), (-0.02 * k, 0.0)))
+                   if m.update(k * 1e-3, (0.3, 0.0), (noise[k % 2], 0.0), (-0.02 * k, 0.0)))
     assert 0.3 < tripped * 1e-3 <= 0.302
 
 

@@ -8,10 +8,10 @@ pressure across the land is gone. The plant (``vehicle_sim.plant_kernel.orifice_
 runs the same law compiled, with a linear branch below 0.2 MPa across the land that only
 matters within 0.2 MPa of the supply.
 
-Users: the plausibility monitor's :func:`wecs_service.daemon.monitors.expected_speed`
-(no leakage: its tolerance covers it), the speed–curvature envelope
-(:mod:`wecs_service.control.envelope`) and :func:`valve_speed_capacity`, the steady motor
-speed a valve allows at a measured load pressure (leakage included).
+Users: :func:`valve_speed_capacity`, the steady motor speed a valve gives at a measured
+load pressure (leakage included), which is the plausibility monitor's
+:func:`wecs_service.daemon.monitors.expected_speed` and the supervisor's capacity, and the
+speed–curvature envelope (:mod:`wecs_service.control.envelope`).
 """
 
 from __future__ import annotations

@@ -24,10 +24,10 @@ import math
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Final, NamedTuple, Protocol
+from typing import Final, NamedTuple
 
 from wecs_service.angles import wrap_angle
-from wecs_service.control.valve import orifice_flow
+from wecs_service.control.valve import ValveMotor, valve_speed_capacity
 from wecs_service.protocol import Fault, RejectReason
 
 E2E_REASONS: Final = frozenset({RejectReason.BAD_CRC, RejectReason.REPEATED_COUNTER,
@@ -184,27 +184,20 @@ class TrackingMonitor:
         return Fault.NONE
 
 
-class ValveParams(Protocol):
-    """What :class:`PlausibilityMonitor` reads of the machine (``vehicle_sim.params``)."""
+def expected_speed(params: ValveMotor, spool: float, pressure_mpa: float) -> float:
+    """Steady motor speed the valve's flow implies, rad/s (docs/model.md, eq. 6 with ṗ = 0).
 
-    @property
-    def rated_flow(self) -> float: ...
-    @property
-    def supply_pressure(self) -> float: ...
-    @property
-    def motor_displacement(self) -> float: ...
-
-
-def expected_speed(params: ValveParams, spool: float, pressure_mpa: float) -> float:
-    """Steady motor speed the valve's flow implies, rad/s (orifice law, docs/model.md).
-
-    ``q = Q_rated·x·sqrt((P_s − sgn(x)·p)/P_s)`` (0 once the load pressure reaches the
-    supply), ``ω = q/D_m``; ``spool`` is the fraction of full stroke, ``pressure_mpa`` the
-    load pressure in MPa. Leakage and compressibility are left out (a few % of the flow).
-    The law is :func:`wecs_service.control.valve.orifice_flow`, shared with the
-    speed–curvature envelope.
+    ``ω = (q − C_m·p)/D_m`` with the orifice law ``q = Q_rated·x·sqrt((P_s − sgn(x)·p)/P_s)``
+    (0 once the load pressure reaches the supply): what the valve delivers less what the
+    motor leaks at that load pressure; ``spool`` is the fraction of full stroke,
+    ``pressure_mpa`` the load pressure in MPa. This is
+    :func:`wecs_service.control.valve.valve_speed_capacity`, the law of the supervisor's
+    capacity and of the speed–curvature envelope. The leakage is no small correction near
+    the plausibility threshold: at 9 MPa it takes 9 % of the rated flow, all that a spool
+    open 0.11 delivers there, so a machine holding its load at standstill with such a
+    spool is at the speed the law gives (≈ 0), not 0.5 rad/s slower than it.
     """
-    return orifice_flow(params, spool, pressure_mpa * 1e6) / params.motor_displacement
+    return valve_speed_capacity(params, pressure_mpa * 1e6, spool)
 
 
 @dataclass
@@ -239,7 +232,7 @@ class PlausibilityMonitor:
       (a closed valve locks the motor hydraulically: turning it raises the pressure).
     """
 
-    def __init__(self, params: ValveParams, *, spool_min: float, speed_ratio: float,
+    def __init__(self, params: ValveMotor, *, spool_min: float, speed_ratio: float,
                  time_s: float, frozen_time_s: float) -> None:
         """Thresholds: spool fraction, speed ratio (dimensionless), times in s."""
         self.params = params
@@ -274,7 +267,11 @@ class PlausibilityMonitor:
             s.last_speed = w
         elif s.frozen_since is None:
             s.frozen_since = t
-        expected = abs(expected_speed(self.params, x, p))
+        # the implied speed and the measured one, both in the spool's direction (a load
+        # that drives the motor back through its leakage implies a negative speed: no check)
+        expected = expected_speed(self.params, x, p)
+        if x < 0.0:
+            expected = -expected
         along = w if x >= 0.0 else -w
         no_response = (active and expected >= MIN_EXPECTED_RADPS
                        and along < self.speed_ratio * expected)
