@@ -199,10 +199,14 @@ def test_write_outputs_all_or_nothing(tmp_path: pathlib.Path,
     assert json.loads((out / "montecarlo.json").read_text())["n"] == 2
 
 
-def test_ctrl_c_on_a_local_cluster_writes_nothing(tmp_path: pathlib.Path) -> None:
-    """SIGINT to the whole process group (a terminal's Ctrl-C) while the tasks run: exit
-    130, no output directory, the worker processes gone. While it runs, every listening
-    socket of the command and its workers is on 127.0.0.1, none on dask's 8787."""
+@pytest.mark.parametrize(("signum", "group", "code", "said"), [
+    (signal.SIGINT, True, 130, "interrupted"), (signal.SIGTERM, False, 143, "terminated")])
+def test_ctrl_c_on_a_local_cluster_writes_nothing(tmp_path: pathlib.Path, signum: int,
+                                                  group: bool, code: int, said: str) -> None:
+    """SIGINT to the whole process group (a terminal's Ctrl-C), or SIGTERM to the command
+    (``kill``), while the tasks run: exit 130 / 143, no output directory, the worker
+    processes gone. While it runs, every listening socket of the command and its workers
+    is on 127.0.0.1, none on dask's 8787."""
     out = tmp_path / "mc"
     proc = subprocess.Popen(
         [sys.executable, "-m", "wecs_experiments.cli", "--monte-carlo", "2000", "--scenario",
@@ -210,9 +214,9 @@ def test_ctrl_c_on_a_local_cluster_writes_nothing(tmp_path: pathlib.Path) -> Non
          "--no-figures", "--out", str(out)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
-        # a foreground job's SIGINT: a shell's background job (`make test &`) ignores
-        # SIGINT, its children inherit that, and Python then raises no KeyboardInterrupt
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+        # as a shell's background job starts it (`make test &`): SIGINT ignored, which the
+        # command overrides with its own handler
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     assert proc.stderr is not None
     try:
         buf = b""
@@ -227,14 +231,17 @@ def test_ctrl_c_on_a_local_cluster_writes_nothing(tmp_path: pathlib.Path) -> Non
                      if c.pid in pids and c.status == psutil.CONN_LISTEN]
         assert len(listening) >= 1 + 2 * 2  # scheduler (+ its HTTP), nannies, workers
         assert all(a.ip == "127.0.0.1" and a.port != 8787 for a in listening), listening
-        os.killpg(proc.pid, signal.SIGINT)
+        if group:
+            os.killpg(proc.pid, signum)
+        else:
+            os.kill(proc.pid, signum)
         _, err = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-    assert proc.returncode == 130, err.decode(errors="replace")
-    assert "wecs-experiment: interrupted" in err.decode()
+    assert proc.returncode == code, err.decode(errors="replace")
+    assert f"wecs-experiment: {said}" in err.decode()
     assert not out.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == []
     gone, alive = psutil.wait_procs(children, timeout=30)

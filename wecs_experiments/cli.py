@@ -30,7 +30,10 @@ unknown controller, ``--out`` an existing file, ...) is reported as one line
 ``wecs-experiment: error: <message>`` on stderr with exit status 2, and nothing is
 written: everything is validated before the first run, the output directory is created
 only after the runs, and every file is written atomically. Exit status 1: a failure while
-running or writing; 130: interrupted.
+running or writing; 130: interrupted (SIGINT, Ctrl-C), 143: terminated (SIGTERM) — either
+stops at once (a Monte Carlo study cancels its tasks) and writes nothing. Both signals are
+taken whatever the caller set (a shell's background job ignores SIGINT), as every tool of
+WECS does.
 """
 
 from __future__ import annotations
@@ -45,8 +48,11 @@ import os
 import pathlib
 import re
 import shlex
+import signal
 import sys
+import threading
 from collections.abc import Callable, Sequence
+from types import FrameType
 from typing import Any
 
 from tqdm import tqdm
@@ -87,6 +93,7 @@ from wecs_service.scenario import (
 PROG = "wecs-experiment"
 EXIT_FAILURE = 1
 EXIT_INTERRUPTED = 130
+EXIT_TERMINATED = 143
 #: Output file of ``--tune pid`` inside ``--out``.
 TUNED_FILE = "pid_tuned.json"
 #: Where the shipped ``pid-tuned`` gains live (copy a tuning result there to ship it).
@@ -590,6 +597,15 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # --help, or a usage error already reported
         return exc.code if isinstance(exc.code, int) else EXIT_USAGE
     command = " ".join([PROG, *map(shlex.quote, argv)])
+    stopped_by: list[int] = []
+
+    def stop(signum: int, _frame: FrameType | None) -> None:
+        stopped_by.append(signum)
+        raise KeyboardInterrupt
+
+    # signal handlers can only be set from the main thread (a caller's thread gets none)
+    previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)} \
+        if threading.current_thread() is threading.main_thread() else {}
     try:
         try:
             setup_logging(log_level(args.log_level, "WARNING"))
@@ -616,8 +632,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{PROG}: error: {one_line(str(exc))}", file=sys.stderr)
         return EXIT_FAILURE
     except KeyboardInterrupt:
+        if stopped_by and stopped_by[0] == signal.SIGTERM:
+            print(f"\n{PROG}: terminated", file=sys.stderr)
+            return EXIT_TERMINATED
         print(f"\n{PROG}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 if __name__ == "__main__":
