@@ -31,7 +31,7 @@ import zenoh
 from dashboard.app import Dashboard, is_loopback
 from dashboard.model import FleetModel
 from dashboard.zenoh_io import Commander, ZenohFeed
-from wecs_service.cliargs import OneLineParser
+from wecs_service.cliargs import OneLineParser, SignalHandler, handled_signals
 from wecs_service.logsetup import LogLevelError, add_log_level_arg, log_level, setup_logging
 from wecs_service.telemetry.zconfig import (
     ZenohConfigError,
@@ -83,14 +83,15 @@ def warn_if_exposed_host(host: str, what: str = "the web page is served on") -> 
     return True
 
 
-def install_stop_signals(stop: threading.Event) -> dict[int, object]:
-    """SIGINT/SIGTERM set ``stop``; returns the previous handlers."""
+def stop_handler(stop: threading.Event) -> SignalHandler:
+    """A signal handler that sets ``stop`` (for :func:`wecs_service.cliargs.handled_signals`:
+    SIGINT/SIGTERM stop the tool)."""
 
     def handler(signum: int, _frame: FrameType | None) -> None:
         log.info("%s received, stopping", signal.Signals(signum).name)
         stop.set()
 
-    return {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    return handler
 
 
 def watch_parent(stop: threading.Event, period_s: float = 1.0) -> None:
@@ -179,8 +180,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     warn_if_exposed_host(args.host)
     warnings.filterwarnings("ignore", message="Queued a GuiUpdateMessage on a closed")
     stop = threading.Event()
-    previous = install_stop_signals(stop)
-    try:
+    with handled_signals(stop_handler(stop)):
         model = FleetModel()
         app = Dashboard(model, None, host=args.host, port=args.port, window_s=args.window,
                         max_points=args.max_points)
@@ -193,9 +193,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"{PROG}: {app.url}  ({describe(conf)})", flush=True)
             stop.wait(args.duration)
         link.close()
-    finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)  # type: ignore[arg-type]
     return 0
 
 

@@ -42,14 +42,13 @@ import argparse
 import itertools
 import logging
 import secrets
-import signal
 import sys
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
-from dashboard.cli import add_web_args, install_stop_signals, warn_if_exposed_host
+from dashboard.cli import add_web_args, stop_handler, warn_if_exposed_host
 from dashboard.launcher import (
     CAN_CHOICES,
     DemoProcesses,
@@ -58,7 +57,7 @@ from dashboard.launcher import (
     exit_text,
     realtime_allowed,
 )
-from wecs_service.cliargs import OneLineParser
+from wecs_service.cliargs import OneLineParser, handled_signals
 from wecs_service.logsetup import LogLevelError, add_log_level_arg, log_level, setup_logging
 from wecs_service.scenario import builtin_scenarios, load_scenario
 from wecs_service.telemetry.zconfig import ZenohConfigError
@@ -324,36 +323,34 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     warn_if_exposed_host(args.host)
     stop = threading.Event()
-    previous = install_stop_signals(stop)
-    status = 0
-    try:
-        _say(f"{PROG}: CAN bus: {system.transport.describe()}")
-        _say(f"{PROG}: real time: " + (f"SCHED_FIFO {system.rt_priority} (service, vehicle, "
-             "CAN server)" if system.rt_priority else "normal scheduling (no SCHED_FIFO)"))
-        system.start()
-        assert system.link is not None
-        if system.url is not None:
-            _say(f"{PROG}: dashboard {system.url}")
-        _say(f"{PROG}: zenoh router {args.zenoh_listen} (robot {args.robot_id})")
-        _say(f"{PROG}: remote-control token: {token}")
-        _say(f"{PROG}: processes: " + ", ".join(
-            f"{name} {child.pid}" for name, child in system.children.items()))
-        if args.record is not None:
-            _say(f"{PROG}: recording to {args.record}")
-        _say(f"{PROG}: scenario {FIRST_SCENARIO}; Ctrl-C to stop")
-        status = supervise(system, stop, args.duration, args.report_every)
-    except LaunchError as exc:
-        sys.stderr.write(f"{PROG}: error: {exc}\n")
-        status = 1
-    finally:
-        codes = system.stop()
-        bad = {k: v for k, v in codes.items() if v not in (0, None)}
-        if bad and status == 0 and not stop.is_set():
+    with handled_signals(stop_handler(stop)):
+        status = 0
+        try:
+            _say(f"{PROG}: CAN bus: {system.transport.describe()}")
+            _say(f"{PROG}: real time: " + (f"SCHED_FIFO {system.rt_priority} (service, vehicle, "
+                 "CAN server)" if system.rt_priority else "normal scheduling (no SCHED_FIFO)"))
+            system.start()
+            assert system.link is not None
+            if system.url is not None:
+                _say(f"{PROG}: dashboard {system.url}")
+            _say(f"{PROG}: zenoh router {args.zenoh_listen} (robot {args.robot_id})")
+            _say(f"{PROG}: remote-control token: {token}")
+            _say(f"{PROG}: processes: " + ", ".join(
+                f"{name} {child.pid}" for name, child in system.children.items()))
+            if args.record is not None:
+                _say(f"{PROG}: recording to {args.record}")
+            _say(f"{PROG}: scenario {FIRST_SCENARIO}; Ctrl-C to stop")
+            status = supervise(system, stop, args.duration, args.report_every)
+        except LaunchError as exc:
+            sys.stderr.write(f"{PROG}: error: {exc}\n")
             status = 1
-        if bad:
-            log.info("exit statuses: %s", bad)
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)  # type: ignore[arg-type]
+        finally:
+            codes = system.stop()
+            bad = {k: v for k, v in codes.items() if v not in (0, None)}
+            if bad and status == 0 and not stop.is_set():
+                status = 1
+            if bad:
+                log.info("exit statuses: %s", bad)
     return status
 
 

@@ -137,3 +137,31 @@ def test_demo_hands_its_log_level_to_the_dashboard() -> None:
     child = inprocess_demo.DashboardProcess(args, "tcp/127.0.0.1:7447")
     i = child.argv.index("--log-level")
     assert child.argv[i + 1] == "DEBUG"
+
+
+def test_handled_signals_installs_for_the_block_and_restores() -> None:
+    """The handler holds SIGINT and SIGTERM inside the block, the previous ones after it;
+    from a thread other than the main one nothing is installed (Python refuses)."""
+    import signal
+    import threading
+
+    from wecs_service.cliargs import handled_signals
+
+    def mine(_signum: int, _frame: object) -> None:
+        pass
+
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    with handled_signals(mine):
+        assert signal.getsignal(signal.SIGINT) is mine
+        assert signal.getsignal(signal.SIGTERM) is mine
+    assert {s: signal.getsignal(s) for s in before} == before
+    seen: list[object] = []
+
+    def in_thread() -> None:
+        with handled_signals(mine):
+            seen.append(signal.getsignal(signal.SIGINT))
+
+    worker = threading.Thread(target=in_thread)
+    worker.start()
+    worker.join()
+    assert seen == [before[signal.SIGINT]]

@@ -52,7 +52,7 @@ from vehicle_sim.node import VehicleNode
 from vehicle_sim.node_runtime import NodeRuntime
 from vehicle_sim.params import PlantParams
 from vehicle_sim.vehicle import Vehicle
-from wecs_service.cliargs import OneLineParser
+from wecs_service.cliargs import OneLineParser, handled_signals
 from wecs_service.daemon.config import (
     ConfigError,
     ServiceConfig,
@@ -190,35 +190,34 @@ def main(argv: Sequence[str] | None = None) -> int:
     def on_reset(_signum: int, _frame: FrameType | None) -> None:
         reset_asked.set()
 
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    previous[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, on_reset)
-    next_reset = itertools.cycle(resets)
-    runtime = NodeRuntime(node, bus, duration_s=args.duration, rt_priority=args.rt_priority,
-                          on_step=truth.on_step if truth is not None else None)
-    if truth is not None:
-        truth.start()
-    try:
-        log.info("scenario %s on %s, faults: %s", scenario.name, bus.channel_info,
-                 ", ".join(args.fault) or "none")
-        gc.collect()
-        gc.freeze()  # setup objects out of the collector's way: shorter GC pauses in the loop
-        runtime.start()
-        while not stop.is_set() and not runtime.wait(0.1):
-            if reset_asked.is_set():
-                reset_asked.clear()
-                fresh = next(next_reset)
-                # the tick thread reads node.vehicle afresh every step; the configured
-                # machine scaled by the fresh scenario (as VehicleNode builds it)
-                node.vehicle = Vehicle(fresh, params)
-                sys.stdout.write(f"wecs-sim: reset: scenario {fresh.name}\n")
-                sys.stdout.flush()
-        runtime.join(2.0)
-    finally:
+    with handled_signals(on_signal), handled_signals(on_reset, (signal.SIGUSR1,)):
+        next_reset = itertools.cycle(resets)
+        runtime = NodeRuntime(node, bus, duration_s=args.duration,
+                              rt_priority=args.rt_priority,
+                              on_step=truth.on_step if truth is not None else None)
         if truth is not None:
-            truth.stop()
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
-        bus.shutdown()
+            truth.start()
+        try:
+            log.info("scenario %s on %s, faults: %s", scenario.name, bus.channel_info,
+                     ", ".join(args.fault) or "none")
+            gc.collect()
+            # setup objects out of the collector's way: shorter GC pauses in the loop
+            gc.freeze()
+            runtime.start()
+            while not stop.is_set() and not runtime.wait(0.1):
+                if reset_asked.is_set():
+                    reset_asked.clear()
+                    fresh = next(next_reset)
+                    # the tick thread reads node.vehicle afresh every step; the configured
+                    # machine scaled by the fresh scenario (as VehicleNode builds it)
+                    node.vehicle = Vehicle(fresh, params)
+                    sys.stdout.write(f"wecs-sim: reset: scenario {fresh.name}\n")
+                    sys.stdout.flush()
+            runtime.join(2.0)
+        finally:
+            if truth is not None:
+                truth.stop()
+            bus.shutdown()
     s = runtime.stats
     log.info("ticks %d, late %d (max %.1f ms), resynced %d, received %d, send errors %d, "
              "sent %s", s.ticks, s.late_ticks, s.max_lateness_s * 1e3, s.resyncs, s.received,

@@ -50,7 +50,6 @@ import re
 import shlex
 import signal
 import sys
-import threading
 from collections.abc import Callable, Sequence
 from types import FrameType
 from typing import Any
@@ -73,7 +72,7 @@ from wecs_experiments.report import (
 )
 from wecs_experiments.runner import CONTROL_PERIOD_S, run_direct
 from wecs_experiments.trace import Trace
-from wecs_service.cliargs import EXIT_USAGE, OneLineParser, one_line
+from wecs_service.cliargs import EXIT_USAGE, OneLineParser, handled_signals, one_line
 from wecs_service.control import walking
 from wecs_service.control.envelope import scenario_warnings
 from wecs_service.control.laws import PIDGains
@@ -603,28 +602,26 @@ def main(argv: list[str] | None = None) -> int:
         stopped_by.append(signum)
         raise KeyboardInterrupt
 
-    # signal handlers can only be set from the main thread (a caller's thread gets none)
-    previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)} \
-        if threading.current_thread() is threading.main_thread() else {}
     try:
-        try:
-            setup_logging(log_level(args.log_level, "WARNING"))
-        except LogLevelError as exc:
-            raise UsageError(str(exc)) from None
-        if args.tune is not None and args.controllers is not None:
-            raise UsageError("--controllers does not apply to --tune")
-        if args.monte_carlo is not None:
-            _check_monte_carlo_args(args)
-        else:
-            for dest, flag in _MC_ONLY.items():
-                if getattr(args, dest) is not None:
-                    raise UsageError(f"{flag} applies only to --monte-carlo")
-        p = plan(args)
-        if args.tune is not None:
-            return _tune(p, args)
-        if args.monte_carlo is not None:
-            return _monte_carlo(p, args, command)
-        return _compare(p, args, command)
+        with handled_signals(stop):
+            try:
+                setup_logging(log_level(args.log_level, "WARNING"))
+            except LogLevelError as exc:
+                raise UsageError(str(exc)) from None
+            if args.tune is not None and args.controllers is not None:
+                raise UsageError("--controllers does not apply to --tune")
+            if args.monte_carlo is not None:
+                _check_monte_carlo_args(args)
+            else:
+                for dest, flag in _MC_ONLY.items():
+                    if getattr(args, dest) is not None:
+                        raise UsageError(f"{flag} applies only to --monte-carlo")
+            p = plan(args)
+            if args.tune is not None:
+                return _tune(p, args)
+            if args.monte_carlo is not None:
+                return _monte_carlo(p, args, command)
+            return _compare(p, args, command)
     except UsageError as exc:
         print(f"{PROG}: error: {one_line(str(exc))}", file=sys.stderr)
         return EXIT_USAGE
@@ -637,9 +634,6 @@ def main(argv: list[str] | None = None) -> int:
             return EXIT_TERMINATED
         print(f"\n{PROG}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
-    finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""What every console script of WECS does with bad arguments: one line, exit status 2.
+"""What every console script of WECS shares: one-line usage errors, and its stop signals.
 
 ``OneLineParser`` is an :class:`argparse.ArgumentParser` whose errors are one line on
 stderr, ``PROG: error: message`` (a message with line breaks is joined), and exit status
@@ -6,11 +6,20 @@ stderr, ``PROG: error: message`` (a message with line breaks is joined), and exi
 tools (``wecs-service``, ``wecs-sim``, ``wecs-demo``, ``wecs-dashboard``,
 ``wecs-experiment``, ``wecs-bench``, ``wecs-soak``, ``wecs-export``, ``wecs-replay``,
 ``wecs-foxglove``) builds one, so each parser can be tested on its own.
+
+:func:`handled_signals` installs a tool's handler for SIGINT and SIGTERM for the length of
+a ``with`` block and puts the previous handlers back after it. A tool takes both signals
+itself, whatever its caller set (a shell's background job starts it with SIGINT ignored).
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from types import FrameType
 from typing import Final, NoReturn
 
 EXIT_USAGE: Final = 2
@@ -27,3 +36,24 @@ class OneLineParser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         self.exit(EXIT_USAGE, f"{self.prog}: error: {one_line(message)}\n")
+
+
+SignalHandler = Callable[[int, FrameType | None], None]
+STOP_SIGNALS: Final = (signal.SIGINT, signal.SIGTERM)
+
+
+@contextmanager
+def handled_signals(handler: SignalHandler,
+                    signals: tuple[signal.Signals, ...] = STOP_SIGNALS) -> Iterator[None]:
+    """``handler`` for ``signals`` while the block runs, the previous handlers again after
+    it. Python sets handlers from the main thread only: called from another thread (a
+    test running a tool's ``main``), it installs nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {s: signal.signal(s, handler) for s in signals}
+    try:
+        yield
+    finally:
+        for signum, old in previous.items():
+            signal.signal(signum, old)

@@ -26,14 +26,13 @@ import argparse
 import logging
 import signal
 import sys
-import threading
 from collections.abc import Sequence
 from types import FrameType
 from typing import Any
 
 import can
 
-from wecs_service.cliargs import OneLineParser
+from wecs_service.cliargs import OneLineParser, handled_signals
 from wecs_service.control.walking import CONTROLLERS
 from wecs_service.daemon.config import (
     CYCLE_TRIGGERS,
@@ -203,11 +202,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         if recording is not None:
             recording.attach(runtime, *servers)
             recording.start()
-        previous = _install_signal_handlers(runtime)
+        def on_signal(signum: int, _frame: FrameType | None) -> None:
+            log.info("%s received, stopping", signal.Signals(signum).name)
+            runtime.request_stop()
+
         try:
-            runtime.run(duration_s=args.duration)
+            with handled_signals(on_signal):  # SIGINT/SIGTERM → clean stop
+                runtime.run(duration_s=args.duration)
         finally:
-            _restore_signal_handlers(previous)
             if publisher is not None:
                 publisher.stop()
             if recording is not None:
@@ -231,26 +233,6 @@ def _telemetry_setup(config: ServiceConfig) -> tuple[Any, Any] | None:
     conf = make_config(split_endpoints(config.zenoh_connect),
                        split_endpoints(config.zenoh_listen), config.zenoh_config)
     return conf, policy
-
-
-_Handler = Any
-
-
-def _install_signal_handlers(runtime: ServiceRuntime) -> dict[int, _Handler]:
-    """SIGINT/SIGTERM → clean stop (only possible from the main thread)."""
-    if threading.current_thread() is not threading.main_thread():
-        return {}
-
-    def handler(signum: int, frame: FrameType | None) -> None:
-        log.info("%s received, stopping", signal.Signals(signum).name)
-        runtime.request_stop()
-
-    return {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
-
-
-def _restore_signal_handlers(previous: dict[int, _Handler]) -> None:
-    for sig, handler in previous.items():
-        signal.signal(sig, handler)
 
 
 if __name__ == "__main__":

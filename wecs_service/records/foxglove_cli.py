@@ -20,13 +20,12 @@ import argparse
 import ipaddress
 import logging
 import math
-import signal
 import sys
 import threading
 from collections.abc import Sequence
 from types import FrameType
 
-from wecs_service.cliargs import OneLineParser
+from wecs_service.cliargs import OneLineParser, handled_signals
 from wecs_service.telemetry.zconfig import (
     ZenohConfigError,
     add_zenoh_args,
@@ -130,20 +129,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     def on_signal(signum: int, _frame: FrameType | None) -> None:
         stop.set()
 
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     bridge = FoxgloveBridge(context, decimate=args.decimate)
     feed = ZenohFeed(conf, bridge)
     host = f"[{args.host}]" if ":" in args.host else args.host
-    try:
-        feed.start()
-        sys.stdout.write(f"{PROG}: ws://{host}:{server.port}  ({describe(conf)})\n")
-        sys.stdout.flush()
-        stop.wait(args.duration)
-    finally:
-        feed.stop()
-        server.stop()
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
+    with handled_signals(on_signal):
+        try:
+            feed.start()
+            sys.stdout.write(f"{PROG}: ws://{host}:{server.port}  ({describe(conf)})\n")
+            sys.stdout.flush()
+            stop.wait(args.duration)
+        finally:
+            feed.stop()
+            server.stop()
     log.info("stopped: %d payloads received, %d messages logged on %d channels",
              feed.received, sum(bridge.logged.values()), len(bridge.logged))
     return 0

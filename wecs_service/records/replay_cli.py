@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import signal
 import sys
 import threading
 import time
@@ -27,7 +26,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
 
-from wecs_service.cliargs import OneLineParser
+from wecs_service.cliargs import OneLineParser, handled_signals
 from wecs_service.records.reader import NotARecord, load_record
 from wecs_service.records.replay import Replayer, replay_plan
 from wecs_service.telemetry.schema import valid_robot_id
@@ -125,8 +124,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     def on_signal(signum: int, _frame: FrameType | None) -> None:
         stop.set()
 
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-
     def put(key: str, payload: bytes) -> None:
         # BLOCK, not zenoh's default DROP: a replay is not the control loop, and a message
         # dropped under load would show a record other than the one played
@@ -134,16 +131,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                     congestion_control=zenoh.CongestionControl.BLOCK)
 
     ids = sorted({item.key.split("/")[1] for item in plan})
-    sys.stdout.write(f"{PROG}: {args.record} as {', '.join(ids)}: {len(plan)} messages over "
-                     f"{plan[-1].offset_s:.1f} s at ×{args.speed:g}"
-                     f"{' (loop)' if args.loop else ''} ({describe(conf)})\n")
-    sys.stdout.flush()
     try:
-        stats = Replayer(plan, put, speed=args.speed, loop=args.loop, clock=time.monotonic,
-                         wait=stop.wait).run()
+        with handled_signals(on_signal):
+            sys.stdout.write(f"{PROG}: {args.record} as {', '.join(ids)}: {len(plan)} "
+                             f"messages over {plan[-1].offset_s:.1f} s at ×{args.speed:g}"
+                             f"{' (loop)' if args.loop else ''} ({describe(conf)})\n")
+            sys.stdout.flush()
+            stats = Replayer(plan, put, speed=args.speed, loop=args.loop,
+                             clock=time.monotonic, wait=stop.wait).run()
     finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
         session.close()
     sys.stdout.write(f"{PROG}: {stats.puts} messages put, {stats.loops} pass(es)"
                      f"{' (stopped)' if stop.is_set() else ''}\n")
