@@ -386,3 +386,21 @@ def test_cli_sigterm_stops_cleanly_with_neutral_commands(tmp_path: Path) -> None
     assert any(m.arbitration_id == VALVE and not m.is_rx for m in can.LogReader(log_file))
     assert signal.getsignal(signal.SIGTERM) is before  # handler restored
     vehicle_bus.shutdown()
+
+
+def test_request_stop_takes_no_lock() -> None:
+    """A signal handler runs in the main thread between two bytecodes, perhaps while that
+    thread holds the lock of the event run() waits on (inside Event.wait, or inside the
+    Event.set of a first signal when a second comes). request_stop must not need it: with
+    the lock held elsewhere it returns at once, and run() sees the request (before, a
+    demo's parent-death SIGTERM arriving so left wecs-service hung in its stop)."""
+    channel = f"wecs-test-{uuid.uuid4()}"
+    with can.Bus(interface="virtual", channel=channel) as bus:
+        runtime = ServiceRuntime(bus, ServiceCore(ServiceConfig()), MonotonicClock())
+        asker = threading.Thread(target=runtime.request_stop)
+        with runtime._stop_requested._cond:  # the lock an interrupted main thread may hold
+            asker.start()
+            asker.join(2.0)
+            returned = not asker.is_alive()
+        asker.join()
+        assert returned and runtime.stop_requested

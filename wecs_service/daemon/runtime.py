@@ -205,6 +205,8 @@ class ServiceRuntime:
         """The exception that ended the control thread, if any."""
         self._stop = threading.Event()
         self._stop_requested = threading.Event()
+        self._stop_asked = False
+        """Set by :meth:`request_stop` (a plain attribute: see there)."""
         self._retry: list[can.Message] = []
         self._t0 = 0.0
         self._thread: threading.Thread | None = None
@@ -257,20 +259,25 @@ class ServiceRuntime:
             future.set_result(reason)
 
     def request_stop(self) -> None:
-        """Ask :meth:`run` to stop (safe from a signal handler or another thread)."""
-        self._stop_requested.set()
+        """Ask :meth:`run` to stop; it does within its 0.1 s wait. Safe from a signal
+        handler or another thread: it only sets an attribute. ``Event.set`` would take the
+        event's lock, which the main thread, interrupted by the signal, may hold (inside
+        ``Event.wait``, or inside the ``set`` of a first signal when a second comes): the
+        service then hung in its stop for good (a demo SIGKILLed: its parent-death SIGTERM
+        came while the service stopped, and it never exited)."""
+        self._stop_asked = True
 
     @property
     def stop_requested(self) -> bool:
         """True once :meth:`request_stop` was called or the control thread failed."""
-        return self._stop_requested.is_set()
+        return self._stop_asked or self._stop_requested.is_set()
 
     def run(self, duration_s: float | None = None) -> None:
         """Start, wait for :meth:`request_stop` (or ``duration_s`` of real time), stop."""
         self.start()
         deadline = None if duration_s is None else time.monotonic() + duration_s
         try:
-            while not self._stop_requested.is_set():
+            while not self.stop_requested:
                 wait = 0.1 if deadline is None else min(0.1, deadline - time.monotonic())
                 if wait <= 0:
                     break
