@@ -81,6 +81,7 @@ def test_supervisor_scales_a_saturated_demand_and_keeps_the_curvature() -> None:
     ff_l, ff_r = (v - 0.5 * v * kappa * icr) / k, (v + 0.5 * v * kappa * icr) / k
     cap_l = 0.8 * ff_l  # the outer valve gives 80 % of its demand at full stroke
     g = _state(cap_l, 10.0, kappa)
+    g[gd.G_USE_L] = 1.0  # and is at full stroke: the whole reserve is kept
     w_l, w_r = gd.guide_speed(g, STRAIGHT, C, v, 0.0, DT)
     lam = r * cap_l / ff_l
     assert g[gd.G_LAMBDA] == pytest.approx(lam)
@@ -93,6 +94,7 @@ def test_supervisor_scales_a_saturated_demand_and_keeps_the_curvature() -> None:
 def test_supervisor_keeps_the_steering_correction_whole() -> None:
     """Δ is not scaled: the feed-forward yields room to it (steering priority)."""
     g = _state(6.0, 6.0, 0.0)
+    g[gd.G_USE_R] = 1.0
     delta = 1.0
     g[gd.G_DELTA] = delta  # a steady correction (the supervisor sees Δ filtered)
     w_l, w_r = gd.guide_speed(g, STRAIGHT, C, 0.35, delta, DT)
@@ -110,6 +112,43 @@ def test_supervisor_does_nothing_when_the_demand_fits() -> None:
     assert w_r == pytest.approx((0.2 + 0.1 / 12.0 * icr) / k)
 
 
+def test_reserve_is_kept_on_a_valve_that_uses_it() -> None:
+    """The speed loops' reserve ρ (the capacity estimate's error) is kept on a valve in
+    the top ρ of its stroke, not on one with 2ρ or more left, linear between; the stroke
+    in use rises at once and falls over the pressure filter's time constant."""
+    rho = gd.SPEED_LOOP_RESERVE
+    assert gd.reserve(0.0) == 0.0 and gd.reserve(1.0 - 2.0 * rho) == 0.0
+    assert gd.reserve(1.0 - 1.5 * rho) == pytest.approx(0.5 * rho)
+    assert gd.reserve(1.0 - rho) == pytest.approx(rho) and gd.reserve(1.0) == rho
+    g = _state(6.0, 6.0, 0.0)
+    gd.note_valves(g, -9.0, 3.0, 10.0, 10.0, DT)
+    assert (g[gd.G_USE_L], g[gd.G_USE_R]) == pytest.approx((0.9, 0.3))
+    a = DT / (gd.PRESSURE_FILTER_S + DT)
+    for _ in range(500):
+        gd.note_valves(g, 0.0, 3.0, 10.0, 10.0, DT)
+    assert g[gd.G_USE_L] == pytest.approx(0.9 * (1.0 - a) ** 500)  # e^-1 after T
+    assert g[gd.G_USE_R] == pytest.approx(0.3)
+
+
+def test_demand_may_take_the_whole_capacity_of_a_valve_with_room() -> None:
+    """A controller whose speed loop lags its demand (SMC at the curve's entry: demand 97 %
+    of the capacity, valve at 86 % of its stroke) is not slowed; the same demand on a
+    valve at full stroke is."""
+    cap, kappa, v = 4.5, 0.0, 0.2
+    ff = v / MACHINE.track_per_motor
+    delta = 0.97 * cap - ff
+    for use, limited in ((0.86, False), (1.0, True)):
+        g = _state(cap, cap, kappa)
+        g[gd.G_USE_L] = g[gd.G_USE_R] = use
+        g[gd.G_DELTA] = delta
+        gd.guide_speed(g, STRAIGHT, C, v, delta, DT)
+        if limited:
+            r = 1.0 - gd.SPEED_LOOP_RESERVE
+            assert g[gd.G_LAMBDA] == pytest.approx((r * cap - delta) / ff)
+        else:
+            assert g[gd.G_LAMBDA] == 1.0
+
+
 def test_speed_scale_recovers_at_its_rate() -> None:
     g = _state(6.25, 6.25, 0.0, lam=0.5)
     for i in range(1, 101):
@@ -125,6 +164,7 @@ def test_reference_advances_at_the_commanded_speed() -> None:
         ReferenceSpec(kind="waypoints", waypoints=((0.0, 0.0), (1.0, 0.0)))).segments)
     g = _state(6.25, 6.25, 0.0, lam=1.0)
     g[gd.G_CAP_L] = 0.6 * 0.2 / MACHINE.track_per_motor  # λ settles below 1
+    g[gd.G_USE_L] = 1.0
     for _ in range(1000):
         gd.guide_speed(g, path, C, 0.2, 0.0, DT)
     lam = (1.0 - gd.SPEED_LOOP_RESERVE) * 0.6
@@ -324,12 +364,17 @@ def test_saturating_arc_leaves_the_path_in_the_paper_structure_only() -> None:
 
 
 @pytest.mark.parametrize("name", ["step", "curve"])
-def test_builtin_scenarios_are_not_limited(name: str) -> None:
+@pytest.mark.parametrize("controller", CONTROLLERS)
+def test_builtin_scenarios_are_not_limited(name: str, controller: str) -> None:
+    """The paper's scenarios are drivable: the supervisor never slows any controller on
+    them (SMC at the curve's entry asks 97 % of the outer valve's capacity estimate with
+    the valve at 86 % of its stroke)."""
     sc = load_scenario(name)
-    m = compute_metrics(run_direct(sc, "smc-so"), sc.reference.start_time_s,
+    m = compute_metrics(run_direct(sc, controller), sc.reference.start_time_s,
                         Reference.from_spec(sc.reference))
     assert m["speed_limited_share"] == 0.0
-    assert m["max_path_distance_mm"] < 5.0
+    if controller == "smc-so":
+        assert m["max_path_distance_mm"] < 5.0
 
 
 def test_service_reports_the_limit_through_can() -> None:

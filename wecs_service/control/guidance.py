@@ -23,10 +23,13 @@ the derivations; in short, one control period in path-following mode is
 3. :func:`guide_speed` — the supervisor: the largest speed scale λ ∈ [0, 1] such that
    both motors' demands ``λ·ω̄_L − Δ`` and ``λ·ω̄_R + Δ`` fit in the valves' flow
    capacity at the measured load pressures (orifice law with the supply pressure and
-   the motor leakage, the model of the plausibility monitor), less the reserve. λ scales
-   the feed-forward of both tracks alike, so the path's curvature is kept; Δ is kept
-   whole. λ falls at once and recovers at :data:`RECOVERY_PER_S`. The reference's path
-   parameter then advances at the speed actually commanded, λ·v.
+   the motor leakage, the model of the plausibility monitor), less the reserve of a
+   valve that is using it (:func:`reserve`). λ scales the feed-forward of both tracks
+   alike, so the path's curvature is kept; Δ is kept whole. λ falls at once and
+   recovers at :data:`RECOVERY_PER_S`. The reference's path parameter then advances at
+   the speed actually commanded, λ·v.
+4. the speed laws of the controller (unchanged) give the valve commands;
+5. :func:`note_valves` — the stroke each valve uses, for the next period's reserve.
 
 When nothing saturates, λ = 1 and the supervisor does nothing.
 """
@@ -44,11 +47,13 @@ from wecs_service.machine import MachineParams
 
 Array = NDArray[np.float64]
 
-#: Share of each valve's flow capacity kept free for the motor-speed loops (their
+#: Share ρ of each valve's flow capacity kept free for the motor-speed loops (their
 #: authority to hold the speed against load changes). docs/guidance.md ("Constants"): the
 #: capacity estimate's error, ±4.5 % of the rated flow from a ±30 % leakage mismatch at the
 #: working load pressures (the leakage C_m·p is ≤ 15 % of the rated flow up to 15 MPa);
-#: the roadway's pressure ripple is filtered out (:data:`PRESSURE_FILTER_S`).
+#: the roadway's pressure ripple is filtered out (:data:`PRESSURE_FILTER_S`). It is kept
+#: on a valve that is using it (:func:`reserve`): a valve below ``1 − 2ρ`` of its stroke
+#: shows that its speed loop has room whatever the estimate's error.
 SPEED_LOOP_RESERVE = 0.05
 #: Fastest recovery of the speed scale λ once a limit lifts, 1/s (a full recovery in
 #: 1 s, several times the speed loops' settling time of 0.15–0.2 s, so the machine
@@ -92,8 +97,10 @@ N_PATH_COLUMNS = 6
     G_P_L,  # load pressures filtered over PRESSURE_FILTER_S, Pa
     G_P_R,
     G_DELTA,  # the heading loop's Δ filtered over PRESSURE_FILTER_S, rad/s
-) = range(15)
-N_GUIDANCE_STATES = 15
+    G_USE_L,  # stroke in use of the left / right valve, peak-held (note_valves), 0 … 1
+    G_USE_R,
+) = range(17)
+N_GUIDANCE_STATES = 17
 
 # machine constants vector (float64), from :func:`machine_constants`
 (
@@ -269,6 +276,37 @@ def guide_heading(g: Array, path: Array, c: Array, omega_l: float, omega_r: floa
 
 
 @njit(cache=True, inline="always")
+def reserve(use: float) -> float:
+    """The share of a valve's capacity the supervisor keeps free for its speed loop, from
+    the stroke the valve uses (``G_USE_*``, 0 … 1, peak-held by :func:`note_valves`):
+    the whole reserve ρ (:data:`SPEED_LOOP_RESERVE`) from ``1 − ρ`` of the stroke up,
+    none below ``1 − 2ρ``, linear between. The reserve covers the capacity estimate's
+    error (±ρ); a valve with more than ρ of its stroke left has that room itself, and a
+    reserve taken there would slow a machine whose valves are not short of flow (a
+    controller whose speed loops lag their demand asks a demand its valves never see)."""
+    x = (use - (1.0 - 2.0 * SPEED_LOOP_RESERVE)) / SPEED_LOOP_RESERVE
+    return SPEED_LOOP_RESERVE * (0.0 if x < 0.0 else (1.0 if x > 1.0 else x))
+
+
+@njit(cache=True, inline="always")
+def _held(previous: float, use: float, a: float) -> float:
+    """A peak hold: up to ``use`` at once, down toward it by the share ``a`` a period."""
+    return use if use > previous else previous + a * (use - previous)
+
+
+@njit(cache=True, inline="always")
+def note_valves(g: Array, u_l: float, u_r: float, limit_l: float, limit_r: float,
+                dt: float) -> None:
+    """Step 5 of a period, after the speed loops: the stroke each valve uses, ``|u|/u_max``
+    (valve commands u and their bounds in V), held at its peaks: it rises at once and
+    falls over :data:`PRESSURE_FILTER_S` (the supervisor sizes the walk for what the
+    valves carry over the speed loops' transients, as it does for the load pressure)."""
+    a = dt / (PRESSURE_FILTER_S + dt)
+    g[G_USE_L] = _held(g[G_USE_L], abs(u_l) / limit_l, a)
+    g[G_USE_R] = _held(g[G_USE_R], abs(u_r) / limit_r, a)
+
+
+@njit(cache=True, inline="always")
 def _scale_bound(ff: float, delta: float, cap_fwd: float, cap_rev: float) -> float:
     """Largest λ ≥ 0 with −cap_rev ≤ λ·ff + delta ≤ cap_fwd (1.0 when ff cannot break a
     bound; 0.0 when even λ = 0 does not fit, which the bound on Δ prevents)."""
@@ -301,15 +339,16 @@ def guide_speed(g: Array, path: Array, c: Array, v_des: float, delta: float,
     half = 0.5 * v_des * kappa * c[M_ICR]
     ff_l = (v_des - half) / k
     ff_r = (v_des + half) / k
-    r = 1.0 - SPEED_LOOP_RESERVE
+    r_l = 1.0 - reserve(g[G_USE_L])
+    r_r = 1.0 - reserve(g[G_USE_R])
     rev_l = speed_capacity(c, g[G_P_L], False)
     rev_r = speed_capacity(c, g[G_P_R], False)
     # the steady part of Δ: its fast excursions are the speed loops' to carry (their
     # reserve), and λ following them would feed back into the heading loop
     df = g[G_DELTA] + dt / (PRESSURE_FILTER_S + dt) * (delta - g[G_DELTA])
     g[G_DELTA] = df
-    lam_l = _scale_bound(ff_l, -df, r * g[G_CAP_L], r * rev_l)
-    lam_r = _scale_bound(ff_r, df, r * g[G_CAP_R], r * rev_r)
+    lam_l = _scale_bound(ff_l, -df, r_l * g[G_CAP_L], r_l * rev_l)
+    lam_r = _scale_bound(ff_r, df, r_r * g[G_CAP_R], r_r * rev_r)
     target = lam_l if lam_l < lam_r else lam_r
     if target > 1.0:
         target = 1.0

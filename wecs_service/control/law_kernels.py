@@ -42,6 +42,7 @@ from wecs_service.control.guidance import (
     G_V,
     guide_heading,
     guide_speed,
+    note_valves,
     path_pose,
 )
 from wecs_service.control.observer_kernel import (
@@ -477,9 +478,12 @@ def walking_kernel(ca: ControllerArrays, off: int, sp: Setpoint, omega: Array,
                 neurons[0, off + i] = ss.obs.n[i]
                 neurons[1, off + i] = ss.obs.n[r + i]
                 neurons[2, off + i] = ca.smc_heading.obs.n[i]
+    lim = ca.pid_speed.limit if ca.kind == KIND_PID else ca.smc_speed.limit
     for i in range(r):
         u[0, off + i] = out[i]
         u[1, off + i] = out[r + i]
+        if ca.follow:
+            note_valves(ca.guidance[i], out[i], out[r + i], lim[i], lim[r + i], dt)
 
 
 class CascadeIO(NamedTuple):
