@@ -409,6 +409,23 @@ def test_suite_shortened(name: str) -> None:
             assert m["mae_path_distance_mm"] <= 20.0, m
 
 
+@pytest.mark.parametrize("name", ["junction-90", "drill-site-lane-change"])
+def test_smc_so_keeps_up_with_the_tuned_pid_in_slow_tight_corners(name: str) -> None:
+    """Where the inner track nearly stops, SMC-SO's inner speed loop limit-cycled (3–4 Hz,
+    the inner valve between −10 and +4 V) while its observers weighed the load pressure
+    by 10 MPa: 6.0 mm mean path distance in the junction corner against 1.6 mm for the
+    tuned PID (docs/guidance.md, "SMC-SO near inner-track standstill"). With the pressure
+    normalised by the supply pressure it is within the issue's 10 % of the tuned PID."""
+    from wecs_service.control.walking import SPEED_INPUT_SCALE
+
+    assert SPEED_INPUT_SCALE[2] == pytest.approx(MACHINE.supply_pressure * 1e-6)
+    sc = load_scenario(SUITE[name])
+    ref = Reference.from_spec(sc.reference)
+    mae = {c: compute_metrics(run_direct(sc, c), sc.reference.start_time_s,
+                              ref)["mae_path_distance_mm"] for c in ("smc-so", "pid-tuned")}
+    assert mae["smc-so"] <= 1.1 * mae["pid-tuned"], mae
+
+
 def test_reset_gives_the_heading_law_back_the_paper_bound() -> None:
     """A controller that walked in path following (Δ bound from the valves) and is then
     run in the paper's structure (e.g. the service selects such a scenario) gets the

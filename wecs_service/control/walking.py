@@ -90,9 +90,17 @@ PAPER_SMC_HEADING = SMCGains(k1=0.6, k2=8.0, k3=8.0, eps=2.0, boundary=0.2)
 #: docs/results.md). The same bound applies to every controller.
 DELTA_LIMIT = 0.25
 #: Observer inputs of a speed loop: (ω, ω_ref, load pressure), normalised by these
-#: (rad/s, rad/s, MPa). The load pressure carries the load torque D_m·p that the nominal
-#: model lacks, so F is a smooth function of these inputs.
-SPEED_INPUT_SCALE = (6.0, 6.0, 10.0)
+#: (rad/s, rad/s, MPa): each by its range, so that distances mean something — the motor
+#: speed by the no-load top speed (6.25 rad/s at full stroke), the load pressure by the
+#: supply pressure P_s (20 MPa, ``MachineParams.supply_pressure``), which bounds it. The
+#: load pressure carries the load torque D_m·p that the nominal model lacks, so F is a
+#: smooth function of these inputs. It also carries the valve's own action: at a stalled
+#: motor the valve sets the pressure within ≈ 5 ms (V_t/(4β_e(C_m + K_c))), so a learned
+#: F̂(p) feeds the command back into itself there and lowers the loop's effective gain.
+#: At the earlier scale of 10 MPa the pressure weighed twice as much in the distance, and
+#: SMC-SO's inner-track speed loop limit-cycled at 3–4 Hz near standstill in tight turns
+#: (docs/guidance.md, "SMC-SO near inner-track standstill").
+SPEED_INPUT_SCALE = (6.0, 6.0, 20.0)
 #: Observer inputs of the heading loop: (e_φ rad, ω_z,ref rad/s, p_R − p_L MPa).
 HEADING_INPUT_SCALE = (0.02, 0.05, 10.0)
 #: Time constant of the complementary heading filter, s: the gyro's yaw rate is
