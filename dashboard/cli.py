@@ -31,7 +31,7 @@ import zenoh
 from dashboard.app import Dashboard, is_loopback
 from dashboard.model import FleetModel
 from dashboard.zenoh_io import Commander, ZenohFeed
-from wecs_service.cliargs import OneLineParser, SignalHandler, handled_signals
+from wecs_service.cliargs import OneLineParser, SignalHandler, handled_signals, set_from_handler
 from wecs_service.logsetup import LogLevelError, add_log_level_arg, log_level, setup_logging
 from wecs_service.telemetry.zconfig import (
     ZenohConfigError,
@@ -89,7 +89,7 @@ def stop_handler(stop: threading.Event) -> SignalHandler:
 
     def handler(signum: int, _frame: FrameType | None) -> None:
         log.info("%s received, stopping", signal.Signals(signum).name)
-        stop.set()
+        set_from_handler(stop)
 
     return handler
 

@@ -165,3 +165,31 @@ def test_handled_signals_installs_for_the_block_and_restores() -> None:
     worker.start()
     worker.join()
     assert seen == [before[signal.SIGINT]]
+
+
+@pytest.mark.parametrize("handler", ["dashboard", "sim"])
+def test_stop_handlers_do_not_take_the_events_lock(handler: str) -> None:
+    """A stop handler runs in the main thread between two bytecodes, maybe while that
+    thread holds the lock of the event it sets (inside ``stop.wait``). It must return with
+    that lock held, and the event is set once the lock is let go. Before, ``Event.set``
+    in the handler waited for the lock for good (wecs-service hung so in its stop)."""
+    import signal
+    import threading
+
+    from wecs_service.cliargs import set_from_handler
+
+    stop = threading.Event()
+    if handler == "dashboard":
+        call = dashboard_cli.stop_handler(stop)
+    else:  # the shape of wecs-sim's, wecs-replay's and wecs-foxglove's handlers
+        def call(_signum: int, _frame: object) -> None:
+            set_from_handler(stop)
+    caller = threading.Thread(target=call, args=(signal.SIGTERM, None))
+    with stop._cond:  # type: ignore[attr-defined]  # the lock the main thread may hold
+        caller.start()
+        caller.join(2.0)
+        returned = not caller.is_alive()
+        assert not stop.is_set()
+    caller.join()
+    assert returned
+    assert stop.wait(2.0)

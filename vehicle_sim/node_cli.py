@@ -52,7 +52,7 @@ from vehicle_sim.node import VehicleNode
 from vehicle_sim.node_runtime import NodeRuntime
 from vehicle_sim.params import PlantParams
 from vehicle_sim.vehicle import Vehicle
-from wecs_service.cliargs import OneLineParser, handled_signals
+from wecs_service.cliargs import OneLineParser, handled_signals, set_from_handler
 from wecs_service.daemon.config import (
     ConfigError,
     ServiceConfig,
@@ -185,10 +185,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     def on_signal(signum: int, _frame: FrameType | None) -> None:
         log.info("signal %d: stopping", signum)
-        stop.set()
+        set_from_handler(stop)
 
     def on_reset(_signum: int, _frame: FrameType | None) -> None:
-        reset_asked.set()
+        set_from_handler(reset_asked)
 
     with handled_signals(on_signal), handled_signals(on_reset, (signal.SIGUSR1,)):
         next_reset = itertools.cycle(resets)

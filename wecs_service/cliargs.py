@@ -10,6 +10,8 @@ tools (``wecs-service``, ``wecs-sim``, ``wecs-demo``, ``wecs-dashboard``,
 :func:`handled_signals` installs a tool's handler for SIGINT and SIGTERM for the length of
 a ``with`` block and puts the previous handlers back after it. A tool takes both signals
 itself, whatever its caller set (a shell's background job starts it with SIGINT ignored).
+A handler that stops a tool by an :class:`threading.Event` sets it through
+:func:`set_from_handler`, never ``Event.set`` itself.
 """
 
 from __future__ import annotations
@@ -57,3 +59,15 @@ def handled_signals(handler: SignalHandler,
     finally:
         for signum, old in previous.items():
             signal.signal(signum, old)
+
+
+def set_from_handler(event: threading.Event) -> None:
+    """Set ``event`` from a signal handler, from a thread of its own.
+
+    A Python signal handler runs in the main thread between two bytecodes, possibly while
+    that thread holds the event's lock (inside ``event.wait`` or a first handler's
+    ``event.set``). ``Event.set`` there would wait for that lock for good: the tool hangs
+    in its stop (seen with wecs-service, whose handler did so). The helper thread takes
+    the lock once the main thread lets it go. Starting a thread takes only the
+    interpreter's reentrant thread-registry lock, which the main thread may hold."""
+    threading.Thread(target=event.set, name="signal-stop", daemon=True).start()

@@ -25,7 +25,7 @@ import threading
 from collections.abc import Sequence
 from types import FrameType
 
-from wecs_service.cliargs import OneLineParser, handled_signals
+from wecs_service.cliargs import OneLineParser, handled_signals, set_from_handler
 from wecs_service.telemetry.zconfig import (
     ZenohConfigError,
     add_zenoh_args,
@@ -127,7 +127,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: FrameType | None) -> None:
-        stop.set()
+        set_from_handler(stop)
 
     bridge = FoxgloveBridge(context, decimate=args.decimate)
     feed = ZenohFeed(conf, bridge)

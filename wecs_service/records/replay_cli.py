@@ -26,7 +26,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
 
-from wecs_service.cliargs import OneLineParser, handled_signals
+from wecs_service.cliargs import OneLineParser, handled_signals, set_from_handler
 from wecs_service.records.reader import NotARecord, load_record
 from wecs_service.records.replay import Replayer, replay_plan
 from wecs_service.telemetry.schema import valid_robot_id
@@ -122,7 +122,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: FrameType | None) -> None:
-        stop.set()
+        set_from_handler(stop)
 
     def put(key: str, payload: bytes) -> None:
         # BLOCK, not zenoh's default DROP: a replay is not the control loop, and a message
