@@ -52,8 +52,6 @@ URL_WAIT_S = 60.0
 """How long the demo may take to print its dashboard's URL, s."""
 
 
-
-
 def _demo_command() -> list[str]:
     script = Path(sys.executable).with_name("wecs-demo")
     return [str(script)] if script.exists() else [sys.executable, "-m", "dashboard.demo"]

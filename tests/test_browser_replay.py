@@ -38,8 +38,6 @@ WINDOW_S = 30.0
 """The dashboard's default plot window, s."""
 
 
-
-
 class Proc:
     """A child process whose output lines are collected by a thread."""
 

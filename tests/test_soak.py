@@ -35,8 +35,6 @@ from wecs_service.telemetry.schema import ServiceEvent
 CI_DURATION_S = 60
 
 
-
-
 def _sample(t: float, rss: float, p99: float | None = 50.0, state: str = "RUNNING",
             faults: int = 0) -> Sample:
     return Sample(t_s=t, rss_mb=rss, cycles=int(t * 1000), loop_hz=1000.0,

@@ -112,8 +112,6 @@ class UsageError(WecsError):
     """Bad input: reported as one line, exit status 2."""
 
 
-
-
 def parse_controllers(text: str) -> tuple[str, ...]:
     """``"pid,smc"`` → ``("pid", "smc")``: comma-separated names of
     :data:`wecs_service.control.walking.CONTROLLERS`, blanks ignored, duplicates dropped.

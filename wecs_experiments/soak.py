@@ -78,8 +78,6 @@ DEFAULT_SAMPLE_S: Final = 5.0
 log = logging.getLogger("wecs-soak")
 
 
-
-
 def _positive(text: str) -> float:
     try:
         value = float(text)
@@ -92,9 +90,10 @@ def _positive(text: str) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``wecs-soak`` argument parser."""
-    p = OneLineParser(prog=PROG, description="Soak benchmark: the WECS demo (service + simulated "
-                "vehicle + zenoh telemetry) in real time; reports memory growth, cycle-time "
-                "p99 over time, overruns, telemetry drops and faults as JSON.")
+    p = OneLineParser(
+        prog=PROG, description="Soak benchmark: the WECS demo (service + simulated "
+        "vehicle + zenoh telemetry) in real time; reports memory growth, cycle-time "
+        "p99 over time, overruns, telemetry drops and faults as JSON.")
     p.add_argument("--duration", type=_positive, default=DEFAULT_DURATION_S, metavar="S",
                    help=f"run time, s (default {DEFAULT_DURATION_S:g})")
     p.add_argument("--sample-every", type=_positive, default=DEFAULT_SAMPLE_S, metavar="S",

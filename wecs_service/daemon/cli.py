@@ -57,8 +57,6 @@ PROG = "wecs-service"
 log = logging.getLogger("wecs_service.daemon")
 
 
-
-
 def _positive_float(text: str) -> float:
     try:
         value = float(text)
@@ -78,8 +76,9 @@ def _machine_assignment(text: str) -> tuple[str, float]:
 
 def build_parser() -> argparse.ArgumentParser:
     """The command-line parser (flags left out fall back to env, config file, defaults)."""
-    p = OneLineParser(prog=PROG, description="WECS walking-control service: reads speed, attitude "
-                "and pressure frames from a CAN bus, writes valve commands at 1 kHz.")
+    p = OneLineParser(
+        prog=PROG, description="WECS walking-control service: reads speed, attitude "
+        "and pressure frames from a CAN bus, writes valve commands at 1 kHz.")
     bus = p.add_argument_group("CAN bus (unset: python-can's config, CAN_INTERFACE, ...)")
     bus.add_argument("-i", "--interface",
                      help="python-can interface (socketcan, pcan, virtual, ...)")

@@ -29,15 +29,14 @@ from wecs_service.records.reader import NotARecord, load_record
 PROG = "wecs-export"
 
 
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The ``wecs-export`` argument parser."""
-    p = OneLineParser(prog=PROG, description="Export a WECS record directory (--record DIR) as "
-                "MCAP (Foxglove, PlotJuggler, Rerun) or CSV: CAN frames decoded by the DBC, "
-                "the telemetry samples and the events, each at its acquisition time.",
-                epilog="Exit status: 0 ok (a cut record: what is whole, one warning line), "
-                       "1 write failure, 2 bad input.")
+    p = OneLineParser(
+        prog=PROG, description="Export a WECS record directory (--record DIR) as "
+        "MCAP (Foxglove, PlotJuggler, Rerun) or CSV: CAN frames decoded by the DBC, "
+        "the telemetry samples and the events, each at its acquisition time.",
+        epilog="Exit status: 0 ok (a cut record: what is whole, one warning line), "
+               "1 write failure, 2 bad input.")
     p.add_argument("record", type=Path, metavar="DIR", help="a record directory")
     p.add_argument("--mcap", type=Path, metavar="FILE", help="write one MCAP file")
     p.add_argument("--csv", type=Path, metavar="OUTDIR",
