@@ -19,19 +19,17 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import signal
 import sys
 import threading
 import warnings
 from collections.abc import Sequence
-from types import FrameType
 
 import zenoh
 
 from dashboard.app import Dashboard, is_loopback
 from dashboard.model import FleetModel
 from dashboard.zenoh_io import Commander, ZenohFeed
-from wecs_service.cliargs import OneLineParser, SignalHandler, handled_signals, set_from_handler
+from wecs_service.cliargs import OneLineParser, handled_signals, sets_event
 from wecs_service.logsetup import LogLevelError, add_log_level_arg, log_level, setup_logging
 from wecs_service.telemetry.zconfig import (
     ZenohConfigError,
@@ -44,12 +42,11 @@ PROG = "wecs-dashboard"
 log = logging.getLogger("dashboard")
 
 
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The ``wecs-dashboard`` argument parser."""
-    p = OneLineParser(prog=PROG, description="WECS dashboard: the robots on zenoh in 3D, live "
-                "plots, metrics and operator controls in the browser.")
+    p = OneLineParser(
+        prog=PROG, description="WECS dashboard: the robots on zenoh in 3D, live "
+        "plots, metrics and operator controls in the browser.")
     add_web_args(p)
     add_zenoh_args(p)
     p.add_argument("--duration", type=float, metavar="S",
@@ -81,17 +78,6 @@ def warn_if_exposed_host(host: str, what: str = "the web page is served on") -> 
         return False
     log.warning("%s %s: not loopback, reachable from other machines", what, host)
     return True
-
-
-def stop_handler(stop: threading.Event) -> SignalHandler:
-    """A signal handler that sets ``stop`` (for :func:`wecs_service.cliargs.handled_signals`:
-    SIGINT/SIGTERM stop the tool)."""
-
-    def handler(signum: int, _frame: FrameType | None) -> None:
-        log.info("%s received, stopping", signal.Signals(signum).name)
-        set_from_handler(stop)
-
-    return handler
 
 
 def watch_parent(stop: threading.Event, period_s: float = 1.0) -> None:
@@ -180,7 +166,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     warn_if_exposed_host(args.host)
     warnings.filterwarnings("ignore", message="Queued a GuiUpdateMessage on a closed")
     stop = threading.Event()
-    with handled_signals(stop_handler(stop)):
+    with handled_signals(sets_event(stop, log)):
         model = FleetModel()
         app = Dashboard(model, None, host=args.host, port=args.port, window_s=args.window,
                         max_points=args.max_points)

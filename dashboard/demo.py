@@ -48,7 +48,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
-from dashboard.cli import add_web_args, stop_handler, warn_if_exposed_host
+from dashboard.cli import add_web_args, warn_if_exposed_host
 from dashboard.launcher import (
     CAN_CHOICES,
     DemoProcesses,
@@ -57,7 +57,7 @@ from dashboard.launcher import (
     exit_text,
     realtime_allowed,
 )
-from wecs_service.cliargs import OneLineParser, handled_signals
+from wecs_service.cliargs import OneLineParser, handled_signals, sets_event
 from wecs_service.logsetup import LogLevelError, add_log_level_arg, log_level, setup_logging
 from wecs_service.scenario import builtin_scenarios, load_scenario
 from wecs_service.telemetry.zconfig import ZenohConfigError
@@ -76,12 +76,11 @@ def _say(text: str) -> None:
     sys.stdout.flush()
 
 
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The ``wecs-demo`` argument parser."""
-    p = OneLineParser(prog=PROG, description="WECS demo: service + simulated vehicle on a virtual "
-                "CAN bus in real time, telemetry on zenoh, the dashboard in the browser.")
+    p = OneLineParser(
+        prog=PROG, description="WECS demo: service + simulated vehicle on a virtual "
+        "CAN bus in real time, telemetry on zenoh, the dashboard in the browser.")
     add_web_args(p)
     p.add_argument("--zenoh-listen", default="tcp/127.0.0.1:7447", metavar="ENDPOINT",
                    help="the demo's zenoh router endpoint (default tcp/127.0.0.1:7447)")
@@ -323,7 +322,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     warn_if_exposed_host(args.host)
     stop = threading.Event()
-    with handled_signals(stop_handler(stop)):
+    with handled_signals(sets_event(stop, log)):
         status = 0
         try:
             _say(f"{PROG}: CAN bus: {system.transport.describe()}")

@@ -167,23 +167,21 @@ def test_handled_signals_installs_for_the_block_and_restores() -> None:
     assert seen == [before[signal.SIGINT]]
 
 
-@pytest.mark.parametrize("handler", ["dashboard", "sim"])
-def test_stop_handlers_do_not_take_the_events_lock(handler: str) -> None:
+def test_stop_handlers_do_not_take_the_events_lock() -> None:
     """A stop handler runs in the main thread between two bytecodes, maybe while that
     thread holds the lock of the event it sets (inside ``stop.wait``). It must return with
     that lock held, and the event is set once the lock is let go. Before, ``Event.set``
-    in the handler waited for the lock for good (wecs-service hung so in its stop)."""
+    in the handler waited for the lock for good (wecs-service hung so in its stop).
+    ``sets_event`` is the handler of wecs-dashboard, wecs-demo, wecs-sim, wecs-replay and
+    wecs-foxglove."""
+    import logging
     import signal
     import threading
 
-    from wecs_service.cliargs import set_from_handler
+    from wecs_service.cliargs import sets_event
 
     stop = threading.Event()
-    if handler == "dashboard":
-        call = dashboard_cli.stop_handler(stop)
-    else:  # the shape of wecs-sim's, wecs-replay's and wecs-foxglove's handlers
-        def call(_signum: int, _frame: object) -> None:
-            set_from_handler(stop)
+    call = sets_event(stop, logging.getLogger("test"))
     caller = threading.Thread(target=call, args=(signal.SIGTERM, None))
     with stop._cond:  # type: ignore[attr-defined]  # the lock the main thread may hold
         caller.start()

@@ -42,7 +42,6 @@ import signal
 import sys
 import threading
 from collections.abc import Mapping, Sequence
-from types import FrameType
 from typing import Any
 
 import can
@@ -52,7 +51,7 @@ from vehicle_sim.node import VehicleNode
 from vehicle_sim.node_runtime import NodeRuntime
 from vehicle_sim.params import PlantParams
 from vehicle_sim.vehicle import Vehicle
-from wecs_service.cliargs import OneLineParser, handled_signals, set_from_handler
+from wecs_service.cliargs import OneLineParser, handled_signals, sets_event
 from wecs_service.daemon.config import (
     ConfigError,
     ServiceConfig,
@@ -69,8 +68,6 @@ from wecs_service.telemetry.zconfig import (
 )
 
 log = logging.getLogger("wecs-sim")
-
-
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -183,14 +180,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     stop = threading.Event()
     reset_asked = threading.Event()
 
-    def on_signal(signum: int, _frame: FrameType | None) -> None:
-        log.info("signal %d: stopping", signum)
-        set_from_handler(stop)
-
-    def on_reset(_signum: int, _frame: FrameType | None) -> None:
-        set_from_handler(reset_asked)
-
-    with handled_signals(on_signal), handled_signals(on_reset, (signal.SIGUSR1,)):
+    with handled_signals(sets_event(stop, log)), \
+            handled_signals(sets_event(reset_asked), (signal.SIGUSR1,)):
         next_reset = itertools.cycle(resets)
         runtime = NodeRuntime(node, bus, duration_s=args.duration,
                               rt_priority=args.rt_priority,

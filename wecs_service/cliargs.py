@@ -10,13 +10,14 @@ tools (``wecs-service``, ``wecs-sim``, ``wecs-demo``, ``wecs-dashboard``,
 :func:`handled_signals` installs a tool's handler for SIGINT and SIGTERM for the length of
 a ``with`` block and puts the previous handlers back after it. A tool takes both signals
 itself, whatever its caller set (a shell's background job starts it with SIGINT ignored).
-A handler that stops a tool by an :class:`threading.Event` sets it through
-:func:`set_from_handler`, never ``Event.set`` itself.
+A tool that stops (or resets) by a :class:`threading.Event` takes :func:`sets_event` as
+its handler, never one that calls ``Event.set`` itself.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import signal
 import threading
 from collections.abc import Callable, Iterator
@@ -61,8 +62,9 @@ def handled_signals(handler: SignalHandler,
             signal.signal(signum, old)
 
 
-def set_from_handler(event: threading.Event) -> None:
-    """Set ``event`` from a signal handler, from a thread of its own.
+def sets_event(event: threading.Event, log: logging.Logger | None = None) -> SignalHandler:
+    """A signal handler (for :func:`handled_signals`) that sets ``event``, from a thread of
+    its own, after a line on ``log`` (``SIGTERM received``) if one is given.
 
     A Python signal handler runs in the main thread between two bytecodes, possibly while
     that thread holds the event's lock (inside ``event.wait`` or a first handler's
@@ -70,4 +72,10 @@ def set_from_handler(event: threading.Event) -> None:
     in its stop (seen with wecs-service, whose handler did so). The helper thread takes
     the lock once the main thread lets it go. Starting a thread takes only the
     interpreter's reentrant thread-registry lock, which the main thread may hold."""
-    threading.Thread(target=event.set, name="signal-stop", daemon=True).start()
+
+    def handler(signum: int, _frame: FrameType | None) -> None:
+        if log is not None:
+            log.info("%s received", signal.Signals(signum).name)
+        threading.Thread(target=event.set, name="signal-handler", daemon=True).start()
+
+    return handler

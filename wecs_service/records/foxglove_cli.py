@@ -23,9 +23,8 @@ import math
 import sys
 import threading
 from collections.abc import Sequence
-from types import FrameType
 
-from wecs_service.cliargs import OneLineParser, handled_signals, set_from_handler
+from wecs_service.cliargs import OneLineParser, handled_signals, sets_event
 from wecs_service.telemetry.zconfig import (
     ZenohConfigError,
     add_zenoh_args,
@@ -36,8 +35,6 @@ from wecs_service.telemetry.zconfig import (
 PROG = "wecs-foxglove"
 DEFAULT_PORT = 8765
 log = logging.getLogger("wecs-foxglove")
-
-
 
 
 def _loopback(text: str) -> str:
@@ -84,10 +81,11 @@ def _duration(text: str) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``wecs-foxglove`` argument parser."""
-    p = OneLineParser(prog=PROG, description="Bridge WECS telemetry on zenoh to a Foxglove "
-                "WebSocket server on loopback: the robots' poses as 3D transforms, the plot "
-                "series, status and events as channels.",
-                epilog="Exit status: 0 stopped, 1 cannot listen, 2 bad input.")
+    p = OneLineParser(
+        prog=PROG, description="Bridge WECS telemetry on zenoh to a Foxglove "
+        "WebSocket server on loopback: the robots' poses as 3D transforms, the plot "
+        "series, status and events as channels.",
+        epilog="Exit status: 0 stopped, 1 cannot listen, 2 bad input.")
     p.add_argument("--host", type=_loopback, default="127.0.0.1",
                    help="loopback address to serve on (default 127.0.0.1)")
     p.add_argument("--port", type=_port, default=DEFAULT_PORT,
@@ -125,14 +123,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                          f"{exc}\n")
         return 1
     stop = threading.Event()
-
-    def on_signal(signum: int, _frame: FrameType | None) -> None:
-        set_from_handler(stop)
-
     bridge = FoxgloveBridge(context, decimate=args.decimate)
     feed = ZenohFeed(conf, bridge)
     host = f"[{args.host}]" if ":" in args.host else args.host
-    with handled_signals(on_signal):
+    with handled_signals(sets_event(stop, log)):
         try:
             feed.start()
             sys.stdout.write(f"{PROG}: ws://{host}:{server.port}  ({describe(conf)})\n")

@@ -24,9 +24,8 @@ import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from types import FrameType
 
-from wecs_service.cliargs import OneLineParser, handled_signals, set_from_handler
+from wecs_service.cliargs import OneLineParser, handled_signals, sets_event
 from wecs_service.records.reader import NotARecord, load_record
 from wecs_service.records.replay import Replayer, replay_plan
 from wecs_service.telemetry.schema import valid_robot_id
@@ -38,8 +37,6 @@ from wecs_service.telemetry.zconfig import (
 )
 
 PROG = "wecs-replay"
-
-
 
 
 def _positive(text: str) -> float:
@@ -71,9 +68,10 @@ def _robot_id(text: str) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``wecs-replay`` argument parser."""
-    p = OneLineParser(prog=PROG, description="Play a WECS record's telemetry (--record DIR) back "
-                "onto zenoh, at its recorded pace; the dashboard shows it tagged 'replay'.",
-                epilog="Exit status: 0 done or stopped, 1 zenoh unavailable, 2 bad input.")
+    p = OneLineParser(
+        prog=PROG, description="Play a WECS record's telemetry (--record DIR) back "
+        "onto zenoh, at its recorded pace; the dashboard shows it tagged 'replay'.",
+        epilog="Exit status: 0 done or stopped, 1 zenoh unavailable, 2 bad input.")
     p.add_argument("record", type=Path, metavar="DIR", help="a record directory")
     p.add_argument("--as", dest="robot_id", type=_robot_id, metavar="ID",
                    help="publish under this robot id (default: the recorded one)")
@@ -120,10 +118,6 @@ def main(argv: Sequence[str] | None = None) -> int:
                          f"{str(exc).splitlines()[0] if str(exc) else exc}\n")
         return 1
     stop = threading.Event()
-
-    def on_signal(signum: int, _frame: FrameType | None) -> None:
-        set_from_handler(stop)
-
     def put(key: str, payload: bytes) -> None:
         # BLOCK, not zenoh's default DROP: a replay is not the control loop, and a message
         # dropped under load would show a record other than the one played
@@ -132,7 +126,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     ids = sorted({item.key.split("/")[1] for item in plan})
     try:
-        with handled_signals(on_signal):
+        with handled_signals(sets_event(stop)):
             sys.stdout.write(f"{PROG}: {args.record} as {', '.join(ids)}: {len(plan)} "
                              f"messages over {plan[-1].offset_s:.1f} s at ×{args.speed:g}"
                              f"{' (loop)' if args.loop else ''} ({describe(conf)})\n")
