@@ -115,6 +115,27 @@ def _download(page: Any) -> bytes:
     return Path(path).read_bytes()
 
 
+def _last_x(charts: list[Any]) -> float:
+    return max(c[1] for c in charts if c)
+
+
+def _pause_past(page: Any, t_s: float, attempts: int = 3) -> list[Any]:
+    """Pause the plots with more than ``t_s`` of the run on them: the frozen charts.
+
+    The record plays in a loop, so the run may start again between the wait and the pause
+    taking effect (a slow host lags the page by seconds); then resume and wait again."""
+    for _ in range(attempts):
+        _wait(f"{t_s:g} s of the run on the charts",
+              lambda: _last_x(page.evaluate(CHART_X)) > t_s, 60)
+        page.get_by_label("Pause plots").check(force=True)
+        time.sleep(1.0)
+        frozen: list[Any] = page.evaluate(CHART_X)
+        if _last_x(frozen) > t_s:
+            return frozen
+        page.get_by_label("Pause plots").uncheck(force=True)
+    raise AssertionError(f"the replay started again before each of {attempts} pauses")
+
+
 def test_dashboard_on_a_replay_pause_and_export_csv(replay_page: str) -> None:
     if not CHROMIUM.exists():
         pytest.fail("/usr/bin/chromium is missing: run `make browser` "
@@ -142,13 +163,8 @@ def test_dashboard_on_a_replay_pause_and_export_csv(replay_page: str) -> None:
             labels = page.evaluate(AXIS_LABELS)
             assert all(ax[0] == "service run time t, s" for ax in labels), labels
             assert ["ω, rad/s" in ax for ax in labels].count(True) == 1, labels
-            _wait("5 s of the run on the charts", lambda: max(
-                c[1] for c in page.evaluate(CHART_X) if c) > 5.0, 60)
-
             # pause: the charts freeze while the samples keep arriving
-            page.get_by_label("Pause plots").check(force=True)
-            time.sleep(1.0)
-            frozen = page.evaluate(CHART_X)
+            frozen = _pause_past(page, 5.0)
             n0 = int(_text(page, "wecs-samples-state") or 0)
             _wait("new samples while paused",
                   lambda: int(_text(page, "wecs-samples-state") or 0) > n0 + 500, 45)
@@ -168,11 +184,11 @@ def test_dashboard_on_a_replay_pause_and_export_csv(replay_page: str) -> None:
             assert header[:3] == ["t [s]", "omega_left [rad/s]", "omega_ref_left [rad/s]"]
             assert "u_left [1]" in header and "along_track_error [mm]" not in header[:3]
             t = [float(r[0]) for r in body]
-            assert len(body) > 1000  # the window at full rate (1 kHz), not the ≤ 600 points
+            # the window at full rate (1 kHz; a loaded host drops some), not the ≤ 600 points
+            assert len(body) > 2500 and len(body) > 500 * (t[-1] - t[0]), (len(body), t[0], t[-1])
             assert all(b > a for a, b in zip(t, t[1:], strict=False))
             assert t[-1] - t[0] <= WINDOW_S + 1e-6
-            last_x = max(c[1] for c in frozen if c)
-            assert abs(t[-1] - last_x) < 0.2  # the window that is on the page
+            assert abs(t[-1] - _last_x(frozen)) < 0.2  # the window that is on the page
             omega = [float(r[1]) for r in body if r[1]]
             assert len(omega) == len(body) and max(abs(w) for w in omega) > 0.1
 
