@@ -145,7 +145,7 @@ def _reduced_loop(d: float, with_observer: bool, duration_s: float = 5.0,
     """The reduced model ω̇ = −aω + g u + d (NominalModel's a and g) integrated exactly
     over each 1 ms ZOH period, closed by the SMC / SMC-SO speed law at ω_ref = 3.57 rad/s
     (0.2 m/s), starting on the reference. Observer inputs as the walking controller's
-    (ω, ω_ref, p)/scale with p = 0."""
+    (ω, ω_ref)/scale."""
     nom = NOMINAL
     obs = RBFObserver(SPEED_OBSERVER) if with_observer else None
     law = SlidingModeLaw(SMCGains(), nom.g, nom.u_max, obs)
@@ -154,7 +154,7 @@ def _reduced_loop(d: float, with_observer: bool, duration_s: float = 5.0,
     n = int(round(duration_s / DT))
     out = {k: np.empty(n) for k in ("e", "s", "f_hat", "u")}
     for k in range(n):
-        z = [w / SPEED_INPUT_SCALE[0], omega_ref / SPEED_INPUT_SCALE[1], 0.0]
+        z = [w / SPEED_INPUT_SCALE[0], omega_ref / SPEED_INPUT_SCALE[1]]
         u = law.step(w - omega_ref, nom.f0(w), 0.0, DT, z)
         w = w * phi + (nom.g * u + d) * (1.0 - phi) / nom.a
         out["e"][k], out["s"][k], out["f_hat"][k], out["u"][k] = w - omega_ref, law.s, \
@@ -232,9 +232,9 @@ def test_smc_so_equilibrium_matches_sigma_modification() -> None:
     phi = math.exp(-nom.a * DT)
     w_ref = 3.57
     w = w_ref
-    z = [0.0, 0.0, 0.0]
+    z = [0.0, 0.0]
     for _ in range(8000):
-        z = [w / 6.0, w_ref / 6.0, 0.0]
+        z = [w / SPEED_INPUT_SCALE[0], w_ref / SPEED_INPUT_SCALE[1]]
         u = law.step(w - w_ref, nom.f0(w), 0.0, DT, z)
         w = w * phi + (nom.g * u + d) * (1.0 - phi) / nom.a
     h = obs.activations(z)
@@ -623,12 +623,12 @@ def test_smc_wrapper_is_one_column_of_the_kernel(with_observer: bool) -> None:
     p = smc_arrays(SMCGains(), g, 1.0, COLUMNS,
                    observer_arrays(cfg, COLUMNS) if with_observer else None)
     p.limit[:] = limits
-    z = np.zeros((COLUMNS, 3))
+    z = np.zeros((COLUMNS, cfg.n_inputs))
     for _ in range(400):
         e = rng.normal(0.0, 0.5, COLUMNS)
         f0 = rng.normal(0.0, 20.0, COLUMNS)
         ref_rate = float(rng.normal(0.0, 1.0))
-        z = 0.98 * z + rng.normal(0.0, 0.1, (COLUMNS, 3))
+        z = 0.98 * z + rng.normal(0.0, 0.1, (COLUMNS, cfg.n_inputs))
         smc_kernel(p, e, f0, ref_rate, DT, z)
         want = [law.step(float(e[j]), float(f0[j]), ref_rate, DT, z[j].tolist())
                 for j, law in enumerate(laws)]

@@ -33,6 +33,7 @@ from wecs_service.scenario import (
     ReferenceSpec,
     Scenario,
     load_scenario,
+    parse_scenario,
     suite_scenarios,
 )
 from wecs_service.telemetry.schema import ServiceEvent
@@ -409,21 +410,34 @@ def test_suite_shortened(name: str) -> None:
             assert m["mae_path_distance_mm"] <= 20.0, m
 
 
-@pytest.mark.parametrize("name", ["junction-90", "drill-site-lane-change"])
+#: A U-turn no scenario file holds: two 4 m legs joined by a half circle of 2 m radius
+#: (the fillets of both corners meet), at 0.25 m/s — more than the outer valve gives
+#: there, so the supervisor slows the walk to about half and the inner track crawls.
+U_TURN = {"name": "u-turn-2m", "duration_s": 70.0, "seed": 7,
+          "reference": {"kind": "waypoints", "speed_mps": 0.25, "start_time_s": 0.5,
+                        "radius_m": 2.0,
+                        "waypoints": [[0.0, 0.0], [4.0, 0.0], [4.0, 4.0], [0.0, 4.0]]}}
+
+
+@pytest.mark.parametrize("name", ["junction-90", "drill-site-lane-change", "u-turn-2m"])
 def test_smc_so_keeps_up_with_the_tuned_pid_in_slow_tight_corners(name: str) -> None:
-    """Where the inner track nearly stops, SMC-SO's inner speed loop limit-cycled (3–4 Hz,
-    the inner valve between −10 and +4 V) while its observers weighed the load pressure
-    by 10 MPa: 6.0 mm mean path distance in the junction corner against 1.6 mm for the
-    tuned PID (docs/guidance.md, "SMC-SO near inner-track standstill"). With the pressure
-    normalised by the supply pressure it is within the issue's 10 % of the tuned PID."""
+    """Where the inner track nearly stops, SMC-SO's inner speed loop limit-cycled (3–5 Hz,
+    the inner valve between −10 and +4 V, F̂ swinging by ±30 rad/s²) while its observers
+    took the load pressure as an input: in the junction corner 6.0 mm mean path distance
+    (pressure weighed by 10 MPa) against 1.6 mm for the tuned PID, in the U-turn 10.2 mm
+    (by 20 MPa) against 1.1 mm, and the U-turn not completed (docs/guidance.md, "SMC-SO
+    near inner-track standstill"). With the observers on the reduced model's state and
+    reference only, SMC-SO completes what the tuned PID completes, within the issue's 10 %
+    of its mean path distance."""
     from wecs_service.control.walking import SPEED_INPUT_SCALE
 
-    assert SPEED_INPUT_SCALE[2] == pytest.approx(MACHINE.supply_pressure * 1e-6)
-    sc = load_scenario(SUITE[name])
+    assert len(SPEED_INPUT_SCALE) == 2  # (ω, ω_ref): no pressure input
+    sc = parse_scenario(U_TURN, "test") if name == "u-turn-2m" else load_scenario(SUITE[name])
     ref = Reference.from_spec(sc.reference)
-    mae = {c: compute_metrics(run_direct(sc, c), sc.reference.start_time_s,
-                              ref)["mae_path_distance_mm"] for c in ("smc-so", "pid-tuned")}
-    assert mae["smc-so"] <= 1.1 * mae["pid-tuned"], mae
+    m = {c: compute_metrics(run_direct(sc, c), sc.reference.start_time_s, ref)
+         for c in ("smc-so", "pid-tuned")}
+    assert m["smc-so"]["mae_path_distance_mm"] <= 1.1 * m["pid-tuned"]["mae_path_distance_mm"], m
+    assert m["smc-so"]["path_completed"] or not m["pid-tuned"]["path_completed"], m
 
 
 def test_reset_gives_the_heading_law_back_the_paper_bound() -> None:

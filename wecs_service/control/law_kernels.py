@@ -257,6 +257,13 @@ def smc_step(p: SMCArrays, e_buf: Array, f0_buf: Array, z: Array, e: float, f0: 
     return p.u[0]
 
 
+#: Inputs of a speed loop's observer: ω and ω_ref (``wecs_service.control.walking.
+#: SPEED_INPUT_SCALE`` says why the load pressure is not one).
+N_SPEED_INPUTS = 2
+#: Inputs of the heading loop's observer: e_φ and ω_z,ref.
+N_HEADING_INPUTS = 2
+
+
 # -- heading filter ----------------------------------------------------------------------
 
 
@@ -339,9 +346,9 @@ class ControllerArrays(NamedTuple):
     # per-period work arrays
     e: Array  #: speed errors (2r,)
     f0: Array  #: nominal drift −a·ω (2r,), and the heading law's zero (first r)
-    z: Array  #: speed observer inputs (2r, 3)
+    z: Array  #: speed observer inputs (2r, N_SPEED_INPUTS)
     e_phi: Array  #: heading errors (r,)
-    z_h: Array  #: heading observer inputs (r, 3)
+    z_h: Array  #: heading observer inputs (r, N_HEADING_INPUTS)
     # path following (``WalkingController.step_path``)
     follow: bool
     guidance: Array  #: the guidance state of each robot (r, N_GUIDANCE_STATES)
@@ -358,8 +365,9 @@ def controller_arrays(kind: int, r: int, tau: float, pid_heading: PIDArrays,
     return ControllerArrays(kind, np.zeros(r), np.zeros(1, dtype=np.int64), np.zeros(r),
                             float(tau),
                             pid_heading, pid_speed, smc_heading, smc_speed, np.zeros(2 * r),
-                            np.zeros(2 * r), np.zeros((2 * r, 3)), np.zeros(r),
-                            np.zeros((r, 3)), follow, guidance, path, machine, np.zeros(r))
+                            np.zeros(2 * r), np.zeros((2 * r, N_SPEED_INPUTS)), np.zeros(r),
+                            np.zeros((r, N_HEADING_INPUTS)), follow, guidance, path, machine,
+                            np.zeros(r))
 
 
 class Setpoint(NamedTuple):
@@ -384,8 +392,9 @@ def walking_kernel(ca: ControllerArrays, off: int, sp: Setpoint, omega: Array,
     """One control period of the cascade on the robots in columns off … off + r − 1.
 
     Inputs: the measurements omega (2, N) rad/s, heading, yaw_rate (N,) rad, rad/s,
-    pressure (2, N) MPa; dt, s; drift: the nominal model's a (f₀ = −a·ω), 1/s; the
-    observers' input scales (ω, ω_ref, p) and (e_φ, ω_z,ref, p_R − p_L). Outputs: valve
+    pressure (2, N) MPa (the supervisor's; no observer input); dt, s; drift: the nominal
+    model's a (f₀ = −a·ω), 1/s; the observers' input scales (ω, ω_ref) and (e_φ, ω_z,ref)
+    (``N_SPEED_INPUTS``, ``N_HEADING_INPUTS``). Outputs: valve
     commands into u (2, N), V, and the diagnostics omega_ref (2, N), f_hat and neurons
     (3, N). ``ca.follow``: path following (``WalkingController.step_path``): the
     heading reference and the bound on Δ from :func:`~wecs_service.control.guidance.
@@ -430,7 +439,6 @@ def walking_kernel(ca: ControllerArrays, off: int, sp: Setpoint, omega: Array,
             for i in range(r):
                 ca.z_h[i, 0] = ca.e_phi[i] / heading_scale[0]
                 ca.z_h[i, 1] = ca.yaw_ff[i] / heading_scale[1]
-                ca.z_h[i, 2] = (pressure[1, off + i] - pressure[0, off + i]) / heading_scale[2]
         for i in range(r):
             ca.f0[i] = 0.0
         smc_kernel(sh, ca.e_phi, ca.f0, 0.0, dt, ca.z_h)
@@ -467,7 +475,6 @@ def walking_kernel(ca: ControllerArrays, off: int, sp: Setpoint, omega: Array,
                 if ss.with_observer:
                     ca.z[j, 0] = om / speed_scale[0]
                     ca.z[j, 1] = omega_ref[side, off + i] / speed_scale[1]
-                    ca.z[j, 2] = pressure[side, off + i] / speed_scale[2]
         smc_kernel(ss, ca.e, ca.f0, 0.0 if ca.follow else sp.acc, dt, ca.z)
         out = ss.u
         for i in range(r):
@@ -493,8 +500,8 @@ class CascadeIO(NamedTuple):
     heading: Array  #: (1,) rad
     yaw_rate: Array  #: (1,) rad/s
     pressure: Array  #: (2, 1) MPa
-    speed_scale: Array  #: (3,)
-    heading_scale: Array  #: (3,)
+    speed_scale: Array  #: (N_SPEED_INPUTS,)
+    heading_scale: Array  #: (N_HEADING_INPUTS,)
     u: Array  #: (2, 1) V
     omega_ref: Array  #: (2, 1) rad/s
     f_hat: Array  #: (3, 1)

@@ -47,6 +47,8 @@ from wecs_service.control.guidance import load as load_guidance_kernels
 from wecs_service.control.law_kernels import (
     KIND_PID,
     KIND_SMC,
+    N_HEADING_INPUTS,
+    N_SPEED_INPUTS,
     ControllerArrays,
     cascade,
     cascade_io,
@@ -89,20 +91,19 @@ PAPER_SMC_HEADING = SMCGains(k1=0.6, k2=8.0, k3=8.0, eps=2.0, boundary=0.2)
 #: outer valve into saturation at a turn entry, which costs walking speed (see
 #: docs/results.md). The same bound applies to every controller.
 DELTA_LIMIT = 0.25
-#: Observer inputs of a speed loop: (ω, ω_ref, load pressure), normalised by these
-#: (rad/s, rad/s, MPa): each by its range, so that distances mean something — the motor
-#: speed by the no-load top speed (6.25 rad/s at full stroke), the load pressure by the
-#: supply pressure P_s (20 MPa, ``MachineParams.supply_pressure``), which bounds it. The
-#: load pressure carries the load torque D_m·p that the nominal model lacks, so F is a
-#: smooth function of these inputs. It also carries the valve's own action: at a stalled
-#: motor the valve sets the pressure within ≈ 5 ms (V_t/(4β_e(C_m + K_c))), so a learned
-#: F̂(p) feeds the command back into itself there and lowers the loop's effective gain.
-#: At the earlier scale of 10 MPa the pressure weighed twice as much in the distance, and
-#: SMC-SO's inner-track speed loop limit-cycled at 3–4 Hz near standstill in tight turns
+#: Observer inputs of a speed loop: (ω, ω_ref), normalised by these (rad/s, rad/s) —
+#: each by its range, the no-load top speed (6.25 rad/s at full stroke), so that
+#: distances mean something. These are the state and the reference of the reduced model
+#: the law is designed on (eq. 21–27), as are the heading observer's. The load pressure is
+#: not an input, and neither is the heading observer's p_R − p_L: in the reduced model the
+#: pressure is not a state but follows the valve command (at a stalled motor within
+#: ≈ 5 ms, V_t/(4β_e(C_m + K_c))), so F̂(p) makes the law u = (… − F̂(p(u)))/g implicit,
+#: an inner loop whose gain ∂F̂/∂p·∂p/∂u is whatever the weights learned. With it, SMC-SO's
+#: inner-track speed loop limit-cycled at 3–5 Hz in tight and in sustained turns
 #: (docs/guidance.md, "SMC-SO near inner-track standstill").
-SPEED_INPUT_SCALE = (6.0, 6.0, 20.0)
-#: Observer inputs of the heading loop: (e_φ rad, ω_z,ref rad/s, p_R − p_L MPa).
-HEADING_INPUT_SCALE = (0.02, 0.05, 10.0)
+SPEED_INPUT_SCALE = (6.0, 6.0)
+#: Observer inputs of the heading loop: (e_φ rad, ω_z,ref rad/s).
+HEADING_INPUT_SCALE = (0.02, 0.05)
 #: Time constant of the complementary heading filter, s: the gyro's yaw rate is
 #: integrated and pulled toward the attitude sensor's heading with this time constant,
 #: which takes the heading noise down by ≈ sqrt(T_att/(2τ)) (to ~1e-4 rad at 1e-3).
@@ -111,8 +112,9 @@ HEADING_FILTER_S = 0.2
 #: Observer constants (ours: the paper gives none). Γ = 100 on the speed loops puts the
 #: adaptation's natural frequency at ≈ 10 rad/s, well below the hydraulic mode; faster
 #: settings (Γ ≥ 300) were seen to limit-cycle with the heading loop in the curve.
-SPEED_OBSERVER = ObserverConfig(gain=100.0, learn_error_max=1.0)
-HEADING_OBSERVER = ObserverConfig(gain=10.0)
+SPEED_OBSERVER = ObserverConfig(n_inputs=N_SPEED_INPUTS, gain=100.0,
+                                learn_error_max=1.0)
+HEADING_OBSERVER = ObserverConfig(n_inputs=N_HEADING_INPUTS, gain=10.0)
 
 
 class Measurement(NamedTuple):
