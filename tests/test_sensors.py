@@ -41,8 +41,8 @@ def test_mt_encoder_constant_speed_within_resolution(omega: float) -> None:
     window and T their time difference. N is exact, and with a constant speed the edge
     times interpolated from the true angle are exact before rounding to the 1 µs timer,
     so each edge time is off by ≤ 0.5 µs and T by ≤ 1 µs. The window spans at least
-    max(MT_MIN_WINDOW_S, one count period Δθ/|ω|) once the start-up edge (the first sample,
-    not a real edge) has left it, so |ω̂ − ω|/|ω| ≤ 1 µs / max(2 ms, Δθ/|ω|) (5e-4 at
+    max(MT_MIN_WINDOW_S, one count period Δθ/|ω|) from the second real edge on (the first
+    sample is not an edge), so |ω̂ − ω|/|ω| ≤ 1 µs / max(2 ms, Δθ/|ω|) (5e-4 at
     walking speed; a plain count per 1 ms would be off by up to Δθ/1 ms = 1.5 rad/s)."""
     assert MT_MIN_WINDOW_S == 2e-3 and TIMER_RESOLUTION_S == 1e-6
     meas = _constant_speed(omega, 2000)
@@ -59,6 +59,21 @@ def test_mt_encoder_constant_speed_within_resolution(omega: float) -> None:
 def test_mt_encoder_zero_speed_reads_zero() -> None:
     meas = _constant_speed(0.0, 300)
     assert np.all(meas == 0.0)
+
+
+def test_mt_encoder_one_edge_at_rest_reads_zero() -> None:
+    """A motor that starts just above a count boundary and settles back across it, 0.225 ms
+    into the first period, then stays: one real edge, nothing to time it against,
+    so the reading is 0 throughout. (Timed from the first sample's count, as the model did,
+    it read one count over 0.225 ms, −6.8 rad/s, until the next edge or the 50 ms timeout;
+    the dead reckoning ran backwards meanwhile.)"""
+    enc = EncoderMT()
+    theta0 = 1e-7  # just above the boundary at 0
+    settle = theta0 - theta0 / 0.225  # crossing 0 at 0.225 of the first period
+    enc.sample(0.0, theta0, 0.0, theta0)
+    readings = [enc.sample(0.0, theta0, DT, settle)]
+    readings += [enc.sample((k - 1) * DT, settle, k * DT, settle) for k in range(2, 101)]
+    assert readings == [0.0] * 100
 
 
 def test_mt_encoder_reads_zero_after_stopping() -> None:

@@ -19,6 +19,13 @@ from wecs_service.scenario import FaultSpec, load_scenario
 DURATION_S = 3.0
 MAE_REL, MAE_MM, MAE_RAD = 0.03, 0.1, 2e-5
 """The tolerance stated in ``wecs_experiments.can_runner``: 3 % or 0.1 mm / 2e-5 rad."""
+PID_HEADING_RAD = 1e-4
+"""The paper's PID bangs its valves between the stops at ≈ 11 Hz; its heading error is
+that limit cycle's, and the protocol's quantisation shifts the cycle's phase. Over seeds
+1–8 of 3 s ``step`` its heading MAE is 7.6e-5 … 3.6e-4 rad, and direct and CAN runs
+differ by 6.6e-7 … 9.4e-5 rad (by up to 8.6e-5 before the M/T encoder stopped taking its
+first sample for an edge): the bound is that difference, rounded up. The 2e-5 rad of
+``wecs_experiments.can_runner`` held for seed 1 only by its draw (4 and 8 failed it)."""
 
 
 @cache
@@ -32,11 +39,13 @@ def max_position_deviation_mm(a: Trace, b: Trace) -> float:
     return float(np.max(np.hypot(a.x - b.x, a.y - b.y))) * 1e3
 
 
-@pytest.mark.parametrize(("scenario", "controller", "max_dev_mm"), [
-    ("step", "smc-so", 0.3), ("curve", "smc-so", 0.3), ("step", "pid", 3.0),
+@pytest.mark.parametrize(("scenario", "controller", "max_dev_mm", "heading_rad"), [
+    ("step", "smc-so", 0.3, MAE_RAD), ("curve", "smc-so", 0.3, MAE_RAD),
+    ("step", "pid", 3.0, PID_HEADING_RAD),
 ])
 def test_via_can_equals_direct_within_quantisation(scenario: str, controller: str,
-                                                   max_dev_mm: float) -> None:
+                                                   max_dev_mm: float,
+                                                   heading_rad: float) -> None:
     direct, via = runs(scenario, controller)
     assert len(via) == len(direct) == round(DURATION_S / 1e-3)
     np.testing.assert_array_equal(via.t, direct.t)
@@ -48,7 +57,7 @@ def test_via_can_equals_direct_within_quantisation(scenario: str, controller: st
         if key.startswith("mae_") and key.endswith("_mm"):
             assert mv[key] == pytest.approx(value, rel=MAE_REL, abs=MAE_MM), key
     assert mv["mae_heading_rad"] == pytest.approx(md["mae_heading_rad"], rel=MAE_REL,
-                                                  abs=MAE_RAD)
+                                                  abs=heading_rad)
     if not math.isnan(md["settling_time_s"]):
         assert abs(mv["settling_time_s"] - md["settling_time_s"]) <= 0.010 + 1e-9
     assert max_position_deviation_mm(direct, via) <= max_dev_mm

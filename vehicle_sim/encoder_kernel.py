@@ -135,10 +135,11 @@ def encoder_kernel(e: EncoderArrays, t_prev: float, theta_prev: Array, t: float,
             raw = float(count[j]) if started else 0.0
         cnt = int(raw)
         if not started:  # the first sample: its count, no edge yet, speed 0
+            # (the count is where the angle is, not an edge: timing the first real edge
+            # from this sample read one count over a fraction of a period, e.g. −6.8 rad/s
+            # for a motor settling back across the boundary it starts on)
             count[j] = cnt
-            ring_t[j, 0] = t
-            ring_c[j, 0] = cnt
-            n_edges[j] = 1
+            n_edges[j] = 0
             first[j] = 0
             speed[j] = math.nan if dead[j] else 0.0
             continue
@@ -159,6 +160,9 @@ def encoder_kernel(e: EncoderArrays, t_prev: float, theta_prev: Array, t: float,
                 ne += 1
             n_edges[j] = ne
             count[j] = cnt
+        if ne == 0:  # no edge since the first sample: standstill
+            speed[j] = math.nan if dead[j] else 0.0
+            continue
         last_t = ring_t[j, (ne - 1) & mask]
         last_c = ring_c[j, (ne - 1) & mask]
         if t - last_t > MT_TIMEOUT_S:  # no edge for too long: standstill

@@ -26,7 +26,8 @@ differences left are the protocol's quantisation: motor speeds 0.001 rad/s, head
 rate 1e-4 rad(/s), pressures 0.01 MPa (already the sensor's resolution), valve spools 1e-4
 of full stroke (1 mV). Tolerance, tested on 3 s of the built-in ``step`` and ``curve``
 scenarios with SMC-SO (and ``step`` with PID): every ``mae_*_mm`` within 3 % or 0.1 mm
-(whichever is larger), ``mae_heading_rad`` within 3 % or 2e-5 rad, the settling time within
+(whichever is larger), ``mae_heading_rad`` within 3 % or 2e-5 rad (PID: 1e-4 rad, its
+limit cycle's phase; ``tests/test_via_can.py``), the settling time within
 10 ms, and the position at every sample within 0.3 mm (SMC-SO) / 3 mm (PID) of the direct
 run. Measured over 3 s: SMC-SO mae_x 4.988 vs 4.997 mm (step), 5.542 vs 5.606 mm (curve),
 worst position deviation 0.025 / 0.09 mm; PID 1.2 mm (its command chatters, so the
