@@ -24,8 +24,8 @@ PID_HEADING_RAD = 1e-4
 that limit cycle's, and the protocol's quantisation shifts the cycle's phase. Over seeds
 1–8 of 3 s ``step`` its heading MAE is 7.6e-5 … 3.6e-4 rad, and direct and CAN runs
 differ by 6.6e-7 … 9.4e-5 rad (by up to 8.6e-5 before the M/T encoder stopped taking its
-first sample for an edge): the bound is that difference, rounded up. The 2e-5 rad of
-``wecs_experiments.can_runner`` held for seed 1 only by its draw (4 and 8 failed it)."""
+first sample for an edge): the bound is that difference, rounded up. The 2e-5 rad that
+holds for SMC-SO failed for this PID on seeds 4 and 8 before that change too."""
 
 
 @cache
