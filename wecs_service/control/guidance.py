@@ -225,6 +225,14 @@ def reset_state(g: Array, x0: float, y0: float) -> None:
 
 
 @njit(cache=True, inline="always")
+def filtered(x: float, target: float, dt: float) -> float:
+    """One period (dt, s) of the supervisor's one-pole low-pass of time constant
+    :data:`PRESSURE_FILTER_S`: x moved toward ``target`` by the share dt/(T + dt) (the load
+    pressures, Δ and the valves' falling stroke in use all follow it)."""
+    return x + dt / (PRESSURE_FILTER_S + dt) * (target - x)
+
+
+@njit(cache=True, inline="always")
 def ground_speed(c: Array, omega: float, pressure_pa: float) -> float:
     """A track's speed over the ground, m/s, from its motor speed ω (rad/s) and load
     pressure p (Pa): the track speed k·ω less the longitudinal slip of the linearised
@@ -259,9 +267,8 @@ def guide_heading(g: Array, path: Array, c: Array, omega_l: float, omega_r: floa
     g[G_KAPPA] = k
     href = h - math.atan(ey / c[M_LOOKAHEAD])
     g[G_HREF] = href
-    a = dt / (PRESSURE_FILTER_S + dt)
-    pf_l = g[G_P_L] + a * (p_l_mpa * 1e6 - g[G_P_L])
-    pf_r = g[G_P_R] + a * (p_r_mpa * 1e6 - g[G_P_R])
+    pf_l = filtered(g[G_P_L], p_l_mpa * 1e6, dt)
+    pf_r = filtered(g[G_P_R], p_r_mpa * 1e6, dt)
     g[G_P_L] = pf_l
     g[G_P_R] = pf_r
     cap_l = speed_capacity(c, pf_l, True)
@@ -289,9 +296,9 @@ def reserve(use: float) -> float:
 
 
 @njit(cache=True, inline="always")
-def _held(previous: float, use: float, a: float) -> float:
-    """A peak hold: up to ``use`` at once, down toward it by the share ``a`` a period."""
-    return use if use > previous else previous + a * (use - previous)
+def _held(previous: float, use: float, dt: float) -> float:
+    """A peak hold: up to ``use`` at once, down toward it as :func:`filtered`."""
+    return use if use > previous else filtered(previous, use, dt)
 
 
 @njit(cache=True, inline="always")
@@ -301,9 +308,8 @@ def note_valves(g: Array, u_l: float, u_r: float, limit_l: float, limit_r: float
     (valve commands u and their bounds in V), held at its peaks: it rises at once and
     falls over :data:`PRESSURE_FILTER_S` (the supervisor sizes the walk for what the
     valves carry over the speed loops' transients, as it does for the load pressure)."""
-    a = dt / (PRESSURE_FILTER_S + dt)
-    g[G_USE_L] = _held(g[G_USE_L], abs(u_l) / limit_l, a)
-    g[G_USE_R] = _held(g[G_USE_R], abs(u_r) / limit_r, a)
+    g[G_USE_L] = _held(g[G_USE_L], abs(u_l) / limit_l, dt)
+    g[G_USE_R] = _held(g[G_USE_R], abs(u_r) / limit_r, dt)
 
 
 @njit(cache=True, inline="always")
@@ -345,7 +351,7 @@ def guide_speed(g: Array, path: Array, c: Array, v_des: float, delta: float,
     rev_r = speed_capacity(c, g[G_P_R], False)
     # the steady part of Δ: its fast excursions are the speed loops' to carry (their
     # reserve), and λ following them would feed back into the heading loop
-    df = g[G_DELTA] + dt / (PRESSURE_FILTER_S + dt) * (delta - g[G_DELTA])
+    df = filtered(g[G_DELTA], delta, dt)
     g[G_DELTA] = df
     lam_l = _scale_bound(ff_l, -df, r_l * g[G_CAP_L], r_l * rev_l)
     lam_r = _scale_bound(ff_r, df, r_r * g[G_CAP_R], r_r * rev_r)
