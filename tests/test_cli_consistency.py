@@ -6,6 +6,8 @@ arguments are one line and exit 2 on every console script (``wecs_service.cliarg
 from __future__ import annotations
 
 import argparse
+import subprocess
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -191,3 +193,15 @@ def test_stop_handlers_do_not_take_the_events_lock() -> None:
     caller.join()
     assert returned
     assert stop.wait(2.0)
+
+
+def test_log_level_holds_for_libraries_that_set_their_own_loggers_lower() -> None:
+    """``--log-level WARNING`` prints no INFO, also from a library logger set to INFO
+    (dask.distributed's scheduler and workers log their start so: a Monte Carlo run
+    printed 34 such lines)."""
+    code = ("import logging; from wecs_service.logsetup import setup_logging; "
+            "setup_logging('WARNING'); lib = logging.getLogger('lib'); "
+            "lib.setLevel(logging.INFO); lib.info('chatter'); lib.warning('kept')")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=60, check=True)
+    assert "WARNING lib: kept" in done.stderr and "chatter" not in done.stderr, done.stderr

@@ -14,6 +14,7 @@ import pytest
 from vehicle_sim.params import PlantParams
 from wecs_service.control.law_kernels import (
     Setpoint,
+    input_scales,
     pid_arrays,
     pid_kernel,
     smc_arrays,
@@ -671,8 +672,7 @@ def _cascade_columns(name: str, follow: bool) -> None:
     u, omega_ref = np.zeros((2, n)), np.zeros((2, n))
     f_hat, neurons = np.zeros((3, n)), np.zeros((3, n))
     ref_out, scale = np.zeros((4, n)), np.zeros(n)
-    speed_scale = np.array(SPEED_INPUT_SCALE)
-    heading_scale = np.array(HEADING_INPUT_SCALE)
+    speed_scale, heading_scale = input_scales(SPEED_INPUT_SCALE, HEADING_INPUT_SCALE)
     for k in range(300):
         t = k * DT
         omega += rng.normal(0.0, 0.05, (2, n))
@@ -744,3 +744,15 @@ def test_reset_controller_runs_as_a_new_one(name: str, follow: bool) -> None:
     used.reset()
     assert run(used) == first == run(WalkingController(name, NOMINAL, tuned=TUNED,
                                                        machine=PlantParams()))
+
+
+def test_observer_input_scales_must_match_what_the_kernel_fills() -> None:
+    """The cascade kernel fills two inputs per observer (the reduced model's state and
+    reference); a scale tuple of another length, e.g. a pressure input put back in the
+    scale only, is refused rather than silently ignored."""
+    speed, heading = input_scales(SPEED_INPUT_SCALE, HEADING_INPUT_SCALE)
+    assert speed.shape == (2,) and heading.shape == (2,)
+    with pytest.raises(ValueError, match="speed observer input scale has 3 entries"):
+        input_scales((*SPEED_INPUT_SCALE, 20.0), HEADING_INPUT_SCALE)
+    with pytest.raises(ValueError, match="heading observer input scale has 1 entries"):
+        input_scales(SPEED_INPUT_SCALE, HEADING_INPUT_SCALE[:1])

@@ -25,6 +25,7 @@ from wecs_service.control.walking import CONTROLLERS
 from wecs_service.scenario import (
     MonteCarloSpec,
     PlantScales,
+    Scenario,
     ScenarioError,
     load_scenario,
 )
@@ -111,6 +112,25 @@ def test_per_robot_metrics_are_the_batch_runs() -> None:
         np.testing.assert_array_equal(res.metrics["smc"][key], value)
 
 
+def test_seeds_only_keeps_the_scenarios_plant() -> None:
+    """``--seeds-only``: every sampled robot has the scenario's plant scales exactly and
+    only the seeds differ (the spread of the draws, docs/results.md); without it the
+    scales are sampled."""
+    def planned(*extra: str) -> Scenario:
+        args = cli.build_parser().parse_args(
+            ["--monte-carlo", "16", "--scenario", "step", "--paper-structure", *extra])
+        (sc,) = cli.plan(args).scenarios
+        assert not sc.control.path_following
+        return sc
+
+    sc = planned("--seeds-only")
+    drawn = montecarlo.sample(sc, 16)
+    assert all(scales == sc.plant for scales in drawn.scales)
+    assert len(set(drawn.seeds)) == 16
+    assert drawn.seeds == montecarlo.sample(planned(), 16).seeds
+    assert all(scales != sc.plant for scales in montecarlo.sample(planned(), 16).scales)
+
+
 def test_cli_end_to_end(tmp_path: pathlib.Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "mc"
     rc = cli.main(["--monte-carlo", "8", "--scenario", "curve", "--duration", "2",
@@ -165,6 +185,7 @@ def test_cli_end_to_end(tmp_path: pathlib.Path, capsys: pytest.CaptureFixture[st
     (["--monte-carlo", "4", "--scenario", "step", "--via-can"], "does not combine"),
     (["--workers", "2", "--scenario", "step"], "--workers applies only"),
     (["--chunk", "2", "--scenario", "step"], "--chunk applies only"),
+    (["--seeds-only", "--scenario", "step"], "--seeds-only applies only"),
     (["--scheduler", "tcp://127.0.0.1:8786", "--scenario", "step"], "--scheduler applies"),
     (["--suite", "--scenario", "step"], "leave out --scenario"),
     (["--monte-carlo", "4", "--scenario", "step", "--chunk", "0"], "--chunk: must be >= 1"),

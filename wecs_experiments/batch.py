@@ -63,6 +63,7 @@ from wecs_experiments.metrics import StreamingMetrics
 from wecs_experiments.runner import CONTROL_PERIOD_S
 from wecs_experiments.trace import Trace
 from wecs_service.control import walking as wk
+from wecs_service.control.law_kernels import input_scales
 from wecs_service.control.laws import PIDGains
 from wecs_service.control.nominal import NominalModel
 from wecs_service.reference import Reference
@@ -287,8 +288,7 @@ class _Loop:
                       np.zeros((4, n)), np.ones(n))
         ctrls = tuple(c.arrays for c in self.ctrls)
         rec = Record(self.rec_cols, self.rec)
-        speed_scale = np.array(wk.SPEED_INPUT_SCALE, dtype=float)
-        heading_scale = np.array(wk.HEADING_INPUT_SCALE, dtype=float)
+        speed_scale, heading_scale = input_scales(wk.SPEED_INPUT_SCALE, wk.HEADING_INPUT_SCALE)
         k, due, ready, base = 0, False, False, 0
         while True:
             status, k, due, need = run_periods(

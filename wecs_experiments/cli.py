@@ -23,7 +23,9 @@ plant scales and seeds, every controller on the same robots, the batch simulator
 chunks of ``--chunk`` robots as tasks on a dask cluster: a local one of ``--workers``
 processes on 127.0.0.1, or the one at ``--scheduler``) and writes ``DIR/montecarlo.json``,
 ``DIR/run.json``, ``DIR/report.md`` and box plots; with ``--suite`` one such study per
-scenario of the suite, into ``DIR/<scenario>/``, and one table (docs/montecarlo.md).
+scenario of the suite, into ``DIR/<scenario>/``, and one table (docs/montecarlo.md);
+with ``--seeds-only`` the robots differ only in their seeds (the spread of the draws:
+docs/results.md, "How much of the table is the draw").
 
 Bad input (unknown scenario or file, invalid TOML or key, bad ``--duration``/``--seed``,
 unknown controller, ``--out`` an existing file, ...) is reported as one line
@@ -82,6 +84,7 @@ from wecs_service.machine import MachineParams
 from wecs_service.reference import Reference
 from wecs_service.scenario import (
     ControlSpec,
+    MonteCarloSpec,
     Scenario,
     ScenarioError,
     builtin_scenarios,
@@ -105,7 +108,7 @@ SUITE_DIR_TEXT = "wecs_service/scenarios/suite"
 DEFAULT_DASHBOARD_PORT = 8787
 #: Options that only ``--monte-carlo`` takes (argparse dest → flag).
 _MC_ONLY = {"workers": "--workers", "scheduler": "--scheduler", "chunk": "--chunk",
-            "dask_dashboard": "--dask-dashboard"}
+            "dask_dashboard": "--dask-dashboard", "seeds_only": "--seeds-only"}
 
 
 class UsageError(WecsError):
@@ -217,6 +220,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "(sampled plant scales and seeds) on one --scenario or on every "
                         "scenario of --suite; writes DIR/montecarlo.json, DIR/run.json, "
                         "DIR/report.md and box plots")
+    p.add_argument("--seeds-only", action="store_true", default=None, dest="seeds_only",
+                   help="--monte-carlo: vary only each robot's roadway and sensor-noise seed; "
+                        "every robot keeps the scenario's plant (how much of one run's "
+                        "figures is the draw, e.g. of the paper table's)")
     p.add_argument("--workers", type=_positive_int, metavar="K",
                    help="--monte-carlo on a local dask cluster of K single-threaded worker "
                         "processes on 127.0.0.1 (default: the cores of this machine)")
@@ -273,6 +280,8 @@ def _load_scenarios(args: argparse.Namespace) -> tuple[Scenario, ...]:
             raise UsageError(str(exc)) from exc
         if getattr(args, "paper_structure", False):
             s = dataclasses.replace(s, control=ControlSpec(path_following=False))
+        if getattr(args, "seeds_only", None):  # every sampled scale is the [plant] value
+            s = dataclasses.replace(s, montecarlo=MonteCarloSpec(spread=0.0))
         if args.seed is not None:
             s = dataclasses.replace(s, seed=args.seed)
         if args.duration is not None:

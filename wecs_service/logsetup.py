@@ -58,5 +58,12 @@ def log_level(given: str | None, default: str = "INFO",
 
 
 def setup_logging(level: str) -> None:
-    """Log to stderr at ``level`` with the project's format."""
-    logging.basicConfig(level=level, stream=sys.stderr, format=FORMAT)
+    """Log to stderr at ``level`` with the project's format.
+
+    The level is the handler's as well as the root logger's: a library that sets its own
+    loggers lower (``dask.distributed`` logs its scheduler's and workers' start at INFO)
+    is not printed below ``level``."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setLevel(level)
+    handler.setFormatter(logging.Formatter(FORMAT))
+    logging.basicConfig(level=level, handlers=[handler])

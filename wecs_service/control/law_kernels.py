@@ -510,10 +510,24 @@ class CascadeIO(NamedTuple):
     scale: Array  #: (1,)
 
 
+def input_scales(speed_scale: tuple[float, ...],
+                 heading_scale: tuple[float, ...]) -> tuple[Array, Array]:
+    """The observers' input scales as the kernel's arrays. The kernel fills
+    ``N_SPEED_INPUTS`` and ``N_HEADING_INPUTS`` inputs; a scale of another length (an
+    input added to one and not to the other) raises ``ValueError`` instead of being
+    ignored or read past."""
+    for name, scale, n in (("speed", speed_scale, N_SPEED_INPUTS),
+                           ("heading", heading_scale, N_HEADING_INPUTS)):
+        if len(scale) != n:
+            raise ValueError(f"{name} observer input scale has {len(scale)} entries; "
+                             f"the cascade kernel fills {n} inputs")
+    return np.array(speed_scale, dtype=float), np.array(heading_scale, dtype=float)
+
+
 def cascade_io(speed_scale: tuple[float, ...], heading_scale: tuple[float, ...]) -> CascadeIO:
-    """The columns of one robot, with the observers' input scales."""
+    """The columns of one robot, with the observers' input scales (:func:`input_scales`)."""
     return CascadeIO(np.zeros((2, 1)), np.zeros(1), np.zeros(1), np.zeros((2, 1)),
-                     np.array(speed_scale, dtype=float), np.array(heading_scale, dtype=float),
+                     *input_scales(speed_scale, heading_scale),
                      np.zeros((2, 1)), np.zeros((2, 1)), np.zeros((3, 1)), np.zeros((3, 1)),
                      np.zeros((4, 1)), np.ones(1))
 
