@@ -125,10 +125,11 @@ def test_seeds_only_keeps_the_scenarios_plant() -> None:
 
     sc = planned("--seeds-only")
     drawn = montecarlo.sample(sc, 16)
+    sampled = montecarlo.sample(planned(), 16)
     assert all(scales == sc.plant for scales in drawn.scales)
     assert len(set(drawn.seeds)) == 16
-    assert drawn.seeds == montecarlo.sample(planned(), 16).seeds
-    assert all(scales != sc.plant for scales in montecarlo.sample(planned(), 16).scales)
+    assert drawn.seeds == sampled.seeds
+    assert all(scales != sc.plant for scales in sampled.scales)
 
 
 def test_cli_end_to_end(tmp_path: pathlib.Path, capsys: pytest.CaptureFixture[str]) -> None:
