@@ -146,7 +146,7 @@ def _reduced_loop(d: float, with_observer: bool, duration_s: float = 5.0,
     """The reduced model ω̇ = −aω + g u + d (NominalModel's a and g) integrated exactly
     over each 1 ms ZOH period, closed by the SMC / SMC-SO speed law at ω_ref = 3.57 rad/s
     (0.2 m/s), starting on the reference. Observer inputs as the walking controller's
-    (ω, ω_ref)/scale."""
+    (ω, ω_ref, ω_z,ref)/scale, walking straight (ω_z,ref = 0)."""
     nom = NOMINAL
     obs = RBFObserver(SPEED_OBSERVER) if with_observer else None
     law = SlidingModeLaw(SMCGains(), nom.g, nom.u_max, obs)
@@ -155,7 +155,7 @@ def _reduced_loop(d: float, with_observer: bool, duration_s: float = 5.0,
     n = int(round(duration_s / DT))
     out = {k: np.empty(n) for k in ("e", "s", "f_hat", "u")}
     for k in range(n):
-        z = [w / SPEED_INPUT_SCALE[0], omega_ref / SPEED_INPUT_SCALE[1]]
+        z = [w / SPEED_INPUT_SCALE[0], omega_ref / SPEED_INPUT_SCALE[1], 0.0]
         u = law.step(w - omega_ref, nom.f0(w), 0.0, DT, z)
         w = w * phi + (nom.g * u + d) * (1.0 - phi) / nom.a
         out["e"][k], out["s"][k], out["f_hat"][k], out["u"][k] = w - omega_ref, law.s, \
@@ -233,9 +233,9 @@ def test_smc_so_equilibrium_matches_sigma_modification() -> None:
     phi = math.exp(-nom.a * DT)
     w_ref = 3.57
     w = w_ref
-    z = [0.0, 0.0]
+    z = [0.0, 0.0, 0.0]
     for _ in range(8000):
-        z = [w / SPEED_INPUT_SCALE[0], w_ref / SPEED_INPUT_SCALE[1]]
+        z = [w / SPEED_INPUT_SCALE[0], w_ref / SPEED_INPUT_SCALE[1], 0.0]
         u = law.step(w - w_ref, nom.f0(w), 0.0, DT, z)
         w = w * phi + (nom.g * u + d) * (1.0 - phi) / nom.a
     h = obs.activations(z)
@@ -746,13 +746,27 @@ def test_reset_controller_runs_as_a_new_one(name: str, follow: bool) -> None:
                                                        machine=PlantParams()))
 
 
+def test_yaw_rate_input_scale_is_the_largest_yaw_rate_the_machine_walks() -> None:
+    """The speed observers' ω_z,ref is normalised by its range, κ·v_max(κ) over the
+    speed–curvature envelope of the nominal machine: largest at the tightest curvature
+    the envelope covers (inner track at standstill), 0.090 rad/s."""
+    from wecs_service.control.envelope import max_speed, tightest_curvature
+    from wecs_service.machine import MachineParams
+
+    m = MachineParams()
+    top = tightest_curvature(m)
+    yaw = [k * max_speed(m, k) for k in np.linspace(0.01, top, 60)]
+    assert max(yaw) == pytest.approx(top * max_speed(m, top), rel=1e-9)
+    assert SPEED_INPUT_SCALE[2] == pytest.approx(max(yaw), rel=0.01)
+
+
 def test_observer_input_scales_must_match_what_the_kernel_fills() -> None:
-    """The cascade kernel fills two inputs per observer (the reduced model's state and
-    reference); a scale tuple of another length, e.g. a pressure input put back in the
-    scale only, is refused rather than silently ignored."""
+    """The cascade kernel fills three inputs per speed observer (ω, ω_ref, ω_z,ref) and two
+    for the heading observer (e_φ, ω_z,ref); a scale tuple of another length, e.g. a
+    pressure input put back in the scale only, is refused rather than silently ignored."""
     speed, heading = input_scales(SPEED_INPUT_SCALE, HEADING_INPUT_SCALE)
-    assert speed.shape == (2,) and heading.shape == (2,)
-    with pytest.raises(ValueError, match="speed observer input scale has 3 entries"):
+    assert speed.shape == (3,) and heading.shape == (2,)
+    with pytest.raises(ValueError, match="speed observer input scale has 4 entries"):
         input_scales((*SPEED_INPUT_SCALE, 20.0), HEADING_INPUT_SCALE)
     with pytest.raises(ValueError, match="heading observer input scale has 1 entries"):
         input_scales(SPEED_INPUT_SCALE, HEADING_INPUT_SCALE[:1])

@@ -28,7 +28,10 @@ issue 11: the M/T encoder no longer takes the count at the first sample for an e
 (``vehicle_sim/encoder_kernel.py``), so the first real edge is not timed from it (a motor
 settling back across its starting boundary read −6.8 rad/s); every run's first readings
 after standstill change, e.g. X MAE of ``step`` pid-tuned 6.89 → 6.78 mm, SMC-SO 2.991 →
-2.979 mm, ``curve`` pid-tuned 7.97 → 7.85 mm. Doing less work (hoisted
+2.979 mm, ``curve`` pid-tuned 7.97 → 7.85 mm. The SMC-SO ``curve`` values moved once more,
+deliberately, in issue 11: the speed observers take the reference yaw rate as a third
+input (``walking.SPEED_INPUT_SCALE``), X MAE 4.540 → 4.542 mm, Y MAE 0.798 → 0.794 mm;
+``step`` (no turn, ω_z,ref = 0) did not move. Doing less work (hoisted
 constants, no per-stage list rebuilding, lighter accessors) keeps every floating-point
 operation and its order, so the results are bit-for-bit the same; the tolerance of 1e-9
 relative leaves room only for a different libm or Python version (3.12's ``sum()`` of
@@ -171,33 +174,33 @@ RUNS: dict[tuple[str, str], dict[str, dict[str, float | bool]]] = {
     ('curve', 'smc-so'): {
         "metrics": {
             'settling_time_s': 0.14200000000000002,
-            'mae_x_mm': 4.539669692851303,
-            'rmse_x_mm': 4.8194762985956805,
+            'mae_x_mm': 4.5420801884451985,
+            'rmse_x_mm': 4.822108316030465,
             'max_x_mm': 8.467129734379542,
-            'mae_y_mm': 0.7983857734528554,
-            'rmse_y_mm': 0.9609051887857383,
-            'max_y_mm': 2.319859798991075,
-            'mae_heading_rad': 0.0001919757822107825,
-            'rmse_heading_rad': 0.00044065158169713075,
-            'max_heading_rad': 0.00294394735405182,
-            'mae_longitudinal_mm': 4.610562094190346,
-            'rmse_longitudinal_mm': 4.901960965082666,
-            'max_longitudinal_mm': 8.604699101423437,
-            'mae_lateral_mm': 0.25527148594664967,
-            'rmse_lateral_mm': 0.3485244200437112,
-            'max_lateral_mm': 0.8937768818558537,
-            'rmse_speed_radps': 0.15630936703808934,
-            'control_tv_per_s': 23.59322296075842,
+            'mae_y_mm': 0.7940771929928433,
+            'rmse_y_mm': 0.9570360334551393,
+            'max_y_mm': 2.314633865693083,
+            'mae_heading_rad': 0.00019116401666509304,
+            'rmse_heading_rad': 0.00043703330612806504,
+            'max_heading_rad': 0.00292208252261217,
+            'mae_longitudinal_mm': 4.612186732260158,
+            'rmse_longitudinal_mm': 4.903685671984672,
+            'max_longitudinal_mm': 8.601014637217679,
+            'mae_lateral_mm': 0.255624240285022,
+            'rmse_lateral_mm': 0.35001915838117753,
+            'max_lateral_mm': 0.8979428305204533,
+            'rmse_speed_radps': 0.1562909824886737,
+            'control_tv_per_s': 23.49782871797374,
             'stable': True,
         },
         "sums": {
-            'x': 59320.93091912889,
-            'y': 6263.864255704745,
-            'heading': 4217.618418709589,
-            'u_left': 113148.29375485782,
-            'u_right': 205946.9389986067,
-            'f_hat_left': 164700.90479836916,
-            'omega_left': 80737.60762210023,
+            'x': 59320.871861986845,
+            'y': 6263.969816146566,
+            'heading': 4217.6356083477785,
+            'u_left': 113147.40703188858,
+            'u_right': 205947.82113384834,
+            'f_hat_left': 164719.97501404496,
+            'omega_left': 80737.62963632314,
         },
     },
     ('curve', 'pid-tuned'): {

@@ -427,11 +427,11 @@ def test_smc_so_keeps_up_with_the_tuned_pid_in_slow_tight_corners(name: str) -> 
     (pressure weighed by 10 MPa) against 1.6 mm for the tuned PID, in the U-turn 10.2 mm
     (by 20 MPa) against 1.1 mm, and the U-turn not completed (docs/guidance.md, "SMC-SO
     near inner-track standstill"). With the observers on the reduced model's state and
-    reference only, SMC-SO completes what the tuned PID completes, within the issue's 10 %
-    of its mean path distance."""
+    reference and the path's yaw rate only, SMC-SO completes what the tuned PID
+    completes, within the issue's 10 % of its mean path distance."""
     from wecs_service.control.walking import SPEED_INPUT_SCALE
 
-    assert len(SPEED_INPUT_SCALE) == 2  # (ω, ω_ref): no pressure input
+    assert len(SPEED_INPUT_SCALE) == 3  # (ω, ω_ref, ω_z,ref): no pressure input
     sc = parse_scenario(U_TURN, "test") if name == "u-turn-2m" else load_scenario(SUITE[name])
     ref = Reference.from_spec(sc.reference)
     m = {c: compute_metrics(run_direct(sc, c), sc.reference.start_time_s, ref)

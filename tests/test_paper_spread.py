@@ -12,10 +12,11 @@ properties of the controllers — X of all four, the curve's Y, the settling tim
 ``pid-tuned`` and SMC-SO — against the same study at commit 89485c8 (the code before
 issues 11 and 14), within the 5 % those issues allow.
 
-One cell moved by more, for a stated reason, and is held where it is now: SMC-SO's curve
-Y median, 0.6723 → 0.7064 mm (+5.1 %), when its observers lost the load-pressure input
+SMC-SO's curve Y is the tightest: its observers lost the load-pressure input
 (docs/guidance.md, "SMC-SO near inner-track standstill": the input made the law an
-implicit loop through the valve that limit-cycled in tight turns).
+implicit loop through the valve that limit-cycled in tight turns), which moved the median
+0.6723 → 0.7064 mm (+5.1 %); the reference yaw rate as a third speed-observer input
+(``walking.SPEED_INPUT_SCALE``) brought it to 0.7031 mm (+4.6 %).
 """
 
 from __future__ import annotations
@@ -46,13 +47,9 @@ BEFORE: dict[tuple[str, str, str], float] = {
     ("curve", "pid", "mae_y_mm"): 47.156921,
     ("curve", "pid-tuned", "mae_y_mm"): 0.89471,
     ("curve", "smc", "mae_y_mm"): 14.545879,
+    ("curve", "smc-so", "mae_y_mm"): 0.672277,
     ("curve", "pid-tuned", "settling_time_s"): 0.192,
     ("curve", "smc-so", "settling_time_s"): 0.148,
-}
-#: Moved by more than 5 % for the reason in the module docstring: held at today's median
-#: (0.6723 mm at 89485c8).
-NOW: dict[tuple[str, str, str], float] = {
-    ("curve", "smc-so", "mae_y_mm"): 0.706379,
 }
 
 
@@ -70,7 +67,7 @@ def medians() -> dict[tuple[str, str, str], float]:
     return out
 
 
-@pytest.mark.parametrize(("cell", "reference"), [*BEFORE.items(), *NOW.items()],
+@pytest.mark.parametrize(("cell", "reference"), list(BEFORE.items()),
                          ids=lambda v: "/".join(v) if isinstance(v, tuple) else "")
 def test_paper_medians_within_five_percent(medians: dict[tuple[str, str, str], float],
                                            cell: tuple[str, str, str],

@@ -257,9 +257,9 @@ def smc_step(p: SMCArrays, e_buf: Array, f0_buf: Array, z: Array, e: float, f0: 
     return p.u[0]
 
 
-#: Inputs of a speed loop's observer: ω and ω_ref (``wecs_service.control.walking.
-#: SPEED_INPUT_SCALE`` says why the load pressure is not one).
-N_SPEED_INPUTS = 2
+#: Inputs of a speed loop's observer: ω, ω_ref and ω_z,ref (``wecs_service.control.
+#: walking.SPEED_INPUT_SCALE`` says why these and why the load pressure is not one).
+N_SPEED_INPUTS = 3
 #: Inputs of the heading loop's observer: e_φ and ω_z,ref.
 N_HEADING_INPUTS = 2
 
@@ -393,8 +393,8 @@ def walking_kernel(ca: ControllerArrays, off: int, sp: Setpoint, omega: Array,
 
     Inputs: the measurements omega (2, N) rad/s, heading, yaw_rate (N,) rad, rad/s,
     pressure (2, N) MPa (the supervisor's; no observer input); dt, s; drift: the nominal
-    model's a (f₀ = −a·ω), 1/s; the observers' input scales (ω, ω_ref) and (e_φ, ω_z,ref)
-    (``N_SPEED_INPUTS``, ``N_HEADING_INPUTS``). Outputs: valve
+    model's a (f₀ = −a·ω), 1/s; the observers' input scales (ω, ω_ref, ω_z,ref) and
+    (e_φ, ω_z,ref) (``N_SPEED_INPUTS``, ``N_HEADING_INPUTS``). Outputs: valve
     commands into u (2, N), V, and the diagnostics omega_ref (2, N), f_hat and neurons
     (3, N). ``ca.follow``: path following (``WalkingController.step_path``): the
     heading reference and the bound on Δ from :func:`~wecs_service.control.guidance.
@@ -475,6 +475,7 @@ def walking_kernel(ca: ControllerArrays, off: int, sp: Setpoint, omega: Array,
                 if ss.with_observer:
                     ca.z[j, 0] = om / speed_scale[0]
                     ca.z[j, 1] = omega_ref[side, off + i] / speed_scale[1]
+                    ca.z[j, 2] = ca.yaw_ff[i] / speed_scale[2]
         smc_kernel(ss, ca.e, ca.f0, 0.0 if ca.follow else sp.acc, dt, ca.z)
         out = ss.u
         for i in range(r):

@@ -91,17 +91,23 @@ PAPER_SMC_HEADING = SMCGains(k1=0.6, k2=8.0, k3=8.0, eps=2.0, boundary=0.2)
 #: outer valve into saturation at a turn entry, which costs walking speed (see
 #: docs/results.md). The same bound applies to every controller.
 DELTA_LIMIT = 0.25
-#: Observer inputs of a speed loop: (ω, ω_ref), normalised by these (rad/s, rad/s) —
-#: each by its range, the no-load top speed (6.25 rad/s at full stroke), so that
-#: distances mean something. These are the state and the reference of the reduced model
-#: the law is designed on (eq. 21–27), as are the heading observer's. The load pressure is
-#: not an input, and neither is the heading observer's p_R − p_L: in the reduced model the
-#: pressure is not a state but follows the valve command (at a stalled motor within
-#: ≈ 5 ms, V_t/(4β_e(C_m + K_c))), so F̂(p) makes the law u = (… − F̂(p(u)))/g implicit,
-#: an inner loop whose gain ∂F̂/∂p·∂p/∂u is whatever the weights learned. With it, SMC-SO's
-#: inner-track speed loop limit-cycled at 3–5 Hz in tight and in sustained turns
-#: (docs/guidance.md, "SMC-SO near inner-track standstill").
-SPEED_INPUT_SCALE = (6.0, 6.0)
+#: Observer inputs of a speed loop: (ω, ω_ref, ω_z,ref), normalised by these (rad/s,
+#: rad/s, rad/s) — each by its range, so that distances mean something: the motor speed
+#: and its reference by the no-load top speed (6.25 rad/s at full stroke), the reference
+#: yaw rate by the largest the machine walks, κ·v_max(κ) over the speed–curvature
+#: envelope (0.090 rad/s, at the tightest turn, ``envelope.max_speed``;
+#: tests/test_control_laws.py checks it). ω and ω_ref are the state and the reference of
+#: the reduced model the law is designed on (eq. 21–27), as are the heading observer's;
+#: ω_z,ref is the path's turn, which sets the steering resistance each track carries
+#: (Wong: a function of the radius, docs/model.md) — a reference, known ahead, so no loop
+#: through the valve (docs/guidance.md, "SMC-SO near inner-track standstill"). The load
+#: pressure is not an input, and neither is the heading observer's p_R − p_L: in the
+#: reduced model the pressure is not a state but follows the valve command (at a stalled
+#: motor within ≈ 5 ms, V_t/(4β_e(C_m + K_c))), so F̂(p) makes the law
+#: u = (… − F̂(p(u)))/g implicit, an inner loop whose gain ∂F̂/∂p·∂p/∂u is whatever the
+#: weights learned. With it, SMC-SO's inner-track speed loop limit-cycled at 3–5 Hz in
+#: tight and in sustained turns.
+SPEED_INPUT_SCALE = (6.0, 6.0, 0.09)
 #: Observer inputs of the heading loop: (e_φ rad, ω_z,ref rad/s).
 HEADING_INPUT_SCALE = (0.02, 0.05)
 #: Time constant of the complementary heading filter, s: the gyro's yaw rate is
