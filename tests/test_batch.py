@@ -188,6 +188,41 @@ def test_roadway_window_and_fallback() -> None:
             assert got[side, 0] == pytest.approx(want, rel=1e-15, abs=1e-18)
 
 
+def test_roadway_height_window_and_fallback() -> None:
+    """Floor heights (the roll's) in the stored window and outside it (forward, backward):
+    Roadway's, bit for bit (the same profile and interpolation)."""
+    road = BatchRoadway(1.0, [4, 9], forward_m=2.0)
+    scalar = [Roadway(1.0, 4), Roadway(1.0, 9)]
+    s = np.array([[0.0, 0.37, 1.99, -0.5, 5.0, 400.2, -3.0],
+                  [0.001, 1.2, 2.5, -0.999, 0.011, 12.0, 399.995]])
+    for col in range(s.shape[1]):
+        got = road.height(s[:, col:col + 1], np.array([col % 2]))
+        for side in range(2):
+            assert got[side, 0] == scalar[col % 2].height(side, float(s[side, col]))
+    assert np.array_equal(road.full_heights(9), scalar[1].heights)
+    assert np.any(road.heights != 0.0)
+
+
+def test_roll_outside_the_stored_roadway_window_agrees_with_run_direct(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A roadway window of 0.2 m, shorter than the 1 m the cross-slope roadway's machine
+    walks in 6 s: past it every period returns to Python for the slopes and, at the
+    attitude samples, the floor heights the roll is computed from (the full profile);
+    path following reads that roll, and each controller's column is still the scalar
+    run to 1e-9."""
+    import wecs_experiments.batch as batch_module
+    monkeypatch.setattr(batch_module, "roadway_forward_m", lambda duration_s: 0.2)
+    sc = load_scenario(SUITE["cross-slope"])
+    res = simulate(sc, CONTROLLERS, 1, seeds=[sc.seed], duration_s=6.0, record=[0])
+    for controller in CONTROLLERS:
+        ref = run_direct(sc, controller, duration_s=6.0)
+        got = res.traces[(controller, 0)]
+        assert got.x[-1] > 0.5  # well past the window
+        for name in FIELDS:
+            np.testing.assert_allclose(getattr(got, name), getattr(ref, name), rtol=1e-9,
+                                       atol=1e-12, err_msg=f"{controller} {name}")
+
+
 def test_roadway_profiles_batched_equal_the_scalar_roadway_bit_for_bit() -> None:
     """Profiles are shaped PROFILE_CHUNK robots at a time; every robot, in the first and a
     later chunk, gets exactly Roadway's slope table (issue 6: batching changed no bit)."""

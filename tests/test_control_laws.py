@@ -654,8 +654,9 @@ def test_smc_wrapper_is_one_column_of_the_kernel(with_observer: bool) -> None:
 def _cascade_columns(name: str, follow: bool) -> None:
     """64 WalkingController against walking_kernel on 64 columns of controller_arrays,
     each column with its own random measurements (a random walk about walking at
-    0.2 m/s): valve commands, diagnostics, the heading filter and (path following) the
-    guidance state and the reference followed, bit for bit."""
+    0.2 m/s, on a roll about a cross slope of 0.15 rad): valve commands, diagnostics,
+    the heading filter and (path following) the guidance state, its slope creep included,
+    and the reference followed, bit for bit."""
     rng = np.random.default_rng(23 + CONTROLLERS.index(name) + 10 * follow)
     machine = PlantParams()
     ref = Reference.from_spec(load_scenario("curve").reference)
@@ -668,6 +669,7 @@ def _cascade_columns(name: str, follow: bool) -> None:
     n = COLUMNS
     omega = np.full((2, n), 3.5)
     heading, yaw_rate = np.zeros(n), np.zeros(n)
+    roll = np.full(n, -0.15)
     pressure = np.full((2, n), 5.0)
     u, omega_ref = np.zeros((2, n)), np.zeros((2, n))
     f_hat, neurons = np.zeros((3, n)), np.zeros((3, n))
@@ -678,17 +680,18 @@ def _cascade_columns(name: str, follow: bool) -> None:
         omega += rng.normal(0.0, 0.05, (2, n))
         heading += rng.normal(0.0, 2e-3, n)
         yaw_rate = rng.normal(0.0, 0.02, n)
+        roll = -0.15 + rng.normal(0.0, 5e-3, n)
         pressure += rng.normal(0.0, 0.3, (2, n))
         r = ref.sample(t)
         v_des = ref.speed_mps if t >= ref.start_time_s else 0.0
         sp = Setpoint(*feed_forward(NOMINAL, r.speed_mps, r.yaw_rate_radps, r.accel_mps2),
                       r.heading_rad, r.yaw_rate_radps, v_des)
-        walking_kernel(ca, 0, sp, omega, heading, yaw_rate, pressure, DT, NOMINAL.a,
+        walking_kernel(ca, 0, sp, omega, heading, yaw_rate, roll, pressure, DT, NOMINAL.a,
                        speed_scale, heading_scale, u, omega_ref, f_hat, neurons, ref_out,
                        scale)
         for j, c in enumerate(ctrls):
             m = Measurement(omega[0, j], omega[1, j], heading[j], yaw_rate[j],
-                            pressure[0, j], pressure[1, j])
+                            pressure[0, j], pressure[1, j], roll[j])
             got = c.step_path(m, t, DT) if follow else c.step(m, r, DT)
             assert got == (u[0, j], u[1, j])
             d = c.diag

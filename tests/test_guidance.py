@@ -224,17 +224,19 @@ def _closed_loop(vehicle: Vehicle, ctrl: WalkingController, n: int) -> Iterator[
     """n periods of path following on the simulated vehicle: each period runs the
     controller on the latest samples, yields them (the caller looks at the controller's
     state), then steps the vehicle with its commands."""
-    meas, heading, yaw, pressures = Measurement(0.0, 0.0, 0.0, 0.0), 0.0, 0.0, (0.0, 0.0)
+    meas, heading, yaw, roll = Measurement(0.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0
+    pressures = (0.0, 0.0)
     for k in range(n):
         u = ctrl.step_path(meas, k * DT, DT)
         yield meas
         s = vehicle.step(*u, DT)
         if s.attitude is not None:
-            heading, yaw = s.attitude.heading, s.attitude.yaw_rate
+            heading, yaw, roll = s.attitude.heading, s.attitude.yaw_rate, s.attitude.roll
         if s.pressures_mpa is not None:
             pressures = s.pressures_mpa
         assert s.motor_speeds is not None
-        meas = Measurement(s.motor_speeds[0], s.motor_speeds[1], heading, yaw, *pressures)
+        meas = Measurement(s.motor_speeds[0], s.motor_speeds[1], heading, yaw, *pressures,
+                           roll)
 
 
 @pytest.mark.parametrize("controller", ["smc-so", "pid-tuned"])

@@ -225,14 +225,15 @@ def profile_lookup(table: Array, side: int, s: float) -> float:
 @njit(cache=True, nogil=True)
 def window_slopes(road: Array, robot: NDArray[np.int64], dist: Array, n: int, n_fwd: int,
                   n_back: int, out: Array, outside: NDArray[np.bool_]) -> bool:
-    """Slope under each track of every column from stored windows of the profiles:
-    ``out[side, j]`` at track distance ``dist[side, j]`` (m) on robot ``robot[j]``'s
-    profile of ``n`` samples, of which ``road`` (R, 2, W) keeps samples 0 … n_fwd and the
-    last n_back (``wecs_experiments.batch_params.BatchRoadway``); the same point and
-    interpolation as :func:`profile_value`. 0.0 for a non-finite distance (a diverged
-    robot has no roadway). ``outside[side, j]`` tells where a sample outside the window is
-    needed; there ``out`` is left to the caller (the full profile). Returns whether every
-    lookup was in the window."""
+    """Slope under each track of every column from stored windows of the profiles (or the
+    height, from windows of the height profiles: the lookup is the same): ``out[side, j]``
+    at track distance ``dist[side, j]`` (m) on robot ``robot[j]``'s profile of ``n``
+    samples, of which ``road`` (R, 2, W) keeps samples 0 … n_fwd and the last n_back
+    (``wecs_experiments.batch_params.BatchRoadway``); the same point and interpolation as
+    :func:`profile_value`. 0.0 for a non-finite distance (a diverged robot has no
+    roadway). ``outside[side, j]`` tells where a sample outside the window is needed;
+    there ``out`` is left to the caller (the full profile). Returns whether every lookup
+    was in the window."""
     shift = n - n_fwd - 1 - n_back  # window slot = profile index − shift behind the start
     ok = True
     for j in range(dist.shape[1]):
@@ -255,20 +256,29 @@ def window_slopes(road: Array, robot: NDArray[np.int64], dist: Array, n: int, n_
     return ok
 
 
+@njit(cache=True, inline="always")
+def roll_angle(h_l: float, h_r: float, c: Array, i: int) -> float:
+    """Roll of column i's chassis (rad, + = the right side higher) with the floor at
+    heights h_l, h_r (m) under the left and right track: ``atan((h_R − h_L)/B − tan θ)``,
+    the height difference across the gauge B less the cross slope θ (+ = the left side
+    higher rolls the chassis the other way). The one formula of :func:`tilt` and of the
+    batch's attitude samples (``wecs_experiments.batch_loop``)."""
+    return math.atan((h_r - h_l) / c[i, GAUGE] - c[i, TAN_CROSS])
+
+
 @njit(cache=True)
 def tilt(height: Array, c: Array, i: int, sl: float, sr: float) -> tuple[float, float]:
     """Pitch and roll of the chassis (rad) with the tracks at distances sl, sr (m) on the
     height profiles ``height`` (2, n): pitch from the mean rise of both tracks over the
     contact length L, roll from the height difference across the gauge B, less the cross
-    slope θ (+ = the left side higher rolls the chassis the other way)."""
+    slope θ (:func:`roll_angle`)."""
     half_l = c[i, HALF_L]
     pitch = 0.5 * (
         (profile_value(height, 0, sl + half_l) - profile_value(height, 0, sl - half_l))
         + (profile_value(height, 1, sr + half_l) - profile_value(height, 1, sr - half_l))
     ) / c[i, LENGTH]
-    roll = ((profile_value(height, 1, sr) - profile_value(height, 0, sl)) / c[i, GAUGE]
-            - c[i, TAN_CROSS])
-    return math.atan(pitch), math.atan(roll)
+    roll = roll_angle(profile_value(height, 0, sl), profile_value(height, 1, sr), c, i)
+    return math.atan(pitch), roll
 
 
 # ---------------------------------------------------------------------- equations

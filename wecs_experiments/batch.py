@@ -40,6 +40,7 @@ from vehicle_sim.sensors import (
     PRESSURE,
     PRESSURE_NOISE,
     SPEED,
+    TILT_NOISE,
     YAW_RATE_NOISE,
     EncoderBank,
     NoiseStreams,
@@ -269,6 +270,7 @@ class _Loop:
             nz_head=np.ascontiguousarray((att[..., 0] * self.hn).T) if self.hn > 0.0
             else np.zeros((0, r)),
             nz_yaw=np.ascontiguousarray((att[..., 1] * YAW_RATE_NOISE).T),
+            nz_roll=np.ascontiguousarray((att[..., 3] * TILT_NOISE).T),
             nz_pres=np.ascontiguousarray((st.draw(PRESSURE, b // self.pres_every)
                                           * PRESSURE_NOISE).transpose(1, 2, 0)))
 
@@ -277,13 +279,14 @@ class _Loop:
         plant, road, enc = self.plant, self.plant.roadway, self.encoder
         sched = self._schedule()
         pa = PlantArrays(plant.s, plant.pos, plant.trig, plant.truth, plant.table,
-                         plant.slope, plant.outside, np.zeros((2, n)), road.table,
-                         plant.robot, road.n, road.n_fwd, road.n_back, plant.n_sub, plant.h)
+                         plant.slope, plant.outside, np.zeros((2, n)), plant.height,
+                         road.table, road.heights, plant.robot, road.n, road.n_fwd,
+                         road.n_back, plant.n_sub, plant.h)
         empty = np.zeros((0, 0))
         sensors = self._noise(Sensors(
-            np.zeros((2, n)), np.zeros(n), np.zeros(n), np.zeros((2, n)), np.zeros(2 * n),
-            np.zeros(2 * n), enc.arrays, np.zeros((0, 0, 0)), empty, empty,
-            np.zeros((0, 0, 0)), self.block, self.att_every, self.pres_every))
+            np.zeros((2, n)), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros((2, n)),
+            np.zeros(2 * n), np.zeros(2 * n), enc.arrays, np.zeros((0, 0, 0)), empty, empty,
+            empty, np.zeros((0, 0, 0)), self.block, self.att_every, self.pres_every))
         out = Outputs(np.zeros((2, n)), np.zeros((2, n)), np.zeros((3, n)), np.zeros((3, n)),
                       np.zeros((4, n)), np.ones(n))
         ctrls = tuple(c.arrays for c in self.ctrls)
@@ -306,6 +309,7 @@ class _Loop:
                 sensors = sensors._replace(encoder=enc.arrays)
             else:  # NEED_ROAD: a track outside the stored window, from the full profile
                 plant.fill_slopes()
+                plant.fill_heights()
                 ready = True
         plant.advance(self.plant_schedule, self.steps)
         res = self.metrics.result()

@@ -7,14 +7,17 @@ walking_kernel`), the truth and the commands are recorded
 [t_k, t_k+1] (:func:`~vehicle_sim.plant_kernel.step_kernel` on the roadway slopes of
 :func:`~vehicle_sim.plant_kernel.window_slopes`) and its sensors sample at t_k+1
 (:func:`~vehicle_sim.encoder_kernel.encoder_kernel`, the pre-drawn noise, attitude
-every 5th and pressures every 10th tick). :func:`run_periods` strings the periods
-together without returning to Python, so the loop holds the GIL only while it is
-called, and the threads of :func:`wecs_experiments.batch.simulate` run side by side.
+every 5th — its roll from the roadway heights under the tracks,
+:func:`~vehicle_sim.plant_kernel.roll_angle` — and pressures every 10th tick).
+:func:`run_periods` strings the periods together without returning to Python, so the
+loop holds the GIL only while it is called, and the threads of
+:func:`wecs_experiments.batch.simulate` run side by side.
 
 It returns early, with a status, where Python has to act between two periods: the next
 block of sensor noise is needed (:data:`NEED_NOISE`), an encoder's edge ring must grow
 (:data:`NEED_RING`), or a track is outside its stored roadway window (:data:`NEED_ROAD`:
-the caller fills the slopes from the full profile and resumes with ``slopes_ready``).
+the caller fills the slopes and the heights from the full profile and resumes with
+``slopes_ready``).
 """
 
 from __future__ import annotations
@@ -26,7 +29,19 @@ from numba import njit
 from numpy.typing import NDArray
 
 from vehicle_sim.encoder_kernel import EncoderArrays, encoder_kernel
-from vehicle_sim.plant_kernel import PHI, PL, T_VX, T_WZ, TL, TR, WL, WR, step_kernel, window_slopes
+from vehicle_sim.plant_kernel import (
+    PHI,
+    PL,
+    T_VX,
+    T_WZ,
+    TL,
+    TR,
+    WL,
+    WR,
+    roll_angle,
+    step_kernel,
+    window_slopes,
+)
 from vehicle_sim.plant_kernel import YAW_RATE_BIAS as K_YAW_RATE_BIAS
 from vehicle_sim.plant_kernel import K as K_K
 from wecs_experiments.kernel_cache import refresh
@@ -51,7 +66,9 @@ class PlantArrays(NamedTuple):
     slope: Array
     outside: NDArray[np.bool_]
     dist: Array  #: track distances at the period's start (work array, (2, N))
-    road: Array
+    height: Array  #: floor heights under the tracks at an attitude sample, m (2, N)
+    road: Array  #: the roadway slope windows (``BatchRoadway.table``)
+    road_height: Array  #: the roadway height windows (``BatchRoadway.heights``)
     robot: IntArray
     n_profile: int
     n_fwd: int
@@ -89,6 +106,7 @@ class Sensors(NamedTuple):
     omega: Array  #: motor speeds, rad/s (2, N)
     heading: Array  #: rad (N,)
     yaw_rate: Array  #: rad/s (N,)
+    roll: Array  #: rad (N,), + = the right side higher
     pressure: Array  #: MPa (2, N)
     theta_prev: Array  #: true motor angles at the last sample (2N,)
     theta: Array  #: work array (2N,)
@@ -96,6 +114,7 @@ class Sensors(NamedTuple):
     nz_speed: Array  #: (B, 2, R) speed noise per tick of the block (B = 0: none)
     nz_head: Array  #: (B/5, R) heading noise (first dim 0: none)
     nz_yaw: Array  #: (B/5, R)
+    nz_roll: Array  #: (B/5, R)
     nz_pres: Array  #: (B/10, 2, R)
     block: int  #: periods per noise block (B)
     att_every: int
@@ -125,9 +144,10 @@ class Outputs(NamedTuple):
 def _sample_sensors(p: PlantArrays, sn: Sensors, r: int, tick: int, row: int) -> None:
     """The vehicle's sensors at tick (the end of a period; ``row``: its period's row in
     the noise block), as ``Vehicle.step``: M/T motor speeds (``sn.encoder.speed``, just
-    sampled) + noise every tick, heading and yaw rate every ``att_every``-th, pressures
-    (0.01 MPa steps) every ``pres_every``-th. ``sn.theta`` holds the true motor angles
-    at tick."""
+    sampled) + noise every tick, heading, yaw rate and roll every ``att_every``-th (the
+    roll from the floor heights ``p.height`` under the tracks at tick, as
+    ``Plant.tilt``), pressures (0.01 MPa steps) every ``pres_every``-th. ``sn.theta``
+    holds the true motor angles at tick."""
     n = p.s.shape[1]
     speed = sn.encoder.speed
     noisy = sn.nz_speed.shape[0] > 0
@@ -150,12 +170,32 @@ def _sample_sensors(p: PlantArrays, sn: Sensors, r: int, tick: int, row: int) ->
             sn.heading[j] = wrap(phi)
             sn.yaw_rate[j] = (p.truth[T_WZ, j] + sn.nz_yaw[a, j % r]
                               + p.table[j, K_YAW_RATE_BIAS])  # gyro bias
+            sn.roll[j] = (roll_angle(p.height[0, j], p.height[1, j], p.table, j)
+                          + sn.nz_roll[a, j % r])
     if tick % sn.pres_every == 0:
         q = (row + 1) // sn.pres_every - 1
         for j in range(n):
             for side in range(2):
                 raw = p.s[PL + side, j] + sn.nz_pres[q, side, j % r]
                 sn.pressure[side, j] = np.rint(raw / 1e4) / 100.0
+
+
+@njit(cache=True, nogil=True)
+def _road(p: PlantArrays, heights: bool) -> bool:
+    """The roadway under the tracks at the current state from the stored windows: the
+    slopes of the next period into ``p.slope`` and, if ``heights``, the floor heights of
+    an attitude sample into ``p.height``. Whether every lookup was in the windows (else
+    the caller fills them from the full profiles)."""
+    n = p.s.shape[1]
+    for j in range(n):
+        p.dist[0, j] = p.table[j, K_K] * p.s[TL, j]
+        p.dist[1, j] = p.table[j, K_K] * p.s[TR, j]
+    ok = window_slopes(p.road, p.robot, p.dist, p.n_profile, p.n_fwd, p.n_back, p.slope,
+                       p.outside)
+    if heights:
+        ok = window_slopes(p.road_height, p.robot, p.dist, p.n_profile, p.n_fwd, p.n_back,
+                           p.height, p.outside) and ok
+    return ok
 
 
 @njit(cache=True, nogil=True)
@@ -184,7 +224,10 @@ def run_periods(k: int, k_end: int, sensors_due: bool, slopes_ready: bool, noise
     """Run periods k … k_end − 1 of every column (r robots per controller group).
 
     sensors_due: the sensors still have to sample the end of period k − 1 (the first
-    call: False); slopes_ready: ``p.slope`` already holds period k's slopes;
+    call: False); slopes_ready: ``p.slope`` already holds period k's slopes (and
+    ``p.height`` the floor heights under the tracks, if k is an attitude tick: the same
+    state, so the roadway is looked up before the sensors sample, and a lookup outside
+    the windows returns before the encoder has run);
     noise_base: the period whose sensor sample is row 0 of the noise block. Returns
     (status, the next period, sensors_due, encoder ring slots needed).
     """
@@ -194,6 +237,10 @@ def run_periods(k: int, k_end: int, sensors_due: bool, slopes_ready: bool, noise
             row = k - 1 - noise_base
             if row >= sn.block:
                 return NEED_NOISE, k, True, 0
+            if not slopes_ready:
+                if not _road(p, k % sn.att_every == 0):
+                    return NEED_ROAD, k, True, 0
+                slopes_ready = True
             for j in range(n):
                 sn.theta[j] = p.s[TL, j]
                 sn.theta[n + j] = p.s[TR, j]
@@ -202,20 +249,15 @@ def run_periods(k: int, k_end: int, sensors_due: bool, slopes_ready: bool, noise
                 return NEED_RING, k, True, need
             _sample_sensors(p, sn, r, k, row)
             sensors_due = False
-        if not slopes_ready:
-            for j in range(n):
-                p.dist[0, j] = p.table[j, K_K] * p.s[TL, j]
-                p.dist[1, j] = p.table[j, K_K] * p.s[TR, j]
-            if not window_slopes(p.road, p.robot, p.dist, p.n_profile, p.n_fwd, p.n_back,
-                                 p.slope, p.outside):
-                return NEED_ROAD, k, False, 0
+        if not slopes_ready and not _road(p, False):
+            return NEED_ROAD, k, False, 0
         slopes_ready = False
         sp = Setpoint(sc.ff_l[k], sc.ff_r[k], sc.acc[k], sc.heading[k], sc.yaw_rate[k],
                       sc.v_des[k])
         any_follow = False
         for g in range(len(ctrls)):
             ca = ctrls[g]
-            walking_kernel(ca, g * r, sp, sn.omega, sn.heading, sn.yaw_rate,
+            walking_kernel(ca, g * r, sp, sn.omega, sn.heading, sn.yaw_rate, sn.roll,
                            sn.pressure, dt, drift, speed_scale, heading_scale, out.u,
                            out.omega_ref, out.f_hat, out.neurons, out.ref, out.scale)
             if ca.follow:

@@ -1,12 +1,13 @@
-"""Per-robot inputs of the batch plant: true parameters and roadway slopes (numpy).
+"""Per-robot inputs of the batch plant: true parameters, roadway slopes and heights (numpy).
 
 :class:`RobotParams` holds, per robot, the constants of the one plant kernel
 (:func:`vehicle_sim.plant_kernel.constants` of the robot's scaled parameters, as
 :class:`vehicle_sim.plant.Plant` builds its own). :class:`BatchRoadway` holds each
-robot's roadway slope, made by ``vehicle_sim.roadway.profiles`` as ``Roadway`` makes it, but only
-over the distance a run can cover: N = 1000 robots × 2 tracks × the full 40,000-sample
-profile would be 640 MB in float64; a 25 s run needs ≈ 16 m forward + 1 m back, 1,700
-samples, ≈ 27 MB for 1000 robots. A lookup outside the window falls back to the full
+robot's roadway slope (the grade load) and height (the roll the attitude sensor reads),
+made by ``vehicle_sim.roadway.profiles`` as ``Roadway`` makes them, but only over the
+distance a run can cover: N = 1000 robots × 2 tracks × the full 40,000-sample profile
+would be 640 MB in float64 for each; a 25 s run needs ≈ 16 m forward + 1 m back, 1,700
+samples, ≈ 27 MB each for 1000 robots. A lookup outside the window falls back to the full
 profile (regenerated and cached for that robot), so results stay exact.
 """
 
@@ -58,12 +59,12 @@ class RobotParams:
 
 
 class BatchRoadway:
-    """The roadway slope under each robot's tracks, from each robot's seed.
+    """The roadway slope and height under each robot's tracks, from each robot's seed.
 
     Profiles are made by ``vehicle_sim.roadway.profiles``, as ``Roadway`` makes them, but
-    only the slope over ``[-back_m, forward_m]`` of track distance is kept, float64, shape
-    (N, 2, W). A lookup outside it falls back to the full profile (regenerated and cached
-    for that robot).
+    only the slope (``table``) and the height (``heights``) over ``[-back_m, forward_m]``
+    of track distance are kept, float64, shape (N, 2, W) each. A lookup outside it falls
+    back to the full profile (regenerated and cached for that robot).
     """
 
     def __init__(self, roughness: float, seeds: Sequence[int], forward_m: float,
@@ -75,40 +76,57 @@ class BatchRoadway:
         self.n_back = min(self.n - self.n_fwd - 1, math.ceil(back_m / rw.PROFILE_STEP_M) + 1)
         width = self.n_fwd + 1 + self.n_back
         self.table = np.zeros((len(self.seeds), 2, width))
-        self._full: dict[int, Array] = {}
+        self.heights = np.zeros((len(self.seeds), 2, width))
+        self._full: dict[int, tuple[Array, Array]] = {}
         if roughness != 0.0:
             for r in range(0, len(self.seeds), PROFILE_CHUNK):
-                full = rw.profiles(roughness, self.seeds[r:r + PROFILE_CHUNK])[1]
-                rows = slice(r, r + full.shape[0])
-                self.table[rows, :, : self.n_fwd + 1] = full[:, :, : self.n_fwd + 1]
-                self.table[rows, :, self.n_fwd + 1:] = full[:, :, self.n - self.n_back:]
+                both = rw.profiles(roughness, self.seeds[r:r + PROFILE_CHUNK])
+                for window, full in ((self.heights, both[0]), (self.table, both[1])):
+                    rows = slice(r, r + full.shape[0])
+                    window[rows, :, : self.n_fwd + 1] = full[:, :, : self.n_fwd + 1]
+                    window[rows, :, self.n_fwd + 1:] = full[:, :, self.n - self.n_back:]
 
     def full_slopes(self, seed: int) -> Array:
         """Both slope profiles of one seed, (2, n), as ``Roadway`` computes them."""
         out: Array = rw.profiles(self.roughness, [seed])[1][0]
         return out
 
+    def full_heights(self, seed: int) -> Array:
+        """Both height profiles of one seed, (2, n), m, as ``Roadway`` computes them."""
+        out: Array = rw.profiles(self.roughness, [seed])[0][0]
+        return out
+
     def slope(self, s: Array, robots: NDArray[np.int64] | None = None) -> Array:
         """Slope under the left (row 0) and right (row 1) track at distances s (2, N), m
         (:func:`vehicle_sim.plant_kernel.window_slopes`, and the full profile where a
         track is outside the window)."""
+        return self._lookup(1, s, robots)
+
+    def height(self, s: Array, robots: NDArray[np.int64] | None = None) -> Array:
+        """Floor height under the left (row 0) and right (row 1) track at distances s
+        (2, N), m, as :meth:`slope` looks up the slope."""
+        return self._lookup(0, s, robots)
+
+    def _lookup(self, which: int, s: Array, robots: NDArray[np.int64] | None) -> Array:
+        """Heights (which = 0) or slopes (1) at distances s (2, N) on robots' profiles."""
         rows = np.arange(s.shape[1]) if robots is None else robots
         out = np.empty(s.shape)
         outside = np.empty(s.shape, dtype=np.bool_)
-        pk.window_slopes(self.table, rows, np.ascontiguousarray(s, dtype=float), self.n,
-                         self.n_fwd, self.n_back, out, outside)
+        pk.window_slopes(self.table if which else self.heights, rows,
+                         np.ascontiguousarray(s, dtype=float), self.n, self.n_fwd,
+                         self.n_back, out, outside)
         for side, col in zip(*np.nonzero(outside), strict=True):
-            out[side, col] = self._slow_slope(int(rows[col]), side, float(s[side, col]))
+            out[side, col] = self._slow(which, int(rows[col]), side, float(s[side, col]))
         return out
 
-    def _slow_slope(self, r: int, side: int, s: float) -> float:
+    def _slow(self, which: int, r: int, side: int, s: float) -> float:
         """The scalar lookup on the full profile (outside the stored window)."""
         if self.roughness == 0.0:
             return 0.0
         full = self._full.get(r)
         if full is None:
-            full = self._full[r] = self.full_slopes(self.seeds[r])
-        out: float = pk.profile_lookup(full, side, s)
+            full = self._full[r] = rw.profiles(self.roughness, [self.seeds[r]])
+        out: float = pk.profile_lookup(full[which][0], side, s)
         return out
 
 

@@ -52,8 +52,8 @@ class BatchPlant:
     position (m). ``robot`` maps each column to its row in ``params`` and ``roadway``
     (several columns — one per controller — may share a robot). The batch loop
     (:mod:`~wecs_experiments.batch_loop`) runs the same kernels on the same arrays from
-    compiled code: :meth:`schedule`, :meth:`track_distances`, :meth:`fill_slopes` and
-    :meth:`advance` are the parts of a step it shares.
+    compiled code: :meth:`schedule`, :meth:`track_distances`, :meth:`fill_slopes`,
+    :meth:`fill_heights` and :meth:`advance` are the parts of a step it shares.
     """
 
     def __init__(self, nominal: PlantParams, params: RobotParams, roadway: BatchRoadway,
@@ -78,6 +78,8 @@ class BatchPlant:
         self.truth = np.zeros((pk.N_TRUTH, n))
         self.slope = np.zeros((2, n))  #: floor slopes under the tracks, this period
         self.outside = np.zeros((2, n), dtype=np.bool_)  #: lookups outside the window
+        #: floor heights under the tracks at the state of an attitude sample, m (the roll)
+        self.height = np.zeros((2, n))
         self._slipf = 1.0
         self._periods = 0
         pk.truth_kernel(self.s, self.truth, self.table, self._slipf)
@@ -125,6 +127,16 @@ class BatchPlant:
         if not pk.window_slopes(rd.table, self.robot, dist, rd.n, rd.n_fwd, rd.n_back,
                                 self.slope, self.outside):
             self.slope[:] = rd.slope(dist, self.robot)
+
+    def fill_heights(self) -> None:
+        """``height`` at the current state (:meth:`fill_slopes` for the heights): the floor
+        heights the roll of an attitude sample is computed from
+        (:func:`vehicle_sim.plant_kernel.roll_angle`)."""
+        dist = self.track_distances()
+        rd = self.roadway
+        if not pk.window_slopes(rd.heights, self.robot, dist, rd.n, rd.n_fwd, rd.n_back,
+                                self.height, self.outside):
+            self.height[:] = rd.height(dist, self.robot)
 
     def step(self, u: Array) -> None:
         """Hold the valve commands u (2, N), V, for one period ``dt`` and integrate."""

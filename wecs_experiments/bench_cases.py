@@ -131,7 +131,8 @@ def _record_sensor_frames(scenario: Scenario, cycles: int) -> list[list[tuple[in
                     "RightPressure": sample.pressures_mpa[1]}
         speeds = {"LeftSpeed": sample.motor_speeds[0], "RightSpeed": sample.motor_speeds[1]}
         meas = Measurement(speeds["LeftSpeed"], speeds["RightSpeed"], att["Heading"],
-                           att["YawRate"], pres["LeftPressure"], pres["RightPressure"])
+                           att["YawRate"], pres["LeftPressure"], pres["RightPressure"],
+                           att["Roll"])
         frames.append([
             (ids[name], codec.encode(name, values, counters[name].next()))
             for name, values in (("MotorSpeeds", speeds), ("Attitude", att),
@@ -165,7 +166,8 @@ def _replay_cycles(scenario: Scenario,
         speeds, att, pres = latest["MotorSpeeds"], latest["Attitude"], latest["LoadPressures"]
         m = Measurement(float(speeds["LeftSpeed"]), float(speeds["RightSpeed"]),
                         float(att["Heading"]), float(att["YawRate"]),
-                        float(pres["LeftPressure"]), float(pres["RightPressure"]))
+                        float(pres["LeftPressure"]), float(pres["RightPressure"]),
+                        float(att["Roll"]))
         u_l, u_r = ctrl.step(m, ref.sample(k * dt), dt)
         codec.encode("ValveCommand", {
             "Mode": 1,

@@ -59,7 +59,7 @@ def run_direct(
     rows: list[tuple[float, ...]] = []  # one per period, in Trace.field_names() order
     record = rows.append
     meas = Measurement(0.0, 0.0, 0.0, 0.0)
-    heading, yaw_rate = 0.0, 0.0
+    heading, yaw_rate, roll = 0.0, 0.0, 0.0
     pressures = (0.0, 0.0)
     for k in range(n):
         t = k * dt
@@ -73,12 +73,13 @@ def run_direct(
         record(trace_row(t, vehicle.pose(), r, ctrl.diag, u_l, u_r))
         sample = vehicle.step(u_l, u_r, dt)
         if sample.attitude is not None:
-            heading, yaw_rate = sample.attitude.heading, sample.attitude.yaw_rate
+            att = sample.attitude
+            heading, yaw_rate, roll = att.heading, att.yaw_rate, att.roll
         if sample.pressures_mpa is not None:
             pressures = sample.pressures_mpa
         assert sample.motor_speeds is not None
         meas = Measurement(sample.motor_speeds[0], sample.motor_speeds[1], heading, yaw_rate,
-                           *pressures)
+                           *pressures, roll)
         if progress is not None and (k + 1) % progress_every == 0:
             progress(progress_every)
     if progress is not None and n % progress_every:

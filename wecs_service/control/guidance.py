@@ -5,8 +5,9 @@ Pure, compiled (numba) functions over an explicit state vector, so that one robo
 columns (``wecs_experiments.batch_control``) run the same code. docs/guidance.md gives
 the derivations; in short, one control period in path-following mode is
 
-1. :func:`guide_heading` — dead reckoning of the position from the measured motor speeds
-   and the filtered heading (what the machine has: encoders and a heading sensor), the
+1. :func:`guide_heading` — dead reckoning of the position from the measured motor speeds,
+   the filtered heading and the measured roll (what the machine has: encoders and an
+   attitude sensor; the roll gives the cross slope's sideways creep), the
    closest point of the path (parameter ``s_p``), the signed cross-track error
    ``e_y`` (+ left) and the heading reference of the path loop
 
@@ -114,8 +115,9 @@ N_GUIDANCE_STATES = 17
     M_BM,  # B_m, motor viscous damping, N·m·s/rad
     M_FORCE_PER_TORQUE,  # η/k: track force per motor torque, N/(N·m) = 1/m
     M_SLIP_PER_FORCE,  # k_s/(W/2): longitudinal slip per track force on a level floor, 1/N
-) = range(10)
-N_MACHINE_CONSTANTS = 10
+    M_SLIP_PER_TRACTION,  # k_s: slip per traction ratio, also the cross slope's creep per tan θ
+) = range(11)
+N_MACHINE_CONSTANTS = 11
 #: Bound on a track's longitudinal slip ratio in the dead reckoning (as the plant's:
 #: beyond it the linearised Janosi–Hanamoto law no longer holds, docs/model.md).
 SLIP_BOUND = 0.3
@@ -134,6 +136,7 @@ def machine_constants(machine: MachineParams) -> Array:
     c[M_BM] = machine.viscous_damping
     c[M_FORCE_PER_TORQUE] = machine.reducer_efficiency / machine.track_per_motor
     c[M_SLIP_PER_FORCE] = machine.slip_per_traction / (0.5 * machine.weight)
+    c[M_SLIP_PER_TRACTION] = machine.slip_per_traction
     return c
 
 
@@ -248,17 +251,48 @@ def ground_speed(c: Array, omega: float, pressure_pa: float) -> float:
 
 
 @njit(cache=True, inline="always")
+def slope_creep(c: Array, v: float, roll: float) -> float:
+    """The body-frame lateral velocity of the cross slope's creep, m/s (+ left), at the
+    ground speed v (m/s) and the measured roll (rad, + = the right side higher):
+    ``v_y = k_s·tan(roll)·|v|`` with the nominal k_s (:data:`M_SLIP_PER_TRACTION`, the
+    longitudinal slip model's constant). The plant creeps ``−k_s·tan θ·|v_x|`` on a cross
+    slope θ (+ = the left side higher, docs/model.md "Cross slope") and the attitude
+    sensor reads ``roll = atan((h_R − h_L)/B − tan θ)``, so ``tan(roll) = −tan θ`` plus the
+    roadway's height difference across the gauge, which has zero mean: on a steady slope
+    this is the plant's nominal creep (docs/guidance.md "Dead reckoning").
+
+    The roll is used as measured, not low-passed: the dead reckoning integrates v_y, which
+    is a low-pass of its own. The sensor's noise (5e-4 rad, white, a sample every 5 ms)
+    gives k_s·v·5e-4 = 2e-6 m/s per sample at 0.2 m/s, a random walk of ≈ 1 µm over a 75 s
+    run. The roadway's height difference across the gauge (3 mrad RMS at roughness 1) has
+    no content at wavelengths beyond 4 m (the roughness band), so its integral over the
+    distance walked does not grow with it: ≈ k_s·√2·h_rms·(4 m/2π)/B ≈ 0.04 mm RMS
+    (h_rms ≈ 3.5 mm), ≤ 0.12 mm over the whole 400 m profiles of seeds 3, 5, 21. A filter
+    would remove neither error further and would only delay the creep after a change of
+    the cross slope."""
+    return c[M_SLIP_PER_TRACTION] * math.tan(roll) * abs(v)
+
+
+@njit(cache=True, inline="always")
 def guide_heading(g: Array, path: Array, c: Array, omega_l: float, omega_r: float,
-                  heading: float, p_l_mpa: float, p_r_mpa: float,
+                  heading: float, roll: float, p_l_mpa: float, p_r_mpa: float,
                   dt: float) -> tuple[float, float, float]:
     """Step 1 of a period (module docstring): from the measured motor speeds (rad/s), the
-    filtered heading (rad) and load pressures (MPa), update the dead-reckoned position,
-    the closest point and the cross-track error; return the heading reference (rad), the
-    yaw-rate feed-forward of the path at the commanded speed (rad/s) and the bound on Δ
-    (rad/s)."""
+    filtered heading and the measured roll (rad) and load pressures (MPa), update the
+    dead-reckoned position, the closest point and the cross-track error; return the
+    heading reference (rad), the yaw-rate feed-forward of the path at the commanded speed
+    (rad/s) and the bound on Δ (rad/s).
+
+    Dead reckoning: the mean ground speed v of the tracks (:func:`ground_speed`) along the
+    heading φ and the cross slope's creep v_y (:func:`slope_creep`) across it,
+    ``x += (v·cos φ − v_y·sin φ)·dt``, ``y += (v·sin φ + v_y·cos φ)·dt`` (on a level floor,
+    roll 0, v_y = 0 and this is exactly the plain ``v·cos φ·dt``, ``v·sin φ·dt``)."""
     v = 0.5 * (ground_speed(c, omega_l, p_l_mpa * 1e6) + ground_speed(c, omega_r, p_r_mpa * 1e6))
-    g[G_X] += v * math.cos(heading) * dt
-    g[G_Y] += v * math.sin(heading) * dt
+    vy = slope_creep(c, v, roll)
+    ch = math.cos(heading)
+    sh = math.sin(heading)
+    g[G_X] += (v * ch - vy * sh) * dt
+    g[G_Y] += (v * sh + vy * ch) * dt
     sp = project(path, g[G_SP], g[G_X], g[G_Y])
     g[G_SP] = sp
     px, py, h, k = path_pose(path, sp)
@@ -453,7 +487,7 @@ def load() -> None:
     g = np.zeros(N_GUIDANCE_STATES)
     c = machine_constants(MachineParams())
     reset_state(g, 0.0, 0.0)
-    guide_heading(g, path, c, 0.0, 0.0, 0.0, 0.0, 0.0, 1e-3)
+    guide_heading(g, path, c, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1e-3)
     guide_speed(g, path, c, 0.0, 0.0, 1e-3)
     path_pose(path, 0.0)
     _loaded = True

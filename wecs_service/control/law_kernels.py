@@ -385,13 +385,14 @@ class Setpoint(NamedTuple):
 
 @njit(cache=True, nogil=True)
 def walking_kernel(ca: ControllerArrays, off: int, sp: Setpoint, omega: Array,
-                   heading: Array, yaw_rate: Array, pressure: Array, dt: float,
+                   heading: Array, yaw_rate: Array, roll: Array, pressure: Array, dt: float,
                    drift: float, speed_scale: Array, heading_scale: Array, u: Array,
                    omega_ref: Array, f_hat: Array, neurons: Array, ref: Array,
                    scale: Array) -> None:
     """One control period of the cascade on the robots in columns off … off + r − 1.
 
-    Inputs: the measurements omega (2, N) rad/s, heading, yaw_rate (N,) rad, rad/s,
+    Inputs: the measurements omega (2, N) rad/s, heading, yaw_rate (N,) rad, rad/s, roll
+    (N,) rad (+ = the right side higher; path following's dead reckoning only),
     pressure (2, N) MPa (the supervisor's; no observer input); dt, s; drift: the nominal
     model's a (f₀ = −a·ω), 1/s; the observers' input scales (ω, ω_ref) and (e_φ, ω_z,ref)
     (``N_SPEED_INPUTS``, ``N_HEADING_INPUTS``). Outputs: valve
@@ -418,7 +419,7 @@ def walking_kernel(ca: ControllerArrays, off: int, sp: Setpoint, omega: Array,
             # the path loop's heading reference and the bound on Δ (guidance.py)
             href, yaw_ff, dmax = guide_heading(
                 ca.guidance[i], ca.path, ca.machine, omega[0, off + i], omega[1, off + i],
-                v, pressure[0, off + i], pressure[1, off + i], dt)
+                v, roll[off + i], pressure[0, off + i], pressure[1, off + i], dt)
             ca.e_phi[i] = wrap(v - href)
             ca.yaw_ff[i] = yaw_ff
             if ca.kind == KIND_PID:
@@ -499,6 +500,7 @@ class CascadeIO(NamedTuple):
     omega: Array  #: (2, 1) rad/s
     heading: Array  #: (1,) rad
     yaw_rate: Array  #: (1,) rad/s
+    roll: Array  #: (1,) rad
     pressure: Array  #: (2, 1) MPa
     speed_scale: Array  #: (N_SPEED_INPUTS,)
     heading_scale: Array  #: (N_HEADING_INPUTS,)
@@ -526,7 +528,7 @@ def input_scales(speed_scale: tuple[float, ...],
 
 def cascade_io(speed_scale: tuple[float, ...], heading_scale: tuple[float, ...]) -> CascadeIO:
     """The columns of one robot, with the observers' input scales (:func:`input_scales`)."""
-    return CascadeIO(np.zeros((2, 1)), np.zeros(1), np.zeros(1), np.zeros((2, 1)),
+    return CascadeIO(np.zeros((2, 1)), np.zeros(1), np.zeros(1), np.zeros(1), np.zeros((2, 1)),
                      *input_scales(speed_scale, heading_scale),
                      np.zeros((2, 1)), np.zeros((2, 1)), np.zeros((3, 1)), np.zeros((3, 1)),
                      np.zeros((4, 1)), np.ones(1))
@@ -570,8 +572,8 @@ def cascade(ca: ControllerArrays, io: CascadeIO) -> Cascade:
 @njit(cache=True, nogil=True)
 def walking_step(st: Cascade, ff_l: float, ff_r: float, acc: float, heading_ref: float,
                  yaw_rate_ref: float, v_des: float, omega_l: float, omega_r: float,
-                 heading: float, yaw_rate: float, p_l: float, p_r: float, dt: float,
-                 drift: float) -> tuple[float, float, float, float, float, float, float,
+                 heading: float, yaw_rate: float, roll: float, p_l: float, p_r: float,
+                 dt: float, drift: float) -> tuple[float, float, float, float, float, float, float,
                                         float, float, float, float, float, int, int, int,
                                         float]:
     """:func:`walking_kernel` on one robot (``st``: its arrays, column 0): (u_L, u_R V,
@@ -582,11 +584,12 @@ def walking_step(st: Cascade, ff_l: float, ff_r: float, acc: float, heading_ref:
     io.omega[1, 0] = omega_r
     io.heading[0] = heading
     io.yaw_rate[0] = yaw_rate
+    io.roll[0] = roll
     io.pressure[0, 0] = p_l
     io.pressure[1, 0] = p_r
     sp = Setpoint(ff_l, ff_r, acc, heading_ref, yaw_rate_ref, v_des)
-    walking_kernel(ca, 0, sp, io.omega, io.heading, io.yaw_rate, io.pressure, dt, drift,
-                   io.speed_scale, io.heading_scale, io.u, io.omega_ref, io.f_hat,
+    walking_kernel(ca, 0, sp, io.omega, io.heading, io.yaw_rate, io.roll, io.pressure, dt,
+                   drift, io.speed_scale, io.heading_scale, io.u, io.omega_ref, io.f_hat,
                    io.neurons, io.ref, io.scale)
     if ca.kind == KIND_PID:
         delta = ca.pid_heading.out[0]

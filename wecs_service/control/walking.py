@@ -127,6 +127,9 @@ class Measurement(NamedTuple):
     yaw_rate: float  #: rad/s
     pressure_left: float = 0.0  #: load pressure, MPa
     pressure_right: float = 0.0  #: load pressure, MPa
+    #: rad, + = the right side higher (the Attitude frame's Roll): path following's dead
+    #: reckoning reads the cross slope's creep from it (docs/guidance.md "Dead reckoning")
+    roll: float = 0.0
 
 
 class ReferenceLike(Protocol):
@@ -245,7 +248,7 @@ class WalkingController:
         """The heading filter (its state: the cascade's)."""
         self._walk = resolved_entry("walking", walking_step, lambda: (cascade(
             controller_arrays(name, nominal, 1, tuned),
-            cascade_io(SPEED_INPUT_SCALE, HEADING_INPUT_SCALE)), *([0.0] * 12), 1e-3, 0.0))
+            cascade_io(SPEED_INPUT_SCALE, HEADING_INPUT_SCALE)), *([0.0] * 13), 1e-3, 0.0))
         self._machine = ca.machine
         self.guidance = ca.guidance[0]
         """The path-following state (:mod:`wecs_service.control.guidance`, ``G_*``)."""
@@ -275,7 +278,7 @@ class WalkingController:
         u_right) in V."""
         nom = self.nominal
         # the fields at once (a NamedTuple's attributes are descriptor calls)
-        omega_l, omega_r, heading_meas, yaw_rate, p_l, p_r = m
+        omega_l, omega_r, heading_meas, yaw_rate, p_l, p_r, roll = m
         yaw_rate_ref = ref.yaw_rate_radps
         ff_l, ff_r, acc = feed_forward(nom, ref.speed_mps, yaw_rate_ref, ref.accel_mps2)
         d = self.diag
@@ -283,7 +286,7 @@ class WalkingController:
          d.s_right, d.s_heading, d.f_hat_left, d.f_hat_right, d.f_hat_heading,
          d.neurons_left, d.neurons_right, d.neurons_heading, _) = self._walk(
             self._paper, ff_l, ff_r, acc, ref.heading_rad, yaw_rate_ref, 0.0, omega_l,
-            omega_r, heading_meas, yaw_rate, p_l, p_r, dt, nom.a)
+            omega_r, heading_meas, yaw_rate, roll, p_l, p_r, dt, nom.a)
         return u_l, u_r
 
     def follow(self, reference: Reference) -> None:
@@ -306,14 +309,14 @@ class WalkingController:
         then the reference actually followed (the path at the advanced parameter)."""
         if self._path is None:
             raise RuntimeError("step_path needs a path: call follow(reference) first")
-        omega_l, omega_r, heading_meas, yaw_rate, p_l, p_r = m
+        omega_l, omega_r, heading_meas, yaw_rate, p_l, p_r, roll = m
         v_des = self._path_speed if t >= self._path_start_s else 0.0
         d = self.diag
         (u_l, u_r, d.omega_ref_left, d.omega_ref_right, d.delta, d.heading_error, d.s_left,
          d.s_right, d.s_heading, d.f_hat_left, d.f_hat_right, d.f_hat_heading,
          d.neurons_left, d.neurons_right, d.neurons_heading, d.speed_scale) = self._walk(
             self._path_cascade, 0.0, 0.0, 0.0, 0.0, 0.0, v_des, omega_l, omega_r,
-            heading_meas, yaw_rate, p_l, p_r, dt, self.nominal.a)
+            heading_meas, yaw_rate, roll, p_l, p_r, dt, self.nominal.a)
         self.path_sample = self._sample_path(t)
         return u_l, u_r
 

@@ -65,6 +65,7 @@ class SensorInputs:
             heading=float(attitude["Heading"]), yaw_rate=float(attitude["YawRate"]),
             pressure_left=float(pressures.get("LeftPressure", 0.0)),
             pressure_right=float(pressures.get("RightPressure", 0.0)),
+            roll=float(attitude["Roll"]),
         )
 
     def age(self, name: str, t: float) -> float:
