@@ -2,10 +2,11 @@
 
 On a cross slope θ the plant creeps sideways, ``v_y = −k_s·tan θ·|v_x|``
 (``vehicle_sim.plant_kernel.ground_motion``); the attitude sensor reads
-``roll = atan((h_R − h_L)/B − tan θ)`` and the dead reckoning adds
-``v_y = k_s·tan(roll)·|v|`` with the nominal k_s. Reference values are closed forms:
-the creep over a distance, and the look-ahead law's steady offset under a constant
-lateral velocity.
+``roll = atan((h_L − h_R)/B + tan θ)`` (+ = the right side down, the Attitude frame's
+convention) and the dead reckoning adds ``v_y = −k_s·tan(roll)·|v|`` with the nominal
+k_s; the path loop's heading reference takes off the crab angle atan(v_y/v). Reference
+values are closed forms: the creep over a distance, and the look-ahead law's steady
+offset under a constant lateral velocity, which the crab angle removes.
 """
 
 from __future__ import annotations
@@ -60,8 +61,8 @@ def test_machine_constant_is_the_nominal_slip_per_traction() -> None:
 @pytest.mark.parametrize("roll", [0.0, 0.15, -0.12])
 def test_dead_reckoned_creep_is_k_s_tan_roll_v_t(heading: float, roll: float) -> None:
     """Constant speed and roll on a straight path: after N periods the dead-reckoned
-    position is v·t along the path and k_s·tan(roll)·v·t across it (+ left: the right
-    side higher creeps left); a zero roll gives no lateral motion at all."""
+    position is v·t along the path and −k_s·tan(roll)·v·t across it (+ left: the right
+    side down creeps right); a zero roll gives no lateral motion at all."""
     omega, n = 4.0, 20_000  # 20 s
     v = MACHINE.track_per_motor * omega
     g = _dead_reckon(_straight(heading), heading, roll, n, omega)
@@ -73,7 +74,7 @@ def test_dead_reckoned_creep_is_k_s_tan_roll_v_t(heading: float, roll: float) ->
         assert across == pytest.approx(0.0, abs=1e-12)
         assert g[gd.G_EY] == pytest.approx(0.0, abs=1e-12)
     else:
-        want = K_S * math.tan(roll) * v * t
+        want = -K_S * math.tan(roll) * v * t
         assert across == pytest.approx(want, rel=1e-6)
         assert g[gd.G_EY] == pytest.approx(want, rel=1e-6)  # the cross-track error sees it
 
@@ -82,7 +83,7 @@ def test_creep_walking_backwards_is_still_downhill() -> None:
     """Walking backwards the creep is still downhill (|v|), as the plant's."""
     g = _dead_reckon(_straight(0.0), 0.0, 0.1, 5_000, -3.0)
     assert g[gd.G_X] < 0.0
-    want = K_S * math.tan(0.1) * MACHINE.track_per_motor * 3.0 * 5.0
+    want = -K_S * math.tan(0.1) * MACHINE.track_per_motor * 3.0 * 5.0
     assert g[gd.G_Y] == pytest.approx(want, rel=1e-6)
 
 
@@ -97,7 +98,7 @@ def test_creep_from_the_measured_roll_is_the_plants_nominal_creep(theta: float) 
     c = np.ascontiguousarray(c.reshape(1, -1))
     height = np.zeros((2, 1000))
     _, roll = pk.tilt(height, c, 0, 3.0, 3.0)
-    assert roll == pytest.approx(-theta, rel=1e-12)
+    assert roll == pytest.approx(theta, rel=1e-12)
     for v in (0.2, -0.3):
         k_s = params.slip_per_traction
         half_w = 0.5 * params.weight
@@ -122,11 +123,12 @@ def test_path_following_on_a_cross_slope_holds_the_path(controller: str) -> None
     """A 30 m straight on a 0.15 rad cross slope (the built-in rough roadway). A dead
     reckoning blind to the creep keeps its own cross-track error at zero while the
     machine drifts downhill by k_s·tan θ·D over the distance D walked (91 mm here). With
-    the creep dead-reckoned, the true position follows the dead-reckoned one, and the
-    look-ahead law holds it where its heading correction cancels the creep:
-    ė_y = −v·e_y/L + v_y = 0 at e_y = L·v_y/v = −L·k_s·tan θ (7.3 mm downhill, the right
-    of the path). So the largest true distance stays within that steady offset (plus a
-    quarter for the transients and the roadway), a twelfth of the uncompensated creep."""
+    the creep dead-reckoned, the true position follows the dead-reckoned one; a look-ahead
+    law on the heading alone would hold it where its correction cancels the creep,
+    ė_y = −v·e_y/L + v_y = 0 at e_y = L·v_y/v = −L·k_s·tan θ (7.3 mm downhill), and the
+    crab angle in the heading reference takes that offset off. So the largest true
+    distance stays below a quarter of that offset and the machine ends on the path
+    (within 5 % of it)."""
     sc = parse_scenario(SLOPE, "slope-straight")
     ref = Reference.from_spec(sc.reference)
     tr = run_direct(sc, controller)
@@ -135,6 +137,5 @@ def test_path_following_on_a_cross_slope_holds_the_path(controller: str) -> None
     creep = K_S * math.tan(THETA) * LENGTH_M
     steady = MACHINE.contact_length * K_S * math.tan(THETA)
     assert steady < creep / 10.0  # the path is long enough to tell them apart
-    assert m["max_path_distance_mm"] * 1e-3 < 1.25 * steady, (m, steady, creep)
-    # at the end the machine sits downhill of the path by the steady offset
-    assert tr.y[-1] == pytest.approx(-steady, rel=0.1)
+    assert m["max_path_distance_mm"] * 1e-3 < 0.25 * steady, (m, steady, creep)
+    assert abs(tr.y[-1]) < 0.05 * steady, (tr.y[-1], steady)

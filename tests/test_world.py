@@ -90,8 +90,8 @@ def test_cross_slope_loads_the_downhill_track_and_pushes_the_machine_downhill() 
     assert s[Y] < -2e-3
     assert level.state[Y] == 0.0
     assert abs(s[PHI]) < 2e-4
-    # the attitude sensor's roll sees the cross slope (roll + = the right side higher)
-    assert slope.tilt()[1] == pytest.approx(-theta, abs=1e-12)
+    # the attitude sensor's roll sees the cross slope (roll + = the right side down)
+    assert slope.tilt()[1] == pytest.approx(theta, abs=1e-12)
 
 
 def test_resistance_asymmetry_loads_the_more_resisted_track() -> None:

@@ -258,12 +258,13 @@ def window_slopes(road: Array, robot: NDArray[np.int64], dist: Array, n: int, n_
 
 @njit(cache=True, inline="always")
 def roll_angle(h_l: float, h_r: float, c: Array, i: int) -> float:
-    """Roll of column i's chassis (rad, + = the right side higher) with the floor at
-    heights h_l, h_r (m) under the left and right track: ``atan((h_R − h_L)/B − tan θ)``,
-    the height difference across the gauge B less the cross slope θ (+ = the left side
-    higher rolls the chassis the other way). The one formula of :func:`tilt` and of the
+    """Roll of column i's chassis (rad, + = the right side down, the Attitude frame's
+    convention in wecs_service/wecs.dbc, ISO 8855's) with the floor at heights h_l, h_r
+    (m) under the left and right track: ``atan((h_L − h_R)/B + tan θ)``, the height
+    difference across the gauge B plus the cross slope θ (+ = the left side higher, so
+    the right side down). The one formula of :func:`tilt` and of the
     batch's attitude samples (``wecs_experiments.batch_loop``)."""
-    return math.atan((h_r - h_l) / c[i, GAUGE] - c[i, TAN_CROSS])
+    return math.atan((h_l - h_r) / c[i, GAUGE] + c[i, TAN_CROSS])
 
 
 @njit(cache=True)

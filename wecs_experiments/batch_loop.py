@@ -106,7 +106,7 @@ class Sensors(NamedTuple):
     omega: Array  #: motor speeds, rad/s (2, N)
     heading: Array  #: rad (N,)
     yaw_rate: Array  #: rad/s (N,)
-    roll: Array  #: rad (N,), + = the right side higher
+    roll: Array  #: rad (N,), + = the right side down
     pressure: Array  #: MPa (2, N)
     theta_prev: Array  #: true motor angles at the last sample (2N,)
     theta: Array  #: work array (2N,)

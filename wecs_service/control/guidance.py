@@ -11,9 +11,11 @@ the derivations; in short, one control period in path-following mode is
    closest point of the path (parameter ``s_p``), the signed cross-track error
    ``e_y`` (+ left) and the heading reference of the path loop
 
-       φ_ref = φ_path(s_p) − atan(e_y / L),
+       φ_ref = φ_path(s_p) − atan(e_y / L) − β,
 
-   a look-ahead law: on ``φ = φ_ref`` the cross-track error obeys
+   (β = atan(v_y/v), the crab angle of a cross slope's creep, :func:`slope_creep`: the
+   law steers the ground track, not the heading) a look-ahead law: on ``φ = φ_ref`` the
+   cross-track error obeys
    ``ė_y = −v·(e_y/L)/sqrt(1 + (e_y/L)²)``, an exponential decay over the distance
    ``L`` for small offsets and an approach at 45° at most for large ones. ``L`` is the
    track contact length (docs/guidance.md: a correction then asks a curvature of about
@@ -253,13 +255,14 @@ def ground_speed(c: Array, omega: float, pressure_pa: float) -> float:
 @njit(cache=True, inline="always")
 def slope_creep(c: Array, v: float, roll: float) -> float:
     """The body-frame lateral velocity of the cross slope's creep, m/s (+ left), at the
-    ground speed v (m/s) and the measured roll (rad, + = the right side higher):
-    ``v_y = k_s·tan(roll)·|v|`` with the nominal k_s (:data:`M_SLIP_PER_TRACTION`, the
-    longitudinal slip model's constant). The plant creeps ``−k_s·tan θ·|v_x|`` on a cross
-    slope θ (+ = the left side higher, docs/model.md "Cross slope") and the attitude
-    sensor reads ``roll = atan((h_R − h_L)/B − tan θ)``, so ``tan(roll) = −tan θ`` plus the
-    roadway's height difference across the gauge, which has zero mean: on a steady slope
-    this is the plant's nominal creep (docs/guidance.md "Dead reckoning").
+    ground speed v (m/s) and the measured roll (rad, + = the right side down, the
+    Attitude frame's convention): ``v_y = −k_s·tan(roll)·|v|`` with the nominal k_s
+    (:data:`M_SLIP_PER_TRACTION`, the longitudinal slip model's constant). The plant
+    creeps ``−k_s·tan θ·|v_x|`` on a cross slope θ (+ = the left side higher, docs/model.md
+    "Cross slope") and the attitude sensor reads ``roll = atan((h_L − h_R)/B + tan θ)``, so
+    ``tan(roll) = tan θ`` plus the roadway's height difference across the gauge, which has
+    zero mean: on a steady slope this is the plant's nominal creep (docs/guidance.md "Dead
+    reckoning").
 
     The roll is used as measured, not low-passed: the dead reckoning integrates v_y, which
     is a low-pass of its own. The sensor's noise (5e-4 rad, white, a sample every 5 ms)
@@ -270,7 +273,7 @@ def slope_creep(c: Array, v: float, roll: float) -> float:
     (h_rms ≈ 3.5 mm), ≤ 0.12 mm over the whole 400 m profiles of seeds 3, 5, 21. A filter
     would remove neither error further and would only delay the creep after a change of
     the cross slope."""
-    return c[M_SLIP_PER_TRACTION] * math.tan(roll) * abs(v)
+    return -c[M_SLIP_PER_TRACTION] * math.tan(roll) * abs(v)
 
 
 @njit(cache=True, inline="always")
@@ -299,7 +302,10 @@ def guide_heading(g: Array, path: Array, c: Array, omega_l: float, omega_r: floa
     ey = -math.sin(h) * (g[G_X] - px) + math.cos(h) * (g[G_Y] - py)
     g[G_EY] = ey
     g[G_KAPPA] = k
-    href = h - math.atan(ey / c[M_LOOKAHEAD])
+    # the look-ahead law steers the ground track, which runs at the creep's crab angle
+    # β = atan(v_y/v) to the heading: the heading reference is the track's less β, or the
+    # path loop would leave the steady offset e_y = L·tan β (7 mm at θ = 0.15 rad)
+    href = h - math.atan(ey / c[M_LOOKAHEAD]) - math.atan(slope_creep(c, 1.0, roll))
     g[G_HREF] = href
     pf_l = filtered(g[G_P_L], p_l_mpa * 1e6, dt)
     pf_r = filtered(g[G_P_R], p_r_mpa * 1e6, dt)

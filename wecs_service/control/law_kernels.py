@@ -392,7 +392,7 @@ def walking_kernel(ca: ControllerArrays, off: int, sp: Setpoint, omega: Array,
     """One control period of the cascade on the robots in columns off … off + r − 1.
 
     Inputs: the measurements omega (2, N) rad/s, heading, yaw_rate (N,) rad, rad/s, roll
-    (N,) rad (+ = the right side higher; path following's dead reckoning only),
+    (N,) rad (+ = the right side down; path following's dead reckoning only),
     pressure (2, N) MPa (the supervisor's; no observer input); dt, s; drift: the nominal
     model's a (f₀ = −a·ω), 1/s; the observers' input scales (ω, ω_ref, ω_z,ref) and
     (e_φ, ω_z,ref) (``N_SPEED_INPUTS``, ``N_HEADING_INPUTS``). Outputs: valve

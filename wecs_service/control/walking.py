@@ -133,7 +133,7 @@ class Measurement(NamedTuple):
     yaw_rate: float  #: rad/s
     pressure_left: float = 0.0  #: load pressure, MPa
     pressure_right: float = 0.0  #: load pressure, MPa
-    #: rad, + = the right side higher (the Attitude frame's Roll): path following's dead
+    #: rad, + = the right side down (the Attitude frame's Roll): path following's dead
     #: reckoning reads the cross slope's creep from it (docs/guidance.md "Dead reckoning")
     roll: float = 0.0
 
