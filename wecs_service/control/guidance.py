@@ -102,8 +102,9 @@ N_PATH_COLUMNS = 6
     G_DELTA,  # the heading loop's Δ filtered over PRESSURE_FILTER_S, rad/s
     G_USE_L,  # stroke in use of the left / right valve, peak-held (note_valves), 0 … 1
     G_USE_R,
-) = range(17)
-N_GUIDANCE_STATES = 17
+    G_BETA,  # the cross slope's crab angle filtered over PRESSURE_FILTER_S, rad
+) = range(18)
+N_GUIDANCE_STATES = 18
 
 # machine constants vector (float64), from :func:`machine_constants`
 (
@@ -233,7 +234,7 @@ def reset_state(g: Array, x0: float, y0: float) -> None:
 def filtered(x: float, target: float, dt: float) -> float:
     """One period (dt, s) of the supervisor's one-pole low-pass of time constant
     :data:`PRESSURE_FILTER_S`: x moved toward ``target`` by the share dt/(T + dt) (the load
-    pressures, Δ and the valves' falling stroke in use all follow it)."""
+    pressures, Δ, the valves' falling stroke in use and the crab angle all follow it)."""
     return x + dt / (PRESSURE_FILTER_S + dt) * (target - x)
 
 
@@ -304,8 +305,14 @@ def guide_heading(g: Array, path: Array, c: Array, omega_l: float, omega_r: floa
     g[G_KAPPA] = k
     # the look-ahead law steers the ground track, which runs at the creep's crab angle
     # β = atan(v_y/v) to the heading: the heading reference is the track's less β, or the
-    # path loop would leave the steady offset e_y = L·tan β (7 mm at θ = 0.15 rad)
-    href = h - math.atan(ey / c[M_LOOKAHEAD]) - math.atan(slope_creep(c, 1.0, roll))
+    # path loop would leave the steady offset e_y = L·tan β (7 mm at θ = 0.15 rad). β
+    # follows the cross slope, as the supervisor follows the steady load; the roll's
+    # sample noise and the roadway's short waves would reach the valves through the
+    # heading loop (SMC's control TV ×2.4 unfiltered), so it is filtered like the load
+    # pressures, within the heading loop's response (≈ 0.5 s)
+    beta = filtered(g[G_BETA], math.atan(slope_creep(c, 1.0, roll)), dt)
+    g[G_BETA] = beta
+    href = h - math.atan(ey / c[M_LOOKAHEAD]) - beta
     g[G_HREF] = href
     pf_l = filtered(g[G_P_L], p_l_mpa * 1e6, dt)
     pf_r = filtered(g[G_P_R], p_r_mpa * 1e6, dt)
