@@ -31,7 +31,9 @@ after standstill change, e.g. X MAE of ``step`` pid-tuned 6.89 → 6.78 mm, SMC-
 2.979 mm, ``curve`` pid-tuned 7.97 → 7.85 mm. The SMC-SO ``curve`` values moved once more,
 deliberately, in issue 11: the speed observers take the reference yaw rate as a third
 input (``walking.SPEED_INPUT_SCALE``), X MAE 4.540 → 4.542 mm, Y MAE 0.798 → 0.794 mm;
-``step`` (no turn, ω_z,ref = 0) did not move. Doing less work (hoisted
+``step`` (no turn, ω_z,ref = 0) did not move. The plant's ``roll_rad`` changed sign, deliberately,
+in issue 11: the roll is now + with the right side down, as the Attitude frame defines it
+(``wecs_service/wecs.dbc``; ``plant_kernel.roll_angle``). Doing less work (hoisted
 constants, no per-stage list rebuilding, lighter accessors) keeps every floating-point
 operation and its order, so the results are bit-for-bit the same; the tolerance of 1e-9
 relative leaves room only for a different libm or Python version (3.12's ``sum()`` of
@@ -101,7 +103,7 @@ PLANT_3S_TRUTH: dict[str, float | bool] = {
     'track_speed_left_mps': 0.10142477746113486,
     'track_speed_right_mps': 0.0911405268385934,
     'pitch_rad': 0.0008860001424845992,
-    'roll_rad': -0.00016736679931056363,
+    'roll_rad': 0.00016736679931056363,
     'load_torque_left': 325.00537887478714,
     'load_torque_right': -10.809552322981293,
 }

@@ -199,6 +199,30 @@ def test_write_outputs_all_or_nothing(tmp_path: pathlib.Path,
     assert json.loads((out / "montecarlo.json").read_text())["n"] == 2
 
 
+def test_a_stop_dropped_by_a_finalizer_is_raised_at_the_next_check(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A signal that lands while a finalizer runs (a dask Future's ``__del__`` when the
+    collector releases it, seen in CI): the handler's KeyboardInterrupt is printed and
+    dropped by Python, so the run must raise it at its next check (after each task,
+    before writing), or it goes on to the end and writes its outputs (exit 0 for a
+    SIGTERM)."""
+    dropped: list[object] = []
+    monkeypatch.setattr(sys, "unraisablehook", dropped.append)
+    stop = cli._StopRequest()
+    stop.check()  # no signal yet: nothing
+
+    class Finalized:
+        def __del__(self) -> None:
+            stop.handler(signal.SIGTERM, None)
+
+    obj = Finalized()
+    del obj  # the handler's KeyboardInterrupt goes to sys.unraisablehook, not to us
+    assert len(dropped) == 1
+    assert stop.signals == [signal.SIGTERM]
+    with pytest.raises(KeyboardInterrupt):
+        stop.check()
+
+
 @pytest.mark.parametrize(("signum", "group", "code", "said"), [
     (signal.SIGINT, True, 130, "interrupted"), (signal.SIGTERM, False, 143, "terminated")])
 def test_ctrl_c_on_a_local_cluster_writes_nothing(tmp_path: pathlib.Path, signum: int,

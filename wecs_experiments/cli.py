@@ -554,9 +554,31 @@ def _check_monte_carlo_args(args: argparse.Namespace) -> None:
             raise UsageError(str(exc)) from exc
 
 
-def _monte_carlo(p: Plan, args: argparse.Namespace, command: str) -> int:
+class _StopRequest:
+    """The stop signals (SIGINT, SIGTERM) a run has been given. :meth:`handler` records the
+    signal and raises KeyboardInterrupt wherever the main thread is; if that is inside a
+    finalizer (an object's ``__del__``, e.g. a dask Future released by the garbage
+    collector), Python prints the exception and drops it, and the run would go on to the
+    end and write its outputs. So the run also calls :meth:`check` at its safe points —
+    each finished task, before writing — which raises there."""
+
+    def __init__(self) -> None:
+        self.signals: list[int] = []
+
+    def handler(self, signum: int, _frame: FrameType | None) -> None:
+        self.signals.append(signum)
+        raise KeyboardInterrupt
+
+    def check(self) -> None:
+        if self.signals:
+            raise KeyboardInterrupt
+
+
+def _monte_carlo(p: Plan, args: argparse.Namespace, command: str,
+                 stop: _StopRequest) -> int:
     """``--monte-carlo N``: run ``wecs_experiments.montecarlo`` on a dask cluster and write
-    its outputs (all at the end, or none)."""
+    its outputs (all at the end, or none: ``stop`` is checked after every task and before
+    the writing)."""
     from wecs_experiments import mc_cluster, montecarlo
 
     for w in p.warnings:
@@ -571,10 +593,16 @@ def _monte_carlo(p: Plan, args: argparse.Namespace, command: str) -> int:
         with tqdm(total=n * len(p.scenarios), desc=f"monte carlo {label}", unit="robot",
                   disable=args.quiet, file=sys.stderr,
                   mininterval=0.2 if sys.stderr.isatty() else 1.0) as bar:
+
+            def advance(robots: int) -> None:
+                stop.check()
+                bar.update(robots)
+
             run = montecarlo.run_studies(p.scenarios, n, p.controllers, client=cluster.client,
                                          chunk=args.chunk, tuned=p.tuned,
-                                         cluster=cluster.description, progress=bar.update)
+                                         cluster=cluster.description, progress=advance)
         run.startup_s = cluster.startup_s
+    stop.check()
     dirnames = [slug(s.name) for s in p.scenarios] if suite else None
     written = montecarlo.write_outputs(run, p.out, command=command,
                                        figures=not args.no_figures, dirnames=dirnames)
@@ -603,14 +631,9 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # --help, or a usage error already reported
         return exc.code if isinstance(exc.code, int) else EXIT_USAGE
     command = " ".join([PROG, *map(shlex.quote, argv)])
-    stopped_by: list[int] = []
-
-    def stop(signum: int, _frame: FrameType | None) -> None:
-        stopped_by.append(signum)
-        raise KeyboardInterrupt
-
+    stop = _StopRequest()
     try:
-        with handled_signals(stop):
+        with handled_signals(stop.handler):
             try:
                 setup_logging(log_level(args.log_level, "WARNING"))
             except LogLevelError as exc:
@@ -627,7 +650,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.tune is not None:
                 return _tune(p, args)
             if args.monte_carlo is not None:
-                return _monte_carlo(p, args, command)
+                return _monte_carlo(p, args, command, stop)
             return _compare(p, args, command)
     except UsageError as exc:
         print(f"{PROG}: error: {one_line(str(exc))}", file=sys.stderr)
@@ -636,7 +659,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{PROG}: error: {one_line(str(exc))}", file=sys.stderr)
         return EXIT_FAILURE
     except KeyboardInterrupt:
-        if stopped_by and stopped_by[0] == signal.SIGTERM:
+        if stop.signals and stop.signals[0] == signal.SIGTERM:
             print(f"\n{PROG}: terminated", file=sys.stderr)
             return EXIT_TERMINATED
         print(f"\n{PROG}: interrupted", file=sys.stderr)
