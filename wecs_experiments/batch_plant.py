@@ -14,6 +14,7 @@ one robot, so a column is that robot bit for bit).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
@@ -122,21 +123,24 @@ class BatchPlant:
     def fill_slopes(self) -> None:
         """``slope`` at the current state: from the stored windows, and from the full
         profiles (``BatchRoadway.slope``) for tracks outside them."""
-        dist = self.track_distances()
-        rd = self.roadway
-        if not pk.window_slopes(rd.table, self.robot, dist, rd.n, rd.n_fwd, rd.n_back,
-                                self.slope, self.outside):
-            self.slope[:] = rd.slope(dist, self.robot)
+        self._fill(self.roadway.table, self.roadway.slope, self.slope)
 
     def fill_heights(self) -> None:
-        """``height`` at the current state (:meth:`fill_slopes` for the heights): the floor
-        heights the roll of an attitude sample is computed from
-        (:func:`vehicle_sim.plant_kernel.roll_angle`)."""
+        """``height`` at the current state, as :meth:`fill_slopes` (``BatchRoadway.height``
+        outside the windows): the floor heights the roll of an attitude sample is computed
+        from (:func:`vehicle_sim.plant_kernel.roll_angle`)."""
+        self._fill(self.roadway.heights, self.roadway.height, self.height)
+
+    def _fill(self, window: Array, full: Callable[[Array, NDArray[np.int64]], Array],
+              out: Array) -> None:
+        """``out`` (2, N) under the tracks at the current state from the stored ``window``
+        of a roadway profile, or from ``full`` (the lookup on the full profiles) if a
+        track is outside it."""
         dist = self.track_distances()
         rd = self.roadway
-        if not pk.window_slopes(rd.heights, self.robot, dist, rd.n, rd.n_fwd, rd.n_back,
-                                self.height, self.outside):
-            self.height[:] = rd.height(dist, self.robot)
+        if not pk.window_slopes(window, self.robot, dist, rd.n, rd.n_fwd, rd.n_back, out,
+                                self.outside):
+            out[:] = full(dist, self.robot)
 
     def step(self, u: Array) -> None:
         """Hold the valve commands u (2, N), V, for one period ``dt`` and integrate."""
